@@ -106,7 +106,8 @@ class TrainConfig(_Strict):
     min_trajectory_length: int | None = Field(
         None, ge=1, description="trajectories shorter than this are dropped (reference drops <= 3)"
     )
-    state_norm_eps: float = Field(1e-6, gt=0, description="sigma = std + eps for state normalisation")
+    state_norm_eps: float | None = Field(
+        None, gt=0, description="sigma = std + eps for state normalisation (code: 1.1e-5 in training)")
     log_every: int = Field(100, ge=1)
     checkpoint_every: int = Field(0, ge=0, description="0: only at the end")
     precision: Literal["fp32", "bf16"] = Field("fp32", description="autocast dtype for the train step")
@@ -137,12 +138,12 @@ class ContrastiveConfig(_Strict):
 
 
 class EvalConfig(_Strict):
-    episodes: int = Field(10, ge=0, description="episodes per evaluation (0: no evaluation)")
+    episodes: int | None = Field(None, ge=0, description="episodes per evaluation (0: no evaluation)")
     every: int | None = Field(None, ge=0, description="evaluate every N main steps (0/None: at the end)")
     target_return: float | None = Field(None, description="g_1 at evaluation (paper: per environment)")
     seed: int = Field(0, description="environment seeds are seed*10_000 + episode index")
     batched: bool = True
-    deterministic: bool = True
+    deterministic: bool | None = Field(None, description="greedy actions (gym) or sampled (Atari)")
     max_steps: int | None = Field(None, ge=1, description="cap on episode length (None: env default)")
     similarity_every: int = Field(0, ge=0, description="similarity probe every N steps (0: off)")
     similarity_probe_size: int = Field(32, ge=2, description="probe samples per bucket")

@@ -61,6 +61,11 @@ def _domain_defaults(cfg: RunConfig, domain: str, env: str, quality: str,
                                     "eval": {}}
     m, t, c, e = d["model"], d["train"], d["contrastive"], d["eval"]
     e["target_return"] = (PAPER_TARGETS if paper else REFERENCE_TARGETS)[env]
+    # Evaluation protocol. gym/Adroit: deterministic actions; the code runs 3 env seeds x 100
+    # episodes (spec §9.1), the paper does not say - we default to 100 episodes. Atari: actions
+    # sampled from the softmax, 10 episodes (spec §9.2; the original DT's protocol).
+    e["deterministic"] = domain != "atari"
+    e["episodes"] = 10 if domain == "atari" else (100 if paper else 300)
 
     if domain in ("gym", "adroit"):
         if domain == "gym":
@@ -108,17 +113,23 @@ def _domain_defaults(cfg: RunConfig, domain: str, env: str, quality: str,
     t["beta"] = parallel_beta if contrastive else 0.0
     if paper:
         t.update(lr_schedule="paper", embedding_lr_scale=0.1, min_trajectory_length=1,
-                 beta_after_pretrain=0.0)
+                 beta_after_pretrain=0.0, state_norm_eps=1e-6)
         m.update(embedding="linear", rotation="haar", rotation_keeps_return_token=False)
         c.update(classes="return_bucket", loss="sim_rcrl", bucket_range="data", samples_per_class=2,
                  window=m["context_length"], include_padding=False)
     else:
         # gym: beta still applies after pre-training (spec §8.1, §13.9); Atari turns it off.
-        t.update(lr_schedule="reference", embedding_lr_scale=1.0, min_trajectory_length=4,
-                 beta_after_pretrain=(t["beta"] if domain != "atari" else 0.0))
-        if domain == "atari":
-            t["min_trajectory_length"] = 1
-        m.update(embedding="mlp" if domain != "atari" else "linear", rotation="shifted_gaussian",
+        # Atari's reference pre-training runs at a constant lr with one group (spec §8.2): the
+        # LambdaLR quirk is gym/Adroit's only.
+        t.update(lr_schedule="reference" if domain != "atari" else "paper", embedding_lr_scale=1.0,
+                 min_trajectory_length=4 if domain != "atari" else 1,
+                 beta_after_pretrain=(t["beta"] if domain != "atari" else 0.0),
+                 state_norm_eps=1.1e-5 if domain != "atari" else 1e-6)
+        if domain != "atari":
+            t["pretrain_lr"] = 0.00603217  # the code's hard-coded tuned value (spec §8.1)
+        # MLP embeddings only where the code has them: the two ConDT variants (spec §2.5, §13.5)
+        m.update(embedding="mlp" if (domain != "atari" and contrastive) else "linear",
+                 rotation="shifted_gaussian",
                  rotation_keeps_return_token=(domain == "atari"))
         c.update(classes="trajectory_window", loss="ntxent", bucket_range="target",
                  window=(15 if domain == "atari" else m["context_length"]),

@@ -29,6 +29,9 @@ class OfflineDataset:
     terminals: np.ndarray | None = None  # (N,) bool: the episode ended in a terminal state
     metadata: dict[str, Any] = field(default_factory=dict)
     frame_stack: int = 1
+    # (E, *obs_shape): the observation after each episode's last step, when the source has it
+    # (generators, Minari, D4RL `next_observations`); written to Minari as the (T+1)-th observation.
+    final_observations: np.ndarray | None = None
 
     # derived, filled in __post_init__
     returns_to_go: np.ndarray = field(init=False, repr=False)  # (N,) float32, undiscounted, raw units
@@ -76,6 +79,13 @@ class OfflineDataset:
             and not np.array_equal(self.episode_starts[1:], np.cumsum(self.episode_lengths)[:-1])
         ):
             raise ValueError(f"{where}: episodes must be contiguous and cover all {n} steps in order")
+        if self.final_observations is not None and (
+            len(self.final_observations) != len(self.episode_starts)
+            or self.final_observations.shape[1:] != self.observations.shape[1:]
+        ):
+            raise ValueError(f"{where}: final_observations must hold one observation per episode, "
+                             f"shape {(len(self.episode_starts), *self.observations.shape[1:])}, "
+                             f"got {self.final_observations.shape}")
         for label, arr in (("observations", self.observations), ("actions", self.actions),
                            ("rewards", self.rewards)):
             if np.issubdtype(arr.dtype, np.floating) and not np.isfinite(arr).all():

@@ -1,0 +1,157 @@
+"""The `condt` command: train, data, presets, demo.
+
+Composition root of the command line: it wires the core's entry points to argparse and imports
+the heavy modules lazily so `condt --help` is instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Any
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+
+
+def _build_config(args: argparse.Namespace):
+    from condt.config import RunConfig, load_config_file, parse_set_option
+
+    data: dict[str, Any] = load_config_file(args.config) if args.config else {}
+    cfg = RunConfig.model_validate(data)
+    overrides: dict[str, Any] = {}
+    for key in ("variant", "dataset", "seed", "fidelity", "device"):
+        if getattr(args, key, None) is not None:
+            overrides[key] = getattr(args, key)
+    if args.steps is not None:
+        overrides["train.steps"] = args.steps
+    if args.pretrain_steps is not None:
+        overrides["train.pretrain_steps"] = args.pretrain_steps
+    if args.eval_every is not None:
+        overrides["eval.every"] = args.eval_every
+    if args.eval_episodes is not None:
+        overrides["eval.episodes"] = args.eval_episodes
+    for item in args.set or []:
+        key, value = parse_set_option(item)
+        overrides[key] = value
+    return cfg.with_overrides(overrides)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from condt.data.registry import DatasetNotAvailable
+
+    try:
+        cfg = _build_config(args)
+    except (ValueError, ValidationError, FileNotFoundError) as exc:
+        print(f"condt train: invalid configuration: {exc}", file=sys.stderr)
+        return 2
+    from condt.experiment import run_experiment
+    from condt.tracking import tracking_uri
+
+    try:
+        result, run_id = run_experiment(cfg, progress=not args.json, track=not args.no_mlflow)
+    except DatasetNotAvailable as exc:
+        print(f"condt train: {exc}", file=sys.stderr)
+        return 2
+    summary = result.summary() | {"mlflow_run_id": run_id, "mlflow_tracking_uri": tracking_uri()}
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        last = result.evals[-1] if result.evals else None
+        if last:
+            print(f"eval: return {last['eval/return_mean']:.1f} ± {last['eval/return_std']:.1f} "
+                  f"(normalised {last['eval/normalized_mean']:.1f}) over {len(last['returns'])} episodes")
+        print(f"time: train {result.train_seconds:.1f}s, eval {result.eval_seconds:.1f}s")
+        if run_id:
+            print(f"MLflow run {run_id} in {tracking_uri()} (experiment 'condt')")
+        if result.checkpoint:
+            print(f"checkpoint: {result.checkpoint}")
+    return 0
+
+
+def cmd_presets(args: argparse.Namespace) -> int:
+    from condt.presets import preset_summary
+
+    print(json.dumps(preset_summary(args.dataset, args.variant, args.fidelity), indent=2))
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Until the service lands: make a small hopper dataset if needed, train ConDT briefly,
+    evaluate, and print where the MLflow run is."""
+    from condt.config import RunConfig
+    from condt.data.registry import DatasetNotAvailable, load_dataset
+    from condt.experiment import run_experiment
+    from condt.tracking import tracking_uri
+
+    try:
+        load_dataset("hopper-medium")
+    except DatasetNotAvailable:
+        from condt.data.generators import generate
+
+        print("demo: generating a small hopper-medium dataset (ARS behaviour policy) ...")
+        generate("hopper-medium", transitions=args.transitions, seed=0)
+    cfg = RunConfig(variant="condt", dataset="hopper-medium", seed=0).with_overrides({
+        "train.steps": args.steps, "train.pretrain_steps": args.steps // 4, "train.warmup_steps": 50,
+        "train.log_every": 25, "eval.every": args.steps // 2, "eval.episodes": 5})
+    result, run_id = run_experiment(cfg, progress=True)
+    last = result.evals[-1]
+    print(f"demo: ConDT on hopper-medium: return {last['eval/return_mean']:.1f} "
+          f"(normalised {last['eval/normalized_mean']:.1f}) after {result.steps} steps")
+    print(f"demo: MLflow run {run_id} in {tracking_uri()}")
+    print(f"demo: browse it with: mlflow ui --backend-store-uri {tracking_uri()}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from condt.config import FIDELITIES, VARIANTS
+
+    parser = argparse.ArgumentParser(prog="condt", description="Contrastive Decision Transformers lab")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("train", help="train and evaluate one (variant, dataset, seed)")
+    p.add_argument("--variant", choices=VARIANTS)
+    p.add_argument("--dataset")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--fidelity", choices=FIDELITIES)
+    p.add_argument("--device")
+    p.add_argument("--steps", type=int, help="main-phase steps (train.steps)")
+    p.add_argument("--pretrain-steps", type=int, help="train.pretrain_steps")
+    p.add_argument("--eval-every", type=int)
+    p.add_argument("--eval-episodes", type=int)
+    p.add_argument("--config", help="a YAML/JSON file with RunConfig fields")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override any config field, e.g. --set train.lr=1e-4 (repeatable)")
+    p.add_argument("--json", action="store_true", help="print a final summary object, no progress bar")
+    p.add_argument("--no-mlflow", action="store_true", help="do not log to MLflow")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("presets", help="print the resolved paper/reference config of a trial")
+    p.add_argument("dataset")
+    p.add_argument("--variant", default="condt", choices=VARIANTS)
+    p.add_argument("--fidelity", default="paper", choices=FIDELITIES)
+    p.set_defaults(func=cmd_presets)
+
+    p = sub.add_parser("demo", help="the README's demo")
+    p.add_argument("--steps", type=int, default=400)
+    p.add_argument("--transitions", type=int, default=20_000)
+    p.set_defaults(func=cmd_demo)
+
+    from condt.data.commands import add_data_commands
+
+    add_data_commands(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

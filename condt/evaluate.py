@@ -1,0 +1,173 @@
+"""Batched return-conditioned rollouts (spec §9): N episodes at once, one forward per step.
+
+All live episodes of a group share the step index t, so the context window of every episode is
+the same slice of preallocated buffers (left-padded by K-1 zero rows): no per-step allocation,
+one batched forward over the live episodes, physics stepped only for episodes still running
+(unlike a gymnasium SyncVectorEnv, which keeps stepping/resetting finished sub-envs).
+
+`batched=False` runs the same code one episode at a time; for a deterministic policy both give
+the same returns for the same seeds (tests/condt/test_evaluate.py).
+
+Batch invariance: CPU BLAS picks other kernels for tiny row counts (GEMV for one row, other
+blockings below ~20 rows), whose results differ in the last bits, and MuJoCo amplifies such bits
+into different episodes. The forward therefore runs on at least `min_rows` rows (live episodes,
+padded by repeating one of them); measured here, GEMMs of 20+ rows agree to the bit. `min_rows=1`
+gives the plain one-row loop (the benchmark's peer).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from condt.buckets import assign_buckets
+from condt.data.catalog import DatasetSpec
+from condt.envs import make_env
+
+
+@dataclass
+class PolicyInputs:
+    """How raw observations and returns become model inputs (must match training)."""
+
+    state_mean: np.ndarray
+    state_std: np.ndarray
+    state_eps: float
+    rtg_scale: float
+    context_length: int
+    max_ep_len: int
+    frames: bool = False  # Atari: uint8 frame stacks scaled to [0, 1]
+    bucket_edges: np.ndarray | None = None  # DT+Rot: buckets of the running target
+
+
+@dataclass
+class EvalResult:
+    returns: np.ndarray
+    lengths: np.ndarray
+    normalized: np.ndarray
+    seconds: float
+    seeds: list[int] = field(default_factory=list)
+
+    def summary(self) -> dict[str, float]:
+        return {
+            "eval/return_mean": float(self.returns.mean()),
+            "eval/return_std": float(self.returns.std()),
+            "eval/normalized_mean": float(self.normalized.mean()),
+            "eval/length_mean": float(self.lengths.mean()),
+        }
+
+
+def evaluate(model: torch.nn.Module, spec: DatasetSpec, inputs: PolicyInputs, episodes: int,
+             target_return: float, seed: int = 0, batched: bool = True, deterministic: bool = True,
+             max_steps: int | None = None, normalize=None, device: str | torch.device = "cpu",
+             progress: bool = False, min_rows: int = 32) -> EvalResult:
+    """Roll out `episodes` episodes with env seeds ``seed * 10_000 + i``."""
+    if episodes < 1:
+        raise ValueError("evaluate needs at least one episode")
+    seeds = [seed * 10_000 + i for i in range(episodes)]
+    horizon = max_steps or spec.max_ep_len
+    groups = [seeds] if batched else [[s] for s in seeds]
+    was_training = model.training
+    model.eval()
+    t0 = time.perf_counter()
+    returns, lengths = [], []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, desc="eval", unit="ep", leave=False)
+    try:
+        for group in groups:
+            r, n = _rollout_group(model, spec, inputs, group, target_return, horizon, deterministic,
+                                  torch.device(device), min_rows)
+            returns.append(r)
+            lengths.append(n)
+            if bar is not None:
+                bar.update(len(group))
+    finally:
+        model.train(was_training)
+        if bar is not None:
+            bar.close()
+    ret = np.concatenate(returns)
+    norm = np.asarray([normalize(x) for x in ret]) if normalize else np.full_like(ret, np.nan)
+    return EvalResult(ret, np.concatenate(lengths), norm, time.perf_counter() - t0, seeds)
+
+
+@torch.inference_mode()
+def _rollout_group(model, spec: DatasetSpec, inp: PolicyInputs, seeds: list[int], target: float,
+                   horizon: int, deterministic: bool, device: torch.device,
+                   min_rows: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    n, K = len(seeds), inp.context_length
+    envs = [make_env(spec, max_episode_steps=horizon) for _ in seeds]
+    obs0 = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
+    discrete = spec.discrete
+    state_shape = tuple(np.asarray(obs0[0]).shape)
+    act_dim = int(envs[0].action_space.n) if discrete else int(envs[0].action_space.shape[0])
+    length = horizon + K - 1  # step t lives at row t + K - 1; rows 0..K-2 are left padding
+    states = torch.zeros((n, length, *state_shape), device=device)
+    actions = (torch.zeros((n, length), dtype=torch.long, device=device) if discrete
+               else torch.zeros((n, length, act_dim), device=device))
+    rtg = torch.zeros((n, length), device=device)
+    timesteps = torch.zeros((n, length), dtype=torch.long, device=device)
+    buckets = torch.zeros((n, length), dtype=torch.long, device=device)
+    mean = torch.as_tensor(inp.state_mean, device=device)
+    scale = torch.as_tensor(inp.state_std + inp.state_eps, device=device)
+
+    def to_state(o) -> torch.Tensor:
+        x = torch.as_tensor(np.asarray(o), dtype=torch.float32, device=device)
+        return x / 255.0 if inp.frames else (x - mean) / scale
+
+    raw_rtg = np.full(n, float(target))
+    ep_return = np.zeros(n)
+    ep_len = np.zeros(n, dtype=np.int64)
+    live = np.ones(n, dtype=bool)
+    rngs = [np.random.default_rng(s) for s in seeds]  # per-episode: same draws batched or not
+    for i, o in enumerate(obs0):
+        states[i, K - 1] = to_state(o)
+    rtg[:, K - 1] = float(target) / inp.rtg_scale
+    if inp.bucket_edges is not None:
+        buckets[:, K - 1] = torch.from_numpy(assign_buckets(raw_rtg, inp.bucket_edges))
+    k = torch.arange(K, device=device)
+    for t in range(horizon):
+        live_idx = np.flatnonzero(live)
+        padded = np.concatenate([live_idx, np.full(max(0, min_rows - len(live_idx)), live_idx[0])])
+        rows = torch.from_numpy(padded).to(device)
+        row = t + K - 1
+        window = slice(t, t + K)
+        mask = (k >= K - 1 - t).expand(len(rows), K)
+        out = model(states[rows, window], actions[rows, window], rtg[rows, window],
+                    timesteps[rows, window], mask=mask,
+                    buckets=buckets[rows, window] if inp.bucket_edges is not None else None,
+                    last_only=True)
+        out = out[: len(live_idx)].float()
+        if discrete:
+            if deterministic:
+                act = out.argmax(-1).cpu().numpy()
+            else:
+                probs = torch.softmax(out, -1).cpu().numpy().astype(np.float64)
+                cdf = np.cumsum(probs, axis=-1)
+                u = np.array([rngs[i].random() for i in np.flatnonzero(live)])
+                act = np.minimum((cdf < (u * cdf[:, -1])[:, None]).sum(-1), out.shape[-1] - 1)
+        else:
+            act = out.cpu().numpy()
+        for j, i in enumerate(np.flatnonzero(live)):
+            o, r, term, trunc, _ = envs[i].step(act[j])
+            ep_return[i] += r
+            ep_len[i] += 1
+            raw_rtg[i] -= r
+            actions[i, row] = int(act[j]) if discrete else torch.as_tensor(act[j], device=device)
+            if term or trunc or t + 1 >= horizon:
+                live[i] = False
+                continue
+            states[i, row + 1] = to_state(o)
+            rtg[i, row + 1] = rtg[i, row] - float(r) / inp.rtg_scale
+            timesteps[i, row + 1] = min(t + 1, inp.max_ep_len - 1)
+        if inp.bucket_edges is not None and row + 1 < length:
+            buckets[:, row + 1] = torch.from_numpy(assign_buckets(raw_rtg, inp.bucket_edges))
+        if not live.any():
+            break
+    for env in envs:
+        env.close()
+    return ep_return, ep_len

@@ -1,0 +1,162 @@
+"""Causal GPT blocks in the nanoGPT style (spec §2.1, §3; paper Table 4).
+
+The decision transformer builds the token sequence (embeddings + timestep embedding) outside;
+this module only mixes it. There is no learned positional embedding here: positions come from
+the timestep embedding, as in the DT code's GPT-2 with ``wpe`` removed.
+
+Masking: causal, plus a key-padding mask for left-padded windows. A padded query whose allowed
+keys are all padded would make softmax see only ``-inf`` and return NaN, so every query may
+always attend to itself (the diagonal). Real queries never see padded keys, and padded outputs
+are ignored by the loss, so this changes no real output.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from condt.config import ModelConfig
+
+
+@dataclass(frozen=True)
+class GPTConfig:
+    n_embd: int
+    n_layer: int
+    n_head: int
+    dropout: float = 0.1
+    activation: Literal["relu", "gelu"] = "relu"
+    mlp_ratio: int = 4  # n_inner = 4 h (GPT-2 default, spec §2.1)
+
+    def __post_init__(self) -> None:
+        if self.n_embd % self.n_head != 0:
+            raise ValueError(f"embed_dim ({self.n_embd}) must be divisible by n_head ({self.n_head})")
+        if self.activation not in ("relu", "gelu"):
+            raise ValueError(f"unknown activation '{self.activation}' (use 'relu' or 'gelu')")
+
+    @classmethod
+    def from_model_config(cls, cfg: ModelConfig) -> "GPTConfig":
+        missing = [k for k in ("n_layer", "n_head", "activation") if getattr(cfg, k) is None]
+        if missing:
+            raise ValueError(f"ModelConfig fields {missing} are None: resolve the RunConfig with "
+                             "condt.presets.resolve() before building a model")
+        return cls(n_embd=cfg.embed_dim, n_layer=cfg.n_layer, n_head=cfg.n_head,
+                   dropout=cfg.dropout, activation=cfg.activation)
+
+
+def attention_mask(key_padding_mask: torch.Tensor) -> torch.Tensor:
+    """(B, T) bool, True = real token  ->  (B, 1, T, T) bool, True = may attend.
+
+    Causal and key-padding combined; the diagonal is always allowed so no row is fully masked.
+    """
+    T = key_padding_mask.shape[1]
+    idx = torch.arange(T, device=key_padding_mask.device)
+    causal = idx[None, :] <= idx[:, None]  # (T, T): key <= query
+    allowed = (causal & key_padding_mask[:, None, :]) | (idx[None, :] == idx[:, None])
+    return allowed[:, None]
+
+
+class CausalSelfAttention(nn.Module):
+    def __init__(self, cfg: GPTConfig) -> None:
+        super().__init__()
+        self.n_head = cfg.n_head
+        self.dropout = cfg.dropout
+        self.c_attn = nn.Linear(cfg.n_embd, 3 * cfg.n_embd)  # fused q, k, v
+        self.c_proj = nn.Linear(cfg.n_embd, cfg.n_embd)
+        self.resid_drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None,
+                last_only: bool = False) -> torch.Tensor:
+        """x (B, T, C) -> (B, T, C), or (B, 1, C) for the last query only when `last_only`."""
+        B, T, C = x.shape
+        if last_only:
+            # keys/values for every position, the query for the last one only
+            w_q, w_kv = self.c_attn.weight.split([C, 2 * C])
+            b_q, b_kv = self.c_attn.bias.split([C, 2 * C])
+            q = F.linear(x[:, -1:], w_q, b_q)
+            k, v = F.linear(x, w_kv, b_kv).split(C, dim=2)
+            mask = attn_mask[..., -1:, :] if attn_mask is not None else None
+            is_causal = False  # the last query may see every key
+        else:
+            q, k, v = self.c_attn(x).split(C, dim=2)
+            mask = attn_mask
+            is_causal = attn_mask is None
+        Tq = q.shape[1]
+        hd = C // self.n_head
+        q = q.view(B, Tq, self.n_head, hd).transpose(1, 2)
+        k = k.view(B, T, self.n_head, hd).transpose(1, 2)
+        v = v.view(B, T, self.n_head, hd).transpose(1, 2)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
+                                           dropout_p=self.dropout if self.training else 0.0)
+        y = y.transpose(1, 2).reshape(B, Tq, C)
+        return self.resid_drop(self.c_proj(y))
+
+
+class MLP(nn.Module):
+    def __init__(self, cfg: GPTConfig) -> None:
+        super().__init__()
+        inner = cfg.mlp_ratio * cfg.n_embd
+        self.c_fc = nn.Linear(cfg.n_embd, inner)
+        self.act = nn.ReLU() if cfg.activation == "relu" else nn.GELU()
+        self.c_proj = nn.Linear(inner, cfg.n_embd)
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.drop(self.c_proj(self.act(self.c_fc(x))))
+
+
+class Block(nn.Module):
+    """Pre-LN block: x += Attn(LN1 x); x += MLP(LN2 x)."""
+
+    def __init__(self, cfg: GPTConfig) -> None:
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(cfg.n_embd)
+        self.attn = CausalSelfAttention(cfg)
+        self.ln_2 = nn.LayerNorm(cfg.n_embd)
+        self.mlp = MLP(cfg)
+
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None,
+                last_only: bool = False) -> torch.Tensor:
+        if last_only:
+            x = x[:, -1:] + self.attn(self.ln_1(x), attn_mask, last_only=True)
+        else:
+            x = x + self.attn(self.ln_1(x), attn_mask)
+        return x + self.mlp(self.ln_2(x))
+
+
+class GPT(nn.Module):
+    """Stack of causal blocks over already-embedded tokens; final ``ln_f``."""
+
+    def __init__(self, cfg: GPTConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.drop = nn.Dropout(cfg.dropout)  # GPT-2's embd_pdrop on the input embeddings
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
+        self.ln_f = nn.LayerNorm(cfg.n_embd)
+        self.apply(_init_weights)
+
+    def forward(self, x: torch.Tensor, key_padding_mask: torch.Tensor | None = None,
+                last_only: bool = False) -> torch.Tensor:
+        """x (B, T, C); key_padding_mask (B, T) bool, True = real.
+
+        Returns (B, T, C), or (B, C) for position T-1 when `last_only` (the last layer then
+        computes attention and MLP for that query alone; same result as the full pass).
+        """
+        attn_mask = attention_mask(key_padding_mask) if key_padding_mask is not None else None
+        x = self.drop(x)
+        last = len(self.blocks) - 1
+        for i, block in enumerate(self.blocks):
+            x = block(x, attn_mask, last_only=last_only and i == last)
+        x = self.ln_f(x)
+        return x[:, -1] if last_only else x
+
+
+def _init_weights(module: nn.Module) -> None:
+    """GPT-2 init: Linear N(0, 0.02) with zero bias; LayerNorm keeps 1/0 (spec §2.1)."""
+    if isinstance(module, nn.Linear):
+        nn.init.normal_(module.weight, mean=0.0, std=0.02)
+        if module.bias is not None:
+            nn.init.zeros_(module.bias)

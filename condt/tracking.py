@@ -1,0 +1,145 @@
+"""MLflow logging of one trial, as `TrainHooks` (the training loop itself knows no MLflow).
+
+One MLflow run per trial: params = the flattened resolved RunConfig; tags variant, dataset, seed,
+fidelity, dataset_source, git_sha; metrics loss/*, similarity/*, eval/*, time/*; artifacts: the
+run config, the final checkpoint, the per-episode eval returns and the embedding export.
+
+Tracking URI: ``MLFLOW_TRACKING_URI``, default ``sqlite:///$CONDT_HOME/mlflow.db`` with artifacts
+under ``$CONDT_HOME/mlartifacts``. Uses `MlflowClient` with explicit run ids (no global active
+run), so several trials can log from one process.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from condt.paths import condt_home
+
+EXPERIMENT = "condt"
+
+
+def tracking_uri() -> str:
+    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{condt_home() / 'mlflow.db'}"
+
+
+def git_sha() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).resolve().parent)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _client():
+    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(tracking_uri=tracking_uri())
+
+
+def experiment_id(client, name: str = EXPERIMENT) -> str:
+    exp = client.get_experiment_by_name(name)
+    if exp is not None:
+        return exp.experiment_id
+    artifacts = condt_home() / "mlartifacts"
+    artifacts.mkdir(parents=True, exist_ok=True)
+    try:
+        return client.create_experiment(name, artifact_location=artifacts.as_uri())
+    except Exception:  # created concurrently by another trial
+        exp = client.get_experiment_by_name(name)
+        if exp is None:
+            raise
+        return exp.experiment_id
+
+
+class MLflowRun:
+    """Hooks that log one trial. `run_id` re-attaches to an existing run (resume): metrics at
+    steps already logged are skipped, so a resumed trial never duplicates a point."""
+
+    def __init__(self, config, dataset_summary: dict[str, Any], experiment: str = EXPERIMENT,
+                 run_id: str | None = None, run_name: str | None = None) -> None:
+        from mlflow.entities import Param, RunTag
+
+        self.client = _client()
+        self.config = config
+        if run_id is None:
+            exp = experiment_id(self.client, experiment)
+            tags = {"variant": config.variant, "dataset": config.dataset, "seed": str(config.seed),
+                    "fidelity": config.fidelity, "dataset_source": dataset_summary.get("source", "unknown"),
+                    "git_sha": git_sha(), "mlflow.runName": run_name or
+                    f"{config.variant}-{config.dataset}-s{config.seed}"}
+            run = self.client.create_run(exp, tags=tags)
+            self.run_id = run.info.run_id
+            params = [Param(k, json.dumps(v) if isinstance(v, (list, dict)) else str(v))
+                      for k, v in config.flat().items()]
+            params += [Param(f"data.{k}", str(v)) for k, v in dataset_summary.items()]
+            for i in range(0, len(params), 100):
+                self.client.log_batch(self.run_id, params=params[i:i + 100])
+            self.client.log_batch(self.run_id, tags=[RunTag("mlflow.source.type", "LOCAL")])
+            self.last_step: dict[str, int] = {}
+        else:
+            self.run_id = run_id
+            self.client.update_run(run_id, status="RUNNING")
+            self.last_step = self._logged_steps()
+
+    def _logged_steps(self) -> dict[str, int]:
+        run = self.client.get_run(self.run_id)
+        out = {}
+        for key in run.data.metrics:
+            hist = self.client.get_metric_history(self.run_id, key)
+            out[key] = max(m.step for m in hist) if hist else -1
+        return out
+
+    def log_metrics(self, step: int, metrics: dict[str, float]) -> None:
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        batch = [Metric(k, float(v), now, step) for k, v in metrics.items()
+                 if step > self.last_step.get(k, -1)]
+        if batch:
+            self.client.log_batch(self.run_id, metrics=batch)
+            for m in batch:
+                self.last_step[m.key] = step
+
+    def on_eval(self, step: int, result) -> None:
+        self.log_metrics(step, result.summary())
+
+    def hooks(self, **extra):
+        from condt.train import TrainHooks
+
+        return TrainHooks(on_metrics=self.log_metrics, on_eval=self.on_eval, **extra)
+
+    def finish(self, result) -> None:
+        """Time metrics and artifacts; marks the run FINISHED."""
+        final = result.steps
+        self.log_metrics(final, {"time/train_seconds": result.train_seconds,
+                                 "time/eval_seconds": result.eval_seconds,
+                                 "time/total_seconds": result.total_seconds})
+        with tempfile.TemporaryDirectory() as tmp:
+            d = Path(tmp)
+            (d / "run_config.json").write_text(json.dumps(result.config.model_dump(mode="json"), indent=2))
+            (d / "eval_returns.json").write_text(json.dumps(result.evals, indent=1))
+            if result.embeddings is not None:
+                (d / "embeddings.json").write_text(json.dumps(result.embeddings))
+            (d / "summary.json").write_text(json.dumps(result.summary(), indent=2))
+            self.client.log_artifacts(self.run_id, str(d))
+        if result.checkpoint and Path(result.checkpoint).exists():
+            self.client.log_artifact(self.run_id, str(result.checkpoint), "checkpoint")
+        self.client.set_terminated(self.run_id, "FINISHED")
+
+    def fail(self, message: str) -> None:
+        from mlflow.entities import RunTag
+
+        self.client.log_batch(self.run_id, tags=[RunTag("error", message[:5000])])
+        self.client.set_terminated(self.run_id, "FAILED")
+
+    @property
+    def artifact_uri(self) -> str:
+        return self.client.get_run(self.run_id).info.artifact_uri

@@ -1,0 +1,396 @@
+"""The training loop (Alg. 2): optional L_SimRCRL pre-training of the embedding layers, then
+L_DT + beta * L_SimRCRL (Eq. 5; beta = 0 is plain DT training).
+
+Reads top to bottom: `Trainer.__init__` builds everything from one resolved RunConfig, `step()`
+is one gradient step, `run()` is the loop with evaluation, probes, checkpoints and hooks. Metrics
+leave through `TrainHooks` (MLflow, the Ray worker and the CLI's progress bar plug in there), so
+the core imports no tracking, web or Ray code.
+
+A checkpoint carries model, optimizer, step, torch and sampler RNG states and the pending log
+accumulators: a resumed run continues bit-identically on CPU (tests/condt/test_train.py).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from condt import analysis
+from condt.buckets import bucket_midpoints
+from condt.config import RunConfig, TrainConfig, is_contrastive, uses_rotation
+from condt.data.catalog import get_spec, normalized_score
+from condt.data.samplers import (
+    DTBatchSampler,
+    ReturnBucketSampler,
+    TrajectoryWindowSampler,
+    _StateSource,
+    dataset_buckets,
+)
+from condt.data.trajectories import OfflineDataset
+from condt.evaluate import EvalResult, PolicyInputs, evaluate
+from condt.losses import dt_loss, ntxent, rcrl, sim_rcrl
+from condt.models import DecisionTransformer
+from condt.presets import resolve
+
+
+class TrainingCancelled(Exception):
+    """Raised by `Trainer.run` when `hooks.should_stop()` says so (a checkpoint was written)."""
+
+
+@dataclass
+class TrainHooks:
+    on_metrics: Callable[[int, dict[str, float]], None] | None = None
+    on_eval: Callable[[int, EvalResult], None] | None = None
+    on_checkpoint: Callable[[int, Path], None] | None = None
+    on_progress: Callable[[int, int], None] | None = None
+    should_stop: Callable[[], bool] | None = None
+
+
+@dataclass
+class TrainResult:
+    config: RunConfig
+    steps: int
+    evals: list[dict[str, Any]] = field(default_factory=list)  # {"step", "returns", **summary}
+    train_seconds: float = 0.0
+    eval_seconds: float = 0.0
+    total_seconds: float = 0.0
+    checkpoint: Path | None = None
+    embeddings: dict[str, Any] | None = None
+    last_metrics: dict[str, float] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        last = self.evals[-1] if self.evals else {}
+        return {
+            "variant": self.config.variant, "dataset": self.config.dataset, "seed": self.config.seed,
+            "fidelity": self.config.fidelity, "steps": self.steps,
+            "eval_return_mean": last.get("eval/return_mean"),
+            "eval_normalized_mean": last.get("eval/normalized_mean"),
+            "train_seconds": round(self.train_seconds, 3), "eval_seconds": round(self.eval_seconds, 3),
+            "total_seconds": round(self.total_seconds, 3),
+            "checkpoint": str(self.checkpoint) if self.checkpoint else None,
+            **{k: v for k, v in self.last_metrics.items()},
+        }
+
+
+def learning_rates(tc: TrainConfig, step: int) -> tuple[float, float]:
+    """(embedding-group lr, other-group lr) at global `step` (pre-training steps come first).
+
+    paper: pre-training at Pre-Train lr, then linear warmup (+ optional cosine) to Main lr with
+    the embedding layers slowed by `embedding_lr_scale` when they were pre-trained.
+    reference: the code's LambdaLR reality (spec §8.1) - pre-training runs at pretrain_lr x
+    factor(0) = pretrain_lr / warmup; afterwards the embedding group warms up to pretrain_lr (its
+    manual reset to lr lasts one step).
+    """
+    P, W = tc.pretrain_steps, tc.warmup_steps
+
+    def warm(j: int) -> float:
+        return min((j + 1) / W, 1.0) if W else 1.0
+
+    if step < P:
+        return (tc.pretrain_lr * warm(0) if tc.lr_schedule == "reference" else tc.pretrain_lr), 0.0
+    j = step - P
+    f = warm(j)
+    if tc.lr_decay == "cosine" and tc.steps > W:
+        progress = max(0, j - W) / (tc.steps - W)
+        f *= max(0.1, 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0))))
+    if P and tc.lr_schedule == "reference":
+        return (tc.lr if j == 0 else tc.pretrain_lr * f), tc.lr * f
+    return tc.lr * (tc.embedding_lr_scale if P else 1.0) * f, tc.lr * f
+
+
+class Trainer:
+    def __init__(self, config: RunConfig, dataset: OfflineDataset) -> None:
+        self.spec = get_spec(config.dataset)
+        max_ep_len = max(self.spec.max_ep_len, int(dataset.timesteps.max()) + 1)
+        self.cfg = cfg = resolve(config, num_transitions=dataset.num_transitions, max_ep_len=max_ep_len)
+        self._validate(cfg, dataset)
+        self.ds = dataset
+        self.device = torch.device(cfg.device)
+        if cfg.train.threads:
+            torch.set_num_threads(cfg.train.threads)
+        torch.manual_seed(cfg.seed)
+        seeds = np.random.SeedSequence(cfg.seed).spawn(4)
+        m, t, c = cfg.model, cfg.train, cfg.contrastive
+        self.contrastive = is_contrastive(cfg.variant)
+
+        # return buckets: DT+Rot's rotations and the paper's contrastive classes (one function)
+        self.bucket_edges, self.bucket_ids = dataset_buckets(
+            dataset, c.num_buckets, c.bucket_scheme, c.bucket_range, cfg.eval.target_return)
+        rotation_loc, rotation_std = None, 1.0
+        if uses_rotation(cfg.variant) and m.rotation == "shifted_gaussian":
+            # spec §5.2: gym loc = bucket midpoint / 1000, std 1; Atari: raw midpoint, std 10
+            rotation_loc = bucket_midpoints(self.bucket_edges) / t.rtg_scale
+            rotation_std = 10.0 if self.spec.domain == "atari" else 1.0
+        self.model = DecisionTransformer(
+            cfg.variant, m, dataset.state_shape, dataset.act_dim, dataset.discrete,
+            num_buckets=c.num_buckets, seed=cfg.seed, rotation_loc=rotation_loc,
+            rotation_std=rotation_std).to(self.device)
+
+        states = _StateSource(dataset, t.state_norm_eps)
+        self.dt_sampler = DTBatchSampler(
+            dataset, m.context_length, t.batch_size, t.rtg_scale, m.max_ep_len,
+            sampling=t.trajectory_sampling, min_trajectory_length=t.min_trajectory_length,
+            bucket_ids=self.bucket_ids if uses_rotation(cfg.variant) else None,
+            state_eps=t.state_norm_eps, seed=seeds[0], states=states)
+        self.con_sampler: ReturnBucketSampler | TrajectoryWindowSampler | None = None
+        if self.contrastive:
+            if c.classes == "return_bucket":
+                self.con_sampler = ReturnBucketSampler(
+                    dataset, self.bucket_ids, c.batch_size, t.rtg_scale, c.samples_per_class,
+                    t.state_norm_eps, seed=seeds[1], states=states)
+            else:
+                self.con_sampler = TrajectoryWindowSampler(
+                    dataset, c.window, c.batch_size, t.rtg_scale, c.samples_per_class,
+                    c.include_padding, t.state_norm_eps, seed=seeds[1], states=states)
+        self.states = states
+
+        self.optimizer = torch.optim.AdamW(
+            [{"params": self.model.embedding_parameters()}, {"params": self.model.other_parameters()}],
+            lr=t.lr, betas=tuple(t.betas), weight_decay=t.weight_decay)
+        self.step_count = 0
+        self.total_steps = t.pretrain_steps + t.steps
+        self._accum: dict[str, torch.Tensor] = {}
+        self._accum_n: dict[str, int] = {}
+        self.evals: list[dict[str, Any]] = []
+        self.train_seconds = 0.0
+        self.eval_seconds = 0.0
+        self._prior_total = 0.0  # wall seconds of earlier sessions of this run (resumes)
+        self._session_start = time.perf_counter()
+
+        # a fixed probe set across return buckets for the similarity curves (Fig. 3)
+        probe_edges, probe_ids = dataset_buckets(dataset, cfg.eval.similarity_probe_buckets, "equal_width",
+                                                 "data")
+        self.probe_idx = analysis.make_probe(probe_ids, cfg.eval.similarity_probe_buckets,
+                                             cfg.eval.similarity_probe_size,
+                                             np.random.default_rng(seeds[2]))
+        self.probe_buckets = probe_ids[self.probe_idx]
+        self.export_rng_seed = seeds[3]
+
+    @staticmethod
+    def _validate(cfg: RunConfig, ds: OfflineDataset) -> None:
+        spec = get_spec(cfg.dataset)
+        if spec.discrete != ds.discrete:
+            raise ValueError(f"dataset '{ds.name}' has {'discrete' if ds.discrete else 'continuous'} "
+                             f"actions but '{cfg.dataset}' is a {spec.domain} dataset")
+        if cfg.contrastive.loss == "sim_rcrl" and cfg.contrastive.samples_per_class < 2:
+            raise ValueError("contrastive.loss='sim_rcrl' needs contrastive.samples_per_class >= 2")
+
+    # -- one gradient step ---------------------------------------------------------------------
+    def contrastive_loss(self, batch) -> torch.Tensor:
+        c = self.cfg.contrastive
+        C, m = batch.states.shape[:2]
+        z = self.model.state_action_latent(
+            batch.states.reshape(C * m, *batch.states.shape[2:]).to(self.device),
+            batch.actions.reshape(C * m, *batch.actions.shape[2:]).to(self.device),
+            batch.returns_to_go.reshape(C * m).to(self.device)).reshape(C, m, -1)
+        if c.loss == "sim_rcrl":  # anchor = first tuple of a class, positive = second (Eq. 4)
+            return sim_rcrl(z[:, 0], z[:, 1], c.temperature, c.similarity, c.reduction)
+        if c.loss == "ntxent":
+            return ntxent(z.reshape(C * m, -1), batch.labels.repeat_interleave(m).to(self.device),
+                          c.temperature)
+        # Eq. 2: negatives are the positives of the next class (a different bucket/window)
+        return rcrl(self.model.discriminator, z[:, 0], z[:, 1], z.roll(1, dims=0)[:, 1])
+
+    def step(self) -> dict[str, torch.Tensor]:
+        t = self.cfg.train
+        step = self.step_count
+        pretrain = step < t.pretrain_steps
+        lr_emb, lr_other = learning_rates(t, step)
+        self.optimizer.param_groups[0]["lr"] = lr_emb
+        self.optimizer.param_groups[1]["lr"] = lr_other
+        beta = t.beta_after_pretrain if t.pretrain_steps else t.beta
+        out: dict[str, torch.Tensor] = {}
+        amp = torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=t.precision == "bf16")
+        with amp:
+            loss = torch.zeros((), device=self.device)
+            if self.con_sampler is not None and (pretrain or (beta > 0 and step % t.contrastive_every == 0)):
+                l_con = self.contrastive_loss(self.con_sampler.sample())
+                out["loss/contrastive"] = l_con.detach()
+                loss = l_con if pretrain else loss + beta * l_con
+            if not pretrain:
+                b = self.dt_sampler.sample()
+                dev = self.device
+                pred = self.model(b.states.to(dev), b.actions.to(dev), b.returns_to_go.to(dev),
+                                  b.timesteps.to(dev), mask=b.mask.to(dev),
+                                  buckets=None if b.buckets is None else b.buckets.to(dev))
+                l_dt = dt_loss(pred.float(), b.actions.to(dev), b.mask.to(dev), self.ds.discrete)
+                out["loss/dt"] = l_dt.detach()
+                loss = loss + l_dt
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip)
+        self.optimizer.step()
+        self.step_count += 1
+        return out
+
+    # -- probes and exports ----------------------------------------------------------------------
+    @torch.no_grad()
+    def latents(self, idx: np.ndarray) -> torch.Tensor:
+        was = self.model.training
+        self.model.eval()
+        acts = torch.from_numpy(self.ds.actions[idx])
+        z = self.model.state_action_latent(
+            self.states(idx).to(self.device),
+            (acts.long() if self.ds.discrete else acts.float()).to(self.device),
+            torch.from_numpy(self.ds.returns_to_go[idx] / np.float32(self.cfg.train.rtg_scale)).to(self.device))
+        self.model.train(was)
+        return z.float().cpu()
+
+    def similarity(self) -> dict[str, float]:
+        pos, neg = analysis.similarity_stats(self.latents(self.probe_idx), self.probe_buckets)
+        return {"similarity/positive": float(pos), "similarity/negative": float(neg)}
+
+    def embedding_export(self) -> dict[str, Any]:
+        """Fig. 4: 10 buckets x 30 state-action latents, their bucket ids and a 2-D t-SNE."""
+        _, ids = dataset_buckets(self.ds, 10, "equal_width", "data")
+        idx = analysis.embedding_export_indices(ids, 10, 30, np.random.default_rng(self.export_rng_seed))
+        z = self.latents(idx).numpy()
+        xy = analysis.tsne_2d(z, seed=self.cfg.seed)
+        return {"variant": self.cfg.variant, "buckets": ids[idx].tolist(), "x": xy[:, 0].tolist(),
+                "y": xy[:, 1].tolist(), "latent_dim": int(z.shape[1]),
+                "quality": analysis.cluster_quality(z, ids[idx], metric="cosine")}
+
+    def evaluate(self, progress: bool = False) -> EvalResult:
+        e, m, t = self.cfg.eval, self.cfg.model, self.cfg.train
+        inputs = PolicyInputs(self.ds.state_mean, self.ds.state_std, t.state_norm_eps, t.rtg_scale,
+                              m.context_length, m.max_ep_len, frames=self.ds.frame_stack > 1,
+                              bucket_edges=self.bucket_edges if uses_rotation(self.cfg.variant) else None)
+        return evaluate(self.model, self.spec, inputs, e.episodes, e.target_return, seed=e.seed,
+                        batched=e.batched, deterministic=e.deterministic, max_steps=e.max_steps,
+                        normalize=lambda r: normalized_score(self.cfg.dataset, r), device=self.device,
+                        progress=progress)
+
+    # -- checkpoints -------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        samplers = {"dt": self.dt_sampler.rng.bit_generator.state}
+        if self.con_sampler is not None:
+            samplers["contrastive"] = self.con_sampler.rng.bit_generator.state
+        return {
+            "format": 1, "config": self.cfg.model_dump(mode="json"), "step": self.step_count,
+            "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "torch_rng": torch.get_rng_state(), "samplers": samplers,
+            "accum": {k: v.clone() for k, v in self._accum.items()}, "accum_n": dict(self._accum_n),
+            "evals": self.evals, "train_seconds": self.train_seconds, "eval_seconds": self.eval_seconds,
+            "total_seconds": self.total_seconds(),
+        }
+
+    def total_seconds(self) -> float:
+        return self._prior_total + time.perf_counter() - self._session_start
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("format") != 1:
+            raise ValueError("not a ConDT Lab checkpoint (unknown format)")
+        saved = RunConfig.model_validate(state["config"])
+        if saved.model_dump() != self.cfg.model_dump():
+            raise ValueError("checkpoint was written by a different run config; resume with the "
+                             "config stored in the checkpoint")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        self.dt_sampler.rng.bit_generator.state = state["samplers"]["dt"]
+        if self.con_sampler is not None:
+            self.con_sampler.rng.bit_generator.state = state["samplers"]["contrastive"]
+        self.step_count = int(state["step"])
+        self._accum, self._accum_n = dict(state["accum"]), dict(state["accum_n"])
+        self.evals = list(state["evals"])
+        self.train_seconds, self.eval_seconds = state["train_seconds"], state["eval_seconds"]
+        self._prior_total = state["total_seconds"]
+        self._session_start = time.perf_counter()
+
+    def save_checkpoint(self, path: Path) -> Path:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        torch.save(self.state_dict(), tmp)
+        tmp.replace(path)  # atomic: a crash never leaves a half-written checkpoint
+        return path
+
+    def load_checkpoint(self, path: Path) -> None:
+        self.load_state_dict(torch.load(path, map_location=self.device, weights_only=False))
+
+    # -- the loop --------------------------------------------------------------------------------
+    def _flush_metrics(self) -> dict[str, float]:
+        out = {k: float(v) / self._accum_n[k] for k, v in self._accum.items()}
+        self._accum.clear()
+        self._accum_n.clear()
+        return out
+
+    def run(self, hooks: TrainHooks | None = None, checkpoint_dir: Path | None = None,
+            progress: bool = False) -> TrainResult:
+        hooks = hooks or TrainHooks()
+        t, e = self.cfg.train, self.cfg.eval
+        sim_every = e.similarity_every if e.similarity_every else t.log_every
+        eval_every = e.every or 0
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=self.total_steps, initial=self.step_count, desc=f"{self.cfg.variant}",
+                       unit="step", dynamic_ncols=True)
+        last_metrics: dict[str, float] = {}
+        ckpt_path = (checkpoint_dir / "checkpoint.pt") if checkpoint_dir else None
+        try:
+            if self.step_count == 0 and hooks.on_metrics:
+                hooks.on_metrics(0, self.similarity())
+            while self.step_count < self.total_steps:
+                t0 = time.perf_counter()
+                out = self.step()
+                for k, v in out.items():
+                    self._accum[k] = self._accum.get(k, 0.0) + v
+                    self._accum_n[k] = self._accum_n.get(k, 0) + 1
+                step = self.step_count
+                if step % t.log_every == 0 or step == self.total_steps:
+                    metrics = self._flush_metrics()
+                    metrics["lr"] = self.optimizer.param_groups[1]["lr"]
+                    if step % sim_every == 0 or step == self.total_steps:
+                        metrics.update(self.similarity())
+                    last_metrics.update(metrics)
+                    if bar is not None:
+                        bar.set_postfix({k.split("/")[-1]: f"{v:.3g}" for k, v in metrics.items()
+                                         if k.startswith("loss")})
+                    self.train_seconds += time.perf_counter() - t0
+                    t0 = time.perf_counter()
+                    if hooks.on_metrics:
+                        hooks.on_metrics(step, metrics)
+                else:
+                    self.train_seconds += time.perf_counter() - t0
+                main_step = step - t.pretrain_steps
+                due = main_step > 0 and ((eval_every and main_step % eval_every == 0)
+                                         or step == self.total_steps)
+                if due and e.episodes > 0:
+                    t1 = time.perf_counter()
+                    res = self.evaluate()
+                    self.eval_seconds += time.perf_counter() - t1
+                    record = {"step": step, "returns": res.returns.tolist(), **res.summary()}
+                    self.evals.append(record)
+                    last_metrics.update(res.summary())
+                    if hooks.on_eval:
+                        hooks.on_eval(step, res)
+                if ckpt_path and t.checkpoint_every and step % t.checkpoint_every == 0:
+                    self.save_checkpoint(ckpt_path)
+                    if hooks.on_checkpoint:
+                        hooks.on_checkpoint(step, ckpt_path)
+                if bar is not None:
+                    bar.update(1)
+                if hooks.on_progress:
+                    hooks.on_progress(step, self.total_steps)
+                if hooks.should_stop and step % t.log_every == 0 and hooks.should_stop():
+                    if ckpt_path:
+                        self.save_checkpoint(ckpt_path)
+                    raise TrainingCancelled(f"stopped at step {step}")
+        finally:
+            if bar is not None:
+                bar.close()
+        embeddings = self.embedding_export() if e.export_embeddings else None
+        if ckpt_path:
+            self.save_checkpoint(ckpt_path)
+            if hooks.on_checkpoint:
+                hooks.on_checkpoint(self.step_count, ckpt_path)
+        return TrainResult(self.cfg, self.step_count, self.evals, self.train_seconds,
+                           self.eval_seconds, self.total_seconds(), ckpt_path, embeddings,
+                           last_metrics)

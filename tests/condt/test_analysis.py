@@ -1,0 +1,223 @@
+"""condt/analysis.py: mu +- SE tables, Welch tests, verdicts, the Fig. 3 probe and the Fig. 4 export."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+
+from condt import analysis as A
+from condt import paper
+from condt.data.catalog import normalized_score
+
+
+def run(dataset, variant, seed, history, **extra):
+    return {"dataset": dataset, "variant": variant, "seed": seed, "eval_history": history, **extra}
+
+
+# -- aggregation --------------------------------------------------------------------------------
+def test_mean_se_equals_hand_computation():
+    mean, se, n = A.mean_se([1.0, 2.0, 3.0, 4.0])
+    # sample variance = (2.25 + 0.25 + 0.25 + 2.25) / 3 = 5/3; SE = sqrt(5/3) / 2
+    assert (mean, n) == (2.5, 4) and se == pytest.approx(math.sqrt(5 / 3) / 2)
+    assert A.mean_se([7.0]) == (7.0, None, 1)
+    assert A.mean_se([]) == (None, None, 0)
+    assert A.mean_se([1.0, None, float("nan"), 3.0]) == (2.0, pytest.approx(1.0), 2)
+
+
+def test_welch_t_test_equals_hand_computation():
+    a, b = [1.0, 2.0, 3.0, 4.0], [2.0, 4.0, 6.0, 8.0, 10.0]
+    va, vb = np.var(a, ddof=1) / 4, np.var(b, ddof=1) / 5
+    t = (np.mean(a) - np.mean(b)) / math.sqrt(va + vb)
+    df = (va + vb) ** 2 / (va ** 2 / 3 + vb ** 2 / 4)  # Welch-Satterthwaite
+    assert A.welch_t_test(a, b) == pytest.approx(2 * stats.t.sf(abs(t), df))
+    assert A.welch_t_test(b, a, alternative="greater") == pytest.approx(stats.t.sf(abs(t), df))
+    assert A.welch_t_test([1.0], b) is None and A.welch_t_test(a, []) is None
+    assert A.welch_t_test([1.0, 1.0], [2.0, 2.0]) is None  # zero variance on both sides
+
+
+def test_select_eval_views():
+    h = [10.0, 30.0, 20.0, 16.0, 12.0]
+    assert A.select_eval(h, "last") == 12.0
+    assert A.select_eval(h, "best") == 30.0
+    assert A.select_eval(h, "avg_last_3") == pytest.approx(16.0)
+    assert A.select_eval([4.0, 8.0], "avg_last_3") == 6.0  # fewer than three evaluations
+    assert A.select_eval([], "last") is None
+    with pytest.raises(ValueError, match="last, best, avg_last_3"):
+        A.select_eval(h, "median")
+
+
+def test_aggregate_table_has_every_paper_cell_without_runs():
+    for table in paper.RESULT_TABLES:
+        rows = A.aggregate_table([], table)
+        assert [(r["dataset"], r["variant"]) for r in rows] == [
+            (d, v) for d in paper.table_datasets(table) for v in paper.table_variants(table)]
+        for r in rows:
+            cell = paper.paper_cell(table, r["dataset"], r["variant"])
+            assert (r["mean"], r["se"], r["n"], r["p_vs_dt"]) == (None, None, 0, None)
+            assert (r["paper_mean"], r["paper_se"]) == (cell.mean, cell.se) and r["in_paper"]
+
+
+def test_aggregate_table_numbers_with_runs():
+    runs = [run("hopper-medium", "dt", s, [100.0, v]) for s, v in enumerate([1000.0, 1100.0, 1200.0])]
+    runs += [run("hopper-medium", "condt", s, [v, 50.0], dataset_source="generated:ars-seed0")
+             for s, v in enumerate([1500.0, 1600.0, 1800.0])]
+    runs += [run("hopper-medium", "condt", 2, [1700.0, 50.0]),  # same seed again: the later record wins
+             run("pen", "dt_rot", 0, [5.0]),  # not in Table 3, and not in Table 1
+             run("breakout", "dt", 0, [3.0])]
+    rows = {(r["dataset"], r["variant"]): r for r in A.aggregate_table(runs, "gym", view="last")}
+    dt = rows[("hopper-medium", "dt")]
+    assert (dt["mean"], dt["n"], dt["seeds"]) == (1100.0, 3, [0, 1, 2])
+    assert dt["se"] == pytest.approx(100.0 / math.sqrt(3))
+    best = {(r["dataset"], r["variant"]): r for r in A.aggregate_table(runs, "gym", view="best")}
+    condt = best[("hopper-medium", "condt")]
+    assert condt["values"] == [1500.0, 1600.0, 1700.0] and condt["n"] == 3
+    assert condt["p_vs_dt"] == pytest.approx(A.welch_t_test([1500, 1600, 1700], [1000, 1100, 1200]))
+    assert condt["paper_mean"] == 2403 and condt["sources"] == ["generated:ars-seed0"]
+    assert ("pen", "dt_rot") not in rows and ("breakout", "dt") not in rows
+    assert len(rows) == 45
+
+    adroit = A.aggregate_table(runs, "adroit")
+    assert len(adroit) == 13 and adroit[-1]["dataset"] == "pen" and adroit[-1]["variant"] == "dt_rot"
+    assert (adroit[-1]["in_paper"], adroit[-1]["paper_mean"], adroit[-1]["mean"]) == (False, None, 5.0)
+
+
+def test_aggregate_table_normalized_scores():
+    rows = A.aggregate_table([run("hopper-medium", "dt", 0, [1500.0])], "gym", score="normalized")
+    r = rows[0]
+    assert r["mean"] == pytest.approx(normalized_score("hopper-medium", 1500.0))
+    assert r["paper_mean"] == pytest.approx(normalized_score("hopper-medium", 2097))
+    assert r["paper_se"] == pytest.approx(100 * 38.9 / (3234.3 + 20.272305))
+    given = A.aggregate_table([run("hopper-medium", "dt", 0, [1.0], normalized_history=[42.0])], "gym",
+                              score="normalized")
+    assert given[0]["mean"] == 42.0
+
+
+def test_overhead_table_minutes_and_gain():
+    runs = [run("hopper-medium", "dt", 0, [], **{"time/total_seconds": 600.0}),
+            run("hopper-medium", "dt", 1, [], **{"time/total_seconds": 1200.0}),
+            run("hopper-medium", "condt", 0, [], total_seconds=1800.0, **{"train.pretrain_steps": 100}),
+            run("hopper-medium", "condt", 1, [], total_seconds=1800.0, pretrain_steps=0)]
+    rows = {(r["dataset"], r["variant"]): r for r in A.aggregate_table(runs, "overhead")}
+    assert len(rows) == 16 * 5
+    dt, pre, par = (rows[("hopper-medium", c)] for c in ("dt", "condt_pretrain", "condt"))
+    assert (dt["mean"], dt["n"], dt["paper_mean"]) == (15.0, 2, 145)
+    assert (pre["mean"], pre["gain_pct"], pre["paper_gain_pct"]) == (30.0, 100.0, 59.31)
+    assert (par["mean"], par["gain_pct"], par["paper_gain_pct"]) == (30.0, 100.0, 13.10)
+    assert rows[("pong", "condt")]["paper_mean"] is None and not rows[("pong", "condt")]["in_paper"]
+
+
+# -- verdicts -----------------------------------------------------------------------------------
+def _rows_with(condt_values, dt_values, dataset="hopper-medium"):
+    runs = [run(dataset, "dt", s, [v]) for s, v in enumerate(dt_values)]
+    runs += [run(dataset, "condt", s, [v]) for s, v in enumerate(condt_values)]
+    return A.aggregate_table(runs, "gym")
+
+
+def _verdict(rows, dataset="hopper-medium"):
+    return next(v for v in A.verdicts(rows) if v["dataset"] == dataset)
+
+
+def test_verdicts_one_sided_welch():
+    assert len(A.verdicts(A.aggregate_table([], "gym"))) == 9
+    v = _verdict(_rows_with([2400, 2410, 2390], [2090, 2100, 2110]))
+    two_sided = A.welch_t_test([2400, 2410, 2390], [2090, 2100, 2110])
+    assert v["verdict"] == "reproduced" and v["p_value"] == pytest.approx(two_sided / 2)
+    assert "ConDT > DT on hopper-medium: reproduced (p = " in v["text"]
+    assert _verdict(_rows_with([2090, 2100, 2110], [2400, 2410, 2390]))["verdict"] == "not reproduced"
+    assert _verdict(_rows_with([2100, 2500, 1900], [2000, 2400, 2100]))["verdict"] == "inconclusive"
+    assert _verdict(_rows_with([2400], [2000]))["verdict"] == "inconclusive"  # one seed: no test
+    assert _verdict(_rows_with([2400, 2500], []))["verdict"] == "no data"
+    assert _verdict(_rows_with([], []))["paper_p"] < 0.05  # the paper's own hopper-medium claim
+
+
+def test_average_gains_mean_of_relative_gains():
+    runs = [run("hopper-medium", "dt", 0, [100.0]), run("hopper-medium", "condt", 0, [120.0]),
+            run("walker2d-medium", "dt", 0, [200.0]), run("walker2d-medium", "condt", 0, [200.0])]
+    gym = A.average_gains(A.aggregate_table(runs, "gym"))
+    assert gym == [{"table": "gym", "variant": "condt", "than": "dt", "paper_pct": 10.0, "ours_pct": 10.0,
+                    "datasets_used": 2, "datasets_total": 9}]
+
+
+# -- Fig. 3 and Fig. 4 ---------------------------------------------------------------------------
+def test_similarity_stats_equals_a_loop():
+    gen = torch.Generator().manual_seed(0)
+    z = torch.randn(23, 6, generator=gen)
+    b = np.array([0, 0, 1, 2, 2, 2, 3] * 3 + [1, 5])
+    pos, neg = [], []
+    for i in range(len(z)):
+        for j in range(len(z)):
+            if i == j:
+                continue
+            cos = float(torch.dot(z[i], z[j]) / (z[i].norm() * z[j].norm()))
+            (pos if b[i] == b[j] else neg).append(cos)
+    positive, negative = A.similarity_stats(z, b)
+    assert positive == pytest.approx(np.mean(pos)) and negative == pytest.approx(np.mean(neg))
+
+
+def _clusters(n_buckets=5, per=30, dim=16, noise=0.05, seed=0):
+    rng = np.random.default_rng(seed)
+    centres = np.linalg.qr(rng.normal(size=(dim, dim)))[0][:n_buckets] * 3.0
+    labels = np.repeat(np.arange(n_buckets), per)
+    return centres[labels] + noise * rng.normal(size=(len(labels), dim)), labels
+
+
+def test_separated_clusters_give_high_positive_and_silhouette():
+    x, labels = _clusters()
+    positive, negative = A.similarity_stats(torch.as_tensor(x, dtype=torch.float32), labels)
+    assert positive > 0.95 and abs(negative) < 0.1
+    quality = A.cluster_quality(x, labels, metric="cosine")
+    assert quality["silhouette"] > 0.9 and quality["knn_purity"] == 1.0
+    assert quality["chance_purity"] == pytest.approx((5 * 30 * 29) / (150 * 149))
+    mixed = A.cluster_quality(np.random.default_rng(1).normal(size=x.shape), labels)
+    assert abs(mixed["silhouette"]) < 0.1
+    assert A.cluster_quality(x, np.zeros(len(x)))["silhouette"] is None
+
+
+def test_tsne_2d_is_finite_and_keeps_clusters():
+    x, labels = _clusters(n_buckets=6, per=20)
+    points = A.tsne_2d(x, seed=0)
+    assert points.shape == (120, 2) and np.isfinite(points).all()
+    assert A.cluster_quality(points, labels)["silhouette"] > 0.5
+    for n in (1, 2, 5):
+        small = A.tsne_2d(np.random.default_rng(0).normal(size=(n, 4)), seed=0)
+        assert small.shape == (n, 2) and np.isfinite(small).all()
+    report = A.embedding_report(x[:40], labels[:40], seed=0)
+    assert len(report["tsne"]) == 40 and report["latent_quality"]["silhouette"] > 0.9
+
+
+def test_make_probe_is_fixed_spread_and_skips_singletons():
+    bucket_ids = np.concatenate([np.full(100, b) for b in range(0, 40)] + [np.array([127])])
+    probe = A.make_probe(bucket_ids, num_probe_buckets=10, per_bucket=32, rng=7)
+    assert np.array_equal(probe, A.make_probe(bucket_ids, 10, 32, rng=np.random.default_rng(7)))
+    chosen = np.unique(bucket_ids[probe])
+    assert len(probe) == 320 and len(set(probe.tolist())) == 320
+    assert len(chosen) == 10 and chosen[0] == 0 and chosen[-1] == 39  # 127 has one step only
+    assert np.all(np.diff(chosen) >= 3)  # spread, not the ten lowest buckets
+    few = A.make_probe(np.array([3, 3, 3, 9, 9]), rng=0)
+    assert sorted(few.tolist()) == [0, 1, 2, 3, 4]
+    with pytest.raises(ValueError, match="no return bucket"):
+        A.make_probe(np.arange(5), rng=0)
+
+
+def test_embedding_export_is_ten_buckets_of_thirty():
+    bucket_ids = np.random.default_rng(0).integers(0, 128, size=20_000)
+    idx = A.embedding_export_indices(bucket_ids, rng=0)
+    assert len(idx) == 300
+    assert np.array_equal(np.unique(bucket_ids[idx], return_counts=True)[1], np.full(10, 30))
+
+
+def test_compute_latents_in_chunks_equals_one_call():
+    w = torch.randn(7, 4)
+
+    def latent_fn(states, actions, rtg):  # e.g. DT: concatenated state and action embeddings
+        return torch.cat([states @ w, actions, rtg], dim=-1)
+
+    s, a, g = torch.randn(50, 7), torch.randn(50, 2), torch.randn(50, 1)
+    z = A.compute_latents(latent_fn, s, a, g, batch_size=8)
+    assert torch.allclose(z, latent_fn(s, a, g)) and z.shape == (50, 7)
+    buckets = np.arange(50) % 3
+    assert A.probe_similarity(latent_fn, s, a, g, buckets) == A.similarity_stats(z, buckets)

@@ -1,0 +1,125 @@
+"""The training loop on a small real dataset: every variant learns, ConDT's contrastive
+objective separates return buckets, resume is exact, the LR schedules match the spec."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from condt.config import VARIANTS, RunConfig
+from condt.train import Trainer, TrainHooks, learning_rates
+
+TINY = {
+    "model.embed_dim": 32, "model.n_layer": 1, "model.context_length": 10, "model.dropout": 0.0,
+    "train.batch_size": 32, "train.lr": 1e-3, "train.warmup_steps": 10, "train.log_every": 5,
+    "train.pretrain_steps": 0, "contrastive.batch_size": 16, "contrastive.num_buckets": 16,
+    "eval.episodes": 0, "eval.export_embeddings": False, "eval.similarity_probe_size": 8,
+}
+
+
+def tiny(variant: str, steps: int, **extra) -> RunConfig:
+    return RunConfig(variant=variant, dataset="hopper-medium", seed=0).with_overrides(
+        {**TINY, "train.steps": steps, **extra})
+
+
+class Recorder:
+    def __init__(self):
+        self.rows: list[tuple[int, dict]] = []
+
+    def __call__(self, step, metrics):
+        self.rows.append((step, dict(metrics)))
+
+    def series(self, key):
+        return [(s, m[key]) for s, m in self.rows if key in m]
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_every_variant_trains_and_its_dt_loss_falls(variant, hopper_small):
+    rec = Recorder()
+    trainer = Trainer(tiny(variant, 150), hopper_small)
+    trainer.run(TrainHooks(on_metrics=rec))
+    losses = [v for _, v in rec.series("loss/dt")]
+    assert len(losses) == 30
+    assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:3]), losses
+    if variant in ("condt", "condt_wo_prod"):
+        assert rec.series("loss/contrastive"), "parallel mode logs L_SimRCRL"
+
+
+def test_condt_pretraining_separates_return_buckets(hopper_small):
+    rec = Recorder()
+    cfg = tiny("condt", 0, **{"train.pretrain_steps": 200, "train.pretrain_lr": 3e-3,
+                              "contrastive.num_buckets": 8, "eval.similarity_probe_buckets": 8})
+    trainer = Trainer(cfg, hopper_small)
+    trainer.run(TrainHooks(on_metrics=rec))
+    con = [v for _, v in rec.series("loss/contrastive")]
+    assert np.mean(con[-5:]) < np.mean(con[:3]) - 0.1, con
+    pos = dict(rec.series("similarity/positive"))
+    neg = dict(rec.series("similarity/negative"))
+    last = max(pos)
+    assert pos[last] > neg[last] + 0.1, (pos[last], neg[last])
+    assert pos[last] - neg[last] > pos[0] - neg[0]  # separation grew during pre-training
+
+
+def test_resume_from_checkpoint_is_bit_identical(hopper_small, tmp_path):
+    cfg = tiny("condt", 40, **{"train.log_every": 1, "train.checkpoint_every": 20,
+                               "model.dropout": 0.1})
+    straight = Recorder()
+    Trainer(cfg, hopper_small).run(TrainHooks(on_metrics=straight))
+
+    first = Recorder()
+    t1 = Trainer(cfg, hopper_small)
+
+    def stop_at_20():
+        return t1.step_count >= 20
+
+    from condt.train import TrainingCancelled
+
+    with pytest.raises(TrainingCancelled):
+        t1.run(TrainHooks(on_metrics=first, should_stop=stop_at_20), checkpoint_dir=tmp_path)
+    resumed = Recorder()
+    t2 = Trainer(cfg, hopper_small)
+    t2.load_checkpoint(tmp_path / "checkpoint.pt")
+    assert t2.step_count == 20
+    t2.run(TrainHooks(on_metrics=resumed), checkpoint_dir=tmp_path)
+    want = {s: m for s, m in straight.rows if s > 20}
+    got = {s: m for s, m in resumed.rows if s > 20}
+    assert want.keys() == got.keys() and len(got) == 20
+    for s in want:
+        assert want[s]["loss/dt"] == got[s]["loss/dt"], s
+        assert want[s]["loss/contrastive"] == got[s]["loss/contrastive"], s
+    ref = Trainer(cfg, hopper_small)
+    ref.run(TrainHooks())
+    for (k, a), b in zip(ref.model.state_dict().items(), t2.model.state_dict().values()):
+        assert torch.equal(a, b), k
+
+
+def test_learning_rate_schedules_paper_and_reference():
+    from condt.presets import resolve
+
+    paper = resolve(RunConfig(variant="condt", dataset="hopper-medium")).train
+    assert paper.pretrain_steps == 100_000
+    assert learning_rates(paper, 0) == (6e-3, 0.0)  # pre-training: embeddings at Pre-Train lr
+    emb, other = learning_rates(paper, 100_000 + 20_000)
+    assert other == pytest.approx(1e-4) and emb == pytest.approx(1e-5)  # slowed embeddings
+    assert learning_rates(paper, 100_000)[1] == pytest.approx(1e-4 / 10_000)  # warmup
+
+    ref = resolve(RunConfig(variant="condt", dataset="hopper-medium", fidelity="reference")).train
+    # the code's LambdaLR is never stepped during pre-training: 6e-3 x 1/10000 (spec §8.1)
+    assert learning_rates(ref, 5)[0] == pytest.approx(0.00603217 / 10_000)
+    assert learning_rates(ref, 100_000)[0] == pytest.approx(1e-4)  # the manual reset, one step
+    assert learning_rates(ref, 100_000 + 50_000)[0] == pytest.approx(0.00603217)  # then up to 6e-3
+    assert ref.beta_after_pretrain == pytest.approx(0.1) and paper.beta_after_pretrain == 0.0
+
+
+def test_pretraining_updates_only_the_embedding_layers(hopper_small):
+    cfg = tiny("condt", 0, **{"train.pretrain_steps": 5})
+    trainer = Trainer(cfg, hopper_small)
+    before = {n: p.detach().clone() for n, p in trainer.model.named_parameters()}
+    trainer.run(TrainHooks())
+    emb = {id(p) for p in trainer.model.embedding_parameters()}
+    changed = {n for n, p in trainer.model.named_parameters() if not torch.equal(p, before[n])}
+    for n, p in trainer.model.named_parameters():
+        if id(p) not in emb:
+            assert n not in changed, f"{n} changed during pre-training"
+    assert changed, "pre-training changed nothing"

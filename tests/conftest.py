@@ -1,0 +1,33 @@
+"""Test-wide setup: an isolated data home, offline flags, and small real datasets."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from condt.data.fixtures import rollout_dataset
+
+os.environ["HF_HUB_OFFLINE"] = "1"
+os.environ["MLFLOW_DISABLE_TELEMETRY"] = "true"
+os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
+os.environ.pop("MLFLOW_TRACKING_URI", None)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def condt_home(tmp_path_factory):
+    """Every test session gets its own $CONDT_HOME: nothing touches ~/.condt."""
+    home = tmp_path_factory.mktemp("condt_home")
+    old = os.environ.get("CONDT_HOME")
+    os.environ["CONDT_HOME"] = str(home)
+    os.environ["MINARI_DATASETS_PATH"] = str(home / "datasets")
+    yield home
+    if old is None:
+        os.environ.pop("CONDT_HOME", None)
+    else:
+        os.environ["CONDT_HOME"] = old
+
+
+@pytest.fixture(scope="session")
+def hopper_small():
+    return rollout_dataset()
