@@ -82,7 +82,8 @@ class TrainConfig(_Strict):
     lr_decay: Literal["none", "cosine"] | None = Field(None, description="after warmup")
     grad_clip: float | None = Field(None, gt=0, description="global grad-norm clip")
     pretrain_steps: int | None = Field(
-        None, ge=0, description="L_SimRCRL-only steps on the embedding layers before the main phase"
+        None, ge=0, description="L_SimRCRL-only steps on the embedding layers before the main phase "
+        "(ConDT variants only; always 0 for DT, DT+Rot, DT+Prod)"
     )
     pretrain_lr: float | None = Field(None, gt=0, description="Pre-Train lr (Tables 5-6)")
     embedding_lr_scale: float | None = Field(

@@ -12,7 +12,7 @@ from typing import Any
 from condt.config import RunConfig
 from condt.data.registry import load_dataset
 from condt.paths import runs_dir
-from condt.train import Trainer, TrainHooks, TrainResult
+from condt.train import Trainer, TrainHooks, TrainingCancelled, TrainResult
 
 
 def run_experiment(config: RunConfig, *, progress: bool = False, track: bool = True,
@@ -38,6 +38,10 @@ def run_experiment(config: RunConfig, *, progress: bool = False, track: bool = T
     hooks = tracker.hooks(**(extra_hooks or {})) if tracker else TrainHooks(**(extra_hooks or {}))
     try:
         result = trainer.run(hooks, checkpoint_dir=ckpt_dir, progress=progress)
+    except TrainingCancelled:
+        if tracker is not None:
+            tracker.cancel()
+        raise
     except Exception as exc:
         if tracker is not None:
             tracker.fail(f"{type(exc).__name__}: {exc}")

@@ -150,6 +150,10 @@ def resolve(cfg: RunConfig, num_transitions: int | None = None, max_ep_len: int 
         for key, value in values.items():
             if data[section].get(key) is None:
                 data[section][key] = value
+    if not is_contrastive(cfg.variant):
+        # no contrastive objective: nothing to pre-train or weigh. A sweep-wide override such as
+        # train.pretrain_steps=1000 applies to the ConDT variants and is void for the baselines.
+        data["train"].update(pretrain_steps=0, beta=0.0, beta_after_pretrain=0.0)
     return RunConfig.model_validate(data)
 
 

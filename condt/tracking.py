@@ -134,6 +134,10 @@ class MLflowRun:
             self.client.log_artifact(self.run_id, str(result.checkpoint), "checkpoint")
         self.client.set_terminated(self.run_id, "FINISHED")
 
+    def cancel(self) -> None:
+        """Stopped on request: KILLED in MLflow; a resume re-attaches with `run_id`."""
+        self.client.set_terminated(self.run_id, "KILLED")
+
     def fail(self, message: str) -> None:
         from mlflow.entities import RunTag
 

@@ -1,0 +1,116 @@
+"""One trial end to end through the Minari store, MLflow (real SQLite store) and the CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from condt.config import RunConfig
+from condt.data.fixtures import rollout_dataset
+
+QUICK = {"model.embed_dim": 32, "model.n_layer": 1, "model.context_length": 5, "train.steps": 30,
+         "train.pretrain_steps": 10, "train.warmup_steps": 5, "train.log_every": 5,
+         "train.batch_size": 16, "contrastive.batch_size": 8, "contrastive.num_buckets": 8,
+         "eval.episodes": 2, "eval.every": 15, "eval.max_steps": 50}
+
+NAMED_METRICS = ["loss/dt", "loss/contrastive", "similarity/positive", "similarity/negative",
+                 "eval/return_mean", "eval/return_std", "eval/normalized_mean",
+                 "time/train_seconds", "time/eval_seconds", "time/total_seconds"]
+
+
+@pytest.fixture(scope="module")
+def stored_hopper(condt_home):
+    from condt.data.store import save_dataset
+
+    ds = rollout_dataset()
+    ds.source = "generated:test-rollouts"
+    return save_dataset(ds)
+
+
+def _client():
+    from mlflow.tracking import MlflowClient
+
+    from condt.tracking import tracking_uri
+
+    return MlflowClient(tracking_uri=tracking_uri())
+
+
+def test_a_trial_is_one_finished_mlflow_run_with_the_named_metrics(stored_hopper):
+    from condt.experiment import run_experiment
+
+    cfg = RunConfig(variant="condt", dataset="hopper-medium", seed=3).with_overrides(QUICK)
+    result, run_id = run_experiment(cfg)
+    run = _client().get_run(run_id)
+    assert run.info.status == "FINISHED"
+    tags = run.data.tags
+    assert (tags["variant"], tags["dataset"], tags["seed"], tags["fidelity"]) == (
+        "condt", "hopper-medium", "3", "paper")
+    assert tags["dataset_source"] == "generated:test-rollouts"
+    assert tags["git_sha"]
+    assert run.data.params["train.lr"] == "0.0001" and run.data.params["model.embed_dim"] == "32"
+    for key in NAMED_METRICS:
+        assert key in run.data.metrics, key
+    evals = _client().get_metric_history(run_id, "eval/return_mean")
+    assert [m.step for m in evals] == [25, 40]  # after 15 and 30 main steps (10 pre-training)
+    artifacts = {a.path for a in _client().list_artifacts(run_id)}
+    assert {"run_config.json", "eval_returns.json", "embeddings.json", "checkpoint"} <= artifacts
+    local = _client().download_artifacts(run_id, "embeddings.json")
+    emb = json.load(open(local))
+    assert len(emb["x"]) == len(emb["buckets"]) > 0
+
+
+def test_a_cancelled_trial_resumes_into_the_same_run_without_duplicate_points(stored_hopper, tmp_path):
+    from condt.experiment import run_experiment
+    from condt.train import TrainingCancelled
+
+    cfg = RunConfig(variant="dt", dataset="hopper-medium", seed=1).with_overrides(
+        {**QUICK, "train.pretrain_steps": 0, "eval.every": 0})
+    calls = {"n": 0}
+
+    def stop_after_two_checks():
+        calls["n"] += 1
+        return calls["n"] >= 2
+
+    with pytest.raises(TrainingCancelled):
+        run_experiment(cfg, checkpoint_dir=tmp_path, extra_hooks={"should_stop": stop_after_two_checks})
+    run = _client().search_runs([_client().get_experiment_by_name("condt").experiment_id],
+                                "tags.seed = '1' and tags.variant = 'dt'")[0]
+    assert run.info.status == "KILLED"
+    result, run_id = run_experiment(cfg, checkpoint_dir=tmp_path, mlflow_run_id=run.info.run_id)
+    assert run_id == run.info.run_id and result.steps == 30
+    steps = [m.step for m in _client().get_metric_history(run_id, "loss/dt")]
+    assert steps == sorted(set(steps)) == [5, 10, 15, 20, 25, 30]
+    assert _client().get_run(run_id).info.status == "FINISHED"
+
+
+def _condt(*args, env_extra=None):
+    env = {**os.environ, **(env_extra or {})}
+    return subprocess.run([sys.executable, "-m", "condt.cli", *args], capture_output=True, text=True,
+                          env=env, timeout=300)
+
+
+def test_cli_train_reads_the_store_and_prints_a_json_summary(stored_hopper):
+    sets = [f"--set={k}={v}" for k, v in QUICK.items() if not k.startswith(("eval.", "train.steps"))]
+    out = _condt("train", "--variant", "dt_prod", "--dataset", "hopper-medium", "--seed", "0",
+                 "--steps", "10", "--eval-episodes", "1", "--set", "eval.max_steps=20", *sets,
+                 "--json", "--no-mlflow")
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    assert summary["variant"] == "dt_prod" and summary["steps"] == 10
+    assert summary["eval_return_mean"] is not None
+
+
+def test_cli_missing_dataset_names_the_ways_to_get_it():
+    out = _condt("train", "--variant", "dt", "--dataset", "walker2d-medium-expert", "--no-mlflow")
+    assert out.returncode == 2
+    assert "condt data generate walker2d-medium-expert" in out.stderr
+
+
+def test_cli_rejects_unknown_config_keys_with_the_allowed_ones():
+    out = _condt("train", "--dataset", "hopper-medium", "--set", "train.lrx=1", "--no-mlflow")
+    assert out.returncode == 2
+    assert "unknown config key 'train.lrx'" in out.stderr and "warmup_steps" in out.stderr
