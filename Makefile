@@ -27,7 +27,8 @@ test: setup
 	$(PY) -m pytest -q
 
 bench: setup
-	$(VENV)/bin/condt bench train-step
+	$(PY) -c "import transformers" 2>/dev/null || $(PIP) install -q -e ".[bench]"
+	$(VENV)/bin/condt bench all
 
 clean:
 	rm -rf $(VENV) .pytest_cache

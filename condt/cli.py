@@ -142,6 +142,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--transitions", type=int, default=20_000)
     p.set_defaults(func=cmd_demo)
 
+    p = sub.add_parser("bench", help="speed figures as ratios against a peer measured in the same run")
+    p.add_argument("which", choices=["train-step", "overhead", "eval", "sweep", "all"])
+    p.add_argument("--reps", type=int, default=5, help="repetitions (median, min, max reported)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=lambda a: __import__("condt.bench", fromlist=["main"]).main(a.which, a.json, a.reps))
+
     from condt.data.commands import add_data_commands
 
     add_data_commands(sub)

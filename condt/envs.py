@@ -28,4 +28,5 @@ def make_env(spec: DatasetSpec, max_episode_steps: int | None = None) -> gym.Env
 
         gym.register_envs(gymnasium_robotics)
         return gym.make(spec.env_id, max_episode_steps=max_episode_steps or spec.max_ep_len)
-    return gym.make(spec.env_id, max_episode_steps=max_episode_steps or spec.max_ep_len)
+    extra = {k: v for k, v in spec.env_kwargs.items() if k != "max_episode_steps"}
+    return gym.make(spec.env_id, max_episode_steps=max_episode_steps or spec.max_ep_len, **extra)

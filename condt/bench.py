@@ -1,0 +1,349 @@
+"""Speed measurements as ratios against a peer measured in the same run (issue 6).
+
+`condt bench train-step|overhead|eval|sweep|all [--json]`. Every figure is the median of
+`--reps` repetitions, with min and max; `ratio` is a speed-up (higher is better).
+
+Peers:
+* train-step: `transformers.DecisionTransformerModel` (the original DT architecture as a pip
+  package, same config) fed by a per-sample Python batch loop that behaves like the reference
+  code's `get_batch` (spec §6.3: draw a trajectory by length, slice, left-pad, normalise, stack).
+* eval: the same model and seeds, one episode at a time with a batch-1 forward.
+* sweep: the same trials run one after the other, each with both cores.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from dataclasses import dataclass, replace
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from condt.config import RunConfig
+
+
+@dataclass
+class Figure:
+    name: str
+    unit: str
+    ours: float
+    peer: float
+    ratio: float
+    target: float
+    ours_range: tuple[float, float] = (0.0, 0.0)
+    peer_range: tuple[float, float] = (0.0, 0.0)
+    note: str = ""
+
+    @property
+    def passed(self) -> bool:
+        return self.ratio >= self.target
+
+    def row(self) -> dict[str, Any]:
+        return {"name": self.name, "unit": self.unit, "ours": round(self.ours, 4),
+                "peer": round(self.peer, 4), "ratio": round(self.ratio, 3), "target": self.target,
+                "pass": self.passed, "ours_min_max": [round(x, 4) for x in self.ours_range],
+                "peer_min_max": [round(x, 4) for x in self.peer_range], "note": self.note}
+
+
+def _time(fn: Callable[[], Any], reps: int, inner: int, warmup: int = 3) -> list[float]:
+    """Seconds per call of `fn`, one number per repetition of `inner` calls."""
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            fn()
+        out.append((time.perf_counter() - t0) / inner)
+    return out
+
+
+def _med(xs: list[float]) -> tuple[float, tuple[float, float]]:
+    return statistics.median(xs), (min(xs), max(xs))
+
+
+def matmul_peak(dtype: torch.dtype, n: int = 1024, reps: int = 5) -> float:
+    """Plain matmul GFLOP/s on this machine (the roofline the train step is measured against)."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    t = statistics.median(_time(lambda: a @ b, reps, 10))
+    return 2 * n ** 3 / t / 1e9
+
+
+# -- the data ----------------------------------------------------------------------------------
+def bench_dataset():
+    from condt.data.fixtures import rollout_dataset
+
+    return rollout_dataset(episodes=80, max_steps=400, seed=1)
+
+
+def gym_config(variant: str, **overrides: Any) -> RunConfig:
+    """The paper's gym config (K 20, h 128, 3 layers, 1 head, B 64, B_C 64), parallel mode."""
+    base = {"train.pretrain_steps": 0, "train.beta": 0.1, "eval.episodes": 0,
+            "eval.export_embeddings": False, "train.log_every": 10_000}
+    return RunConfig(variant=variant, dataset="hopper-medium").with_overrides({**base, **overrides})
+
+
+# -- the reference-style peer ------------------------------------------------------------------
+class ReferencePipeline:
+    """HF DecisionTransformerModel + a per-sample Python `get_batch` loop (spec §6.3)."""
+
+    def __init__(self, ds, K: int = 20, batch_size: int = 64, scale: float = 1000.0) -> None:
+        from transformers import DecisionTransformerConfig, DecisionTransformerModel
+        from transformers.utils import logging
+
+        logging.set_verbosity_error()
+        self.K, self.B, self.scale = K, batch_size, scale
+        self.trajs = [{"observations": ds.observations[s:s + n], "actions": ds.actions[s:s + n],
+                       "rtg": ds.returns_to_go[s:s + n]}
+                      for s, n in zip(ds.episode_starts, ds.episode_lengths)]
+        self.lengths = ds.episode_lengths
+        self.p = self.lengths / self.lengths.sum()
+        self.mean, self.std = ds.state_mean, ds.state_std + 1e-6
+        self.state_dim, self.act_dim = ds.observations.shape[1], ds.actions.shape[1]
+        cfg = DecisionTransformerConfig(
+            state_dim=self.state_dim, act_dim=self.act_dim, hidden_size=128, max_ep_len=1000,
+            n_layer=3, n_head=1, n_inner=512, activation_function="relu", resid_pdrop=0.1,
+            attn_pdrop=0.1, embd_pdrop=0.1, action_tanh=True, n_positions=1024)
+        self.model = DecisionTransformerModel(cfg)
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=1e-4, weight_decay=1e-4)
+        self.rng = np.random.default_rng(0)
+
+    def get_batch(self):
+        K, sd, ad = self.K, self.state_dim, self.act_dim
+        idx = self.rng.choice(len(self.trajs), size=self.B, p=self.p)
+        s, a, r, t, m = [], [], [], [], []
+        for i in idx:  # one sample at a time, as the reference code does
+            tr = self.trajs[i]
+            si = int(self.rng.integers(0, len(tr["actions"])))
+            obs = tr["observations"][si:si + K].reshape(1, -1, sd)
+            n = obs.shape[1]
+            s.append(np.concatenate([np.zeros((1, K - n, sd)), (obs - self.mean) / self.std], axis=1))
+            a.append(np.concatenate([np.ones((1, K - n, ad)) * -10.0,
+                                     tr["actions"][si:si + K].reshape(1, -1, ad)], axis=1))
+            r.append(np.concatenate([np.zeros((1, K - n, 1)),
+                                     tr["rtg"][si:si + K].reshape(1, -1, 1) / self.scale], axis=1))
+            ts = np.minimum(np.arange(si, si + n), 999).reshape(1, -1)
+            t.append(np.concatenate([np.zeros((1, K - n)), ts], axis=1))
+            m.append(np.concatenate([np.zeros((1, K - n)), np.ones((1, n))], axis=1))
+        f = lambda x, dt=torch.float32: torch.from_numpy(np.concatenate(x, axis=0)).to(dt)  # noqa: E731
+        return f(s), f(a), f(r), f(t, torch.long), f(m)
+
+    def model_step(self, batch) -> None:
+        s, a, r, t, m = batch
+        _, a_pred, _ = self.model(states=s, actions=a, rewards=None, returns_to_go=r, timesteps=t,
+                                  attention_mask=m, return_dict=False)
+        keep = m.reshape(-1) > 0
+        loss = ((a_pred.reshape(-1, self.act_dim)[keep] - a.reshape(-1, self.act_dim)[keep]) ** 2).mean()
+        self.optimizer.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), 0.25)
+        self.optimizer.step()
+
+    def step(self) -> None:
+        self.model_step(self.get_batch())
+
+
+def _train_step_flops(trainer) -> float:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    b = trainer.dt_sampler.sample()
+    with FlopCounterMode(display=False) as fc:
+        pred = trainer.model(b.states, b.actions, b.returns_to_go, b.timesteps, mask=b.mask)
+        ((pred - b.actions) ** 2).mean().backward()
+    trainer.model.zero_grad(set_to_none=True)
+    return float(fc.get_total_flops())
+
+
+def bench_train_step(reps: int = 5, inner: int = 10) -> list[Figure]:
+    from condt.train import Trainer
+
+    ds = bench_dataset()
+    peer = ReferencePipeline(ds)
+    peer_full = _time(peer.step, reps, inner)
+    fixed = peer.get_batch()
+    peer_model = _time(lambda: peer.model_step(fixed), reps, inner)
+    figs = []
+    results: dict[str, list[float]] = {}
+    for precision in ("fp32", "bf16"):
+        tr = Trainer(gym_config("dt", **{"train.precision": precision}), ds)
+        results[precision] = _time(tr.step, reps, inner)
+        if precision == "fp32":
+            flops = _train_step_flops(tr)
+            b = tr.dt_sampler.sample()
+            tr.dt_sampler.sample = lambda b=b: b  # model-only: the same batch every step
+            results["model_fp32"] = _time(tr.step, reps, inner)
+    p_full, p_rng = _med(peer_full)
+    p_model, p_model_rng = _med(peer_model)
+    peak32 = matmul_peak(torch.float32)
+    peak16 = matmul_peak(torch.bfloat16)
+    for key, label, target in (("fp32", "train step, DT, fp32 (pipeline)", 1.5),
+                               ("bf16", "train step, DT, bf16 autocast (pipeline)", 3.0)):
+        ours, rng = _med(results[key])
+        peak = peak32 if key == "fp32" else peak16
+        figs.append(Figure(label, "ms/step", ours * 1e3, p_full * 1e3, p_full / ours, target,
+                           tuple(x * 1e3 for x in rng), tuple(x * 1e3 for x in p_rng),
+                           f"{flops / ours / 1e9:.0f} GFLOP/s = {flops / ours / 1e9 / peak:.0%} of "
+                           f"the {peak:.0f} GFLOP/s {key} matmul peak; {flops / 1e9:.1f} GFLOP/step"))
+    ours, rng = _med(results["model_fp32"])
+    figs.append(Figure("train step, DT, fp32 (model only, fixed batch)", "ms/step", ours * 1e3,
+                       p_model * 1e3, p_model / ours, 1.0, tuple(x * 1e3 for x in rng),
+                       tuple(x * 1e3 for x in p_model_rng), "no target: context for the pipeline rows"))
+    return figs
+
+
+def bench_overhead(reps: int = 5, inner: int = 10) -> list[Figure]:
+    """ConDT parallel-mode step vs DT step (target <= 1.10, paper 1.23), and the pre-training
+    mode's total cost over a paper-length run (100k pre-train + 100k main steps) vs the paper's 1.38."""
+    from condt.train import Trainer
+
+    ds = bench_dataset()
+    dt = Trainer(gym_config("dt"), ds)
+    condt = Trainer(gym_config("condt"), ds)
+    pre = Trainer(gym_config("condt", **{"train.pretrain_steps": 10 ** 9}), ds)
+    t_dt, r_dt = _med(_time(dt.step, reps, inner))
+    t_c, r_c = _med(_time(condt.step, reps, inner))
+    t_pre, _ = _med(_time(pre.step, reps, inner))
+    # pre-training mode: pretrain steps (contrastive only) + main steps with beta_after_pretrain=0
+    main_after = Trainer(gym_config("condt", **{"train.beta": 0.0}), ds)
+    t_main, _ = _med(_time(main_after.step, reps, inner))
+    total_pre = 100_000 * t_pre + 100_000 * t_main
+    total_dt = 100_000 * t_dt
+    return [
+        Figure("ConDT overhead, parallel mode (DT time / ConDT time)", "ms/step", t_c * 1e3,
+               t_dt * 1e3, t_dt / t_c, round(1 / 1.10, 3), tuple(x * 1e3 for x in r_c),
+               tuple(x * 1e3 for x in r_dt), "paper: ConDT costs 1.23x DT (Table 7)"),
+        Figure("ConDT overhead, pre-training mode (DT time / ConDT time)", "s per 100k+100k steps",
+               total_pre, total_dt, total_dt / total_pre, round(1 / 1.38, 3), note=(
+                   f"pre-train step {t_pre * 1e3:.1f} ms, main step {t_main * 1e3:.1f} ms; the paper's"
+                   " pre-trained ConDT costs 1.38x DT; target here: no worse than the paper")),
+    ]
+
+
+def _eval_model(ds):
+    from condt.train import Trainer
+
+    tr = Trainer(gym_config("dt", **{"train.steps": 200, "train.warmup_steps": 20}), ds)
+    for _ in range(200):
+        tr.step()
+    return tr
+
+
+def bench_eval(episodes: int = 100, max_steps: int = 100, reps: int = 5) -> list[Figure]:
+    """100 Hopper episodes batched vs one at a time, same model and seeds. Hopper's unhealthy
+    termination is off so every episode runs `max_steps` steps in both modes (same work)."""
+    from condt.envs import make_env  # noqa: F401  (imported for the side effect check)
+    from condt.evaluate import evaluate
+
+    ds = bench_dataset()
+    tr = _eval_model(ds)
+    spec = replace(tr.spec, env_kwargs={"terminate_when_unhealthy": False})
+    inputs = _policy_inputs(tr)
+    run = lambda batched, min_rows: evaluate(  # noqa: E731
+        tr.model, spec, inputs, episodes, 3600.0, batched=batched, max_steps=max_steps,
+        min_rows=min_rows)
+    ours = [run(True, 32).seconds for _ in range(reps)]
+    peer = [run(False, 1).seconds for _ in range(max(1, reps // 2))]
+    o, o_rng = _med(ours)
+    p, p_rng = _med(peer)
+    physics = _physics_seconds(spec, episodes * max_steps)
+    return [Figure(f"evaluation, {episodes} Hopper episodes x {max_steps} steps (batched vs one at a time)",
+                   "s", o, p, p / o, 4.0, o_rng, p_rng,
+                   f"physics alone {physics:.2f} s; batched is {o / physics:.1f}x the physics time")]
+
+
+def _policy_inputs(tr):
+    from condt.evaluate import PolicyInputs
+
+    m, t = tr.cfg.model, tr.cfg.train
+    return PolicyInputs(tr.ds.state_mean, tr.ds.state_std, t.state_norm_eps, t.rtg_scale,
+                        m.context_length, m.max_ep_len)
+
+
+def _physics_seconds(spec, steps: int) -> float:
+    from condt.envs import make_env
+
+    env = make_env(spec, max_episode_steps=steps + 1)
+    env.reset(seed=0)
+    a = np.zeros(env.action_space.shape, dtype=np.float32)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        env.step(a)
+    env.close()
+    return time.perf_counter() - t0
+
+
+def _sweep_trial(args: tuple[str, int, int]) -> float:
+    variant, steps, threads = args
+    torch.set_num_threads(threads)
+    from condt.train import Trainer
+
+    tr = Trainer(gym_config(variant), bench_dataset())
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        tr.step()
+    return time.perf_counter() - t0
+
+
+def bench_sweep(steps: int = 60, reps: int = 3) -> list[Figure]:
+    """Two trials at once, one thread each, vs the same two trials one after the other with both
+    cores: trials per minute."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    trials = [("dt", steps, 1), ("condt", steps, 1)]
+    conc, serial = [], []
+    with ctx.Pool(2) as pool:
+        pool.map(_sweep_trial, [("dt", 3, 1)] * 2)  # warm the workers (imports)
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            pool.map(_sweep_trial, trials)
+            conc.append(time.perf_counter() - t0)
+    with ctx.Pool(1) as pool:
+        pool.map(_sweep_trial, [("dt", 3, 2)])
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            pool.map(_sweep_trial, [(v, s, 2) for v, s, _ in trials])
+            serial.append(time.perf_counter() - t0)
+    c, c_rng = _med(conc)
+    s, s_rng = _med(serial)
+    return [Figure("sweep throughput, 2 concurrent trials (1 thread each) vs serial (2 threads)",
+                   "s per 2 trials", c, s, s / c, 1.8, c_rng, s_rng,
+                   f"{steps} gym-config steps per trial (DT and ConDT)")]
+
+
+BENCHES = {"train-step": bench_train_step, "overhead": bench_overhead, "eval": bench_eval,
+           "sweep": bench_sweep}
+
+
+def run(which: str, reps: int = 5) -> list[Figure]:
+    names = list(BENCHES) if which == "all" else [which]
+    figs: list[Figure] = []
+    for name in names:
+        fn = BENCHES[name]
+        figs += fn(reps=reps) if "reps" in fn.__code__.co_varnames else fn()
+    return figs
+
+
+def format_table(figs: list[Figure]) -> str:
+    lines = [f"{'figure':<72}{'ours':>10}{'peer':>10}{'ratio':>8}{'target':>8}  pass",
+             "-" * 112]
+    for f in figs:
+        lines.append(f"{f.name:<72}{f.ours:>10.2f}{f.peer:>10.2f}{f.ratio:>8.2f}{f.target:>8.2f}  "
+                     f"{'yes' if f.passed else 'NO'}")
+        lines.append(f"    {f.unit}; ours min/max {f.ours_range[0]:.2f}/{f.ours_range[1]:.2f}, "
+                     f"peer {f.peer_range[0]:.2f}/{f.peer_range[1]:.2f}. {f.note}")
+    return "\n".join(lines)
+
+
+def main(which: str, as_json: bool = False, reps: int = 5) -> int:
+    figs = run(which, reps=reps)
+    if as_json:
+        print(json.dumps({"threads": torch.get_num_threads(), "torch": torch.__version__,
+                          "figures": [f.row() for f in figs]}, indent=2))
+    else:
+        print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+        print(format_table(figs))
+    return 0
