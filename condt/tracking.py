@@ -11,6 +11,7 @@ run), so several trials can log from one process.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -41,10 +42,34 @@ def _client():
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     from mlflow.tracking import MlflowClient
 
-    return MlflowClient(tracking_uri=tracking_uri())
+    with _store_lock():  # the client creates (migrates) the SQLite schema on construction
+        return MlflowClient(tracking_uri=tracking_uri())
+
+
+@contextlib.contextmanager
+def _store_lock():
+    """Serialise the first touch of a SQLite store across processes: MLflow creates the schema
+    on first use, and two trials starting together on a new store otherwise race (one fails
+    with 'duplicate column name')."""
+    if not tracking_uri().startswith("sqlite:"):
+        yield
+        return
+    import fcntl
+
+    with open(condt_home() / ".mlflow-store.lock", "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def experiment_id(client, name: str = EXPERIMENT) -> str:
+    with _store_lock():
+        return _experiment_id(client, name)
+
+
+def _experiment_id(client, name: str) -> str:
     exp = client.get_experiment_by_name(name)
     if exp is not None:
         return exp.experiment_id
@@ -86,7 +111,8 @@ class MLflowRun:
             self.last_step: dict[str, int] = {}
         else:
             self.run_id = run_id
-            self.client.update_run(run_id, status="RUNNING")
+            with _store_lock():
+                self.client.update_run(run_id, status="RUNNING")
             self.last_step = self._logged_steps()
 
     def _logged_steps(self) -> dict[str, int]:
