@@ -100,7 +100,9 @@ def _rollout_group(model, spec: DatasetSpec, inp: PolicyInputs, seeds: list[int]
                    horizon: int, deterministic: bool, device: torch.device,
                    min_rows: int = 32) -> tuple[np.ndarray, np.ndarray]:
     n, K = len(seeds), inp.context_length
-    envs = [make_env(spec, max_episode_steps=horizon) for _ in seeds]
+    atari = spec.domain == "atari"  # frame stacks and DT's up-to-30 no-op starts (spec §9.2)
+    envs = [make_env(spec, frame_stack=4 if atari else 1, noop_max=30 if atari else 0,
+                     max_episode_steps=horizon) for _ in seeds]
     obs0 = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
     discrete = spec.discrete
     state_shape = tuple(np.asarray(obs0[0]).shape)
