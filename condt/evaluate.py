@@ -101,8 +101,10 @@ def _rollout_group(model, spec: DatasetSpec, inp: PolicyInputs, seeds: list[int]
                    min_rows: int = 32) -> tuple[np.ndarray, np.ndarray]:
     n, K = len(seeds), inp.context_length
     atari = spec.domain == "atari"  # frame stacks and DT's up-to-30 no-op starts (spec §9.2)
+    # the Atari base env counts raw frames (frameskip=1 under the preprocessing wrapper), so its
+    # horizon is left to ALE (108k frames) and the loop below stops at `horizon` agent steps
     envs = [make_env(spec, frame_stack=4 if atari else 1, noop_max=30 if atari else 0,
-                     max_episode_steps=horizon) for _ in seeds]
+                     **({} if atari else {"max_episode_steps": horizon})) for _ in seeds]
     obs0 = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
     discrete = spec.discrete
     state_shape = tuple(np.asarray(obs0[0]).shape)
