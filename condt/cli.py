@@ -1,4 +1,4 @@
-"""The `condt` command: train, data, presets, demo.
+"""The `condt` command: train, data, presets, serve, demo.
 
 Composition root of the command line: it wires the core's entry points to argparse and imports
 the heavy modules lazily so `condt --help` is instant.
@@ -81,31 +81,26 @@ def cmd_presets(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    """Until the service lands: make a small hopper dataset if needed, train ConDT briefly,
-    evaluate, and print where the MLflow run is."""
-    from condt.config import RunConfig
-    from condt.data.registry import DatasetNotAvailable, load_dataset
-    from condt.experiment import run_experiment
-    from condt.tracking import tracking_uri
+def cmd_serve(args: argparse.Namespace) -> int:
+    from service.server import serve
 
-    try:
-        load_dataset("hopper-medium")
-    except DatasetNotAvailable:
+    serve(args.host, args.port)
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The README's demo: a generated hopper dataset (if none is there), the service with the
+    dashboard, and a small sweep of the five variants on it; serves until Ctrl-C."""
+    from condt.data.registry import resolve
+
+    if resolve("hopper-medium") is None:
         from condt.data.generators import generate
 
-        print("demo: generating a small hopper-medium dataset (ARS behaviour policy) ...")
+        print("demo: generating a small hopper-medium dataset (ARS behaviour policy) ...", flush=True)
         generate("hopper-medium", transitions=args.transitions, seed=0)
-    cfg = RunConfig(variant="condt", dataset="hopper-medium", seed=0).with_overrides({
-        "train.steps": args.steps, "train.pretrain_steps": args.steps // 4, "train.warmup_steps": 50,
-        "train.log_every": 25, "eval.every": args.steps // 2, "eval.episodes": 5})
-    result, run_id = run_experiment(cfg, progress=True)
-    last = result.evals[-1]
-    print(f"demo: ConDT on hopper-medium: return {last['eval/return_mean']:.1f} "
-          f"(normalised {last['eval/normalized_mean']:.1f}) after {result.steps} steps")
-    print(f"demo: MLflow run {run_id} in {tracking_uri()}")
-    print(f"demo: browse it with: mlflow ui --backend-store-uri {tracking_uri()}")
-    return 0
+    from service.demo import run_demo
+
+    return run_demo(host=args.host, port=args.port, steps=args.steps, seeds=args.seeds)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -137,9 +132,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fidelity", default="paper", choices=FIDELITIES)
     p.set_defaults(func=cmd_presets)
 
-    p = sub.add_parser("demo", help="the README's demo")
-    p.add_argument("--steps", type=int, default=400)
+    p = sub.add_parser("serve", help="the API, the dashboard and the scheduler in one process "
+                       "(an embedded Ray unless RAY_ADDRESS is set)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="bind address (default %(default)s; set CONDT_API_TOKEN before binding others)")
+    p.add_argument("--port", type=int, default=8000)
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("demo", help="the README's demo: the service and a sweep of the five variants")
+    p.add_argument("--steps", type=int, default=300, help="main-phase steps per run")
+    p.add_argument("--seeds", type=int, default=2, help="training seeds per variant")
     p.add_argument("--transitions", type=int, default=20_000)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("bench", help="speed figures as ratios against a peer measured in the same run")

@@ -1,0 +1,245 @@
+"""Plotly figure builders for the dashboard: Fig. 3, Fig. 4 and a run's learning curves.
+
+Every builder takes the plain dicts of `service.queries` (see docs/service-contract.md) and
+returns a `plotly.graph_objects.Figure`; nothing here reads a database or MLflow. Pages embed
+`figure_json(fig)` and `static/dashboard.js` draws it with the locally served plotly.min.js
+(never the CDN: the machines are offline).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+import plotly.graph_objects as go
+import plotly.io as pio
+
+from condt.config import VARIANT_LABELS, VARIANTS, is_contrastive
+
+Points = Sequence[Mapping[str, Any]]  # [{step, value}]
+
+LOSS_LABELS = {"sim_rcrl": "L_SimRCRL", "rcrl": "L_RCRL", "ntxent": "NT-Xent"}
+# Okabe-Ito: distinguishable for colour-blind readers, one colour per variant (and loss).
+PALETTE = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442", "#000000")
+VARIANT_COLOURS = dict(zip(VARIANTS, PALETTE))
+_FONT = "system-ui, -apple-system, 'Segoe UI', Roboto, sans-serif"
+
+
+def _layout(fig: go.Figure, title: str, *, height: int = 340, **extra: Any) -> go.Figure:
+    fig.update_layout(
+        title={"text": title, "x": 0.0, "xanchor": "left", "font": {"size": 15}},
+        template="plotly_white", height=height, font={"family": _FONT, "size": 12},
+        margin={"l": 56, "r": 16, "t": 48, "b": 48},
+        legend={"orientation": "h", "yanchor": "top", "y": -0.18, "x": 0.0},
+        hovermode="closest", **extra)
+    return fig
+
+
+def _xy(points: Points | None) -> tuple[list[float], list[float]]:
+    """Steps and values of a metric history, sorted by step, non-finite values dropped."""
+    pairs = sorted((float(p["step"]), float(p["value"])) for p in points or []
+                   if p.get("value") is not None and math.isfinite(float(p["value"])))
+    return [s for s, _ in pairs], [v for _, v in pairs]
+
+
+def variant_label(variant: str) -> str:
+    return VARIANT_LABELS.get(variant, variant)
+
+
+def series_label(variant: str, loss: str | None) -> str:
+    """"ConDT · L_SimRCRL" for the contrastive variants; the variant's name for the others (the
+    resolved config names a loss for every variant, but only the contrastive ones train with it)."""
+    if loss and is_contrastive(variant):
+        return f"{variant_label(variant)} · {LOSS_LABELS.get(loss, loss)}"
+    return variant_label(variant)
+
+
+def _colour(key: str, index: dict[str, str]) -> str:
+    if key not in index:
+        index[key] = PALETTE[len(index) % len(PALETTE)]
+    return index[key]
+
+
+def _series_order(curves: Iterable[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    rank = {v: i for i, v in enumerate(VARIANTS)}
+    return sorted(curves, key=lambda c: (rank.get(c["variant"], 99), str(c.get("loss") or ""),
+                                         str(c.get("dataset", "")), int(c.get("seed", 0)), c["run_id"]))
+
+
+# -- Fig. 3 -----------------------------------------------------------------------------------
+def similarity_figure(curves: Sequence[Mapping[str, Any]], which: str = "positive",
+                      title: str | None = None) -> go.Figure:
+    """Fig. 3a (``which="positive"``) or 3b (``"negative"``): mean cosine similarity of probe
+    samples in the same (positive) or different (negative) return buckets over training steps.
+
+    One line per run; runs of the same variant and loss share a colour and a legend entry.
+    """
+    if which not in ("positive", "negative"):
+        raise ValueError("which must be 'positive' or 'negative'")
+    fig = go.Figure()
+    colours: dict[str, str] = {}
+    shown: set[str] = set()
+    datasets = {c.get("dataset") for c in curves}
+    for c in _series_order(curves):
+        label = series_label(c["variant"], c.get("loss"))
+        x, y = _xy(c.get(which))
+        if not x:
+            continue
+        where = "" if len(datasets) == 1 else f" on {c.get('dataset')}"
+        fig.add_trace(go.Scatter(
+            x=x, y=y, mode="lines+markers" if len(x) < 30 else "lines", name=label,
+            legendgroup=label, showlegend=label not in shown,
+            line={"color": _colour(label, colours), "width": 2},
+            marker={"size": 5},
+            hovertemplate=(f"{label}{where}, seed {c.get('seed')} (run {c['run_id']})"
+                           "<br>step %{x}<br>cosine %{y:.3f}<extra></extra>")))
+        shown.add(label)
+    name = "Positive" if which == "positive" else "Negative"
+    pairs = "same return bucket" if which == "positive" else "different return buckets"
+    _layout(fig, title or f"{name} cosine similarity ({pairs})")
+    fig.update_xaxes(title_text="training step")
+    fig.update_yaxes(title_text="cosine similarity", zeroline=True)
+    return fig
+
+
+# -- Fig. 4 -----------------------------------------------------------------------------------
+def pick_tsne_exports(exports: Sequence[Mapping[str, Any]], seed: int | None = None
+                      ) -> list[Mapping[str, Any]]:
+    """One export per variant (the requested seed, else the lowest), DT first as in Fig. 4."""
+    chosen: dict[str, Mapping[str, Any]] = {}
+    for e in sorted(exports, key=lambda e: (int(e.get("seed", 0)), e["run_id"])):
+        if seed is not None and int(e.get("seed", 0)) != seed:
+            continue
+        chosen.setdefault(e["variant"], e)
+    return _series_order(chosen.values())
+
+
+def _quality_text(quality: Mapping[str, Any] | None) -> str:
+    q = quality or {}
+    parts = []
+    if q.get("silhouette") is not None:
+        parts.append(f"silhouette {q['silhouette']:.2f}")
+    if q.get("knn_purity") is not None:
+        chance = q.get("chance_purity")
+        parts.append(f"kNN purity {q['knn_purity']:.2f}"
+                     + (f" (chance {chance:.2f})" if chance is not None else ""))
+    return ", ".join(parts)
+
+
+def bucket_range(exports: Iterable[Mapping[str, Any]]) -> tuple[float, float]:
+    values = [float(b) for e in exports for b in e.get("buckets") or []]
+    return (min(values), max(values)) if values else (0.0, 1.0)
+
+
+def tsne_figure(export: Mapping[str, Any], cmin: float | None = None, cmax: float | None = None,
+                title: str | None = None) -> go.Figure:
+    """Fig. 4: the 2-D t-SNE of one run's state-action embeddings, coloured by return bucket.
+
+    Pass the same `cmin`/`cmax` (see `bucket_range`) to panels shown side by side so one colour
+    means one bucket in all of them.
+    """
+    buckets = [float(b) for b in export.get("buckets") or []]
+    lo, hi = (cmin, cmax) if cmin is not None and cmax is not None else bucket_range([export])
+    fig = go.Figure(go.Scatter(
+        x=list(export.get("x") or []), y=list(export.get("y") or []), mode="markers",
+        marker={"color": buckets, "colorscale": "Viridis", "cmin": lo, "cmax": hi, "size": 7,
+                "opacity": 0.85, "line": {"width": 0.5, "color": "white"},
+                "colorbar": {"title": {"text": "return<br>bucket"}, "thickness": 12,
+                             **({"dtick": 1} if hi - lo <= 12 else {})}},
+        hovertemplate="bucket %{marker.color}<extra></extra>", showlegend=False))
+    label = variant_label(export["variant"])
+    quality = _quality_text(export.get("quality"))
+    heading = title or f"{label} on {export.get('dataset')}, seed {export.get('seed')}"
+    if quality:
+        heading += f"<br><sup>{quality} (latents, cosine)</sup>"
+    _layout(fig, heading, height=380)
+    fig.update_layout(margin={"l": 24, "r": 8, "t": 64, "b": 24})
+    fig.update_xaxes(showticklabels=False, title_text="", zeroline=False)
+    fig.update_yaxes(showticklabels=False, title_text="", zeroline=False, scaleanchor="x",
+                     scaleratio=1)
+    return fig
+
+
+def tsne_figures(exports: Sequence[Mapping[str, Any]], seed: int | None = None) -> list[go.Figure]:
+    """Fig. 4's panels, DT beside ConDT (and any other variant run), on one colour scale."""
+    chosen = pick_tsne_exports(exports, seed)
+    lo, hi = bucket_range(chosen)
+    return [tsne_figure(e, lo, hi) for e in chosen]
+
+
+# -- a run's learning curves --------------------------------------------------------------------
+def loss_figure(metrics: Mapping[str, Points]) -> go.Figure:
+    """Training losses over steps: L_DT (Eq. 1) and the contrastive term, if the run has one."""
+    fig = go.Figure()
+    names = {"loss/dt": "L_DT (action loss)", "loss/contrastive": "contrastive loss"}
+    extra = sorted(k for k in metrics if k.startswith("loss/") and k not in names)
+    for i, key in enumerate([k for k in names if k in metrics] + extra):
+        x, y = _xy(metrics[key])
+        if x:
+            fig.add_trace(go.Scatter(x=x, y=y, mode="lines", name=names.get(key, key),
+                                     line={"color": PALETTE[i % len(PALETTE)], "width": 2},
+                                     hovertemplate="step %{x}<br>%{y:.4g}<extra>" + key + "</extra>"))
+    _layout(fig, "Training losses")
+    fig.update_xaxes(title_text="training step")
+    fig.update_yaxes(title_text="loss")
+    return fig
+
+
+def eval_figure(metrics: Mapping[str, Points], score: str = "return") -> go.Figure:
+    """Evaluation return over steps (mean ± std over the evaluation episodes)."""
+    key = "eval/return_mean" if score == "return" else "eval/normalized_mean"
+    x, y = _xy(metrics.get(key))
+    fig = go.Figure()
+    if score == "return" and x:
+        sx, sd = _xy(metrics.get("eval/return_std"))
+        std = dict(zip(sx, sd))
+        if all(s in std for s in x):
+            upper = [m + std[s] for s, m in zip(x, y)]
+            lower = [m - std[s] for s, m in zip(x, y)]
+            fig.add_trace(go.Scatter(x=x + x[::-1], y=upper + lower[::-1], fill="toself", mode="lines",
+                                     fillcolor="rgba(0,114,178,0.15)", line={"width": 0},
+                                     hoverinfo="skip", name="± std over episodes"))
+    if x:
+        fig.add_trace(go.Scatter(x=x, y=y, mode="lines+markers", name="mean episode return"
+                                 if score == "return" else "normalised score",
+                                 line={"color": PALETTE[0], "width": 2},
+                                 hovertemplate="step %{x}<br>%{y:.1f}<extra></extra>"))
+    _layout(fig, "Evaluation return" if score == "return" else "Normalised score (D4RL ×100)")
+    fig.update_xaxes(title_text="training step")
+    fig.update_yaxes(title_text="return" if score == "return" else "normalised score")
+    return fig
+
+
+def run_similarity_curve(run: Mapping[str, Any], metrics: Mapping[str, Points]) -> dict[str, Any]:
+    """A run's own similarity/* histories in the shape of `service.queries.similarity_curves`."""
+    loss = ((run.get("config") or {}).get("contrastive") or {}).get("loss")
+    return {"run_id": run["id"], "variant": run["variant"], "dataset": run["dataset"],
+            "seed": run["seed"], "loss": loss,
+            "positive": list(metrics.get("similarity/positive") or []),
+            "negative": list(metrics.get("similarity/negative") or [])}
+
+
+def mark_pretraining(fig: go.Figure, pretrain_steps: int | None) -> go.Figure:
+    """Shade the L_SimRCRL-only pre-training steps (Eq. 5's pre-training mode) of a run's plot:
+    its steps count before the main phase's on the same axis."""
+    if pretrain_steps:
+        fig.add_vrect(x0=0, x1=pretrain_steps, fillcolor="rgba(230,159,0,0.12)", line_width=0,
+                      layer="below", annotation_text="pre-training", annotation_position="top left",
+                      annotation_font_size=11)
+    return fig
+
+
+def has_points(fig: go.Figure) -> bool:
+    return any(len(t.x or ()) for t in fig.data)
+
+
+# -- embedding in pages -----------------------------------------------------------------------
+PLOTLY_CONFIG = {"responsive": True, "displaylogo": False,
+                 "modeBarButtonsToRemove": ["lasso2d", "select2d"]}
+
+
+def figure_json(fig: go.Figure) -> str:
+    """The figure as JSON safe to place inside ``<script type="application/json">``."""
+    text = pio.to_json(fig, validate=False)
+    return text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")

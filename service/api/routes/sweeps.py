@@ -1,0 +1,59 @@
+"""/api/sweeps: submit a grid, list, inspect and cancel sweeps."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Path, Request, Response
+from fastapi.concurrency import run_in_threadpool
+
+from service import queries
+from service.api.deps import SessionDep, TokenDep
+from service.schemas import Problem, SweepCreate, SweepCreated, SweepDetail, SweepRow
+
+router = APIRouter(prefix="/sweeps", tags=["sweeps"])
+SweepId = Annotated[int, Path(ge=1, le=2**31 - 1, description="a sweep id")]
+NOT_FOUND = {404: {"model": Problem, "description": "no such sweep"}}
+AUTH = {401: {"model": Problem, "description": "a bearer token is required (CONDT_API_TOKEN)"}}
+
+
+@router.post("", status_code=201, response_model=SweepCreated, dependencies=[TokenDep],
+             responses=AUTH | {400: {"model": Problem, "description": "the body is not valid JSON"}},
+             summary="Submit a grid of variants x datasets x seeds")
+def create_sweep(payload: SweepCreate, session: SessionDep, request: Request) -> dict:
+    request.app.state.status_cache.clear()
+    return queries.submit_sweep(session, payload)
+
+
+@router.get("", response_model=list[SweepRow], summary="Every sweep, newest first, with run counts")
+def list_sweeps(session: SessionDep) -> list[dict]:
+    return queries.list_sweeps(session)
+
+
+@router.get("/{sweep_id}", response_model=SweepDetail, responses=NOT_FOUND,
+            summary="A sweep with each run's status, progress and latest metrics")
+async def get_sweep(sweep_id: SweepId, session: SessionDep, request: Request) -> Response:
+    """Served from `StatusCache` (at most `CONDT_STATUS_CACHE_S` old) when many clients poll."""
+    cache = request.app.state.status_cache
+    body = cache.get(sweep_id)
+    if body is None:
+        async with cache.render_lock(sweep_id):
+            body = cache.get(sweep_id)  # rendered meanwhile by the request we waited for
+            if body is None:
+                body = await run_in_threadpool(_render_sweep, session, sweep_id)
+                cache.put(sweep_id, body)
+    return Response(body, media_type="application/json")
+
+
+def _render_sweep(session, sweep_id: int) -> bytes:
+    sweep = queries.get_sweep(session, sweep_id)
+    if sweep is None:
+        raise HTTPException(404, f"sweep {sweep_id} does not exist")
+    return SweepDetail.model_validate(sweep).model_dump_json().encode()
+
+
+@router.post("/{sweep_id}/cancel", response_model=SweepDetail, dependencies=[TokenDep],
+             responses=NOT_FOUND | AUTH, summary="Cancel every queued or running run of the sweep")
+def cancel_sweep(sweep_id: SweepId, session: SessionDep, request: Request) -> dict:
+    request.app.state.status_cache.clear()
+    return queries.cancel_sweep(session, sweep_id)

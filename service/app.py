@@ -1,0 +1,78 @@
+"""The composition root of the web app: API routers, the dashboard's router, the scheduler.
+
+`create_app()` reads the settings (`service.core.config`), opens the database, and on startup
+starts the scheduler thread (which starts or joins Ray); on shutdown it stops it. The dashboard
+mounts its pages with its own router and reads through `service.queries`.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+
+import service
+from service.api.cache import StatusCache
+from service.api.main import api_router
+from service.core.config import get_settings
+from service.db import Database
+from service.queries import Conflict, NotFound
+from service.scheduler import Scheduler
+
+log = logging.getLogger("condt.service")
+
+
+def _dashboard_router():
+    """The dashboard's pages, when that package provides them (`dashboard.routes.router`)."""
+    try:
+        from dashboard.routes import router
+    except ImportError as exc:
+        if exc.name and not exc.name.startswith("dashboard"):
+            raise  # the dashboard exists but one of its imports is missing: say so
+        return None
+    return router
+
+
+def create_app(*, scheduler: bool | None = None) -> FastAPI:
+    settings = get_settings()
+    db = Database(settings.resolved_database_url())
+    run_scheduler = settings.scheduler if scheduler is None else scheduler
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        db.create_all()
+        app.state.scheduler = Scheduler(db, settings) if run_scheduler else None
+        if app.state.scheduler is not None:
+            app.state.scheduler.start()
+        try:
+            yield
+        finally:
+            if app.state.scheduler is not None:
+                app.state.scheduler.stop()
+            db.dispose()
+
+    app = FastAPI(title="ConDT Lab", version=service.__version__, lifespan=lifespan,
+                  description="Sweeps of the Contrastive Decision Transformer variants on Ray, "
+                              "tracked in MLflow, with the paper's tables reproduced.")
+    app.state.db = db
+    app.state.settings = settings
+    app.state.scheduler = None
+    app.state.status_cache = StatusCache(settings.status_cache_s)
+    db.create_all()
+
+    @app.exception_handler(NotFound)
+    async def _not_found(_: Request, exc: NotFound) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=404)
+
+    @app.exception_handler(Conflict)
+    async def _conflict(_: Request, exc: Conflict) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=409)
+
+    app.include_router(api_router)
+    dashboard = _dashboard_router()
+    if dashboard is not None:
+        app.include_router(dashboard)
+    return app

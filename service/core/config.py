@@ -1,0 +1,54 @@
+"""The service's settings, from the environment (pydantic-settings).
+
+Every field is read from ``CONDT_<FIELD>`` (e.g. ``CONDT_DATABASE_URL``), except the Ray address,
+which is Ray's own ``RAY_ADDRESS``, and the MLflow store, which the core reads from
+``MLFLOW_TRACKING_URI`` (default: SQLite under ``$CONDT_HOME``).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+from pydantic import AliasChoices, Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from condt.paths import condt_home
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="CONDT_", extra="ignore", populate_by_name=True)
+
+    database_url: str | None = Field(
+        None, description="any SQLAlchemy URL, e.g. postgresql+psycopg://user:pw@host/condt; "
+        "default sqlite:///$CONDT_HOME/service.db")
+    api_token: str | None = Field(
+        None, description="when set, every mutating request needs 'Authorization: Bearer <token>'; "
+        "set it before binding anything but 127.0.0.1")
+    max_grid_size: int = Field(500, ge=1, description="most runs one sweep may hold")
+    max_retries: int = Field(2, ge=0, description="resubmissions of a run whose worker died")
+    cpus_per_run: int = Field(1, ge=1, description="Ray CPUs (and torch threads) per run when the "
+                              "run config leaves train.threads unset")
+    checkpoint_every: int = Field(500, ge=1, description="train.checkpoint_every for runs whose "
+                                  "config does not set it, so a lost worker resumes from somewhere")
+    ray_address: str | None = Field(
+        None, validation_alias=AliasChoices("RAY_ADDRESS", "CONDT_RAY_ADDRESS"),
+        description="an existing Ray cluster ('auto', 'ray://head:10001', 'head:6379'); "
+        "unset: start an embedded local Ray")
+    ray_num_cpus: int | None = Field(None, ge=1, description="CPUs of the embedded Ray (default: all)")
+    scheduler: bool = Field(True, description="run the scheduler in this process (off: API only)")
+    poll_interval_s: float = Field(0.5, gt=0, le=60, description="scheduler tick")
+    status_cache_s: float = Field(0.5, ge=0, le=60, description="how long GET /api/sweeps/{id} "
+                                  "may serve a rendered status to pollers (0: never)")
+    cancel_grace_s: float = Field(10.0, ge=0, description="how long a cancelled run may take to "
+                                  "stop by itself before its Ray actor is killed")
+    worker_linger_s: float = Field(600.0, ge=0, description="a finished trial actor waits this long "
+                                   "for the controller to collect it, then exits")
+    mlflow_ui_url: str | None = Field(None, description="base URL of an MLflow UI for run links")
+
+    def resolved_database_url(self) -> str:
+        return self.database_url or f"sqlite:///{condt_home() / 'service.db'}"
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

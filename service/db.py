@@ -1,0 +1,86 @@
+"""The database: an engine, sessions, and the controller's identity.
+
+Any SQLAlchemy URL works; the default SQLite file runs in WAL mode with a busy timeout, so the
+API's reader threads and the scheduler's writes do not block each other.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from sqlalchemy import create_engine, event
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.engine import Engine, make_url
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.models import Base, Meta
+
+INSTANCE_KEY = "instance_id"
+
+
+def make_engine(url: str) -> Engine:
+    parsed = make_url(url)
+    if parsed.get_backend_name() != "sqlite":
+        # routes hold a connection only while their function runs (at most the 40 threads of
+        # the threadpool), plus the scheduler's one
+        return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=40)
+    if parsed.database and parsed.database != ":memory:":
+        Path(parsed.database).expanduser().parent.mkdir(parents=True, exist_ok=True)
+    # SQLite connections are cheap and unbounded: the pool never makes a request wait
+    engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30},
+                           pool_size=40, max_overflow=-1)
+
+    @event.listens_for(engine, "connect")
+    def _sqlite_pragmas(dbapi_conn, _record) -> None:
+        cur = dbapi_conn.cursor()
+        cur.execute("PRAGMA journal_mode=WAL")
+        cur.execute("PRAGMA synchronous=NORMAL")
+        cur.execute("PRAGMA foreign_keys=ON")
+        cur.execute("PRAGMA busy_timeout=30000")
+        cur.close()
+
+    return engine
+
+
+def instance_id(session: Session) -> str:
+    """A random id made once per database: it keys this controller's checkpoints, Ray actors and
+    MLflow runs, so two databases sharing one $CONDT_HOME or one Ray cluster never mix. Call it
+    before adding anything to `session`: making the id commits."""
+    row = session.get(Meta, INSTANCE_KEY)
+    if row is None:
+        session.add(Meta(key=INSTANCE_KEY, value=uuid.uuid4().hex[:12]))
+        try:
+            session.commit()
+        except IntegrityError:  # made concurrently by another process
+            session.rollback()
+        row = session.get(Meta, INSTANCE_KEY)
+    return row.value
+
+
+class Database:
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.engine = make_engine(url)
+        self.sessions = sessionmaker(self.engine, expire_on_commit=False)
+        self._instance_id: str | None = None
+
+    def create_all(self) -> None:
+        Base.metadata.create_all(self.engine)
+
+    @contextmanager
+    def session(self) -> Iterator[Session]:
+        with self.sessions() as session:
+            yield session
+
+    @property
+    def instance_id(self) -> str:
+        if self._instance_id is None:
+            with self.session() as s:
+                self._instance_id = instance_id(s)
+        return self._instance_id
+
+    def dispose(self) -> None:
+        self.engine.dispose()

@@ -1,0 +1,140 @@
+"""`condt demo` (what `make demo` runs): the service, and a small sweep of the five variants.
+
+The server runs in the main thread (uvicorn handles Ctrl-C and shuts the scheduler and Ray down);
+a helper thread waits for it, submits the sweep over HTTP like any client, prints the URLs and
+reports progress until the sweep is done. Running the demo again reuses an unfinished or finished
+demo sweep rather than starting another (after a crash, the scheduler resumes its runs).
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+from typing import Any
+
+from condt.config import VARIANTS
+
+DEMO_NAME = "demo: the five variants on hopper-medium"
+DATASET = "hopper-medium"
+
+
+def demo_config(steps: int) -> dict[str, Any]:
+    """Small enough for the whole sweep in minutes on 2 cores, long enough to see learning."""
+    return {
+        "train": {"steps": steps, "pretrain_steps": max(steps // 3, 1), "warmup_steps": min(50, steps),
+                  "log_every": 25, "checkpoint_every": 50},
+        "eval": {"episodes": 5, "every": max(steps // 2, 1)},
+        "model": {"embed_dim": 64, "n_layer": 2},
+    }
+
+
+def _request(base: str, method: str, path: str, body: dict[str, Any] | None = None,
+             token: str | None = None) -> Any:
+    data = None if body is None else json.dumps(body).encode()
+    req = urllib.request.Request(base + path, data=data, method=method,
+                                 headers={"Content-Type": "application/json"})
+    if token:
+        req.add_header("Authorization", f"Bearer {token}")
+    with urllib.request.urlopen(req, timeout=30) as resp:
+        return json.loads(resp.read())
+
+
+def _wait_until_up(base: str, server, timeout: float = 60.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if server.should_exit:
+            return False
+        try:
+            _request(base, "GET", "/api/health")
+            return True
+        except (urllib.error.URLError, ConnectionError, OSError):
+            time.sleep(0.3)
+    return False
+
+
+def _find_demo_sweep(base: str, seeds: list[int]) -> dict[str, Any] | None:
+    for sweep in _request(base, "GET", "/api/sweeps"):
+        if (sweep["name"] == DEMO_NAME and sweep["seeds"] == seeds and sweep["status"] in
+                ("queued", "running", "succeeded")):
+            return sweep
+    return None
+
+
+def _drive(base: str, server, steps: int, seeds: list[int], token: str | None) -> None:
+    if not _wait_until_up(base, server):
+        print("demo: the server did not come up; see the log above", file=sys.stderr)
+        return
+    sweep = _find_demo_sweep(base, seeds)
+    if sweep is None:
+        sweep = _request(base, "POST", "/api/sweeps", {
+            "name": DEMO_NAME, "variants": list(VARIANTS), "datasets": [DATASET], "seeds": seeds,
+            "config": demo_config(steps)}, token)
+        print(f"demo: submitted sweep {sweep['id']}: {len(sweep['runs'])} runs "
+              f"({len(VARIANTS)} variants x {len(seeds)} seeds, {steps} steps each)")
+    else:
+        print(f"demo: continuing sweep {sweep['id']} from an earlier demo")
+    print(f"\n  dashboard:  {base}\n  the sweep:  {base}/sweeps/{sweep['id']}\n"
+          f"  Table 1:    {base}/results/gym\n  API docs:   {base}/docs\n\n"
+          "demo: serving until Ctrl-C\n", flush=True)
+    last = None
+    while not server.should_exit:
+        try:
+            detail = _request(base, "GET", f"/api/sweeps/{sweep['id']}")
+        except (urllib.error.URLError, OSError):
+            time.sleep(2)
+            continue
+        counts = detail["counts"]
+        line = (f"demo: sweep {detail['status']} {100 * detail['progress']:.0f}% - "
+                + ", ".join(f"{n} {k}" for k, n in counts.items() if n))
+        if line != last:
+            print(line, flush=True)
+            last = line
+        if detail["status"] in ("succeeded", "failed", "cancelled"):
+            _print_results(base, sweep["id"])
+            return
+        time.sleep(5)
+
+
+def _print_results(base: str, sweep_id: int) -> None:
+    table = _request(base, "GET", f"/api/results/gym?sweep_id={sweep_id}")
+    print(f"\ndemo: {table['title']} - {DATASET}, ours (generated data) vs the paper")
+    for row in table["rows"]:
+        if row["dataset"] != DATASET:
+            continue
+        ours = "-" if row["mean"] is None else f"{row['mean']:8.1f}"
+        se = "" if row["se"] is None else f" +- {row['se']:.1f}"
+        print(f"  {row['variant']:14s} ours {ours}{se:10s} (n={row['n']})   paper {row['paper_mean']}")
+    print(f"\ndemo: done. The tables and figures: {base}/results/gym  (Ctrl-C to stop)", flush=True)
+
+
+def _port_free(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        try:
+            s.bind((host, port))
+            return True
+        except OSError:
+            return False
+
+
+def run_demo(host: str = "127.0.0.1", port: int = 8000, steps: int = 300, seeds: int = 2) -> int:
+    import uvicorn
+
+    from service.app import create_app
+    from service.core.config import get_settings
+
+    if not _port_free(host, port):
+        print(f"demo: port {port} on {host} is in use (is `condt serve` already running?); "
+              f"stop it or pass --port", file=sys.stderr)
+        return 2
+    base = f"http://{host}:{port}"
+    server = uvicorn.Server(uvicorn.Config(create_app(), host=host, port=port, log_level="warning"))
+    driver = threading.Thread(target=_drive, args=(base, server, steps, list(range(seeds)),
+                                                   get_settings().api_token), daemon=True)
+    driver.start()
+    server.run()
+    return 0

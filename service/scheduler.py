@@ -1,0 +1,384 @@
+"""The scheduler: makes Ray follow the database, and survives its own death.
+
+The database holds the desired state (a run is queued, running, or finished); a thread in the
+controller turns it into Ray work, one small transaction per run per tick:
+
+* **submit** a queued run: first persist its attempt number and actor name (its checkpoint
+  directory was stored at submission), *then* create the actor. Everything queued is submitted at
+  once; Ray starts each actor when its CPUs free up, so the cluster bounds the concurrency.
+* **poll** every live actor (non-blocking) and copy progress, latest metrics, the MLflow run id
+  and the resolved config into the row. A finished trial's numbers are read back from MLflow.
+* **stop** work the database no longer wants (a cancelled run, or an old attempt of a retried
+  run): a cooperative stop first (the trial checkpoints), a kill after ``cancel_grace_s``. A new
+  attempt is never submitted while the previous one may still be alive.
+* **worker lost** (its process or node died): resubmit, resuming from the checkpoint into the
+  same MLflow run, up to ``max_retries`` times; then `failed` with the reason.
+
+After a restart, `reconcile` re-attaches to every actor that is still alive (a persistent
+cluster keeps detached actors through a controller crash) and kills actors no run wants. Runs
+whose actor is gone (the embedded Ray dies with the controller) are looked up in MLflow first: a
+trial that had finished is collected, not rerun; the others are resubmitted from their checkpoint
+without counting as a failure. So no run is lost, none trains twice to completion, and MLflow
+never gets a duplicate point (the core skips steps already logged on resume).
+
+Writes race with the API's (a cancel arriving mid-tick): rows carry a version column, a stale
+write raises `StaleDataError`, and the tick simply looks at that run again next time. Side
+effects on Ray that depend on a write happen only after its commit.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+from sqlalchemy.orm.exc import StaleDataError
+
+from condt.paths import condt_home
+from condt.tracking import tracking_uri
+from service import mlflow_reader
+from service.core.config import Settings
+from service.db import Database
+from service.models import ACTIVE_STATUSES, TERMINAL_STATUSES, Run, utcnow
+from service.queries import clean
+from worker.ray_backend import RayBackend, TrialHandle, WorkerLost
+from worker.trial import TrialSpec, TrialState
+
+log = logging.getLogger("condt.service.scheduler")
+After = list[Callable[[], None]]
+KILL_CONFIRM_S = 30.0  # a killed actor that never reports its death is forgotten after this
+RAY_INFO_EVERY_S = 5.0
+
+
+@dataclass
+class Tracked:
+    """A live Ray actor of one run, as the scheduler holds it."""
+
+    handle: TrialHandle
+    started: bool = False  # the actor has reported at least once (it runs, not waits)
+    stop_deadline: float | None = None  # cooperative stop asked; kill after this
+    killed_at: float | None = None
+
+
+def _set(obj: Any, **values: Any) -> None:
+    """Assign only what changed: an unchanged row is not rewritten (nor its version bumped)."""
+    for key, value in values.items():
+        if getattr(obj, key) != value:
+            setattr(obj, key, value)
+
+
+class Scheduler:
+    def __init__(self, db: Database, settings: Settings, backend: RayBackend | None = None) -> None:
+        self.db = db
+        self.settings = settings
+        self.backend = backend or RayBackend(settings.ray_address, settings.ray_num_cpus,
+                                             linger_s=settings.worker_linger_s)
+        self.tracked: dict[int, Tracked] = {}
+        self.state = "starting"
+        self.last_error: str | None = None
+        self.last_tick: float | None = None
+        self.ray_info: dict[str, Any] = {"connected": False}
+        self._ray_info_at = 0.0
+        self._resources: dict[str, float] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._main, name="condt-scheduler", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Stop the loop; the scheduler thread itself shuts Ray down (a `ray.shutdown()` from
+        another thread than the one that called `ray.init()` hangs)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    def status(self) -> dict[str, Any]:
+        return {"state": self.state, "last_error": self.last_error,
+                "last_tick_age_s": None if self.last_tick is None else round(time.time() - self.last_tick, 2),
+                "tracked_actors": len(self.tracked), "ray": self.ray_info}
+
+    def _main(self) -> None:
+        try:
+            self._loop()
+        finally:
+            try:
+                self.backend.shutdown()
+            except Exception:
+                log.exception("ray shutdown failed")
+            self.state = "stopped"
+
+    def _loop(self) -> None:
+        self.state = "connecting"
+        while not self._stop.is_set():
+            try:
+                self.backend.connect()
+                break
+            except Exception as exc:
+                self.state = "error"
+                self.last_error = (f"cannot start or reach Ray ({type(exc).__name__}: {exc}); "
+                                   "retrying every 5 s. Set RAY_ADDRESS to a running cluster, or "
+                                   "unset it to start an embedded one")
+                log.error(self.last_error)
+                self._stop.wait(5.0)
+        while not self._stop.is_set():
+            try:
+                mlflow_reader.ensure_store()
+                break
+            except Exception as exc:
+                self.state = "error"
+                self.last_error = (f"cannot open the MLflow store {tracking_uri()} "
+                                   f"({type(exc).__name__}: {exc}); retrying every 5 s")
+                log.error(self.last_error)
+                self._stop.wait(5.0)
+        if self._stop.is_set():
+            return
+        self.state, self.last_error = "running", None
+        self.reconcile()
+        while not self._stop.is_set():
+            self.tick()
+            self._stop.wait(self.settings.poll_interval_s)
+
+    # -- the loop ----------------------------------------------------------------------------------
+    @property
+    def instance(self) -> str:
+        return self.db.instance_id
+
+    def actor_name(self, run: Run) -> str:
+        return f"condt-{self.instance}-run{run.id}-a{run.attempts}"
+
+    def run_key(self, run: Run) -> str:
+        return f"{self.instance}/{run.id}"
+
+    def reconcile(self) -> None:
+        """After a (re)start: hold every live actor of an active run; kill ours that no run wants.
+        Active runs whose actor is gone are handled by the next tick (`_work_gone`)."""
+        try:
+            live = self.backend.live_names()
+            with self.db.session() as s:
+                wanted = {}
+                for run in s.scalars(select(Run).where(Run.status.in_(ACTIVE_STATUSES),
+                                                       Run.actor_name.is_not(None))):
+                    wanted[run.actor_name] = run.id
+            for name, run_id in wanted.items():
+                handle = self.backend.attach(name) if name in live else None
+                if handle is not None:
+                    self.tracked[run_id] = Tracked(handle)
+                    log.info("run %s: re-attached to its live Ray actor %s", run_id, name)
+            for name in live:
+                if name.startswith(f"condt-{self.instance}-") and name not in wanted:
+                    log.info("killing Ray actor %s: no active run wants it", name)
+                    self.backend.kill_named(name)
+        except Exception as exc:
+            self.last_error = f"reconcile: {type(exc).__name__}: {exc}"
+            log.exception("reconcile failed")
+
+    def tick(self) -> None:
+        try:
+            self._refresh_ray_info()
+            with self.db.session() as s:
+                ids = set(s.scalars(select(Run.id).where(Run.status.in_(ACTIVE_STATUSES))))
+            for run_id in sorted(ids | set(self.tracked)):
+                if self._stop.is_set():
+                    break
+                self._step_run(run_id)
+            self.last_tick = time.time()
+        except Exception as exc:  # the database is unreachable, Ray is down...: try again
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            log.exception("scheduler tick failed")
+
+    def _refresh_ray_info(self) -> None:
+        now = time.monotonic()
+        if now - self._ray_info_at >= RAY_INFO_EVERY_S:
+            self._ray_info_at = now
+            self.ray_info = self.backend.describe()
+            self._resources = self.backend.cluster_resources()
+
+    def _step_run(self, run_id: int) -> None:
+        with self.db.session() as s:
+            run = s.get(Run, run_id)
+            tracked = self.tracked.get(run_id)
+            if run is None:  # deleted from the database: stop its work
+                if tracked is not None:
+                    self.backend.kill(tracked.handle)
+                    self.tracked.pop(run_id, None)
+                return
+            try:
+                after = self._advance(s, run, tracked)
+                s.commit()
+            except StaleDataError:  # the API changed this run meanwhile: look again next tick
+                s.rollback()
+                return
+            except Exception as exc:
+                s.rollback()
+                self.last_error = f"run {run_id}: {type(exc).__name__}: {exc}"
+                log.exception("run %s: scheduler step failed", run_id)
+                return
+        for action in after:
+            action()
+
+    def _advance(self, s: Session, run: Run, tracked: Tracked | None) -> After:
+        if tracked is not None and (run.status in TERMINAL_STATUSES or run.actor_name != tracked.handle.name):
+            return self._stop_work(run, tracked)
+        if run.status not in ACTIVE_STATUSES:
+            return []
+        if run.actor_name is None:
+            self._submit(s, run)
+            return []
+        if tracked is None:  # after a restart: the actor was not found alive by `reconcile`
+            handle = self.backend.attach(run.actor_name)
+            if handle is None:
+                return self._work_gone(run, "the controller restarted and the run's Ray actor is gone",
+                                       failure=False)
+            tracked = self.tracked[run.id] = Tracked(handle)
+        try:
+            state = self.backend.poll(tracked.handle)
+        except WorkerLost as exc:
+            return [lambda: self.tracked.pop(run.id, None)] + self._work_gone(run, str(exc), failure=True)
+        if state is None:
+            return []
+        tracked.started = True
+        return self._apply(run, state, tracked)
+
+    # -- transitions -------------------------------------------------------------------------------
+    def _submit(self, s: Session, run: Run) -> None:
+        cfg = run.config
+        num_cpus = int((cfg.get("train") or {}).get("threads") or self.settings.cpus_per_run)
+        num_gpus = 1 if str(cfg.get("device", "cpu")).startswith("cuda") else 0
+        have_cpu, have_gpu = self._resources.get("CPU", 0.0), self._resources.get("GPU", 0.0)
+        if self._resources and (num_cpus > have_cpu or num_gpus > have_gpu):
+            _set(run, error=f"waiting for resources: the run needs {num_cpus} CPU and {num_gpus} GPU "
+                 f"but the Ray cluster has {have_cpu:g} CPU and {have_gpu:g} GPU in all; add nodes, "
+                 "or lower train.threads / use device 'cpu'")
+            return
+        run.attempts += 1
+        run.actor_name = self.actor_name(run)
+        s.commit()  # the attempt is on record before the work exists
+        spec = TrialSpec(
+            key=self.run_key(run), config=cfg, checkpoint_dir=run.checkpoint_dir,
+            mlflow_run_id=run.mlflow_run_id, num_cpus=num_cpus,
+            env={"CONDT_HOME": str(condt_home()), "MLFLOW_TRACKING_URI": tracking_uri()},
+            tags={"condt.sweep_id": str(run.sweep_id), "condt.service_run_id": str(run.id)})
+        try:
+            handle = self.backend.submit(run.actor_name, spec, num_cpus=num_cpus, num_gpus=num_gpus)
+        except Exception as exc:
+            run.actor_name = None
+            run.error = f"could not submit to Ray ({type(exc).__name__}: {exc}); will try again"
+            return
+        self.tracked[run.id] = Tracked(handle)
+        log.info("run %s: submitted attempt %s as %s", run.id, run.attempts, run.actor_name)
+
+    def _copy_progress(self, run: Run, state: TrialState, tracked: Tracked) -> None:
+        values: dict[str, Any] = {"step": state.step}
+        if state.total_steps:
+            values["total_steps"] = state.total_steps
+        if state.metrics:
+            values["latest_metrics"] = clean(state.metrics)
+        for key in ("mlflow_run_id", "resolved_config", "dataset_source", "resumed_from_step"):
+            if getattr(state, key) is not None:
+                values[key] = getattr(state, key)
+        values["worker"] = {"actor": tracked.handle.name, "attempt": run.attempts, "pid": state.pid,
+                            "node": tracked.handle.node, "torch_threads": state.torch_threads}
+        _set(run, **values)
+
+    def _apply(self, run: Run, state: TrialState, tracked: Tracked) -> After:
+        self._copy_progress(run, state, tracked)
+        if run.status == "queued":  # the actor got its resources and reports
+            _set(run, status="running", started_at=run.started_at or utcnow(), error=None)
+        done = [lambda: self._forget(run.id, kill=True)]
+        if state.phase == "succeeded":
+            self._succeed(run, mlflow_reader.read_outcome(state.mlflow_run_id))
+            return done
+        if state.phase == "failed":
+            _set(run, status="failed", error=state.error, error_detail=state.traceback,
+                 finished_at=utcnow())
+            return done
+        if state.phase == "cancelled":
+            _set(run, status="cancelled", finished_at=run.finished_at or utcnow())
+            return done
+        return []
+
+    def _succeed(self, run: Run, outcome: mlflow_reader.Outcome) -> None:
+        _set(run, status="succeeded", finished_at=utcnow(), error=None,
+             eval_history=outcome.eval_history, normalized_history=outcome.normalized_history,
+             total_seconds=outcome.total_seconds, latest_metrics=clean(outcome.metrics),
+             embeddings=clean(outcome.embeddings) if outcome.embeddings else None)
+        if outcome.dataset_source:
+            _set(run, dataset_source=outcome.dataset_source)
+        if outcome.resolved_config:
+            cfg = outcome.resolved_config
+            total = (cfg.get("train") or {}).get("steps", 0) + (cfg.get("train") or {}).get("pretrain_steps", 0)
+            _set(run, resolved_config=cfg, total_steps=total or run.total_steps, step=total or run.step)
+        log.info("run %s: succeeded", run.id)
+
+    def _work_gone(self, run: Run, reason: str, *, failure: bool) -> After:
+        """The run's actor is dead. MLflow says whether the trial had finished; if not, resubmit."""
+        from worker.trial import find_mlflow_run
+
+        mlflow_id = run.mlflow_run_id or find_mlflow_run(mlflow_reader.client(), self.run_key(run))
+        outcome = mlflow_reader.read_outcome(mlflow_id, with_artifacts=False) if mlflow_id else None
+        if mlflow_id:
+            _set(run, mlflow_run_id=mlflow_id)
+        if outcome is not None and outcome.status == "FINISHED":
+            self._succeed(run, mlflow_reader.read_outcome(mlflow_id))
+            return []
+        if outcome is not None and outcome.status == "FAILED" and outcome.error:
+            _set(run, status="failed", error=outcome.error, finished_at=utcnow())
+            return []
+        if failure:
+            run.failures += 1
+            if run.failures > self.settings.max_retries:
+                _set(run, status="failed", actor_name=None, finished_at=utcnow(),
+                     error=f"the worker died {run.failures} times (last: {reason}); "
+                           f"POST /api/runs/{run.id}/retry to try again")
+                return []
+            error = (f"worker lost ({reason}); resubmitted, resuming from its last checkpoint "
+                     f"(retry {run.failures} of {self.settings.max_retries})")
+        else:
+            error = None
+        log.info("run %s: %s; resubmitting from its checkpoint", run.id, reason)
+        _set(run, status="queued", actor_name=None, error=error)
+        return []
+
+    def _stop_work(self, run: Run, tracked: Tracked) -> After:
+        """The database no longer wants this actor (cancelled, or superseded by a retry)."""
+        now = time.monotonic()
+        handle = tracked.handle
+        after: After = []
+        if tracked.killed_at is None:
+            if not tracked.started:  # still waiting for resources: nothing to checkpoint
+                self.backend.kill(handle)
+                tracked.killed_at = now
+            elif tracked.stop_deadline is None:
+                self.backend.cancel(handle)
+                tracked.stop_deadline = now + self.settings.cancel_grace_s
+            elif now > tracked.stop_deadline:
+                log.info("run %s: did not stop within %.0f s; killing %s", run.id,
+                         self.settings.cancel_grace_s, handle.name)
+                self.backend.kill(handle)
+                tracked.killed_at = now
+                if run.status == "cancelled" and run.mlflow_run_id:
+                    after.append(lambda rid=run.mlflow_run_id: mlflow_reader.mark_killed(rid))
+        try:
+            state = self.backend.poll(handle)
+        except WorkerLost:
+            return after + [lambda: self._forget(run.id, kill=False)]
+        if state is not None and state.done:
+            if run.status == "cancelled":
+                self._copy_progress(run, state, tracked)
+            return after + [lambda: self._forget(run.id, kill=True)]
+        if tracked.killed_at is not None and now - tracked.killed_at > KILL_CONFIRM_S:
+            return after + [lambda: self._forget(run.id, kill=False)]
+        return after
+
+    def _forget(self, run_id: int, *, kill: bool) -> None:
+        tracked = self.tracked.pop(run_id, None)
+        if tracked is not None and kill:
+            self.backend.kill(tracked.handle)

@@ -1,0 +1,112 @@
+"""Every page renders from contract-shaped data (a stand-in for `service.queries`), with real
+table markup, the paper's numbers, and plotly served locally."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
+
+from condt.config import VARIANT_LABELS, VARIANTS
+from dashboard import routes
+from dashboard_fakes import FakeQueries
+
+PAGES = ["/", "/sweeps/new", "/sweeps/1", "/sweeps/2", "/runs/4", "/runs/8", "/results/gym",
+         "/results/atari", "/results/adroit", "/results/overhead", "/figures/similarity", "/figures/tsne"]
+
+
+@pytest.fixture(scope="module")
+def client():
+    fake = FakeQueries()
+    app = FastAPI()
+    app.include_router(routes.router)
+    app.dependency_overrides[routes.get_session] = lambda: None
+    mp = pytest.MonkeyPatch()
+    mp.setattr(routes, "queries", fake)
+    with TestClient(app) as c:
+        yield c
+    mp.undo()
+
+
+@pytest.mark.parametrize("url", PAGES)
+def test_page_renders_and_loads_plotly_only_from_this_server(client, url):
+    r = client.get(url)
+    assert r.status_code == 200, r.text[:500]
+    html = r.text
+    assert "cdn.plot.ly" not in html and "https://" not in html.split("<footer")[0]
+    for src in re.findall(r'<script src="([^"]+)"', html):
+        assert src.startswith("/static/"), src
+    if 'data-figure' in html:
+        assert '<script src="/static/plotly.min.js">' in html
+
+
+def test_plotly_js_is_the_packaged_copy(client):
+    import plotly
+    from pathlib import Path
+
+    r = client.get("/static/plotly.min.js")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/javascript")
+    assert r.content == (Path(plotly.__file__).parent / "package_data" / "plotly.min.js").read_bytes()
+
+
+def test_static_route_serves_only_its_own_files(client):
+    assert client.get("/static/dashboard/dashboard.js").status_code == 200
+    for bad in ("routes.py", "..%2Froutes.py", "%2e%2e%2f%2e%2e%2fpyproject.toml"):
+        assert client.get(f"/static/dashboard/{bad}").status_code == 404
+
+
+def test_form_has_one_checkbox_per_variant_named_as_in_the_paper(client):
+    html = client.get("/sweeps/new").text
+    boxes = re.findall(r'<input type="checkbox" name="variants" value="([a-z_]+)"> ([^<]+)</label>', html)
+    assert [v for v, _ in boxes] == list(VARIANTS)
+    assert [label.strip() for _, label in boxes] == [VARIANT_LABELS[v] for v in VARIANTS]
+    # datasets grouped by domain, availability shown
+    for legend in ("OpenAI Gym / MuJoCo (Table 1)", "Atari (Table 2)", "Adroit hand (Table 3)"):
+        assert f"<legend>{legend}</legend>" in html
+    assert html.count('name="datasets"') == 16
+    assert "not on this machine" in html and "available" in html
+    assert 'data-config-key="train.steps"' in html and 'data-config-key="eval.episodes"' in html
+    assert "Table 1 row: hopper-medium" in html
+
+
+def test_table_1_shows_ours_beside_the_papers_numbers_and_a_verdict(client):
+    html = client.get("/results/gym").text
+    assert "<table" in html and '<th scope="col">ConDT w/o Prod</th>' in html
+    assert "paper 2097 ± 38.9" in html and "paper 2403 ± 30.6" in html  # DT and ConDT, hopper-medium
+    assert "1300 ± 28.9" in html  # our ConDT cell
+    assert 'class="cell best"' in html
+    assert "ConDT &gt; DT on hopper-medium" in html and "reproduced" in html
+    assert "not comparable" in html and "generated" in html
+    normalised = client.get("/results/gym?score=normalized&view=best").text
+    assert "normalised score" in normalised and "paper 65.1" in normalised  # 2097 normalised (D4RL)
+
+
+def test_view_and_score_are_validated(client):
+    assert client.get("/results/gym?view=median").status_code == 422
+    assert client.get("/results/nope").status_code == 422
+    atari = client.get("/results/atari?score=normalized").text
+    assert "normalised score (D4RL" not in atari.split("<aside")[0].split("Seed score")[0]
+
+
+def test_table_7_shows_minutes_and_the_overhead_beside_the_papers(client):
+    html = client.get("/results/overhead").text
+    assert "ConDT % over DT" in html
+    assert "paper 13.1 %" in html  # hopper-medium's reported ConDT gain
+    assert "paper X" in html  # Pong's ConDT cell is an X in the paper
+
+
+def test_missing_sweep_and_run_are_404_pages(client):
+    for url in ("/sweeps/999", "/runs/999"):
+        r = client.get(url)
+        assert r.status_code == 404 and "There is no" in r.text
+
+
+def test_run_page_has_config_provenance_and_figures(client):
+    html = client.get("/runs/4").text
+    for fig in ("fig-eval", "fig-loss", "fig-sim-pos", "fig-sim-neg", "fig-tsne"):
+        assert f'id="{fig}"' in html
+    assert "train.steps" in html and "generated:ars-seed0" in html
+    figs = client.get("/runs/4/figures").json()
+    assert set(figs) == {"fig-eval", "fig-loss", "fig-sim-pos", "fig-sim-neg", "fig-tsne"}

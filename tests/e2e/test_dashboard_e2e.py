@@ -1,0 +1,228 @@
+"""The dashboard in a real browser against the real service: the form submits a sweep that then
+trains for real (Ray, MLflow), the pages update live, and the paper's tables and Figs. 3 and 4
+render from those runs. Every page is screenshotted."""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+
+import httpx
+import pytest
+
+from condt.config import flatten
+from dashboard.form import BUDGET_FIELDS
+from service_testing import TINY  # the service tests' tiny trial: about a second of training
+
+pytestmark = pytest.mark.slow
+# TINY as the form takes it: the budget fields, and the rest as "More overrides" lines
+TINY_BUDGET = {k: v for k, v in flatten(TINY).items() if k in {key for key, _, _ in BUDGET_FIELDS}}
+TINY_OVERRIDES = {k: v for k, v in flatten(TINY).items() if k not in TINY_BUDGET}
+SWEEP_TIMEOUT_S = 150
+
+
+def _fill_overrides(page, overrides: dict) -> None:
+    page.fill("#overrides", "\n".join(f"{k}={v}" for k, v in overrides.items()))
+
+
+def _api_422(base: str, payload: dict) -> dict[str, list[str]]:
+    r = httpx.post(f"{base}/api/sweeps", json=payload, timeout=30)
+    assert r.status_code == 422, r.text
+    out: dict[str, list[str]] = {}
+    for e in r.json()["detail"]:
+        out.setdefault(e["loc"][1] if len(e["loc"]) > 1 else "", []).append(e["msg"])
+    return out
+
+
+def test_an_invalid_form_shows_the_apis_own_messages_inline(page, live_service, screenshot_dir):
+    page.goto(f"{live_service}/sweeps/new")
+    page.select_option("#preset", "gym:hopper-medium")  # "Table 1 row: hopper-medium"
+    page.click("#apply-preset")
+    assert page.eval_on_selector_all('input[name="variants"]:checked', "bs => bs.map(b => b.value)") == \
+        ["dt", "dt_rot", "dt_prod", "condt_wo_prod", "condt"]
+    assert page.input_value("#seeds") == "0, 1, 2" and "= 15 runs" in page.inner_text("#grid-size")
+    for box in page.query_selector_all('input[name="variants"]'):
+        box.uncheck()
+    page.fill("#seeds", "0, -1")
+    _fill_overrides(page, {"train.stepz": 5})
+    page.check('input[name="datasets"][value="hopper-medium"]')
+    page.click("#submit-sweep")  # no variant ticked
+    page.wait_for_selector("#error-variants:not([hidden])")
+    expected = _api_422(live_service, {"variants": [], "datasets": ["hopper-medium"], "seeds": [0, -1],
+                                       "fidelity": "paper", "config": {"train": {"stepz": 5}}})
+    assert page.inner_text("#error-variants") == " ".join(expected["variants"])
+    assert page.inner_text("#error-seeds") == " ".join(expected["seeds"])
+    assert page.inner_text("#error-config") == " ".join(expected["config"])
+    assert "unknown config key 'train.stepz'" in page.inner_text("#error-config")
+    assert page.is_visible("#form-errors") and page.evaluate("document.activeElement.id") == "form-errors"
+    assert page.get_attribute('input[name="variants"][value="dt"]', "aria-invalid") == "true"
+    page.screenshot(path=str(screenshot_dir / "sweeps-new-invalid.png"), full_page=True)
+    assert httpx.get(f"{live_service}/api/sweeps").json() == []  # nothing was submitted
+    assert not page.errors
+
+
+@pytest.fixture(scope="module")
+def finished_sweep(browser, live_service, screenshot_dir):
+    """Submit DT and ConDT x hopper-medium x seed 0 through the form with the keyboard-reachable
+    controls, watch the sweep page update without reloading, and wait for both runs to finish."""
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
+    page = context.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(f"{live_service}/sweeps/new")
+    page.fill("#name", "e2e: DT vs ConDT")
+    for v in ("dt", "condt"):
+        page.check(f'input[name="variants"][value="{v}"]')
+    page.check('input[name="datasets"][value="hopper-medium"]')
+    page.fill("#seeds", "0")
+    for key, value in TINY_BUDGET.items():
+        page.fill(f'[data-config-key="{key}"]', str(value))
+    _fill_overrides(page, TINY_OVERRIDES)
+    assert "= 2 runs" in page.inner_text("#grid-size")
+    page.screenshot(path=str(screenshot_dir / "sweeps-new-filled.png"), full_page=True)
+    page.focus("#submit-sweep")
+    page.keyboard.press("Enter")
+    page.wait_for_url(re.compile(r".*/sweeps/\d+$"), timeout=30_000)
+    sweep_id = int(page.url.rsplit("/", 1)[1])
+    page.evaluate("window.__noReload = true")
+    seen_status, seen_progress = set(), set()
+    deadline = time.monotonic() + SWEEP_TIMEOUT_S
+    shot = False
+    while time.monotonic() < deadline:
+        statuses = page.eval_on_selector_all("#runs-table tbody tr", "rows => rows.map(r => r.dataset.status)")
+        seen_status.update(statuses)
+        seen_progress.add(page.eval_on_selector(".sweep-summary progress", "p => p.value"))
+        if "running" in statuses and not shot:
+            page.screenshot(path=str(screenshot_dir / "sweep-running.png"), full_page=True)
+            shot = True
+        if statuses and all(s in ("succeeded", "failed", "cancelled") for s in statuses):
+            break
+        time.sleep(0.5)
+    assert page.evaluate("window.__noReload === true"), "the page reloaded"
+    body = httpx.get(f"{live_service}/api/sweeps/{sweep_id}").json()
+    assert [r["status"] for r in body["runs"]] == ["succeeded", "succeeded"], json.dumps(body)[:3000]
+    page.wait_for_function("document.querySelectorAll('#runs-table tr[data-status=succeeded]').length == 2")
+    page.screenshot(path=str(screenshot_dir / "sweep-finished.png"), full_page=True)
+    context.close()
+    assert not errors
+    return {"id": sweep_id, "runs": body["runs"], "seen_status": seen_status, "seen_progress": seen_progress}
+
+
+def test_a_sweep_submitted_through_the_form_appears_and_progresses(page, live_service, finished_sweep):
+    assert {"running", "succeeded"} <= finished_sweep["seen_status"]
+    assert len(finished_sweep["seen_progress"]) >= 3  # 0 < ... < 1, seen live on one page load
+    assert max(finished_sweep["seen_progress"]) == 1
+    page.goto(live_service + "/")
+    row = page.locator(f'tr[data-sweep-id="{finished_sweep["id"]}"]')
+    assert "e2e: DT vs ConDT" in row.inner_text() and "succeeded" in row.inner_text()
+    assert not page.errors
+
+
+def test_table_1_renders_our_rows_beside_the_papers_numbers(page, live_service, finished_sweep):
+    page.goto(f"{live_service}/results/gym")
+    row = page.locator('#results-table tr[data-dataset="hopper-medium"]')
+    dt, condt = row.locator('td[data-variant="dt"]'), row.locator('td[data-variant="condt"]')
+    api = httpx.get(f"{live_service}/api/results/gym").json()
+    ours = {r["variant"]: r for r in api["rows"] if r["dataset"] == "hopper-medium"}
+    assert ours["dt"]["n"] == 1 and ours["condt"]["n"] == 1
+    assert "n = 1" in dt.inner_text() and "paper 2097 ± 38.9" in dt.inner_text()
+    assert "paper 2403 ± 30.6" in condt.inner_text()
+    from dashboard.tables import fmt
+
+    assert fmt(ours["condt"]["mean"]) in condt.inner_text()
+    assert page.locator('#results-table tr[data-dataset="walker2d-medium"] td[data-variant="dt"]').inner_text() \
+        .endswith("paper 3466 ± 56.3")
+    verdict = page.locator('#verdicts-table tr[data-dataset="hopper-medium"]').inner_text()
+    assert "ConDT > DT on hopper-medium" in verdict and "inconclusive" in verdict  # one seed each: no test
+    assert "not comparable" in page.inner_text("aside.notice")
+    page.click("text=normalised score (D4RL ×100)")
+    assert "score=normalized" in page.url and "paper 65.1" in row.locator('td[data-variant="dt"]').inner_text()
+    assert not page.errors
+
+
+def _plot_points(page, selector: str) -> int:
+    page.wait_for_selector(f"{selector} svg.main-svg", timeout=20_000)
+    return page.eval_on_selector_all(f"{selector} .scatterlayer .point", "ps => ps.length")
+
+
+def test_fig3_and_fig4_draw_svg_plots_from_the_real_runs(page, live_service, finished_sweep):
+    page.goto(f"{live_service}/figures/similarity")
+    curves = httpx.get(f"{live_service}/api/figures/similarity").json()
+    assert {c["variant"] for c in curves} == {"dt", "condt"}
+    traces = page.eval_on_selector_all("#fig3a .scatterlayer .trace", "ts => ts.length")
+    assert traces == 2 and _plot_points(page, "#fig3a") == sum(len(c["positive"]) for c in curves)
+    assert _plot_points(page, "#fig3b") == sum(len(c["negative"]) for c in curves)
+    assert "ConDT · L_SimRCRL" in page.inner_text("#fig3a")
+    page.goto(f"{live_service}/figures/tsne")
+    exports = {e["variant"]: e for e in httpx.get(f"{live_service}/api/figures/tsne").json()}
+    assert set(exports) == {"dt", "condt"}
+    for v in ("dt", "condt"):
+        assert _plot_points(page, f"#fig4-{v}") == len(exports[v]["x"]) > 20
+    titles = page.eval_on_selector_all(".plot .gtitle", "ts => ts.map(t => t.textContent)")
+    assert titles[0].startswith("DT on hopper-medium") and titles[1].startswith("ConDT on hopper-medium")
+    assert not page.errors
+
+
+def test_run_page_draws_learning_curves_and_links_its_mlflow_run(page, live_service, finished_sweep):
+    run = next(r for r in finished_sweep["runs"] if r["variant"] == "condt")
+    page.goto(f"{live_service}/runs/{run['id']}")
+    assert _plot_points(page, "#fig-eval") >= 2
+    page.wait_for_selector("#fig-loss svg.main-svg")
+    assert page.eval_on_selector_all("#fig-loss .scatterlayer .trace", "ts => ts.length") == 2  # L_DT, contrastive
+    assert _plot_points(page, "#fig-tsne") > 20
+    assert run["mlflow_run_id"] in page.inner_text("#mlflow")
+    assert "train.steps" in page.inner_text("main") and "test:rollouts-seed0" in page.inner_text("main")
+    assert not page.errors
+
+
+PAGES = ["/", "/sweeps/new", "/sweeps/{sweep}", "/runs/{run}", "/results/gym", "/results/atari",
+         "/results/adroit", "/results/overhead", "/figures/similarity", "/figures/tsne"]
+
+
+def test_every_page_renders_at_desktop_and_phone_widths(browser, live_service, finished_sweep, screenshot_dir):
+    ids = {"sweep": finished_sweep["id"], "run": finished_sweep["runs"][1]["id"]}
+    for width, height in ((1280, 800), (390, 844)):
+        context = browser.new_context(viewport={"width": width, "height": height})
+        page = context.new_page()
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        for path in PAGES:
+            url = path.format(**ids)
+            page.goto(live_service + url)
+            page.wait_for_load_state("networkidle")
+            if page.locator("[data-figure]").count():
+                page.wait_for_selector("[data-figure] svg.main-svg")
+            name = (url.strip("/").replace("/", "-") or "sweeps") + f"-{width}.png"
+            page.screenshot(path=str(screenshot_dir / name), full_page=True)
+            overflow = page.evaluate("document.documentElement.scrollWidth - window.innerWidth")
+            assert overflow <= 1, f"{url} is {overflow}px wider than a {width}px screen"
+        context.close()
+        assert not errors, errors
+
+
+def test_cancel_and_retry_buttons_act_through_the_api_and_the_page_follows(page, live_service, finished_sweep):
+    """Runs last: a long run is cancelled from its sweep page, then retried from the same page."""
+    payload = {"name": "e2e: cancel me", "variants": ["dt"], "datasets": ["hopper-medium"], "seeds": [7],
+               "config": {"train": {"steps": 50_000, "log_every": 10}, "eval": {"episodes": 1, "max_steps": 50},
+                          "model": {"embed_dim": 32, "n_layer": 1}}}
+    page.goto(live_service + "/")
+    page.evaluate("window.__noReload = true")
+    created = httpx.post(f"{live_service}/api/sweeps", json=payload, timeout=30).json()
+    run_id = created["runs"][0]["id"]
+    page.wait_for_selector(f'tr[data-sweep-id="{created["id"]}"]', timeout=15_000)  # appears by itself
+    assert page.evaluate("window.__noReload === true")
+    page.click(f'tr[data-sweep-id="{created["id"]}"] a')
+    row = f'#runs-table tr[data-run-id="{run_id}"]'
+    page.wait_for_selector(f'{row}[data-status="running"]', timeout=60_000)
+    page.once("dialog", lambda d: d.accept())
+    page.click("#cancel-sweep")
+    page.wait_for_selector(f'{row}[data-status="cancelled"]', timeout=60_000)
+    assert not page.is_visible("#cancel-sweep")  # nothing left to cancel
+    page.click(f"#retry-{run_id}")
+    page.wait_for_selector(f'{row}:is([data-status="queued"], [data-status="running"])', timeout=30_000)
+    assert httpx.get(f"{live_service}/api/runs/{run_id}").json()["status"] in ("queued", "running")
+    httpx.post(f"{live_service}/api/sweeps/{created['id']}/cancel", timeout=30)  # leave nothing running
+    page.wait_for_selector(f'{row}[data-status="cancelled"]', timeout=60_000)
+    assert not page.errors

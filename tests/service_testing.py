@@ -1,0 +1,123 @@
+"""Shared by tests/service and tests/worker: a stored small dataset, a real local Ray, a live app.
+
+The fixtures are re-exported by those directories' conftest.py. Everything is real: Ray (`ray.init(num_cpus=2)` on 127.0.0.1), the MLflow SQLite store under the
+session's $CONDT_HOME, a SQLite service database per app. Sizes are tiny.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+SUMMARY: list[str] = []  # lines for the end of the test report (e.g. the fuzzer's request count)
+
+# One trial in about a second of training: the paper's model shrunk, short evaluations.
+TINY: dict[str, Any] = {
+    "model": {"embed_dim": 32, "n_layer": 1, "context_length": 5},
+    "train": {"steps": 60, "pretrain_steps": 20, "warmup_steps": 5, "log_every": 10,
+              "checkpoint_every": 10, "batch_size": 16},
+    "contrastive": {"batch_size": 8, "num_buckets": 8},
+    "eval": {"episodes": 2, "every": 30, "max_steps": 50},
+}
+# Long enough (several seconds) to act on a run while it trains: kill it, cancel it.
+LONG: dict[str, Any] = {**TINY, "train": {**TINY["train"], "steps": 600, "checkpoint_every": 20},
+                        "eval": {"episodes": 1, "every": 0, "max_steps": 30}}
+
+
+@pytest.fixture(scope="session")
+def stored_hopper(condt_home):
+    """A small real Hopper dataset in the store under the registry name hopper-medium."""
+    from condt.data.fixtures import rollout_dataset
+    from condt.data.store import save_dataset
+
+    ds = rollout_dataset()
+    ds.source = "generated:test-rollouts"
+    return save_dataset(ds)
+
+
+@pytest.fixture(scope="session")
+def local_ray(condt_home):
+    import ray
+
+    os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+    if not ray.is_initialized():
+        ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1",
+                 namespace="condt", log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+@contextmanager
+def settings_env(**values: str) -> Iterator[None]:
+    """CONDT_* settings for one app; the cached settings are rebuilt on entry and exit."""
+    from service.core.config import get_settings
+
+    with pytest.MonkeyPatch.context() as mp:
+        for key, value in values.items():
+            mp.setenv(key, value)
+        get_settings.cache_clear()
+        try:
+            yield
+        finally:
+            get_settings.cache_clear()
+    get_settings.cache_clear()
+
+
+@contextmanager
+def live_client(db_path: Path, *, scheduler: bool = True, **env: str):
+    """A TestClient over the real app; with `scheduler`, the scheduler thread runs on Ray."""
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+
+    values = {"CONDT_DATABASE_URL": f"sqlite:///{db_path}", "CONDT_POLL_INTERVAL_S": "0.2",
+              "CONDT_CANCEL_GRACE_S": "5", "CONDT_WORKER_LINGER_S": "30", **env}
+    with settings_env(**values):
+        app = create_app(scheduler=scheduler)
+        with TestClient(app) as client:
+            yield client
+
+
+def wait_for(probe: Callable[[], Any], timeout: float, what: str, interval: float = 0.25) -> Any:
+    """Call `probe` until it returns something truthy; fail with its last value after `timeout`."""
+    deadline = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < deadline:
+        last = probe()
+        if last:
+            return last
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}; last: {last!r}")
+
+
+def mlflow_client():
+    from mlflow.tracking import MlflowClient
+
+    from condt.tracking import tracking_uri
+
+    return MlflowClient(tracking_uri=tracking_uri())
+
+
+def sweep_mlflow_runs(sweep_id: int, instance_filter: str | None = None) -> list:
+    """The MLflow runs the service made for one sweep (tag condt.sweep_id; optionally only those of
+    one controller instance, via the condt.run_key prefix)."""
+    client = mlflow_client()
+    exp = client.get_experiment_by_name("condt")
+    runs = client.search_runs([exp.experiment_id], f"tags.`condt.sweep_id` = '{sweep_id}'",
+                              max_results=1000)
+    if instance_filter:
+        runs = [r for r in runs if r.data.tags.get("condt.run_key", "").startswith(instance_filter)]
+    return runs
+
+
+def assert_no_duplicate_points(run_id: str) -> None:
+    client = mlflow_client()
+    for key in client.get_run(run_id).data.metrics:
+        steps = [m.step for m in client.get_metric_history(run_id, key)]
+        assert len(steps) == len(set(steps)), f"{key} has duplicated steps: {sorted(steps)}"

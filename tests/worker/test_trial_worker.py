@@ -1,0 +1,73 @@
+"""The worker alone: a trial's lifecycle in-process (`TrialRunner`) and as a Ray actor."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import pytest
+from service_testing import LONG, TINY, assert_no_duplicate_points, mlflow_client, wait_for
+
+from condt.config import RunConfig
+from worker.ray_backend import RayBackend, WorkerLost
+from worker.trial import TrialRunner, TrialSpec, find_mlflow_run
+
+
+def _spec(tmp_path, key: str, variant: str = "dt", dataset: str = "hopper-medium",
+          overrides=TINY, **extra) -> TrialSpec:
+    cfg = RunConfig(variant=variant, dataset=dataset, seed=3).with_overrides(overrides)
+    return TrialSpec(key=key, config=cfg.model_dump(mode="json"), checkpoint_dir=str(tmp_path / key),
+                     **extra)
+
+
+def _until_done(runner: TrialRunner, timeout: float = 60):
+    return wait_for(lambda: (s := runner.poll()).done and s, timeout, "the trial to end")
+
+
+def test_a_missing_dataset_fails_the_trial_with_the_way_to_get_it(stored_hopper, tmp_path):
+    state = _until_done(TrialRunner(_spec(tmp_path, "w-missing", dataset="pen")))
+    assert state.phase == "failed" and state.mlflow_run_id is None
+    assert "condt data generate pen" in state.error
+
+
+def test_a_cancelled_trial_checkpoints_and_a_new_attempt_finds_its_mlflow_run_by_key(stored_hopper,
+                                                                                      tmp_path):
+    key = f"w-resume-{time.time_ns()}"
+    first = TrialRunner(_spec(tmp_path, key, overrides=LONG))
+    wait_for(lambda: first.poll().step >= 50, 60, "50 steps")
+    first.cancel()
+    stopped = _until_done(first, 30)
+    assert stopped.phase == "cancelled" and stopped.checkpoint_step == stopped.step
+    assert stopped.step % LONG["train"]["log_every"] == 0  # stops at its next check
+    run_id = stopped.mlflow_run_id
+    assert mlflow_client().get_run(run_id).info.status == "KILLED"
+    assert find_mlflow_run(mlflow_client(), key) == run_id
+
+    # no run id given: the key leads the new attempt back to the same MLflow run
+    second = _until_done(TrialRunner(_spec(tmp_path, key, overrides=LONG)), 120)
+    assert second.phase == "succeeded", second.error
+    assert second.mlflow_run_id == run_id and second.resumed_from_step == stopped.step
+    assert mlflow_client().get_run(run_id).info.status == "FINISHED"
+    assert_no_duplicate_points(run_id)
+
+
+def test_a_ray_actor_runs_the_trial_pinned_to_its_cpus_and_can_be_found_by_name(local_ray, stored_hopper,
+                                                                                tmp_path):
+    backend = RayBackend()
+    backend.connect()  # joins the test's Ray; does not own it
+    name = f"test-actor-{time.time_ns()}"
+    handle = backend.submit(name, _spec(tmp_path, name, overrides=LONG, num_cpus=1), num_cpus=1)
+    state = wait_for(lambda: (s := backend.poll(handle)) and s.step >= 20 and s, 90, "20 steps")
+    assert state.torch_threads == 1 and state.phase == "running" and handle.node
+    assert name in backend.live_names()
+    again = backend.attach(name)  # as a restarted controller would
+    assert again is not None
+    assert wait_for(lambda: backend.poll(again), 10, "a poll through the attached handle").step >= 20
+
+    os.kill(state.pid, signal.SIGKILL)
+    with pytest.raises(WorkerLost):
+        wait_for(lambda: backend.poll(handle), 30, "the loss to be noticed")
+    wait_for(lambda: backend.attach(name) is None, 30, "the dead actor to be unnamed")
+    backend.shutdown()
+    assert local_ray.is_initialized()  # not ours to stop

@@ -1,0 +1,10 @@
+"""The workers: the only code that knows Ray.
+
+`worker.trial` runs one trial (one `RunConfig`) in a background thread and reports its state;
+`worker.ray_backend` wraps it in a detached, named Ray actor and gives the controller four verbs:
+submit, attach, poll and stop. Nothing here imports the service or the database.
+"""
+
+from worker.trial import TrialSpec, TrialState
+
+__all__ = ["TrialSpec", "TrialState"]

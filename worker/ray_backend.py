@@ -1,0 +1,189 @@
+"""Trials as detached, named Ray actors: the controller's only contact with Ray.
+
+Why an actor per attempt rather than a task: the controller must be able to *poll* a trial
+(progress, latest metrics), *stop* it (cooperatively, then by force) and *find it again* after the
+controller itself restarted. A named, detached actor gives all three: `attach(name)` looks it up
+in the cluster, so a controller that was SIGKILLed re-attaches to trials that kept running on a
+persistent cluster (`RAY_ADDRESS`). With the embedded local Ray the Ray processes die with the
+controller; then `attach` finds nothing and the controller resubmits from the checkpoint.
+
+The actor reserves ``num_cpus`` (and ``num_gpus``) for its whole life, so the number of trials
+running at once is bounded by the cluster's resources: everything queued is submitted, and Ray
+starts each actor when its resources free up. A finished actor keeps its final state for
+``linger_s`` so the controller can collect it, then exits by itself (the result is in MLflow too).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from dataclasses import dataclass
+from typing import Any
+
+from worker.trial import TrialRunner, TrialSpec, TrialState
+
+NAMESPACE = "condt"
+log = logging.getLogger(__name__)
+
+
+class WorkerLost(RuntimeError):
+    """The actor (its process or its node) died before it reported a final state."""
+
+
+class TrialActor:
+    """The Ray actor's class (wrapped with `ray.remote` at submission): a `TrialRunner` plus the
+    node it runs on, and an exit `linger_s` seconds after the trial ends."""
+
+    def __init__(self, spec: TrialSpec, linger_s: float = 600.0) -> None:
+        import ray
+
+        import socket
+
+        self.node = f"{socket.gethostname()}/{ray.get_runtime_context().get_node_id()[:12]}"
+        self.linger_s = linger_s
+        self.runner = TrialRunner(spec, on_done=self._linger)
+
+    def poll(self) -> tuple[TrialState, str]:
+        return self.runner.poll(), self.node
+
+    def cancel(self) -> None:
+        self.runner.cancel()
+
+    def _linger(self, state: TrialState) -> None:
+        timer = threading.Timer(self.linger_s, os._exit, args=(0,))
+        timer.daemon = True
+        timer.start()
+
+
+@dataclass
+class TrialHandle:
+    name: str
+    actor: Any  # ray.actor.ActorHandle
+    poll_ref: Any = None  # the poll in flight, if any
+    node: str | None = None  # "<hostname>/<ray node id>" of the actor
+
+
+class RayBackend:
+    """Connects to Ray (embedded local cluster or `address`) and runs `TrialActor`s."""
+
+    def __init__(self, address: str | None = None, num_cpus: int | None = None,
+                 namespace: str = NAMESPACE, linger_s: float = 600.0) -> None:
+        self.address = address
+        self.num_cpus = num_cpus
+        self.namespace = namespace
+        self.linger_s = linger_s
+        self._owns_ray = False
+        self._actor_class: Any = None
+
+    # -- connection --------------------------------------------------------------------------------
+    def connect(self) -> None:
+        import ray
+
+        if ray.is_initialized():  # e.g. a test's cluster, or a host program's
+            return
+        if self.address:
+            ray.init(address=self.address, namespace=self.namespace, log_to_driver=False)
+        else:
+            # an embedded cluster on loopback only; Ray 2.60 turns token auth on by default, which
+            # buys nothing when every process is ours on 127.0.0.1
+            os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+            ray.init(num_cpus=self.num_cpus, include_dashboard=False, _node_ip_address="127.0.0.1",
+                     namespace=self.namespace, log_to_driver=False)
+        self._owns_ray = True
+
+    def shutdown(self) -> None:
+        import ray
+
+        if self._owns_ray and ray.is_initialized():
+            ray.shutdown()
+        self._owns_ray = False
+
+    @property
+    def connected(self) -> bool:
+        import ray
+
+        return ray.is_initialized()
+
+    def describe(self) -> dict[str, Any]:
+        """For /api/health: where Ray is and what it has."""
+        import ray
+
+        if not ray.is_initialized():
+            return {"connected": False, "address": self.address or "embedded"}
+        return {"connected": True, "address": self.address or "embedded",
+                "resources": {k: v for k, v in ray.cluster_resources().items() if "node:" not in k},
+                "available": {k: v for k, v in ray.available_resources().items() if "node:" not in k}}
+
+    def cluster_resources(self) -> dict[str, float]:
+        import ray
+
+        return dict(ray.cluster_resources())
+
+    # -- trials ------------------------------------------------------------------------------------
+    def submit(self, name: str, spec: TrialSpec, num_cpus: int = 1, num_gpus: float = 0) -> TrialHandle:
+        import ray
+
+        if self._actor_class is None:
+            self._actor_class = ray.remote(TrialActor)
+        actor = self._actor_class.options(
+            name=name, namespace=self.namespace, lifetime="detached", max_restarts=0,
+            max_concurrency=2, num_cpus=num_cpus, num_gpus=num_gpus,
+        ).remote(spec, self.linger_s)
+        return TrialHandle(name, actor)
+
+    def attach(self, name: str) -> TrialHandle | None:
+        """The live actor named `name`, or None when it is gone (or never started)."""
+        import ray
+
+        try:
+            return TrialHandle(name, ray.get_actor(name, namespace=self.namespace))
+        except ValueError:
+            return None
+
+    def live_names(self) -> set[str]:
+        import ray
+
+        return set(ray.util.list_named_actors(all_namespaces=False))
+
+    def poll(self, handle: TrialHandle) -> TrialState | None:
+        """The trial's state if a poll has come back since the last call, else None (it is still
+        waiting for resources, or busy). Raises `WorkerLost` when the actor died."""
+        import ray
+        from ray.exceptions import ActorUnavailableError, RayActorError
+
+        if handle.poll_ref is None:
+            handle.poll_ref = handle.actor.poll.remote()
+        ready, _ = ray.wait([handle.poll_ref], timeout=0)
+        if not ready:
+            return None
+        ref, handle.poll_ref = handle.poll_ref, None
+        try:
+            state, handle.node = ray.get(ref)
+        except ActorUnavailableError:  # transient (a network blip): ask again next time
+            return None
+        except RayActorError as exc:
+            raise WorkerLost(_first_line(exc)) from exc
+        return state
+
+    def cancel(self, handle: TrialHandle) -> None:
+        """Cooperative stop: the trial checkpoints at its next check and ends `cancelled`."""
+        handle.actor.cancel.remote()
+
+    def kill(self, handle: TrialHandle) -> None:
+        import ray
+
+        try:
+            ray.kill(handle.actor, no_restart=True)
+        except Exception as exc:  # already gone
+            log.debug("kill %s: %s", handle.name, exc)
+
+    def kill_named(self, name: str) -> None:
+        handle = self.attach(name)
+        if handle is not None:
+            self.kill(handle)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
