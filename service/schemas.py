@@ -63,9 +63,14 @@ class SweepCreate(BaseModel):
                    "model": {"embed_dim": 32, "n_layer": 1}}}]})
 
     name: str | None = Field(None, max_length=200, description="a label; default: derived from the grid")
-    variants: list[VariantName] = Field(min_length=1, description=f"any of: {', '.join(VARIANTS)}")
-    datasets: list[DatasetName] = Field(min_length=1, description="registry names, e.g. hopper-medium")
-    seeds: list[Seed] = Field(min_length=1, description="training seeds (non-negative integers)")
+    # emptiness is checked in `_unique` so the message can name the choices; minItems stays in
+    # the OpenAPI schema
+    variants: list[VariantName] = Field(description=f"any of: {', '.join(VARIANTS)}",
+                                        json_schema_extra={"minItems": 1})
+    datasets: list[DatasetName] = Field(description="registry names, e.g. hopper-medium",
+                                        json_schema_extra={"minItems": 1})
+    seeds: list[Seed] = Field(description="training seeds (non-negative integers)",
+                              json_schema_extra={"minItems": 1})
     config: dict[str, Any] = Field(
         default_factory=dict, description="RunConfig overrides, nested ({'train': {'steps': 100}}) "
         "or dotted ({'train.steps': 100}); unknown keys are rejected")
@@ -73,7 +78,13 @@ class SweepCreate(BaseModel):
 
     @field_validator("variants", "datasets", "seeds")
     @classmethod
-    def _unique(cls, values: list[Any]) -> list[Any]:
+    def _unique(cls, values: list[Any], info) -> list[Any]:
+        if not values:
+            choices = {"variants": f"choose at least one of: {', '.join(VARIANTS)}",
+                       "datasets": "choose at least one dataset, e.g. hopper-medium "
+                                   "(GET /api/datasets lists them)",
+                       "seeds": "give at least one training seed, e.g. [0, 1, 2]"}
+            raise ValueError(choices[info.field_name])
         return _no_duplicates(values)
 
     @field_validator("config")

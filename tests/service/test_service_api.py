@@ -59,7 +59,9 @@ def test_unknown_dataset_names_the_field_and_the_registry_names(api):
 @pytest.mark.parametrize("field", ["variants", "datasets", "seeds"])
 def test_empty_lists_are_rejected(api, field):
     loc, msg = _one_error(api.post("/api/sweeps", json={**GOOD, field: []}))
-    assert loc == ["body", field] and "at least 1 item" in msg
+    assert loc == ["body", field] and "at least one" in msg
+    if field == "variants":  # the message names the choices
+        assert "dt, dt_rot, dt_prod, condt_wo_prod, condt" in msg
 
 
 def test_negative_seeds_are_rejected(api):
