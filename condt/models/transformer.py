@@ -69,17 +69,21 @@ class CausalSelfAttention(nn.Module):
         self.resid_drop = nn.Dropout(cfg.dropout)
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None,
-                last_only: bool = False) -> torch.Tensor:
-        """x (B, T, C) -> (B, T, C), or (B, 1, C) for the last query only when `last_only`."""
+                queries: slice | None = None) -> torch.Tensor:
+        """x (B, T, C) -> (B, T, C), or (B, Tq, C) for the query positions `queries` only
+        (keys and values still cover every position)."""
         B, T, C = x.shape
-        if last_only:
-            # keys/values for every position, the query for the last one only
+        if queries is not None:
             w_q, w_kv = self.c_attn.weight.split([C, 2 * C])
             b_q, b_kv = self.c_attn.bias.split([C, 2 * C])
-            q = F.linear(x[:, -1:], w_q, b_q)
+            q = F.linear(x[:, queries], w_q, b_q)
             k, v = F.linear(x, w_kv, b_kv).split(C, dim=2)
-            mask = attn_mask[..., -1:, :] if attn_mask is not None else None
-            is_causal = False  # the last query may see every key
+            if attn_mask is not None:
+                mask = attn_mask[..., queries, :]
+            else:  # the causal rows of the chosen queries
+                pos = torch.arange(T, device=x.device)
+                mask = pos[None, :] <= pos[queries][:, None]
+            is_causal = False
         else:
             q, k, v = self.c_attn(x).split(C, dim=2)
             mask = attn_mask
@@ -119,9 +123,9 @@ class Block(nn.Module):
         self.mlp = MLP(cfg)
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None,
-                last_only: bool = False) -> torch.Tensor:
-        if last_only:
-            x = x[:, -1:] + self.attn(self.ln_1(x), attn_mask, last_only=True)
+                queries: slice | None = None) -> torch.Tensor:
+        if queries is not None:  # only these positions' outputs are needed after this block
+            x = x[:, queries] + self.attn(self.ln_1(x), attn_mask, queries=queries)
         else:
             x = x + self.attn(self.ln_1(x), attn_mask)
         return x + self.mlp(self.ln_2(x))
@@ -139,17 +143,21 @@ class GPT(nn.Module):
         self.apply(_init_weights)
 
     def forward(self, x: torch.Tensor, key_padding_mask: torch.Tensor | None = None,
-                last_only: bool = False) -> torch.Tensor:
+                last_only: bool = False, outputs: slice | None = None) -> torch.Tensor:
         """x (B, T, C); key_padding_mask (B, T) bool, True = real.
 
-        Returns (B, T, C), or (B, C) for position T-1 when `last_only` (the last layer then
-        computes attention and MLP for that query alone; same result as the full pass).
+        Returns (B, T, C); (B, C) for position T-1 when `last_only`; (B, Tq, C) for the positions
+        `outputs` (e.g. every state token). The last layer then computes attention queries and
+        the MLP for those positions alone: the same result as the full pass, less work (in
+        training the DT loss reads only the state tokens, a third or half of the sequence).
         """
         attn_mask = attention_mask(key_padding_mask) if key_padding_mask is not None else None
+        T = x.shape[1]
+        queries = slice(T - 1, T) if last_only else outputs
         x = self.drop(x)
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
-            x = block(x, attn_mask, last_only=last_only and i == last)
+            x = block(x, attn_mask, queries=queries if i == last else None)
         x = self.ln_f(x)
         return x[:, -1] if last_only else x
 

@@ -311,3 +311,23 @@ def test_few_optimizer_steps_reduce_dt_loss(variant):
     with torch.no_grad():
         after = loss_now().item()
     assert after < 0.5 * before
+
+
+@pytest.mark.parametrize("padded", [False, True])
+@pytest.mark.parametrize("stride,start", [(3, 1), (2, 0)])
+def test_selected_outputs_equal_those_positions_of_the_full_pass(padded, stride, start):
+    """Training reads only the state tokens: the last layer computing just those rows gives the
+    same outputs as the full pass (with or without a padding mask)."""
+    from condt.models.transformer import GPT, GPTConfig
+
+    torch.manual_seed(0)
+    gpt = GPT(GPTConfig(n_embd=32, n_layer=2, n_head=2, dropout=0.0)).eval()
+    x = torch.randn(4, 6 * stride, 32)
+    mask = None
+    if padded:
+        mask = torch.ones(4, 6 * stride, dtype=torch.bool)
+        mask[0, : 2 * stride] = False
+    full = gpt(x, mask)[:, start::stride]
+    part = gpt(x, mask, outputs=slice(start, None, stride))
+    assert part.shape == full.shape
+    assert torch.allclose(part, full, atol=1e-6)
