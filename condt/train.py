@@ -382,6 +382,8 @@ class Trainer:
                 if hooks.should_stop and step % t.log_every == 0 and hooks.should_stop():
                     if ckpt_path:
                         self.save_checkpoint(ckpt_path)
+                        if hooks.on_checkpoint:
+                            hooks.on_checkpoint(step, ckpt_path)
                     raise TrainingCancelled(f"stopped at step {step}")
         finally:
             if bar is not None:
