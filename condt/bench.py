@@ -234,7 +234,6 @@ def _eval_model(ds):
 def bench_eval(episodes: int = 100, max_steps: int = 100, reps: int = 5) -> list[Figure]:
     """100 Hopper episodes batched vs one at a time, same model and seeds. Hopper's unhealthy
     termination is off so every episode runs `max_steps` steps in both modes (same work)."""
-    from condt.envs import make_env  # noqa: F401  (imported for the side effect check)
     from condt.evaluate import evaluate
 
     ds = bench_dataset()

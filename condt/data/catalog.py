@@ -76,11 +76,18 @@ DATASETS: dict[str, DatasetSpec] = _build()
 DOMAINS = ("gym", "atari", "adroit")
 
 
+class UnknownDatasetName(KeyError):
+    """A name outside the 16 of the registry (a KeyError whose message is not quoted)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
 def get_spec(name: str) -> DatasetSpec:
     try:
         return DATASETS[name]
     except KeyError:
-        raise KeyError(
+        raise UnknownDatasetName(
             f"unknown dataset '{name}'; known datasets: {', '.join(DATASETS)}"
         ) from None
 

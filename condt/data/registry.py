@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from condt.data import store
-from condt.data.catalog import DATASETS, DatasetSpec
+from condt.data.catalog import DATASETS, DatasetSpec, UnknownDatasetName, get_spec  # noqa: F401  (re-exported)
 from condt.data.trajectories import OfflineDataset
 from condt.paths import datasets_dir
 
@@ -33,17 +33,6 @@ MIX_SEED = 0
 
 class DatasetNotAvailable(FileNotFoundError):
     """No local source holds this dataset; the message names the three ways to get one."""
-
-
-class UnknownDatasetName(KeyError):
-    def __str__(self) -> str:  # KeyError would quote the message
-        return str(self.args[0])
-
-
-def get_spec(name: str) -> DatasetSpec:
-    if name not in DATASETS:
-        raise UnknownDatasetName(f"unknown dataset '{name}'; known datasets: {', '.join(DATASETS)}")
-    return DATASETS[name]
 
 
 @dataclass(frozen=True)
