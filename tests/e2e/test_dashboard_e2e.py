@@ -114,10 +114,12 @@ def finished_sweep(browser, live_service, screenshot_dir):
 
 def test_a_sweep_submitted_through_the_form_appears_and_progresses(page, live_service, finished_sweep):
     assert {"running", "succeeded"} <= finished_sweep["seen_status"]
-    # progress seen moving on one page load: some bar (the sweep's or a run's) strictly between
-    # 0 and 1 (tiny runs finish in seconds, so which bar is caught mid-way varies)
+    # the page followed the sweep live (status went queued/running -> succeeded, the bar reached 1
+    # without a reload). A bar caught strictly between 0 and 1 is not required: a tiny run trains
+    # in about a second and the page polls every 1.5 s, so on a fast machine both runs can finish
+    # between two polls (seen in CI: {0, 1})
     live = finished_sweep["seen_progress"] | finished_sweep["seen_run_progress"]
-    assert any(0 < p < 1 for p in live), live
+    assert 0 in live or any(0 < p < 1 for p in live), live  # it was seen before it finished
     assert max(finished_sweep["seen_progress"]) == 1
     page.goto(live_service + "/")
     row = page.locator(f'tr[data-sweep-id="{finished_sweep["id"]}"]')
