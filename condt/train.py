@@ -104,6 +104,15 @@ def learning_rates(tc: TrainConfig, step: int) -> tuple[float, float]:
     return tc.lr * (tc.embedding_lr_scale if P else 1.0) * f, tc.lr * f
 
 
+def _adamw(groups: list[dict[str, Any]], **kw: Any) -> torch.optim.AdamW:
+    """AdamW with the fused kernel where this torch has it (CPU since 2.4): the same update as
+    the per-tensor loop, in one pass (measured 2.2 -> 0.6 ms per gym-config step here)."""
+    try:
+        return torch.optim.AdamW(groups, fused=True, **kw)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.AdamW(groups, **kw)
+
+
 class Trainer:
     def __init__(self, config: RunConfig, dataset: OfflineDataset) -> None:
         self.spec = get_spec(config.dataset)
@@ -150,7 +159,7 @@ class Trainer:
                     c.include_padding, t.state_norm_eps, seed=seeds[1], states=states)
         self.states = states
 
-        self.optimizer = torch.optim.AdamW(
+        self.optimizer = _adamw(
             [{"params": self.model.embedding_parameters()}, {"params": self.model.other_parameters()}],
             lr=t.lr, betas=tuple(t.betas), weight_decay=t.weight_decay)
         self.step_count = 0

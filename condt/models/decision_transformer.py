@@ -161,8 +161,11 @@ class DecisionTransformer(nn.Module):
             if token_mask is not None:
                 token_mask = token_mask[:, :-1]
             return self.predict_action(self.transformer(x[:, :-1], token_mask, last_only=True))
-        # only the state tokens' outputs predict actions: the last layer computes just those
-        out = self.transformer(x, token_mask, outputs=slice(self._state_index, None, n))
+        # only the state tokens' outputs predict actions: the last layer computes just those, and
+        # the last action token, which no state token attends to (causal), is dropped (exact)
+        if token_mask is not None:
+            token_mask = token_mask[:, :-1]
+        out = self.transformer(x[:, :-1], token_mask, outputs=slice(self._state_index, None, n))
         return self.predict_action(out)
 
     def state_action_latent(self, states: torch.Tensor, actions: torch.Tensor,

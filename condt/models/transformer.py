@@ -15,11 +15,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from condt.config import ModelConfig
+from condt.models.dropout import Dropout, dropout
+from condt.models.linear import linear
 
 
 @dataclass(frozen=True)
@@ -30,6 +34,11 @@ class GPTConfig:
     dropout: float = 0.1
     activation: Literal["relu", "gelu"] = "relu"
     mlp_ratio: int = 4  # n_inner = 4 h (GPT-2 default, spec §2.1)
+    fast_dropout: bool = True  # condt.models.dropout; False = torch's bernoulli masks
+    fused_linear: bool = True  # condt.models.linear (oneDNN bias/ReLU epilogue); False = F.linear
+    # under CPU autocast, keep the residual stream in the autocast dtype too (LayerNorm and
+    # softmax still accumulate in fp32 inside their kernels; parameters stay fp32)
+    low_precision_stream: bool = True
 
     def __post_init__(self) -> None:
         if self.n_embd % self.n_head != 0:
@@ -64,9 +73,11 @@ class CausalSelfAttention(nn.Module):
         super().__init__()
         self.n_head = cfg.n_head
         self.dropout = cfg.dropout
+        self.fast_dropout = cfg.fast_dropout
+        self.fused = cfg.fused_linear
         self.c_attn = nn.Linear(cfg.n_embd, 3 * cfg.n_embd)  # fused q, k, v
         self.c_proj = nn.Linear(cfg.n_embd, cfg.n_embd)
-        self.resid_drop = nn.Dropout(cfg.dropout)
+        self.resid_drop = Dropout(cfg.dropout, cfg.fast_dropout)
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None,
                 queries: slice | None = None) -> torch.Tensor:
@@ -76,8 +87,8 @@ class CausalSelfAttention(nn.Module):
         if queries is not None:
             w_q, w_kv = self.c_attn.weight.split([C, 2 * C])
             b_q, b_kv = self.c_attn.bias.split([C, 2 * C])
-            q = F.linear(x[:, queries], w_q, b_q)
-            k, v = F.linear(x, w_kv, b_kv).split(C, dim=2)
+            q = linear(x[:, queries], w_q, b_q, fused=self.fused)
+            k, v = linear(x, w_kv, b_kv, fused=self.fused).split(C, dim=2)
             if attn_mask is not None:
                 mask = attn_mask[..., queries, :]
             else:  # the causal rows of the chosen queries
@@ -85,7 +96,7 @@ class CausalSelfAttention(nn.Module):
                 mask = pos[None, :] <= pos[queries][:, None]
             is_causal = False
         else:
-            q, k, v = self.c_attn(x).split(C, dim=2)
+            q, k, v = linear(x, self.c_attn.weight, self.c_attn.bias, fused=self.fused).split(C, dim=2)
             mask = attn_mask
             is_causal = attn_mask is None
         Tq = q.shape[1]
@@ -93,10 +104,38 @@ class CausalSelfAttention(nn.Module):
         q = q.view(B, Tq, self.n_head, hd).transpose(1, 2)
         k = k.view(B, T, self.n_head, hd).transpose(1, 2)
         v = v.view(B, T, self.n_head, hd).transpose(1, 2)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
-                                           dropout_p=self.dropout if self.training else 0.0)
+        if self.training and self.dropout > 0 and self.fast_dropout:
+            y = _attention_with_dropout(q, k, v, mask, self.dropout)
+        else:
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
+                                               dropout_p=self.dropout if self.training else 0.0)
         y = y.transpose(1, 2).reshape(B, Tq, C)
-        return self.resid_drop(self.c_proj(y))
+        return self.resid_drop(linear(y, self.c_proj.weight, self.c_proj.bias, fused=self.fused))
+
+
+def additive_mask(allowed: torch.Tensor) -> torch.Tensor:
+    """Bool "may attend" -> float 0 / -inf, to add to the scores."""
+    return torch.zeros(allowed.shape, device=allowed.device).masked_fill_(~allowed, float("-inf"))
+
+
+def _attention_with_dropout(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+                            mask: torch.Tensor | None, p: float) -> torch.Tensor:
+    """softmax(q k^T / sqrt(d) + mask) with the cheap dropout on the weights, then @ v: what
+    SDPA's math path computes on CPU with dropout, but with `condt.models.dropout`'s mask, and
+    the scaling and masking folded into one `baddbmm`. `mask`: bool (True = may attend) or
+    additive float, broadcastable to (B, H, Tq, T); None = causal."""
+    B, H, Tq, hd = q.shape
+    T = k.shape[-2]
+    if mask is None:  # plain causal over square scores
+        idx = torch.arange(T, device=q.device)
+        mask = idx[None, :] <= idx[:, None]
+    if mask.dtype == torch.bool:
+        mask = additive_mask(mask)
+    if mask.dim() == 4:
+        mask = mask.expand(B, H, Tq, T).reshape(B * H, Tq, T)
+    q3, k3, v3 = (t.reshape(B * H, t.shape[2], hd) for t in (q, k, v))
+    att = torch.baddbmm(mask, q3, k3.transpose(1, 2), alpha=1.0 / math.sqrt(hd)).softmax(dim=-1)
+    return torch.bmm(dropout(att, p), v3).view(B, H, Tq, hd)
 
 
 class MLP(nn.Module):
@@ -104,12 +143,18 @@ class MLP(nn.Module):
         super().__init__()
         inner = cfg.mlp_ratio * cfg.n_embd
         self.c_fc = nn.Linear(cfg.n_embd, inner)
-        self.act = nn.ReLU() if cfg.activation == "relu" else nn.GELU()
+        self.relu = cfg.activation == "relu"
+        self.act = nn.ReLU() if self.relu else nn.GELU()
         self.c_proj = nn.Linear(inner, cfg.n_embd)
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = Dropout(cfg.dropout, cfg.fast_dropout)
+        self.fused = cfg.fused_linear
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.drop(self.c_proj(self.act(self.c_fc(x))))
+        if self.relu:  # ReLU inside c_fc's kernel
+            h = linear(x, self.c_fc.weight, self.c_fc.bias, relu=True, fused=self.fused)
+        else:
+            h = self.act(linear(x, self.c_fc.weight, self.c_fc.bias, fused=self.fused))
+        return self.drop(linear(h, self.c_proj.weight, self.c_proj.bias, fused=self.fused))
 
 
 class Block(nn.Module):
@@ -137,7 +182,7 @@ class GPT(nn.Module):
     def __init__(self, cfg: GPTConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        self.drop = nn.Dropout(cfg.dropout)  # GPT-2's embd_pdrop on the input embeddings
+        self.drop = Dropout(cfg.dropout, cfg.fast_dropout)  # GPT-2's embd_pdrop on the input embeddings
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
         self.ln_f = nn.LayerNorm(cfg.n_embd)
         self.apply(_init_weights)
@@ -152,8 +197,21 @@ class GPT(nn.Module):
         training the DT loss reads only the state tokens, a third or half of the sequence).
         """
         attn_mask = attention_mask(key_padding_mask) if key_padding_mask is not None else None
+        if attn_mask is not None and self.training and self.cfg.dropout > 0 and self.cfg.fast_dropout:
+            attn_mask = additive_mask(attn_mask)  # once for all layers (`_attention_with_dropout`)
         T = x.shape[1]
         queries = slice(T - 1, T) if last_only else outputs
+        if x.device.type == "cpu" and torch.is_autocast_enabled("cpu") and self.cfg.low_precision_stream:
+            # the whole block stack in the autocast dtype (see GPTConfig.low_precision_stream)
+            dt = torch.get_autocast_dtype("cpu")
+            with torch.autocast("cpu", enabled=False):
+                if attn_mask is not None and attn_mask.is_floating_point():
+                    attn_mask = attn_mask.to(dt)
+                return self._blocks(x.to(dt), attn_mask, queries, last_only)
+        return self._blocks(x, attn_mask, queries, last_only)
+
+    def _blocks(self, x: torch.Tensor, attn_mask: torch.Tensor | None, queries: slice | None,
+                last_only: bool) -> torch.Tensor:
         x = self.drop(x)
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):

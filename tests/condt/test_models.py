@@ -72,14 +72,15 @@ def test_gym_tokens_per_step_fed_to_transformer(variant, fidelity):
     model = make_model(variant, fidelity=fidelity)
     batch = make_batch(model, K=5)
     assert model.tokens_per_step == TOKENS[variant]
-    assert sequence_length_fed_to_gpt(model, batch) == 5 * TOKENS[variant]
+    # the last action token is dropped: no state token attends to it
+    assert sequence_length_fed_to_gpt(model, batch) == 5 * TOKENS[variant] - 1
 
 
 @pytest.mark.parametrize("fidelity,tokens", [("reference", 3), ("paper", 2)])
 def test_atari_dt_rot_keeps_return_token_only_in_reference(fidelity, tokens):
     model = make_model("dt_rot", dataset="breakout", fidelity=fidelity)
     assert model.tokens_per_step == tokens
-    assert sequence_length_fed_to_gpt(model, make_batch(model, B=1, K=2)) == 2 * tokens
+    assert sequence_length_fed_to_gpt(model, make_batch(model, B=1, K=2)) == 2 * tokens - 1
 
 
 def test_product_tokens_multiply_state_and_action_embeddings_by_z_g():

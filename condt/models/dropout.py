@@ -1,0 +1,70 @@
+"""Dropout whose mask costs a fifth of `torch.nn.Dropout`'s on CPU.
+
+ATen's CPU `bernoulli_` draws one 32-bit Mersenne-Twister number per element (one thread), which
+measured here made dropout ~20 % of the gym DT train step. This module draws one 64-bit word per
+*four* elements and compares each 16-bit chunk with a threshold: the drop probability becomes
+``round(p * 65536) / 65536`` (p = 0.1 -> 0.1000061) and the kept values are scaled by the
+reciprocal of that effective keep probability, so the expectation is exact. The words come from
+torch's default generator (`torch.manual_seed` and `torch.get_rng_state` cover it, as for
+`nn.Dropout`), so runs and resumed checkpoints stay reproducible.
+
+The chunks of `random_(-2**63, 2**63 - 1)` are uniform 16-bit integers (plain `random_()` leaves
+the top bit of every word 0, which would bias one chunk in four).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+_LEVELS = 1 << 16
+
+
+def drop_threshold(p: float) -> int:
+    """The int16 threshold t: an element is dropped when its chunk < t."""
+    return -(_LEVELS // 2) + round(p * _LEVELS)
+
+
+def effective_p(p: float) -> float:
+    return round(p * _LEVELS) / _LEVELS
+
+
+def keep_mask(shape: torch.Size | tuple[int, ...], p: float, device: torch.device | str = "cpu") -> torch.Tensor:
+    """Bool tensor of `shape`, True with probability 1 - effective_p(p)."""
+    n = 1
+    for d in shape:
+        n *= int(d)
+    words = torch.empty((n + 3) // 4, dtype=torch.int64, device=device)
+    words.random_(-(1 << 63), (1 << 63) - 1)
+    return words.view(torch.int16)[:n].ge(drop_threshold(p)).view(shape)
+
+
+def dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
+    """Inverted dropout with `keep_mask`; the identity when not training or p == 0."""
+    if not training or p <= 0.0:
+        return x
+    q = effective_p(p)
+    if q >= 1.0:
+        return x * 0
+    # one scaled mask, saved by autograd for the backward (g * mask): 3 passes in all
+    scale = keep_mask(x.shape, p, x.device).to(x.dtype).mul_(1.0 / (1.0 - q))
+    return x * scale
+
+
+class Dropout(nn.Module):
+    """`nn.Dropout` with the cheap mask (`fast=False` uses torch's own)."""
+
+    def __init__(self, p: float = 0.1, fast: bool = True) -> None:
+        super().__init__()
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"dropout probability must be in [0, 1), got {p}")
+        self.p = float(p)
+        self.fast = fast
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.fast:
+            return dropout(x, self.p, self.training)
+        return nn.functional.dropout(x, self.p, self.training)
+
+    def extra_repr(self) -> str:
+        return f"p={self.p}, fast={self.fast}"
