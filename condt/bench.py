@@ -8,7 +8,8 @@ Peers:
   package, same config) fed by a per-sample Python batch loop that behaves like the reference
   code's `get_batch` (spec §6.3: draw a trajectory by length, slice, left-pad, normalise, stack).
 * eval: the same model and seeds, one episode at a time with a batch-1 forward.
-* sweep: the same trials run one after the other, each with both cores.
+* sweep: the same trials run one after the other with the same resources (and, as context,
+  with both cores each, and concurrently without thread pinning).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from __future__ import annotations
 import json
 import statistics
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from typing import Any, Callable
 
@@ -146,15 +148,47 @@ class ReferencePipeline:
         self.model_step(self.get_batch())
 
 
+@contextmanager
+def _countable(model: torch.nn.Module):
+    """FlopCounterMode does not see oneDNN's fused linear: count with plain F.linear (the same
+    FLOPs) for the duration."""
+    mods = [m for m in model.modules() if hasattr(m, "fused")]
+    old = [m.fused for m in mods]
+    for m in mods:
+        m.fused = False
+    try:
+        yield
+    finally:
+        for m, f in zip(mods, old):
+            m.fused = f
+
+
 def _train_step_flops(trainer) -> float:
     from torch.utils.flop_counter import FlopCounterMode
 
     b = trainer.dt_sampler.sample()
-    with FlopCounterMode(display=False) as fc:
+    with _countable(trainer.model), FlopCounterMode(display=False) as fc:
         pred = trainer.model(b.states, b.actions, b.returns_to_go, b.timesteps, mask=b.mask)
         ((pred - b.actions) ** 2).mean().backward()
     trainer.model.zero_grad(set_to_none=True)
     return float(fc.get_total_flops())
+
+
+def _interleaved(fns: dict[str, Callable[[], Any]], reps: int, inner: int,
+                 warmup: int = 3) -> dict[str, list[float]]:
+    """Seconds per call of each fn, one number per repetition; within a repetition every fn
+    runs `inner` times in turn, so a slow spell of the machine hits all of them alike."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    out: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(reps):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            for _ in range(inner):
+                fn()
+            out[k].append((time.perf_counter() - t0) / inner)
+    return out
 
 
 def bench_train_step(reps: int = 5, inner: int = 10) -> list[Figure]:
@@ -162,36 +196,45 @@ def bench_train_step(reps: int = 5, inner: int = 10) -> list[Figure]:
 
     ds = bench_dataset()
     peer = ReferencePipeline(ds)
-    peer_full = _time(peer.step, reps, inner)
     fixed = peer.get_batch()
-    peer_model = _time(lambda: peer.model_step(fixed), reps, inner)
-    figs = []
-    results: dict[str, list[float]] = {}
-    for precision in ("fp32", "bf16"):
-        tr = Trainer(gym_config("dt", **{"train.precision": precision}), ds)
-        results[precision] = _time(tr.step, reps, inner)
-        if precision == "fp32":
-            flops = _train_step_flops(tr)
-            b = tr.dt_sampler.sample()
-            tr.dt_sampler.sample = lambda b=b: b  # model-only: the same batch every step
-            results["model_fp32"] = _time(tr.step, reps, inner)
-    p_full, p_rng = _med(peer_full)
-    p_model, p_model_rng = _med(peer_model)
+    ours = {p: Trainer(gym_config("dt", **{"train.precision": p}), ds) for p in ("fp32", "bf16")}
+    model_only = Trainer(gym_config("dt"), ds)
+    b = model_only.dt_sampler.sample()
+    model_only.dt_sampler.sample = lambda b=b: b  # model-only: the same batch every step
+    res = _interleaved({"peer": peer.step, "peer_model": lambda: peer.model_step(fixed),
+                        "fp32": ours["fp32"].step, "bf16": ours["bf16"].step,
+                        "model_fp32": model_only.step}, reps, inner)
+    flops = _train_step_flops(ours["fp32"])
+    peer_flops = _peer_step_flops(peer, fixed)
+    p_full, p_rng = _med(res["peer"])
+    p_model, p_model_rng = _med(res["peer_model"])
     peak32 = matmul_peak(torch.float32)
     peak16 = matmul_peak(torch.bfloat16)
+    figs = []
     for key, label, target in (("fp32", "train step, DT, fp32 (pipeline)", 1.5),
                                ("bf16", "train step, DT, bf16 autocast (pipeline)", 3.0)):
-        ours, rng = _med(results[key])
+        t, rng = _med(res[key])
         peak = peak32 if key == "fp32" else peak16
-        figs.append(Figure(label, "ms/step", ours * 1e3, p_full * 1e3, p_full / ours, target,
+        figs.append(Figure(label, "ms/step", t * 1e3, p_full * 1e3, p_full / t, target,
                            tuple(x * 1e3 for x in rng), tuple(x * 1e3 for x in p_rng),
-                           f"{flops / ours / 1e9:.0f} GFLOP/s = {flops / ours / 1e9 / peak:.0%} of "
-                           f"the {peak:.0f} GFLOP/s {key} matmul peak; {flops / 1e9:.1f} GFLOP/step"))
-    ours, rng = _med(results["model_fp32"])
-    figs.append(Figure("train step, DT, fp32 (model only, fixed batch)", "ms/step", ours * 1e3,
-                       p_model * 1e3, p_model / ours, 1.0, tuple(x * 1e3 for x in rng),
+                           f"{flops / t / 1e9:.0f} GFLOP/s = {flops / t / 1e9 / peak:.0%} of the "
+                           f"{peak:.0f} GFLOP/s {key} matmul peak ({flops / 1e9:.1f} GFLOP/step; the "
+                           f"peer does {peer_flops / 1e9:.1f}, {peer_flops / p_full / 1e9:.0f} GFLOP/s)"
+                           + ("; bf16 counts: tests/condt/test_fast_paths.py checks its loss curve"
+                              if key == "bf16" else "")))
+    t, rng = _med(res["model_fp32"])
+    figs.append(Figure("train step, DT, fp32 (model only, fixed batch)", "ms/step", t * 1e3,
+                       p_model * 1e3, p_model / t, 1.0, tuple(x * 1e3 for x in rng),
                        tuple(x * 1e3 for x in p_model_rng), "no target: context for the pipeline rows"))
     return figs
+
+
+def _peer_step_flops(peer: ReferencePipeline, batch) -> float:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as fc:
+        peer.model_step(batch)
+    return float(fc.get_total_flops())
 
 
 def bench_overhead(reps: int = 5, inner: int = 10) -> list[Figure]:
@@ -203,12 +246,12 @@ def bench_overhead(reps: int = 5, inner: int = 10) -> list[Figure]:
     dt = Trainer(gym_config("dt"), ds)
     condt = Trainer(gym_config("condt"), ds)
     pre = Trainer(gym_config("condt", **{"train.pretrain_steps": 10 ** 9}), ds)
-    t_dt, r_dt = _med(_time(dt.step, reps, inner))
-    t_c, r_c = _med(_time(condt.step, reps, inner))
-    t_pre, _ = _med(_time(pre.step, reps, inner))
     # pre-training mode: pretrain steps (contrastive only) + main steps with beta_after_pretrain=0
     main_after = Trainer(gym_config("condt", **{"train.beta": 0.0}), ds)
-    t_main, _ = _med(_time(main_after.step, reps, inner))
+    res = _interleaved({"dt": dt.step, "condt": condt.step, "pre": pre.step,
+                        "main": main_after.step}, reps, inner)
+    (t_dt, r_dt), (t_c, r_c) = _med(res["dt"]), _med(res["condt"])
+    t_pre, t_main = _med(res["pre"])[0], _med(res["main"])[0]
     total_pre = 100_000 * t_pre + 100_000 * t_main
     total_dt = 100_000 * t_dt
     return [
@@ -233,7 +276,8 @@ def _eval_model(ds):
 
 def bench_eval(episodes: int = 100, max_steps: int = 100, reps: int = 5) -> list[Figure]:
     """100 Hopper episodes batched vs one at a time, same model and seeds. Hopper's unhealthy
-    termination is off so every episode runs `max_steps` steps in both modes (same work)."""
+    termination is off so every episode runs `max_steps` steps in both modes (same work). The
+    repetitions alternate (ours, peer, ours, ...) so a slow spell of the machine hits both."""
     from condt.evaluate import evaluate
 
     ds = bench_dataset()
@@ -242,15 +286,38 @@ def bench_eval(episodes: int = 100, max_steps: int = 100, reps: int = 5) -> list
     inputs = _policy_inputs(tr)
     run = lambda batched, min_rows: evaluate(  # noqa: E731
         tr.model, spec, inputs, episodes, 3600.0, batched=batched, max_steps=max_steps,
-        min_rows=min_rows)
-    ours = [run(True, 32).seconds for _ in range(reps)]
-    peer = [run(False, 1).seconds for _ in range(max(1, reps // 2))]
+        min_rows=min_rows).seconds
+    run(True, 32)  # warm-up
+    ours, peer = [], []
+    for _ in range(reps):
+        ours.append(run(True, 32))
+        peer.append(run(False, 1))
     o, o_rng = _med(ours)
     p, p_rng = _med(peer)
     physics = _physics_seconds(spec, episodes * max_steps)
+    flops = _eval_forward_flops(tr, episodes) * max_steps
+    peak = matmul_peak(torch.float32)
+    limit = physics + flops / (peak * 1e9)
     return [Figure(f"evaluation, {episodes} Hopper episodes x {max_steps} steps (batched vs one at a time)",
                    "s", o, p, p / o, 4.0, o_rng, p_rng,
-                   f"physics alone {physics:.2f} s; batched is {o / physics:.1f}x the physics time")]
+                   f"limit {limit:.2f} s = physics {physics:.2f} s + {flops / 1e9:.0f} GFLOP of forwards at "
+                   f"the {peak:.0f} GFLOP/s fp32 peak; batched is {o / limit:.1f}x the limit")]
+
+
+def _eval_forward_flops(tr, rows: int) -> float:
+    """FLOPs of one full-window (K steps) batched evaluation forward."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    m, K = tr.model, tr.cfg.model.context_length
+    s = torch.zeros(rows, K, *m.state_shape)
+    a = torch.zeros(rows, K, dtype=torch.long) if m.discrete else torch.zeros(rows, K, m.act_dim)
+    g, t = torch.zeros(rows, K), torch.zeros(rows, K, dtype=torch.long)
+    was = m.training
+    m.eval()
+    with torch.inference_mode(), _countable(m), FlopCounterMode(display=False) as fc:
+        m(s, a, g, t, last_only=True)
+    m.train(was)
+    return float(fc.get_total_flops())
 
 
 def _policy_inputs(tr):
@@ -274,43 +341,60 @@ def _physics_seconds(spec, steps: int) -> float:
     return time.perf_counter() - t0
 
 
-def _sweep_trial(args: tuple[str, int, int]) -> float:
-    variant, steps, threads = args
+def _sweep_trial(args: tuple[str, int, int, int, int]) -> float:
+    """One whole trial in a worker process: data, model, training, a final evaluation."""
+    variant, seed, steps, episodes, threads = args
     torch.set_num_threads(threads)
     from condt.train import Trainer
 
-    tr = Trainer(gym_config(variant), bench_dataset())
     t0 = time.perf_counter()
-    for _ in range(steps):
-        tr.step()
+    cfg = gym_config(variant, **{"seed": seed, "train.steps": steps, "train.warmup_steps": 10,
+                                 "eval.episodes": episodes, "eval.max_steps": 100})
+    Trainer(cfg, bench_dataset()).run()
     return time.perf_counter() - t0
 
 
-def bench_sweep(steps: int = 60, reps: int = 3) -> list[Figure]:
-    """Two trials at once, one thread each, vs the same two trials one after the other with both
-    cores: trials per minute."""
+def bench_sweep(steps: int = 25, episodes: int = 8, reps: int = 5) -> list[Figure]:
+    """A sweep of four trials (DT and ConDT x 2 seeds, each `steps` gym-config steps and a final
+    evaluation of `episodes` Hopper episodes) on this machine's 2 CPUs, in wall seconds per
+    sweep. Trials are handed to whichever worker is free, as the service's queue does.
+
+    * target: 2 trials at once, each pinned to 1 thread (as the Ray workers pin them), vs the
+      same trials one after the other with the same resources: the sweep's scaling.
+    * context: the serial sweep giving each trial both cores (torch's default), and 2 trials at
+      once left unpinned (each with 2 threads on 2 cores: oversubscribed).
+    Modes alternate within each repetition so a slow spell of the machine hits all of them."""
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
-    trials = [("dt", steps, 1), ("condt", steps, 1)]
-    conc, serial = [], []
-    with ctx.Pool(2) as pool:
-        pool.map(_sweep_trial, [("dt", 3, 1)] * 2)  # warm the workers (imports)
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            pool.map(_sweep_trial, trials)
-            conc.append(time.perf_counter() - t0)
-    with ctx.Pool(1) as pool:
-        pool.map(_sweep_trial, [("dt", 3, 2)])
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            pool.map(_sweep_trial, [(v, s, 2) for v, s, _ in trials])
-            serial.append(time.perf_counter() - t0)
-    c, c_rng = _med(conc)
-    s, s_rng = _med(serial)
-    return [Figure("sweep throughput, 2 concurrent trials (1 thread each) vs serial (2 threads)",
-                   "s per 2 trials", c, s, s / c, 1.8, c_rng, s_rng,
-                   f"{steps} gym-config steps per trial (DT and ConDT)")]
+    grid = lambda threads: [(v, seed, steps, episodes, threads)  # noqa: E731
+                            for seed in (0, 1) for v in ("dt", "condt")]
+    times: dict[str, list[float]] = {"concurrent": [], "serial": [], "serial_2t": [], "unpinned": []}
+    with ctx.Pool(2) as two, ctx.Pool(1) as one:
+        two.map(_sweep_trial, [("dt", 0, 2, 1, 1)] * 2, chunksize=1)  # warm the workers (imports)
+        one.map(_sweep_trial, [("dt", 0, 2, 1, 1)])
+        for r in range(reps):
+            for mode in times:
+                if (mode == "serial_2t" and r >= 3) or (mode == "unpinned" and r >= 1):
+                    continue  # context rows: 3 repetitions, and one of the slow unpinned mode
+                pool, threads = {"concurrent": (two, 1), "serial": (one, 1), "serial_2t": (one, 2),
+                                 "unpinned": (two, 2)}[mode]
+                t0 = time.perf_counter()
+                pool.map(_sweep_trial, grid(threads), chunksize=1)
+                times[mode].append(time.perf_counter() - t0)
+    (c, c_rng), (s, s_rng) = _med(times["concurrent"]), _med(times["serial"])
+    (s2, s2_rng), (u, u_rng) = _med(times["serial_2t"]), _med(times["unpinned"])
+    what = f"DT and ConDT x 2 seeds, trials of {steps} steps and {episodes} evaluation episodes"
+    return [
+        Figure("sweep scaling, 2 trials at once vs one after the other (1 thread each)",
+               "s per sweep", c, s, s / c, 1.8, c_rng, s_rng, what),
+        Figure("sweep, 2 trials at once (1 thread each) vs serial with both cores per trial",
+               "s per sweep", c, s2, s2 / c, 1.0, c_rng, s2_rng,
+               "no target: context (what running trials one by one with torch's default threads gives)"),
+        Figure("sweep, pinned (1 thread each) vs unpinned (2 threads each) concurrent trials",
+               "s per sweep", c, u, u / c, 1.0, c_rng, u_rng,
+               "no target: context (why the workers pin threads)"),
+    ]
 
 
 BENCHES = {"train-step": bench_train_step, "overhead": bench_overhead, "eval": bench_eval,

@@ -119,7 +119,7 @@ def _rollout_group(model, spec: DatasetSpec, inp: PolicyInputs, seeds: list[int]
     mean = torch.as_tensor(inp.state_mean, device=device)
     scale = torch.as_tensor(inp.state_std + inp.state_eps, device=device)
 
-    def to_state(o) -> torch.Tensor:
+    def to_state(o) -> torch.Tensor:  # one observation or a stack of them
         x = torch.as_tensor(np.asarray(o), dtype=torch.float32, device=device)
         return x / 255.0 if inp.frames else (x - mean) / scale
 
@@ -128,46 +128,55 @@ def _rollout_group(model, spec: DatasetSpec, inp: PolicyInputs, seeds: list[int]
     ep_len = np.zeros(n, dtype=np.int64)
     live = np.ones(n, dtype=bool)
     rngs = [np.random.default_rng(s) for s in seeds]  # per-episode: same draws batched or not
-    for i, o in enumerate(obs0):
-        states[i, K - 1] = to_state(o)
+    states[:, K - 1] = to_state(np.stack([np.asarray(o) for o in obs0]))
     rtg[:, K - 1] = float(target) / inp.rtg_scale
     if inp.bucket_edges is not None:
         buckets[:, K - 1] = torch.from_numpy(assign_buckets(raw_rtg, inp.bucket_edges))
-    k = torch.arange(K, device=device)
+    obs_next = np.zeros((n, *state_shape), dtype=np.asarray(obs0[0]).dtype)
+    rewards = np.zeros(n)
     for t in range(horizon):
         live_idx = np.flatnonzero(live)
-        padded = np.concatenate([live_idx, np.full(max(0, min_rows - len(live_idx)), live_idx[0])])
+        n_live = len(live_idx)
+        padded = np.concatenate([live_idx, np.full(max(0, min_rows - n_live), live_idx[0])])
         rows = torch.from_numpy(padded).to(device)
         row = t + K - 1
-        window = slice(t, t + K)
-        mask = (k >= K - 1 - t).expand(len(rows), K)
+        # the real steps only: before step K-1 the window is shorter instead of left-padded, so
+        # no padding mask is needed (SDPA's causal path) and the first steps cost less
+        window = slice(max(t, K - 1), row + 1)
         out = model(states[rows, window], actions[rows, window], rtg[rows, window],
-                    timesteps[rows, window], mask=mask,
+                    timesteps[rows, window], mask=None,
                     buckets=buckets[rows, window] if inp.bucket_edges is not None else None,
                     last_only=True)
-        out = out[: len(live_idx)].float()
+        out = out[:n_live].float()
         if discrete:
             if deterministic:
                 act = out.argmax(-1).cpu().numpy()
             else:
                 probs = torch.softmax(out, -1).cpu().numpy().astype(np.float64)
                 cdf = np.cumsum(probs, axis=-1)
-                u = np.array([rngs[i].random() for i in np.flatnonzero(live)])
+                u = np.array([rngs[i].random() for i in live_idx])
                 act = np.minimum((cdf < (u * cdf[:, -1])[:, None]).sum(-1), out.shape[-1] - 1)
         else:
             act = out.cpu().numpy()
-        for j, i in enumerate(np.flatnonzero(live)):
+        done = np.zeros(n_live, dtype=bool)
+        for j, i in enumerate(live_idx):  # the physics; all bookkeeping below is one op per step
             o, r, term, trunc, _ = envs[i].step(act[j])
-            ep_return[i] += r
-            ep_len[i] += 1
-            raw_rtg[i] -= r
-            actions[i, row] = int(act[j]) if discrete else torch.as_tensor(act[j], device=device)
-            if term or trunc or t + 1 >= horizon:
-                live[i] = False
-                continue
-            states[i, row + 1] = to_state(o)
-            rtg[i, row + 1] = rtg[i, row] - float(r) / inp.rtg_scale
-            timesteps[i, row + 1] = min(t + 1, inp.max_ep_len - 1)
+            obs_next[j], rewards[j], done[j] = o, r, term or trunc
+        r = rewards[:n_live]
+        ep_return[live_idx] += r
+        ep_len[live_idx] += 1
+        raw_rtg[live_idx] -= r
+        li = torch.from_numpy(live_idx).to(device)
+        actions[li, row] = torch.as_tensor(act, device=device).to(actions.dtype)
+        done |= t + 1 >= horizon
+        live[live_idx[done]] = False
+        go = ~done
+        if go.any():
+            ci = li[torch.from_numpy(go).to(device)]
+            states[ci, row + 1] = to_state(obs_next[:n_live][go])
+            rtg[ci, row + 1] = rtg[ci, row] - torch.as_tensor(r[go] / inp.rtg_scale, dtype=torch.float32,
+                                                              device=device)
+            timesteps[ci, row + 1] = min(t + 1, inp.max_ep_len - 1)
         if inp.bucket_edges is not None and row + 1 < length:
             buckets[:, row + 1] = torch.from_numpy(assign_buckets(raw_rtg, inp.bucket_edges))
         if not live.any():
