@@ -97,7 +97,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         from condt.data.generators import generate
 
         print("demo: generating a small hopper-medium dataset (ARS behaviour policy) ...", flush=True)
-        generate("hopper-medium", transitions=args.transitions, seed=0)
+        # a 300k-step ARS search (~40 s here) instead of the full budget (~100 s): a weaker
+        # expert (return ~970 vs ~3300), which is plenty for a demo of the pipeline
+        generate("hopper-medium", transitions=args.transitions, seed=0, ars_steps=300_000)
     from service.demo import run_demo
 
     return run_demo(host=args.host, port=args.port, steps=args.steps, seeds=args.seeds)

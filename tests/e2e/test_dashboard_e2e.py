@@ -19,6 +19,8 @@ pytestmark = pytest.mark.slow
 # TINY as the form takes it: the budget fields, and the rest as "More overrides" lines
 TINY_BUDGET = {k: v for k, v in flatten(TINY).items() if k in {key for key, _, _ in BUDGET_FIELDS}}
 TINY_OVERRIDES = {k: v for k, v in flatten(TINY).items() if k not in TINY_BUDGET}
+# the watched sweep trains for several seconds, so the 1.5 s polls catch its bars mid-way
+WATCHED_BUDGET = {**TINY_BUDGET, "train.steps": 1500, "eval.every": 500}
 SWEEP_TIMEOUT_S = 150
 
 
@@ -76,7 +78,7 @@ def finished_sweep(browser, live_service, screenshot_dir):
         page.check(f'input[name="variants"][value="{v}"]')
     page.check('input[name="datasets"][value="hopper-medium"]')
     page.fill("#seeds", "0")
-    for key, value in TINY_BUDGET.items():
+    for key, value in WATCHED_BUDGET.items():
         page.fill(f'[data-config-key="{key}"]', str(value))
     _fill_overrides(page, TINY_OVERRIDES)
     assert "= 2 runs" in page.inner_text("#grid-size")
@@ -114,12 +116,9 @@ def finished_sweep(browser, live_service, screenshot_dir):
 
 def test_a_sweep_submitted_through_the_form_appears_and_progresses(page, live_service, finished_sweep):
     assert {"running", "succeeded"} <= finished_sweep["seen_status"]
-    # the page followed the sweep live (status went queued/running -> succeeded, the bar reached 1
-    # without a reload). A bar caught strictly between 0 and 1 is not required: a tiny run trains
-    # in about a second and the page polls every 1.5 s, so on a fast machine both runs can finish
-    # between two polls (seen in CI: {0, 1})
+    # the page followed the sweep live: a bar caught mid-way, then the sweep bar at 1, no reload
     live = finished_sweep["seen_progress"] | finished_sweep["seen_run_progress"]
-    assert 0 in live or any(0 < p < 1 for p in live), live  # it was seen before it finished
+    assert any(0 < p < 1 for p in live), live
     assert max(finished_sweep["seen_progress"]) == 1
     page.goto(live_service + "/")
     row = page.locator(f'tr[data-sweep-id="{finished_sweep["id"]}"]')
@@ -150,8 +149,15 @@ def test_table_1_renders_our_rows_beside_the_papers_numbers(page, live_service, 
 
 
 def _plot_points(page, selector: str) -> int:
+    """Marker points drawn in the plot's SVG."""
     page.wait_for_selector(f"{selector} svg.main-svg", timeout=20_000)
     return page.eval_on_selector_all(f"{selector} .scatterlayer .point", "ps => ps.length")
+
+
+def _plotted_xs(page, selector: str) -> int:
+    """Data points of every drawn line trace (long curves are drawn as lines without markers)."""
+    page.wait_for_selector(f"{selector} svg.main-svg .scatterlayer .trace path.js-line", timeout=20_000)
+    return page.eval_on_selector(selector, "gd => gd.data.reduce((n, t) => n + t.x.length, 0)")
 
 
 def test_fig3_and_fig4_draw_svg_plots_from_the_real_runs(page, live_service, finished_sweep):
@@ -159,8 +165,9 @@ def test_fig3_and_fig4_draw_svg_plots_from_the_real_runs(page, live_service, fin
     curves = httpx.get(f"{live_service}/api/figures/similarity").json()
     assert {c["variant"] for c in curves} == {"dt", "condt"}
     traces = page.eval_on_selector_all("#fig3a .scatterlayer .trace", "ts => ts.length")
-    assert traces == 2 and _plot_points(page, "#fig3a") == sum(len(c["positive"]) for c in curves)
-    assert _plot_points(page, "#fig3b") == sum(len(c["negative"]) for c in curves)
+    assert traces == 2 and _plotted_xs(page, "#fig3a") == sum(len(c["positive"]) for c in curves)
+    assert _plotted_xs(page, "#fig3b") == sum(len(c["negative"]) for c in curves)
+    assert all(len(c["positive"]) > 100 for c in curves)  # one point per log_every steps
     assert "ConDT · L_SimRCRL" in page.inner_text("#fig3a")
     page.goto(f"{live_service}/figures/tsne")
     exports = {e["variant"]: e for e in httpx.get(f"{live_service}/api/figures/tsne").json()}
