@@ -39,16 +39,33 @@ def keep_mask(shape: torch.Size | tuple[int, ...], p: float, device: torch.devic
     return words.view(torch.int16)[:n].ge(drop_threshold(p)).view(shape)
 
 
+_SAME_SIZE_INT = {2: torch.int16, 4: torch.int32, 8: torch.int64}
+
+
+def scale_mask(shape: torch.Size | tuple[int, ...], p: float, dtype: torch.dtype,
+               device: torch.device | str = "cpu") -> torch.Tensor:
+    """`keep_mask` as a `dtype` tensor of 0 and 1 / (1 - effective_p(p)).
+
+    Built as integers holding the bit pattern of the scale, then viewed as `dtype`: converting
+    a bool tensor to bf16 is a slow path on CPU (0.44 ms vs 0.05 ms for 64 x 59 x 128 here). In
+    bf16 the scale itself is rounded to bf16 (1/0.9 -> 1.109375), as any bf16 multiply would."""
+    keep = keep_mask(shape, p, device)
+    scale = torch.tensor(1.0 / (1.0 - effective_p(p)), dtype=dtype)
+    if not dtype.is_floating_point or dtype.itemsize not in _SAME_SIZE_INT:
+        return keep.to(dtype) * scale.item()
+    as_int = _SAME_SIZE_INT[dtype.itemsize]
+    bits = scale.view(as_int).item()
+    return (keep.to(as_int) * bits).view(dtype)
+
+
 def dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
     """Inverted dropout with `keep_mask`; the identity when not training or p == 0."""
     if not training or p <= 0.0:
         return x
-    q = effective_p(p)
-    if q >= 1.0:
+    if effective_p(p) >= 1.0:
         return x * 0
-    # one scaled mask, saved by autograd for the backward (g * mask): 3 passes in all
-    scale = keep_mask(x.shape, p, x.device).to(x.dtype).mul_(1.0 / (1.0 - q))
-    return x * scale
+    # one scaled mask, saved by autograd for the backward (g * mask)
+    return x * scale_mask(x.shape, p, x.dtype, x.device)
 
 
 class Dropout(nn.Module):

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from condt.config import ModelConfig
-from condt.models.dropout import Dropout, dropout
+from condt.models.dropout import Dropout, scale_mask
 from condt.models.linear import linear
 
 
@@ -121,9 +121,10 @@ def additive_mask(allowed: torch.Tensor) -> torch.Tensor:
 def _attention_with_dropout(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
                             mask: torch.Tensor | None, p: float) -> torch.Tensor:
     """softmax(q k^T / sqrt(d) + mask) with the cheap dropout on the weights, then @ v: what
-    SDPA's math path computes on CPU with dropout, but with `condt.models.dropout`'s mask, and
-    the scaling and masking folded into one `baddbmm`. `mask`: bool (True = may attend) or
-    additive float, broadcastable to (B, H, Tq, T); None = causal."""
+    SDPA's math path computes on CPU with dropout, but with `condt.models.dropout`'s mask, the
+    scaling and masking folded into one `baddbmm`, and a hand-written backward (`_Attention`).
+    `mask`: bool (True = may attend) or additive float, broadcastable to (B, H, Tq, T); None =
+    causal."""
     B, H, Tq, hd = q.shape
     T = k.shape[-2]
     if mask is None:  # plain causal over square scores
@@ -131,11 +132,40 @@ def _attention_with_dropout(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
         mask = idx[None, :] <= idx[:, None]
     if mask.dtype == torch.bool:
         mask = additive_mask(mask)
+    mask = mask.to(q.dtype)
     if mask.dim() == 4:
         mask = mask.expand(B, H, Tq, T).reshape(B * H, Tq, T)
     q3, k3, v3 = (t.reshape(B * H, t.shape[2], hd) for t in (q, k, v))
-    att = torch.baddbmm(mask, q3, k3.transpose(1, 2), alpha=1.0 / math.sqrt(hd)).softmax(dim=-1)
-    return torch.bmm(dropout(att, p), v3).view(B, H, Tq, hd)
+    return _Attention.apply(q3, k3, v3, mask, p).view(B, H, Tq, hd)
+
+
+class _Attention(torch.autograd.Function):
+    """y = (softmax(q k^T α + mask) ⊙ D) v over (N, Tq, hd) x (N, T, hd); D = dropout's scale
+    mask. The backward takes every product with contiguous operands: autograd's own backward
+    of the same graph hit a slow bf16 `bmm` layout on CPU (5 ms of 0.5 ms per call)."""
+
+    @staticmethod
+    def forward(ctx, q, k, v, mask, p):
+        alpha = 1.0 / math.sqrt(q.shape[-1])
+        probs = torch.baddbmm(mask, q, k.transpose(1, 2), alpha=alpha).softmax(dim=-1)
+        drop = scale_mask(probs.shape, p, probs.dtype, probs.device) if p > 0 else None
+        dropped = probs * drop if drop is not None else probs
+        ctx.alpha = alpha
+        ctx.save_for_backward(q, k, v, probs, drop, dropped)
+        return torch.bmm(dropped, v)
+
+    @staticmethod
+    def backward(ctx, g):
+        q, k, v, probs, drop, dropped = ctx.saved_tensors
+        g = g.contiguous()
+        g_v = torch.bmm(dropped.transpose(1, 2), g)
+        g_probs = torch.bmm(g, v.transpose(1, 2).contiguous())
+        if drop is not None:
+            g_probs.mul_(drop)
+        g_scores = torch._softmax_backward_data(g_probs, probs, -1, probs.dtype).mul_(ctx.alpha)
+        g_q = torch.bmm(g_scores, k)
+        g_k = torch.bmm(g_scores.transpose(1, 2), q)
+        return g_q, g_k, g_v, None, None
 
 
 class MLP(nn.Module):

@@ -190,3 +190,40 @@ def test_bf16_dt_loss_curve_matches_fp32_within_seed_noise(hopper_small):
     gap = np.abs(bf16.mean(0) - fp32.mean(0))
     assert np.all(gap <= seed_sd), f"gap {gap} vs seed sd {seed_sd}"
     assert fp32[:, -1].mean() < 0.7 * fp32[:, 0].mean() and bf16[:, -1].mean() < 0.7 * bf16[:, 0].mean()
+
+
+@pytest.mark.parametrize("p", [0.0, 0.3])
+def test_attention_backward_matches_autograd_of_the_same_graph(p):
+    from condt.models.dropout import scale_mask
+    from condt.models.transformer import _Attention
+
+    torch.manual_seed(9)
+    N, Tq, T, hd = 3, 5, 7, 4
+    q, k, v = (torch.randn(N, n, hd, dtype=torch.float64, requires_grad=True) for n in (Tq, T, T))
+    mask = torch.zeros(N, Tq, T, dtype=torch.float64)
+    mask[0, :, :2] = -math.inf
+    g = torch.randn(N, Tq, hd, dtype=torch.float64)
+    torch.manual_seed(10)
+    y = _Attention.apply(q, k, v, mask, p)
+    grads = torch.autograd.grad(y, (q, k, v), g)
+    torch.manual_seed(10)  # the same dropout mask for the reference
+    probs = (torch.baddbmm(mask, q, k.transpose(1, 2), alpha=1 / math.sqrt(hd))).softmax(-1)
+    if p > 0:
+        probs = probs * scale_mask(probs.shape, p, probs.dtype)
+    ref = torch.bmm(probs, v)
+    ref_grads = torch.autograd.grad(ref, (q, k, v), g)
+    assert torch.allclose(y, ref)
+    for a, b in zip(grads, ref_grads):
+        assert torch.allclose(a, b, atol=1e-10)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float64])
+def test_scale_mask_holds_zero_and_the_scale_in_the_dtype(dtype):
+    from condt.models.dropout import scale_mask
+
+    torch.manual_seed(11)
+    m = scale_mask((300, 200), 0.1, dtype)
+    assert m.dtype == dtype
+    values = torch.unique(m.float()).tolist()
+    assert values[0] == 0.0 and values[1] == pytest.approx(1 / (1 - effective_p(0.1)), rel=1e-2)
+    assert abs((m == 0).float().mean().item() - 0.1) < 0.01
