@@ -12,10 +12,10 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import time
 
 import torch
 
+from condt.bench import _interleaved
 from condt.config import VARIANT_LABELS, VARIANTS, RunConfig
 from condt.data.fixtures import rollout_dataset
 from condt.train import Trainer
@@ -30,23 +30,17 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     ds = rollout_dataset(episodes=60, max_steps=300)
-    rows = []
+    trainers = {}
     for variant in VARIANTS:
         cfg = RunConfig(variant=variant, dataset="hopper-medium", fidelity=args.fidelity).with_overrides(
             {"train.pretrain_steps": 0, "train.beta": 0.1 if variant.startswith("condt") else 0.0,
              "train.precision": args.precision, "eval.episodes": 0})
-        trainer = Trainer(cfg, ds)
-        for _ in range(5):  # warm-up
-            trainer.step()
-        times = []
-        for _ in range(args.reps):
-            t0 = time.perf_counter()
-            for _ in range(args.steps):
-                trainer.step()
-            times.append((time.perf_counter() - t0) / args.steps * 1000)
-        rows.append({"variant": variant, "label": VARIANT_LABELS[variant],
-                     "median_ms": statistics.median(times), "min_ms": min(times), "max_ms": max(times),
-                     "params": sum(p.numel() for p in trainer.model.parameters())})
+        trainers[variant] = Trainer(cfg, ds)
+    # the variants take turns within each repetition, so a slow spell of the machine hits all
+    times = _interleaved({v: tr.step for v, tr in trainers.items()}, args.reps, args.steps, warmup=5)
+    rows = [{"variant": v, "label": VARIANT_LABELS[v], "median_ms": statistics.median(times[v]) * 1000,
+             "min_ms": min(times[v]) * 1000, "max_ms": max(times[v]) * 1000,
+             "params": sum(p.numel() for p in trainers[v].model.parameters())} for v in VARIANTS]
     base = rows[0]["median_ms"]
     if args.json:
         print(json.dumps({"threads": torch.get_num_threads(), "rows": rows}, indent=2))
