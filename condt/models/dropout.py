@@ -69,7 +69,7 @@ def dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
 
 
 class Dropout(nn.Module):
-    """`nn.Dropout` with the cheap mask (`fast=False` uses torch's own)."""
+    """`nn.Dropout` with the cheap mask on CPU (`fast=False`, or any other device: torch's own)."""
 
     def __init__(self, p: float = 0.1, fast: bool = True) -> None:
         super().__init__()
@@ -79,7 +79,7 @@ class Dropout(nn.Module):
         self.fast = fast
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.fast:
+        if self.fast and x.device.type == "cpu":  # on GPUs torch's dropout is already cheap
             return dropout(x, self.p, self.training)
         return nn.functional.dropout(x, self.p, self.training)
 

@@ -34,7 +34,8 @@ class GPTConfig:
     dropout: float = 0.1
     activation: Literal["relu", "gelu"] = "relu"
     mlp_ratio: int = 4  # n_inner = 4 h (GPT-2 default, spec §2.1)
-    fast_dropout: bool = True  # condt.models.dropout; False = torch's bernoulli masks
+    fast_dropout: bool = True  # CPU: condt.models.dropout and _attention_with_dropout; False =
+    # torch's bernoulli masks and SDPA (always so on other devices, where torch's own are fast)
     fused_linear: bool = True  # condt.models.linear (oneDNN bias/ReLU epilogue); False = F.linear
     # under CPU autocast, keep the residual stream in the autocast dtype too (LayerNorm and
     # softmax still accumulate in fp32 inside their kernels; parameters stay fp32)
@@ -104,7 +105,7 @@ class CausalSelfAttention(nn.Module):
         q = q.view(B, Tq, self.n_head, hd).transpose(1, 2)
         k = k.view(B, T, self.n_head, hd).transpose(1, 2)
         v = v.view(B, T, self.n_head, hd).transpose(1, 2)
-        if self.training and self.dropout > 0 and self.fast_dropout:
+        if self.training and self.dropout > 0 and self.fast_dropout and x.device.type == "cpu":
             y = _attention_with_dropout(q, k, v, mask, self.dropout)
         else:
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
@@ -227,7 +228,8 @@ class GPT(nn.Module):
         training the DT loss reads only the state tokens, a third or half of the sequence).
         """
         attn_mask = attention_mask(key_padding_mask) if key_padding_mask is not None else None
-        if attn_mask is not None and self.training and self.cfg.dropout > 0 and self.cfg.fast_dropout:
+        if (attn_mask is not None and self.training and self.cfg.dropout > 0 and self.cfg.fast_dropout
+                and x.device.type == "cpu"):
             attn_mask = additive_mask(attn_mask)  # once for all layers (`_attention_with_dropout`)
         T = x.shape[1]
         queries = slice(T - 1, T) if last_only else outputs
