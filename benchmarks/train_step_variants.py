@@ -15,7 +15,7 @@ import statistics
 
 import torch
 
-from condt.bench import _interleaved
+from condt.bench import interleaved
 from condt.config import VARIANT_LABELS, VARIANTS, RunConfig
 from condt.data.fixtures import rollout_dataset
 from condt.train import Trainer
@@ -37,7 +37,7 @@ def main() -> None:
              "train.precision": args.precision, "eval.episodes": 0})
         trainers[variant] = Trainer(cfg, ds)
     # the variants take turns within each repetition, so a slow spell of the machine hits all
-    times = _interleaved({v: tr.step for v, tr in trainers.items()}, args.reps, args.steps, warmup=5)
+    times = interleaved({v: tr.step for v, tr in trainers.items()}, args.reps, args.steps, warmup=5)
     rows = [{"variant": v, "label": VARIANT_LABELS[v], "median_ms": statistics.median(times[v]) * 1000,
              "min_ms": min(times[v]) * 1000, "max_ms": max(times[v]) * 1000,
              "params": sum(p.numel() for p in trainers[v].model.parameters())} for v in VARIANTS]

@@ -14,6 +14,7 @@ Peers:
 
 from __future__ import annotations
 
+import functools
 import json
 import statistics
 import time
@@ -50,27 +51,16 @@ class Figure:
                 "peer_min_max": [round(x, 4) for x in self.peer_range], "note": self.note}
 
 
-def _time(fn: Callable[[], Any], reps: int, inner: int, warmup: int = 3) -> list[float]:
-    """Seconds per call of `fn`, one number per repetition of `inner` calls."""
-    for _ in range(warmup):
-        fn()
-    out = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        for _ in range(inner):
-            fn()
-        out.append((time.perf_counter() - t0) / inner)
-    return out
-
-
 def _med(xs: list[float]) -> tuple[float, tuple[float, float]]:
     return statistics.median(xs), (min(xs), max(xs))
 
 
+@functools.lru_cache(maxsize=None)
 def matmul_peak(dtype: torch.dtype, n: int = 1024, reps: int = 5) -> float:
-    """Plain matmul GFLOP/s on this machine (the roofline the train step is measured against)."""
+    """Plain matmul GFLOP/s on this machine (the roofline the train step is measured against);
+    measured once per process."""
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    t = statistics.median(_time(lambda: a @ b, reps, 10))
+    t = statistics.median(interleaved({"mm": lambda: a @ b}, reps, 10)["mm"])
     return 2 * n ** 3 / t / 1e9
 
 
@@ -174,7 +164,7 @@ def _train_step_flops(trainer) -> float:
     return float(fc.get_total_flops())
 
 
-def _interleaved(fns: dict[str, Callable[[], Any]], reps: int, inner: int,
+def interleaved(fns: dict[str, Callable[[], Any]], reps: int, inner: int,
                  warmup: int = 3) -> dict[str, list[float]]:
     """Seconds per call of each fn, one number per repetition; within a repetition every fn
     runs `inner` times in turn, so a slow spell of the machine hits all of them alike."""
@@ -201,7 +191,7 @@ def bench_train_step(reps: int = 5, inner: int = 10) -> list[Figure]:
     model_only = Trainer(gym_config("dt"), ds)
     b = model_only.dt_sampler.sample()
     model_only.dt_sampler.sample = lambda b=b: b  # model-only: the same batch every step
-    res = _interleaved({"peer": peer.step, "peer_model": lambda: peer.model_step(fixed),
+    res = interleaved({"peer": peer.step, "peer_model": lambda: peer.model_step(fixed),
                         "fp32": ours["fp32"].step, "bf16": ours["bf16"].step,
                         "model_fp32": model_only.step}, reps, inner)
     flops = _train_step_flops(ours["fp32"])
@@ -248,7 +238,7 @@ def bench_overhead(reps: int = 5, inner: int = 10) -> list[Figure]:
     pre = Trainer(gym_config("condt", **{"train.pretrain_steps": 10 ** 9}), ds)
     # pre-training mode: pretrain steps (contrastive only) + main steps with beta_after_pretrain=0
     main_after = Trainer(gym_config("condt", **{"train.beta": 0.0}), ds)
-    res = _interleaved({"dt": dt.step, "condt": condt.step, "pre": pre.step,
+    res = interleaved({"dt": dt.step, "condt": condt.step, "pre": pre.step,
                         "main": main_after.step}, reps, inner)
     (t_dt, r_dt), (t_c, r_c) = _med(res["dt"]), _med(res["condt"])
     t_pre, t_main = _med(res["pre"])[0], _med(res["main"])[0]

@@ -156,16 +156,13 @@ class DecisionTransformer(nn.Module):
         x = torch.stack(tokens, dim=2) + self.embed_timestep(timesteps).unsqueeze(2)
         x = self.embed_ln(x.reshape(B, K * n, self.hidden))
         token_mask = None if mask is None else mask.unsqueeze(-1).expand(B, K, n).reshape(B, K * n)
+        # no state token attends to the last action token (causal): drop it (exact)
+        x = x[:, :-1]
+        token_mask = None if token_mask is None else token_mask[:, :-1]
         if last_only:
-            # the last action token is never seen by the last state token: drop it
-            if token_mask is not None:
-                token_mask = token_mask[:, :-1]
-            return self.predict_action(self.transformer(x[:, :-1], token_mask, last_only=True))
-        # only the state tokens' outputs predict actions: the last layer computes just those, and
-        # the last action token, which no state token attends to (causal), is dropped (exact)
-        if token_mask is not None:
-            token_mask = token_mask[:, :-1]
-        out = self.transformer(x[:, :-1], token_mask, outputs=slice(self._state_index, None, n))
+            return self.predict_action(self.transformer(x, token_mask, last_only=True))
+        # only the state tokens' outputs predict actions: the last layer computes just those
+        out = self.transformer(x, token_mask, outputs=slice(self._state_index, None, n))
         return self.predict_action(out)
 
     def state_action_latent(self, states: torch.Tensor, actions: torch.Tensor,

@@ -14,6 +14,8 @@ the top bit of every word 0, which would bias one chunk in four).
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
@@ -31,9 +33,7 @@ def effective_p(p: float) -> float:
 
 def keep_mask(shape: torch.Size | tuple[int, ...], p: float, device: torch.device | str = "cpu") -> torch.Tensor:
     """Bool tensor of `shape`, True with probability 1 - effective_p(p)."""
-    n = 1
-    for d in shape:
-        n *= int(d)
+    n = math.prod(shape)
     words = torch.empty((n + 3) // 4, dtype=torch.int64, device=device)
     words.random_(-(1 << 63), (1 << 63) - 1)
     return words.view(torch.int16)[:n].ge(drop_threshold(p)).view(shape)

@@ -57,7 +57,7 @@ def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None, relu
             dt = torch.get_autocast_dtype("cpu")
             x, w = x.to(dt), w.to(dt)
             b = None if b is None else b.to(dt)
-        elif x.dtype != w.dtype and not x.dtype.is_complex:  # a low-precision stream, fp32 params
+        elif x.dtype != w.dtype:  # a low-precision stream, fp32 params
             w = w.to(x.dtype)
             b = None if b is None else b.to(x.dtype)
         if x.dtype == w.dtype and (b is None or b.dtype == w.dtype):

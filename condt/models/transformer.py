@@ -73,8 +73,8 @@ class CausalSelfAttention(nn.Module):
     def __init__(self, cfg: GPTConfig) -> None:
         super().__init__()
         self.n_head = cfg.n_head
+        self.cfg = cfg
         self.dropout = cfg.dropout
-        self.fast_dropout = cfg.fast_dropout
         self.fused = cfg.fused_linear
         self.c_attn = nn.Linear(cfg.n_embd, 3 * cfg.n_embd)  # fused q, k, v
         self.c_proj = nn.Linear(cfg.n_embd, cfg.n_embd)
@@ -105,13 +105,19 @@ class CausalSelfAttention(nn.Module):
         q = q.view(B, Tq, self.n_head, hd).transpose(1, 2)
         k = k.view(B, T, self.n_head, hd).transpose(1, 2)
         v = v.view(B, T, self.n_head, hd).transpose(1, 2)
-        if self.training and self.dropout > 0 and self.fast_dropout and x.device.type == "cpu":
+        if manual_attention(self.cfg, self.training, x):
             y = _attention_with_dropout(q, k, v, mask, self.dropout)
         else:
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
                                                dropout_p=self.dropout if self.training else 0.0)
         y = y.transpose(1, 2).reshape(B, Tq, C)
         return self.resid_drop(linear(y, self.c_proj.weight, self.c_proj.bias, fused=self.fused))
+
+
+def manual_attention(cfg: GPTConfig, training: bool, x: torch.Tensor) -> bool:
+    """Whether attention runs `_attention_with_dropout` (CPU training with the cheap dropout)
+    rather than SDPA."""
+    return training and cfg.dropout > 0 and cfg.fast_dropout and x.device.type == "cpu"
 
 
 def additive_mask(allowed: torch.Tensor) -> torch.Tensor:
@@ -228,8 +234,7 @@ class GPT(nn.Module):
         training the DT loss reads only the state tokens, a third or half of the sequence).
         """
         attn_mask = attention_mask(key_padding_mask) if key_padding_mask is not None else None
-        if (attn_mask is not None and self.training and self.cfg.dropout > 0 and self.cfg.fast_dropout
-                and x.device.type == "cpu"):
+        if attn_mask is not None and manual_attention(self.cfg, self.training, x):
             attn_mask = additive_mask(attn_mask)  # once for all layers (`_attention_with_dropout`)
         T = x.shape[1]
         queries = slice(T - 1, T) if last_only else outputs

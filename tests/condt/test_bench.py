@@ -9,7 +9,7 @@ from condt import bench
 
 def test_interleaved_alternates_the_candidates_within_each_repetition():
     calls: list[str] = []
-    res = bench._interleaved({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")},
+    res = bench.interleaved({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")},
                              reps=3, inner=2, warmup=1)
     assert calls == ["a", "b"] + ["a", "a", "b", "b"] * 3
     assert set(res) == {"a", "b"} and all(len(v) == 3 for v in res.values())
