@@ -16,6 +16,9 @@ $(VENV)/.installed: pyproject.toml
 	$(PIP) install -q -U pip setuptools wheel
 	$(PY) -c "import torch" 2>/dev/null || $(PIP) install -q torch==2.13.0
 	$(PIP) install -q -e ".[dev,atari,adroit]"
+	# the fused CPU kernels (condt/models/cpu_kernels.cpp), built once here rather than in the
+	# first train step; without a compiler this says so and training uses the PyTorch path
+	$(PY) -c "from condt.models import kernels; kernels.main()"
 	touch $@
 
 setup: $(VENV)/.installed

@@ -6,7 +6,9 @@ tensor. Both are memory-bound passes over the largest activations of the block (
 oneDNN's linear applies bias and ReLU inside the GEMM's write-out. Measured here, one thread,
 3840 x 128 -> 512: fp32 8.4 -> 3.7 ms, bf16 1.3 -> 0.5 ms for linear + ReLU.
 
-The backward is the usual one (ReLU's mask from the saved output), written with plain matmuls.
+The backward is the usual one (ReLU's mask from the saved output), written with plain matmuls;
+with the fused CPU kernels (`condt.models.kernels`) ReLU's backward and the bias gradient are one
+pass.
 Under CPU autocast the inputs are cast to the autocast dtype first, as autocast's own linear
 does, so gradients reach fp32 parameters in fp32. Anywhere the kernel is unavailable (another
 device, a torch without oneDNN, mixed dtypes) this is exactly `F.linear` (+ `F.relu`).
@@ -17,14 +19,18 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from condt.models import kernels
+
 _POINTWISE = getattr(torch.ops.mkldnn, "_linear_pointwise", None) if torch.backends.mkldnn.is_available() else None
 
 
 class _FusedLinear(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, relu: bool) -> torch.Tensor:
+    def forward(ctx, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, relu: bool,
+                use_kernels: bool) -> torch.Tensor:
         y = _POINTWISE(x, w, b, "relu" if relu else "none", [], "")
         ctx.relu = relu
+        ctx.kernels = use_kernels and relu and b is not None and kernels.usable(x)
         ctx.has_bias = b is not None
         ctx.save_for_backward(x, w, y if relu else None)
         return y
@@ -32,17 +38,21 @@ class _FusedLinear(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g: torch.Tensor):
         x, w, y = ctx.saved_tensors
-        if ctx.relu:
+        gb = None
+        if ctx.kernels:  # ReLU's backward and the bias gradient in one pass
+            g, gb = kernels.relu_grad_bias(g, y)
+            gb = gb.to(w.dtype)
+        elif ctx.relu:
             g = torch.ops.aten.threshold_backward(g, y, 0)
         g2 = g.reshape(-1, g.shape[-1])
-        gx = gw = gb = None
+        gx = gw = None
         if ctx.needs_input_grad[0]:
             gx = (g2 @ w).view(x.shape)
         if ctx.needs_input_grad[1]:
             gw = g2.t() @ x.reshape(-1, x.shape[-1])
-        if ctx.has_bias and ctx.needs_input_grad[2]:
+        if ctx.has_bias and gb is None and ctx.needs_input_grad[2]:
             gb = g2.sum(0)
-        return gx, gw, gb, None
+        return gx, gw, gb, None, None
 
 
 def fused_available(x: torch.Tensor) -> bool:
@@ -50,8 +60,9 @@ def fused_available(x: torch.Tensor) -> bool:
 
 
 def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None, relu: bool = False,
-           fused: bool = True) -> torch.Tensor:
-    """F.linear(x, w, b), then ReLU if `relu`; one fused kernel on CPU when `fused`."""
+           fused: bool = True, use_kernels: bool = True) -> torch.Tensor:
+    """F.linear(x, w, b), then ReLU if `relu`; one fused kernel on CPU when `fused` (and, with
+    `use_kernels`, ReLU's backward fused with the bias gradient: `condt.models.kernels`)."""
     if fused and fused_available(x):
         if torch.is_autocast_enabled("cpu"):
             dt = torch.get_autocast_dtype("cpu")
@@ -62,6 +73,6 @@ def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None, relu
             b = None if b is None else b.to(x.dtype)
         if x.dtype == w.dtype and (b is None or b.dtype == w.dtype):
             with torch.autocast("cpu", enabled=False):
-                return _FusedLinear.apply(x.contiguous(), w.contiguous(), b, relu)
+                return _FusedLinear.apply(x.contiguous(), w.contiguous(), b, relu, use_kernels)
     y = F.linear(x, w, b)
     return F.relu(y) if relu else y

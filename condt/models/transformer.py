@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from condt.config import ModelConfig
+from condt.models import kernels
 from condt.models.dropout import Dropout, scale_mask
 from condt.models.linear import linear
 
@@ -40,6 +41,9 @@ class GPTConfig:
     # under CPU autocast, keep the residual stream in the autocast dtype too (LayerNorm and
     # softmax still accumulate in fp32 inside their kernels; parameters stay fp32)
     low_precision_stream: bool = True
+    # CPU: the fused C++ kernels of condt.models.kernels (dropout in one pass with a hashed mask,
+    # ReLU backward + bias gradient); used only where they built. False = the PyTorch ops above
+    cpu_kernels: bool = True
 
     def __post_init__(self) -> None:
         if self.n_embd % self.n_head != 0:
@@ -78,12 +82,13 @@ class CausalSelfAttention(nn.Module):
         self.fused = cfg.fused_linear
         self.c_attn = nn.Linear(cfg.n_embd, 3 * cfg.n_embd)  # fused q, k, v
         self.c_proj = nn.Linear(cfg.n_embd, cfg.n_embd)
-        self.resid_drop = Dropout(cfg.dropout, cfg.fast_dropout)
+        self.resid_drop = Dropout(cfg.dropout, cfg.fast_dropout, cfg.cpu_kernels)
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None,
-                queries: slice | None = None) -> torch.Tensor:
+                queries: slice | None = None, resid_dropout: bool = True) -> torch.Tensor:
         """x (B, T, C) -> (B, T, C), or (B, Tq, C) for the query positions `queries` only
-        (keys and values still cover every position)."""
+        (keys and values still cover every position). `resid_dropout=False` leaves the output's
+        dropout to the caller (the fused residual joint, `kernels.add_dropout_layer_norm`)."""
         B, T, C = x.shape
         if queries is not None:
             w_q, w_kv = self.c_attn.weight.split([C, 2 * C])
@@ -106,12 +111,13 @@ class CausalSelfAttention(nn.Module):
         k = k.view(B, T, self.n_head, hd).transpose(1, 2)
         v = v.view(B, T, self.n_head, hd).transpose(1, 2)
         if manual_attention(self.cfg, self.training, x):
-            y = _attention_with_dropout(q, k, v, mask, self.dropout)
+            y = _attention_with_dropout(q, k, v, mask, self.dropout, self.cfg.cpu_kernels)
         else:
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
                                                dropout_p=self.dropout if self.training else 0.0)
         y = y.transpose(1, 2).reshape(B, Tq, C)
-        return self.resid_drop(linear(y, self.c_proj.weight, self.c_proj.bias, fused=self.fused))
+        y = linear(y, self.c_proj.weight, self.c_proj.bias, fused=self.fused)
+        return self.resid_drop(y) if resid_dropout else y
 
 
 def manual_attention(cfg: GPTConfig, training: bool, x: torch.Tensor) -> bool:
@@ -126,7 +132,7 @@ def additive_mask(allowed: torch.Tensor) -> torch.Tensor:
 
 
 def _attention_with_dropout(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
-                            mask: torch.Tensor | None, p: float) -> torch.Tensor:
+                            mask: torch.Tensor | None, p: float, use_kernels: bool = True) -> torch.Tensor:
     """softmax(q k^T / sqrt(d) + mask) with the cheap dropout on the weights, then @ v: what
     SDPA's math path computes on CPU with dropout, but with `condt.models.dropout`'s mask, the
     scaling and masking folded into one `baddbmm`, and a hand-written backward (`_Attention`).
@@ -143,7 +149,8 @@ def _attention_with_dropout(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
     if mask.dim() == 4:
         mask = mask.expand(B, H, Tq, T).reshape(B * H, Tq, T)
     q3, k3, v3 = (t.reshape(B * H, t.shape[2], hd) for t in (q, k, v))
-    return _Attention.apply(q3, k3, v3, mask, p).view(B, H, Tq, hd)
+    use_kernels = use_kernels and p > 0 and kernels.usable(q3)
+    return _Attention.apply(q3, k3, v3, mask, p, use_kernels).view(B, H, Tq, hd)
 
 
 class _Attention(torch.autograd.Function):
@@ -152,12 +159,20 @@ class _Attention(torch.autograd.Function):
     of the same graph hit a slow bf16 `bmm` layout on CPU (5 ms of 0.5 ms per call)."""
 
     @staticmethod
-    def forward(ctx, q, k, v, mask, p):
+    def forward(ctx, q, k, v, mask, p, use_kernels):
         alpha = 1.0 / math.sqrt(q.shape[-1])
         probs = torch.baddbmm(mask, q, k.transpose(1, 2), alpha=alpha).softmax(dim=-1)
-        drop = scale_mask(probs.shape, p, probs.dtype, probs.device) if p > 0 else None
-        dropped = probs * drop if drop is not None else probs
-        ctx.alpha = alpha
+        drop = None
+        ctx.seed = None
+        if use_kernels:  # the mask is recomputed from the seed in the backward
+            ctx.seed = kernels.draw_seed()
+            dropped = kernels.apply_mask(probs, ctx.seed, p)
+        elif p > 0:
+            drop = scale_mask(probs.shape, p, probs.dtype, probs.device)
+            dropped = probs * drop
+        else:
+            dropped = probs
+        ctx.alpha, ctx.p = alpha, p
         ctx.save_for_backward(q, k, v, probs, drop, dropped)
         return torch.bmm(dropped, v)
 
@@ -167,12 +182,14 @@ class _Attention(torch.autograd.Function):
         g = g.contiguous()
         g_v = torch.bmm(dropped.transpose(1, 2), g)
         g_probs = torch.bmm(g, v.transpose(1, 2).contiguous())
-        if drop is not None:
+        if ctx.seed is not None:
+            g_probs = kernels.apply_mask(g_probs, ctx.seed, ctx.p)
+        elif drop is not None:
             g_probs.mul_(drop)
         g_scores = torch._softmax_backward_data(g_probs, probs, -1, probs.dtype).mul_(ctx.alpha)
         g_q = torch.bmm(g_scores, k)
         g_k = torch.bmm(g_scores.transpose(1, 2), q)
-        return g_q, g_k, g_v, None, None
+        return g_q, g_k, g_v, None, None, None
 
 
 class MLP(nn.Module):
@@ -183,15 +200,18 @@ class MLP(nn.Module):
         self.relu = cfg.activation == "relu"
         self.act = nn.ReLU() if self.relu else nn.GELU()
         self.c_proj = nn.Linear(inner, cfg.n_embd)
-        self.drop = Dropout(cfg.dropout, cfg.fast_dropout)
+        self.drop = Dropout(cfg.dropout, cfg.fast_dropout, cfg.cpu_kernels)
         self.fused = cfg.fused_linear
+        self.use_kernels = cfg.cpu_kernels
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, resid_dropout: bool = True) -> torch.Tensor:
         if self.relu:  # ReLU inside c_fc's kernel
-            h = linear(x, self.c_fc.weight, self.c_fc.bias, relu=True, fused=self.fused)
+            h = linear(x, self.c_fc.weight, self.c_fc.bias, relu=True, fused=self.fused,
+                       use_kernels=self.use_kernels)
         else:
             h = self.act(linear(x, self.c_fc.weight, self.c_fc.bias, fused=self.fused))
-        return self.drop(linear(h, self.c_proj.weight, self.c_proj.bias, fused=self.fused))
+        y = linear(h, self.c_proj.weight, self.c_proj.bias, fused=self.fused)
+        return self.drop(y) if resid_dropout else y
 
 
 class Block(nn.Module):
@@ -219,7 +239,7 @@ class GPT(nn.Module):
     def __init__(self, cfg: GPTConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        self.drop = Dropout(cfg.dropout, cfg.fast_dropout)  # GPT-2's embd_pdrop on the input embeddings
+        self.drop = Dropout(cfg.dropout, cfg.fast_dropout, cfg.cpu_kernels)  # GPT-2's embd_pdrop on the input embeddings
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
         self.ln_f = nn.LayerNorm(cfg.n_embd)
         self.apply(_init_weights)
@@ -249,12 +269,38 @@ class GPT(nn.Module):
 
     def _blocks(self, x: torch.Tensor, attn_mask: torch.Tensor | None, queries: slice | None,
                 last_only: bool) -> torch.Tensor:
+        if self._fused_joints(x):
+            return self._fused_blocks(x, attn_mask, queries, last_only)
         x = self.drop(x)
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
             x = block(x, attn_mask, queries=queries if i == last else None)
         x = self.ln_f(x)
         return x[:, -1] if last_only else x
+
+    def _fused_joints(self, x: torch.Tensor) -> bool:
+        """Training on CPU with the kernels: every residual joint is one `add_dropout_ln` call."""
+        return (self.training and self.cfg.cpu_kernels and kernels.usable(x)
+                and all(kernels.layer_norm_usable(ln) for ln in self._layer_norms()))
+
+    def _layer_norms(self) -> list[nn.LayerNorm]:
+        """The LayerNorm after each joint: ln_1, ln_2 of every block, then ln_f."""
+        return [ln for b in self.blocks for ln in (b.ln_1, b.ln_2)] + [self.ln_f]
+
+    def _fused_blocks(self, x: torch.Tensor, attn_mask: torch.Tensor | None, queries: slice | None,
+                      last_only: bool) -> torch.Tensor:
+        """The same stack as `_blocks` (embedding dropout, x += drop(attn(ln_1 x)),
+        x += drop(mlp(ln_2 x)), ln_f), with each dropout + add + LayerNorm fused."""
+        p = self.cfg.dropout
+        lns = self._layer_norms()
+        x, h = kernels.add_dropout_layer_norm(None, x, lns[0], p)
+        last = len(self.blocks) - 1
+        for i, block in enumerate(self.blocks):
+            q = queries if i == last else None
+            a = block.attn(h, attn_mask, queries=q, resid_dropout=False)
+            x, h = kernels.add_dropout_layer_norm(x if q is None else x[:, q], a, lns[2 * i + 1], p)
+            x, h = kernels.add_dropout_layer_norm(x, block.mlp(h, resid_dropout=False), lns[2 * i + 2], p)
+        return h[:, -1] if last_only else h
 
 
 def _init_weights(module: nn.Module) -> None:

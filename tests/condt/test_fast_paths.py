@@ -204,7 +204,7 @@ def test_attention_backward_matches_autograd_of_the_same_graph(p):
     mask[0, :, :2] = -math.inf
     g = torch.randn(N, Tq, hd, dtype=torch.float64)
     torch.manual_seed(10)
-    y = _Attention.apply(q, k, v, mask, p)
+    y = _Attention.apply(q, k, v, mask, p, False)
     grads = torch.autograd.grad(y, (q, k, v), g)
     torch.manual_seed(10)  # the same dropout mask for the reference
     probs = (torch.baddbmm(mask, q, k.transpose(1, 2), alpha=1 / math.sqrt(hd))).softmax(-1)

@@ -1,0 +1,153 @@
+"""The fused CPU kernels of `cpu_kernels.cpp`: built on first use, with a pure-PyTorch fallback.
+
+`available()` compiles the C++ file once per machine with torch's JIT extension builder (g++ and
+ninja, about 10 s; `make setup` does it ahead, via `main()`) and caches it in torch's extension
+directory (``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``). It is compiled for
+the CPU it runs on (``-march=native``), so the build's name carries a fingerprint of the CPU's
+feature flags: a home directory shared by different machines gets one build per kind of CPU.
+If the build fails (no compiler, another platform), a warning says why once and every caller
+keeps its plain PyTorch path; ``CONDT_CPU_KERNELS=0`` turns the kernels off outright.
+
+What the kernels compute is described in the C++ file. The autograd-aware entry points the
+model uses are `dropout`, `apply_mask` (attention's weights), `relu_grad_bias` (in
+`condt.models.linear`'s backward) and `add_dropout_layer_norm` (the GPT's residual joints).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import sys
+import warnings
+from pathlib import Path
+
+import torch
+
+from condt.models.dropout import effective_p
+
+_SOURCE = Path(__file__).with_name("cpu_kernels.cpp")
+_DTYPES = (torch.float32, torch.bfloat16)
+
+
+def _cpu_fingerprint() -> str:
+    """8 hex digits of the CPU's model and feature flags (what -march=native compiles for)."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+        lines = [ln for ln in info.splitlines() if ln.startswith(("flags", "model name", "Features"))]
+        key = "\n".join(sorted(set(lines)))
+    except OSError:
+        key = platform.machine() + platform.processor()
+    return hashlib.sha1(key.encode()).hexdigest()[:8]
+
+
+@functools.lru_cache(maxsize=1)
+def _load() -> bool:
+    if os.environ.get("CONDT_CPU_KERNELS", "1") == "0":
+        return False
+    try:
+        from torch.utils.cpp_extension import load
+
+        if shutil.which("ninja") is None:  # the pip ninja sits beside this interpreter
+            os.environ["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])
+
+        load(f"condt_cpu_{_cpu_fingerprint()}", sources=[str(_SOURCE)], is_python_module=False, verbose=False,
+             extra_cflags=["-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp", "-fno-math-errno",
+                           "-fassociative-math", "-fno-signed-zeros", "-fno-trapping-math"], extra_ldflags=["-fopenmp"])
+        return hasattr(torch.ops.condt_cpu, "dropout")
+    except Exception as e:  # noqa: BLE001 - any build failure means: use the PyTorch path
+        warnings.warn(f"condt: the fused CPU kernels did not build ({type(e).__name__}: "
+                      f"{str(e).strip().splitlines()[-1] if str(e).strip() else e}); training "
+                      "uses the plain PyTorch path (slower, same maths). Install g++ to get them, "
+                      "or set CONDT_CPU_KERNELS=0 to silence this.", RuntimeWarning, stacklevel=3)
+        return False
+
+
+def available() -> bool:
+    """Whether the kernels are built and loaded (builds them on the first call)."""
+    return _load()
+
+
+def usable(*ts: torch.Tensor) -> bool:
+    """The kernels take contiguous CPU float32/bfloat16 tensors of one dtype."""
+    return (all(t.device.type == "cpu" and t.dtype == ts[0].dtype for t in ts)
+            and ts[0].dtype in _DTYPES and available())
+
+
+def draw_seed() -> int:
+    """One 64-bit seed from torch's default generator (so torch.manual_seed governs the masks)."""
+    return int(torch.empty((), dtype=torch.int64).random_(-(1 << 63), (1 << 63) - 1))
+
+
+def apply_mask(x: torch.Tensor, seed: int, p: float) -> torch.Tensor:
+    """x times the scale mask of (seed, p), no autograd: the forward and the backward alike."""
+    return torch.ops.condt_cpu.dropout(x.contiguous(), seed, round(p * 65536),
+                                       1.0 / (1.0 - effective_p(p)))
+
+
+class _Dropout(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, p: float) -> torch.Tensor:
+        ctx.seed, ctx.p = draw_seed(), p
+        return apply_mask(x, ctx.seed, p)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        return apply_mask(g, ctx.seed, ctx.p), None
+
+
+def dropout(x: torch.Tensor, p: float) -> torch.Tensor:
+    """Training-mode inverted dropout in one pass; the mask is recomputed, never stored."""
+    return _Dropout.apply(x, p)
+
+
+class _AddDropoutLayerNorm(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, y, gamma, beta, p, eps):
+        seed = draw_seed() if p > 0 else 0
+        args = (seed, round(p * 65536), 1.0 / (1.0 - effective_p(p)))
+        x_new, h, mean, rstd = torch.ops.condt_cpu.add_dropout_ln(x, y, *args, gamma, beta, eps)
+        ctx.args, ctx.has_x = args, x is not None
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(x_new, mean, rstd, gamma)
+        return x_new, h
+
+    @staticmethod
+    def backward(ctx, g_x_new, g_h):
+        x_new, mean, rstd, gamma = ctx.saved_tensors
+        if g_h is None:
+            g_h = torch.zeros_like(x_new)
+        g_x, g_y, g_gamma, g_beta = torch.ops.condt_cpu.add_dropout_ln_backward(
+            None if g_x_new is None else g_x_new.contiguous(), g_h.contiguous(), x_new, mean, rstd,
+            gamma, *ctx.args, ctx.has_x)
+        return (g_x if ctx.has_x else None), g_y, g_gamma, g_beta, None, None
+
+
+def add_dropout_layer_norm(x: torch.Tensor | None, y: torch.Tensor, ln: torch.nn.LayerNorm,
+                           p: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(x_new, h) = (x + dropout(y), ln(x_new)) in one pass; x None: x_new = dropout(y).
+
+    The pre-LN block's residual joint. p = 0 is the plain add + LayerNorm. `ln` must have an
+    fp32 affine weight and bias over the last dim (nn.LayerNorm's default)."""
+    if x is not None:
+        x = x.contiguous()
+    return _AddDropoutLayerNorm.apply(x, y.contiguous(), ln.weight, ln.bias, p, ln.eps)
+
+
+def layer_norm_usable(ln: torch.nn.LayerNorm) -> bool:
+    return (ln.weight is not None and ln.bias is not None and len(ln.normalized_shape) == 1
+            and ln.weight.dtype == ln.bias.dtype == torch.float32)
+
+
+def relu_grad_bias(g: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(g where y > 0 else 0, its sum over all leading dims in fp32)."""
+    return torch.ops.condt_cpu.relu_grad_bias(g.contiguous(), y.contiguous())
+
+
+def main() -> int:
+    """`make setup`: build ahead, so that the first train step does not wait for the compiler."""
+    ok = available()
+    print(f"condt CPU kernels: {'built and loaded' if ok else 'not available (the PyTorch path runs)'}")
+    return 0

@@ -1,0 +1,247 @@
+"""The fused CPU kernels (condt/models/cpu_kernels.cpp) compute what the PyTorch ops they replace
+compute: the dropout mask's rate and independence, ReLU's backward with the bias gradient, and
+the residual add + dropout + LayerNorm joint with its backward, against float64 references that
+use the very same mask. Plus: thread-count invariance, and the fallback when they are off."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from condt.models import kernels
+from condt.models.dropout import Dropout, effective_p
+from condt.models.transformer import GPT, GPTConfig, _Attention
+
+needs_kernels = pytest.mark.skipif(not kernels.available(), reason="the CPU kernels did not build")
+DTYPES = [torch.float32, torch.bfloat16]
+
+
+def test_the_kernels_build_where_there_is_a_compiler():
+    if shutil.which("g++") is None and shutil.which("c++") is None:
+        pytest.skip("no C++ compiler here: the PyTorch fallback is what runs")
+    assert kernels.available(), "g++ is here but condt/models/cpu_kernels.cpp did not build"
+
+
+def _mask(shape, seed: int, p: float, dtype=torch.float32) -> torch.Tensor:
+    """The kernel's scale mask itself: the kernel applied to ones."""
+    return kernels.apply_mask(torch.ones(shape, dtype=dtype), seed, p)
+
+
+def _threads(n: int, fn):
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        return fn()
+    finally:
+        torch.set_num_threads(old)
+
+
+# -- dropout ---------------------------------------------------------------------------------------
+@needs_kernels
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_kernel_mask_has_the_rate_the_scale_and_no_structure(dtype):
+    m = _mask((1000, 1000), seed=12345, p=0.1, dtype=dtype).float()
+    values = torch.unique(m).tolist()
+    assert values[0] == 0.0 and len(values) == 2
+    assert values[1] == pytest.approx(1 / (1 - effective_p(0.1)), rel=4e-3)  # bf16 rounds the scale
+    dropped = (m == 0).float()
+    assert abs(dropped.mean().item() - effective_p(0.1)) < 3e-3  # ~10 sigma of 1e6 draws
+    # no structure along rows, columns, or the index modulo small periods
+    assert dropped.mean(0).std() < 0.02 and dropped.mean(1).std() < 0.02
+    for period in (2, 4, 8, 16):
+        per = dropped.reshape(-1, period).mean(0)
+        assert torch.all((per - 0.1).abs() < 5e-3), (period, per)
+    # neighbouring elements are independent: P(both dropped) = p^2
+    flat = dropped.reshape(-1)
+    assert abs((flat[1:] * flat[:-1]).mean().item() - 0.01) < 1e-3
+
+
+@needs_kernels
+def test_kernel_masks_of_different_seeds_are_uncorrelated_and_a_seed_repeats():
+    a = (_mask((500, 400), 1, 0.5) == 0).float()
+    b = (_mask((500, 400), 2, 0.5) == 0).float()
+    assert torch.equal(a, (_mask((500, 400), 1, 0.5) == 0).float())
+    corr = torch.corrcoef(torch.stack([a.reshape(-1), b.reshape(-1)]))[0, 1]
+    assert abs(corr.item()) < 0.01
+
+
+@needs_kernels
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_kernel_dropout_is_x_times_its_mask_and_its_gradient_is_the_mask(dtype):
+    x = torch.randn(37, 129).to(dtype)
+    y = kernels.apply_mask(x, 99, 0.3)
+    kept = _mask(x.shape, 99, 0.3) != 0
+    scale = 1 / (1 - effective_p(0.3))  # in fp32, rounded once with the product
+    assert torch.equal(y, torch.where(kept, x.float() * scale, 0.0).to(dtype))
+    xr = x.clone().requires_grad_()
+    torch.manual_seed(5)
+    out = kernels.dropout(xr, 0.3)
+    torch.manual_seed(5)
+    seed = kernels.draw_seed()
+    assert torch.equal(out, kernels.apply_mask(x, seed, 0.3))
+    out.backward(torch.ones_like(out))
+    assert torch.equal(xr.grad, _mask(x.shape, seed, 0.3, dtype))
+
+
+@needs_kernels
+def test_kernel_dropout_module_follows_the_torch_seed():
+    d = Dropout(0.1).train()
+    x = torch.randn(64, 59, 128)
+    torch.manual_seed(3)
+    a = d(x)
+    torch.manual_seed(3)
+    b = d(x)
+    torch.manual_seed(4)
+    c = d(x)
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    assert abs((a == 0).float().mean().item() - 0.1) < 5e-3
+
+
+@needs_kernels
+def test_the_kernels_give_the_same_bits_on_one_thread_and_on_two():
+    torch.manual_seed(6)
+    x, y = torch.randn(64, 59, 128), torch.randn(64, 59, 128)
+    g, h = torch.randn(64, 59, 512), torch.relu(torch.randn(64, 59, 512))
+    ln = torch.nn.LayerNorm(128)
+
+    def run():
+        xr, yr = x.clone().requires_grad_(), y.clone().requires_grad_()
+        ln.zero_grad()
+        xn, hn = kernels.add_dropout_layer_norm(xr, yr, ln, 0.0)
+        torch.autograd.backward([xn, hn], [x, y])
+        return [kernels.apply_mask(x, 7, 0.1), *kernels.relu_grad_bias(g, h), xn, hn, xr.grad,
+                yr.grad, ln.weight.grad.clone(), ln.bias.grad.clone()]
+
+    for a, b in zip(_threads(1, run), _threads(2, run)):
+        assert torch.equal(a, b)
+
+
+# -- ReLU backward + bias gradient -----------------------------------------------------------------
+@needs_kernels
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("shape", [(64, 59, 512), (3, 7, 37), (1, 5)])
+def test_relu_grad_bias_is_threshold_backward_and_its_column_sums(dtype, shape):
+    torch.manual_seed(7)
+    g = torch.randn(shape).to(dtype)
+    y = torch.relu(torch.randn(shape)).to(dtype)
+    gx, gb = kernels.relu_grad_bias(g, y)
+    ref = torch.ops.aten.threshold_backward(g, y, 0)
+    assert torch.equal(gx, ref)
+    assert gb.dtype == torch.float32 and gb.shape == (shape[-1],)
+    ref_sum = ref.double().reshape(-1, shape[-1]).sum(0)
+    assert torch.allclose(gb.double(), ref_sum, atol=1e-4 * max(1, ref.shape[0]))
+
+
+# -- residual add + dropout + LayerNorm -------------------------------------------------------------
+def _reference(x, y, mask, ln):
+    """float64: x_new = x + y * mask, h = LayerNorm(x_new)."""
+    x_new = (0 if x is None else x) + y * mask
+    return x_new, F.layer_norm(x_new, ln.normalized_shape, ln.weight.double(), ln.bias.double(), ln.eps)
+
+
+@needs_kernels
+@pytest.mark.parametrize("with_x", [True, False])
+@pytest.mark.parametrize("p", [0.0, 0.2])
+@pytest.mark.parametrize("D", [128, 40])
+def test_add_dropout_layer_norm_matches_float64_with_the_same_mask(with_x, p, D):
+    torch.manual_seed(8)
+    ln = torch.nn.LayerNorm(D)
+    with torch.no_grad():
+        ln.weight.uniform_(0.5, 1.5)
+        ln.bias.uniform_(-0.5, 0.5)
+    x = torch.randn(5, 13, D, requires_grad=True) if with_x else None
+    y = torch.randn(5, 13, D, requires_grad=True)
+    g_xn, g_h = torch.randn(5, 13, D), torch.randn(5, 13, D)
+    torch.manual_seed(9)
+    xn, h = kernels.add_dropout_layer_norm(x, y, ln, p)
+    torch.autograd.backward([xn, h], [g_xn, g_h])
+    got = [y.grad, ln.weight.grad, ln.bias.grad] + ([x.grad] if with_x else [])
+
+    torch.manual_seed(9)  # the same seed, hence the same mask
+    mask = _mask(y.shape, kernels.draw_seed(), p).double() if p > 0 else torch.ones(y.shape, dtype=torch.float64)
+    ln64 = torch.nn.LayerNorm(D).double()
+    ln64.load_state_dict(ln.state_dict())
+    x64 = None if x is None else x.detach().double().requires_grad_()
+    y64 = y.detach().double().requires_grad_()
+    rxn, rh = _reference(x64, y64, mask, ln64)
+    torch.autograd.backward([rxn, rh], [g_xn.double(), g_h.double()])
+    want = [y64.grad, ln64.weight.grad, ln64.bias.grad] + ([x64.grad] if with_x else [])
+    assert torch.allclose(xn.double(), rxn, atol=1e-5)
+    assert torch.allclose(h.double(), rh, atol=1e-4)
+    for a, b in zip(got, want):
+        assert torch.allclose(a.double(), b, atol=1e-4, rtol=1e-4)
+
+
+@needs_kernels
+def test_add_dropout_layer_norm_in_bf16_is_the_fp32_result_rounded():
+    torch.manual_seed(10)
+    ln = torch.nn.LayerNorm(128)
+    x, y = torch.randn(8, 11, 128), torch.randn(8, 11, 128)
+    xb, yb = x.bfloat16(), y.bfloat16()
+    torch.manual_seed(11)
+    xn, h = kernels.add_dropout_layer_norm(xb, yb, ln, 0.1)
+    assert xn.dtype == h.dtype == torch.bfloat16
+    torch.manual_seed(11)
+    rxn, rh = kernels.add_dropout_layer_norm(xb.float(), yb.float(), ln, 0.1)
+    assert torch.allclose(xn.float(), rxn, atol=0.05, rtol=1e-2)
+    assert torch.allclose(h.float(), rh, atol=0.05, rtol=2e-2)
+
+
+@needs_kernels
+@pytest.mark.parametrize("outputs", [None, slice(1, None, 3)])
+def test_the_gpt_with_fused_joints_is_the_plain_stack_at_p_0(outputs):
+    """Training mode, p = 0: every joint fused vs nn.LayerNorm and the adds, forward and grads."""
+    torch.manual_seed(12)
+    cfg = GPTConfig(n_embd=32, n_layer=2, n_head=2, dropout=0.0)
+    fused = GPT(cfg).train()
+    plain = GPT(GPTConfig(n_embd=32, n_layer=2, n_head=2, dropout=0.0, cpu_kernels=False)).train()
+    plain.load_state_dict(fused.state_dict())
+    assert fused._fused_joints(torch.zeros(1)) and not plain._fused_joints(torch.zeros(1))
+    x = torch.randn(4, 9, 32, requires_grad=True)
+    pad = torch.ones(4, 9, dtype=torch.bool)
+    pad[0, :3] = False
+    results = []
+    for model in (fused, plain):
+        y = model(x, pad, outputs=outputs)
+        g = torch.ones_like(y)
+        results.append([y, *torch.autograd.grad(y, [x, *model.parameters()], g)])
+    for a, b in zip(*results):
+        assert torch.allclose(a, b, atol=1e-5)
+
+
+# -- attention's dropout ---------------------------------------------------------------------------
+@needs_kernels
+def test_attention_with_the_kernel_mask_matches_autograd_of_the_same_graph():
+    torch.manual_seed(13)
+    N, Tq, T, hd = 3, 5, 7, 4
+    q, k, v = (torch.randn(N, n, hd, requires_grad=True) for n in (Tq, T, T))
+    mask = torch.zeros(N, Tq, T)
+    mask[0, :, :2] = float("-inf")
+    g = torch.randn(N, Tq, hd)
+    torch.manual_seed(14)
+    y = _Attention.apply(q, k, v, mask, 0.3, True)
+    grads = torch.autograd.grad(y, (q, k, v), g)
+    torch.manual_seed(14)
+    drop = _mask((N, Tq, T), kernels.draw_seed(), 0.3)
+    probs = torch.baddbmm(mask, q, k.transpose(1, 2), alpha=hd ** -0.5).softmax(-1)
+    ref = torch.bmm(probs * drop, v)
+    assert torch.allclose(y, ref, atol=1e-6)
+    for a, b in zip(grads, torch.autograd.grad(ref, (q, k, v), g)):
+        assert torch.allclose(a, b, atol=1e-5)
+
+
+# -- off switch ------------------------------------------------------------------------------------
+def test_with_the_kernels_off_training_runs_on_the_pytorch_path():
+    code = ("import torch; from condt.models import kernels; from condt.models.transformer import "
+            "GPT, GPTConfig; assert not kernels.available(); m = GPT(GPTConfig(32, 2, 2)).train(); "
+            "x = torch.randn(2, 5, 32); assert not m._fused_joints(x); m(x).sum().backward(); "
+            "print('ok')")
+    env = {**os.environ, "CONDT_CPU_KERNELS": "0"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
