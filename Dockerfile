@@ -15,9 +15,11 @@ ENV PIP_NO_CACHE_DIR=1 \
     RAY_USAGE_STATS_ENABLED=0 \
     HF_HUB_OFFLINE=1
 
-# git: runs record the code's commit; libgl/libglib: MuJoCo and OpenCV import cleanly headless
+# git: runs record the code's commit; libgl/libglib: MuJoCo and OpenCV import cleanly headless;
+# g++: the fused CPU kernels (condt/models/cpu_kernels.cpp) compile on first use, for the CPU the
+# container runs on (not at build time: -march=native would fit the build machine instead)
 RUN apt-get update \
- && apt-get install -y --no-install-recommends git libgl1 libglib2.0-0 curl \
+ && apt-get install -y --no-install-recommends git libgl1 libglib2.0-0 curl g++ \
  && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /app

@@ -181,7 +181,7 @@ def interleaved(fns: dict[str, Callable[[], Any]], reps: int, inner: int,
     return out
 
 
-def bench_train_step(reps: int = 5, inner: int = 10) -> list[Figure]:
+def bench_train_step(reps: int = 9, inner: int = 5) -> list[Figure]:
     from condt.train import Trainer
 
     ds = bench_dataset()
@@ -227,7 +227,7 @@ def _peer_step_flops(peer: ReferencePipeline, batch) -> float:
     return float(fc.get_total_flops())
 
 
-def bench_overhead(reps: int = 5, inner: int = 10) -> list[Figure]:
+def bench_overhead(reps: int = 9, inner: int = 5) -> list[Figure]:
     """ConDT parallel-mode step vs DT step (target <= 1.10, paper 1.23), and the pre-training
     mode's total cost over a paper-length run (100k pre-train + 100k main steps) vs the paper's 1.38."""
     from condt.train import Trainer
@@ -391,12 +391,15 @@ BENCHES = {"train-step": bench_train_step, "overhead": bench_overhead, "eval": b
            "sweep": bench_sweep}
 
 
-def run(which: str, reps: int = 5) -> list[Figure]:
+def run(which: str, reps: int | None = None) -> list[Figure]:
+    """`reps` None: each bench's own default (9 short repetitions for the train steps, whose
+    blocks of 5 steps alternate quickly enough that a slow spell of the machine hits ours and
+    the peer alike; 5 for evaluation and the sweep, whose repetitions take seconds)."""
     names = list(BENCHES) if which == "all" else [which]
     figs: list[Figure] = []
     for name in names:
         fn = BENCHES[name]
-        figs += fn(reps=reps) if "reps" in fn.__code__.co_varnames else fn()
+        figs += fn(reps=reps) if reps is not None and "reps" in fn.__code__.co_varnames else fn()
     return figs
 
 
@@ -411,12 +414,16 @@ def format_table(figs: list[Figure]) -> str:
     return "\n".join(lines)
 
 
-def main(which: str, as_json: bool = False, reps: int = 5) -> int:
+def main(which: str, as_json: bool = False, reps: int | None = None) -> int:
+    from condt.models import kernels
+
+    on = kernels.available()  # built before any timing starts
     figs = run(which, reps=reps)
     if as_json:
         print(json.dumps({"threads": torch.get_num_threads(), "torch": torch.__version__,
-                          "figures": [f.row() for f in figs]}, indent=2))
+                          "cpu_kernels": on, "figures": [f.row() for f in figs]}, indent=2))
     else:
-        print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+        print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, fused CPU kernels "
+              f"{'on' if on else 'off (PyTorch path)'}")
         print(format_table(figs))
     return 0

@@ -151,7 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="speed figures as ratios against a peer measured in the same run")
     p.add_argument("which", choices=["train-step", "overhead", "eval", "sweep", "all"])
-    p.add_argument("--reps", type=int, default=5, help="repetitions (median, min, max reported)")
+    p.add_argument("--reps", type=int, default=None,
+                   help="repetitions (median, min, max reported); default 9 for the train-step "
+                        "figures, 5 for evaluation and the sweep")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=lambda a: __import__("condt.bench", fromlist=["main"]).main(a.which, a.json, a.reps))
 

@@ -4,7 +4,8 @@
 ninja, about 10 s; `make setup` does it ahead, via `main()`) and caches it in torch's extension
 directory (``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``). It is compiled for
 the CPU it runs on (``-march=native``), so the build's name carries a fingerprint of the CPU's
-feature flags: a home directory shared by different machines gets one build per kind of CPU.
+feature flags (a home directory shared by different machines gets one build per kind of CPU)
+and a hash of the source (two checkouts of different versions never load each other's build).
 If the build fails (no compiler, another platform), a warning says why once and every caller
 keeps its plain PyTorch path; ``CONDT_CPU_KERNELS=0`` turns the kernels off outright.
 
@@ -53,7 +54,8 @@ def _load() -> bool:
         if shutil.which("ninja") is None:  # the pip ninja sits beside this interpreter
             os.environ["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])
 
-        load(f"condt_cpu_{_cpu_fingerprint()}", sources=[str(_SOURCE)], is_python_module=False, verbose=False,
+        source_hash = hashlib.sha1(_SOURCE.read_bytes()).hexdigest()[:8]
+        load(f"condt_cpu_{_cpu_fingerprint()}_{source_hash}", sources=[str(_SOURCE)], is_python_module=False, verbose=False,
              extra_cflags=["-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp", "-fno-math-errno",
                            "-fassociative-math", "-fno-signed-zeros", "-fno-trapping-math"], extra_ldflags=["-fopenmp"])
         return hasattr(torch.ops.condt_cpu, "dropout")

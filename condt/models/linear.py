@@ -28,6 +28,12 @@ class _FusedLinear(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, relu: bool,
                 use_kernels: bool) -> torch.Tensor:
+        # parameters in another dtype (fp32 under bf16) are cast here rather than by autograd's
+        # `.to`: the same casts and gradients, two autograd nodes fewer per layer
+        ctx.w_dtype = w.dtype
+        ctx.b_dtype = None if b is None else b.dtype
+        w = w.to(x.dtype)
+        b = None if b is None else b.to(x.dtype)
         y = _POINTWISE(x, w, b, "relu" if relu else "none", [], "")
         ctx.relu = relu
         ctx.kernels = use_kernels and relu and b is not None and kernels.usable(x)
@@ -41,7 +47,7 @@ class _FusedLinear(torch.autograd.Function):
         gb = None
         if ctx.kernels:  # ReLU's backward and the bias gradient in one pass
             g, gb = kernels.relu_grad_bias(g, y)
-            gb = gb.to(w.dtype)
+            gb = gb.to(w.dtype)  # rounded as the bias gradient of the cast bias would be
         elif ctx.relu:
             g = torch.ops.aten.threshold_backward(g, y, 0)
         g2 = g.reshape(-1, g.shape[-1])
@@ -52,6 +58,8 @@ class _FusedLinear(torch.autograd.Function):
             gw = g2.t() @ x.reshape(-1, x.shape[-1])
         if ctx.has_bias and gb is None and ctx.needs_input_grad[2]:
             gb = g2.sum(0)
+        gw = None if gw is None else gw.to(ctx.w_dtype)
+        gb = None if gb is None else gb.to(ctx.b_dtype)
         return gx, gw, gb, None, None
 
 
@@ -64,15 +72,16 @@ def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None, relu
     """F.linear(x, w, b), then ReLU if `relu`; one fused kernel on CPU when `fused` (and, with
     `use_kernels`, ReLU's backward fused with the bias gradient: `condt.models.kernels`)."""
     if fused and fused_available(x):
-        if torch.is_autocast_enabled("cpu"):
-            dt = torch.get_autocast_dtype("cpu")
-            x, w = x.to(dt), w.to(dt)
-            b = None if b is None else b.to(dt)
-        elif x.dtype != w.dtype:  # a low-precision stream, fp32 params
-            w = w.to(x.dtype)
-            b = None if b is None else b.to(x.dtype)
-        if x.dtype == w.dtype and (b is None or b.dtype == w.dtype):
+        autocast = torch.is_autocast_enabled("cpu")
+        if autocast:
+            x = x.to(torch.get_autocast_dtype("cpu"))
+        # the kernel runs in x's dtype: the parameters are cast to it inside (a low-precision
+        # stream with fp32 parameters, or autocast's cast)
+        ok = x.dtype in (torch.float32, torch.bfloat16, torch.float16) and w.is_floating_point()
+        if ok and autocast:
             with torch.autocast("cpu", enabled=False):
                 return _FusedLinear.apply(x.contiguous(), w.contiguous(), b, relu, use_kernels)
+        if ok:
+            return _FusedLinear.apply(x.contiguous(), w.contiguous(), b, relu, use_kernels)
     y = F.linear(x, w, b)
     return F.relu(y) if relu else y

@@ -161,6 +161,8 @@ class _Attention(torch.autograd.Function):
     @staticmethod
     def forward(ctx, q, k, v, mask, p, use_kernels):
         alpha = 1.0 / math.sqrt(q.shape[-1])
+        if q.dtype == torch.bfloat16:  # bf16 bmm is twice as fast on contiguous k and v (k^T, v^T
+            k, v = k.contiguous(), v.contiguous()  # are then plain transposed views); fp32 is not
         probs = torch.baddbmm(mask, q, k.transpose(1, 2), alpha=alpha).softmax(dim=-1)
         drop = None
         ctx.seed = None
@@ -181,7 +183,7 @@ class _Attention(torch.autograd.Function):
         q, k, v, probs, drop, dropped = ctx.saved_tensors
         g = g.contiguous()
         g_v = torch.bmm(dropped.transpose(1, 2), g)
-        g_probs = torch.bmm(g, v.transpose(1, 2).contiguous())
+        g_probs = torch.bmm(g, v.transpose(1, 2) if v.is_contiguous() else v.transpose(1, 2).contiguous())
         if ctx.seed is not None:
             g_probs = kernels.apply_mask(g_probs, ctx.seed, ctx.p)
         elif drop is not None:
