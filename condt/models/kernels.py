@@ -44,20 +44,33 @@ def _cpu_fingerprint() -> str:
     return hashlib.sha1(key.encode()).hexdigest()[:8]
 
 
+# -O3 and -march=native: gcc vectorizes the plain loops for this CPU; reassociating float sums
+# lets it vectorize the reductions too (their order is fixed at compile time, so runs repeat)
+_CFLAGS = ["-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fassociative-math",
+           "-fno-signed-zeros", "-fno-trapping-math"]
+if platform.machine().lower() in ("x86_64", "amd64"):
+    _CFLAGS.append("-mprefer-vector-width=512")  # full AVX-512 registers where there are some
+
+
 @functools.lru_cache(maxsize=1)
 def _load() -> bool:
     if os.environ.get("CONDT_CPU_KERNELS", "1") == "0":
         return False
     try:
-        from torch.utils.cpp_extension import load
+        from torch.utils import cpp_extension
 
         if shutil.which("ninja") is None:  # the pip ninja sits beside this interpreter
             os.environ["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])
-
-        source_hash = hashlib.sha1(_SOURCE.read_bytes()).hexdigest()[:8]
-        load(f"condt_cpu_{_cpu_fingerprint()}_{source_hash}", sources=[str(_SOURCE)], is_python_module=False, verbose=False,
-             extra_cflags=["-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp", "-fno-math-errno",
-                           "-fassociative-math", "-fno-signed-zeros", "-fno-trapping-math"], extra_ldflags=["-fopenmp"])
+        name = f"condt_cpu_{_cpu_fingerprint()}_{hashlib.sha1(_SOURCE.read_bytes()).hexdigest()[:8]}"
+        try:
+            built = (Path(cpp_extension._get_build_directory(name, False)) / f"{name}.so").exists()
+        except Exception:  # noqa: BLE001 - a private helper; only the message depends on it
+            built = True
+        if not built:
+            print("condt: compiling the fused CPU kernels (once per machine and version, about 10 s)",
+                  file=sys.stderr, flush=True)
+        cpp_extension.load(name, sources=[str(_SOURCE)], is_python_module=False, verbose=False,
+                           extra_cflags=_CFLAGS, extra_ldflags=["-fopenmp"])
         return hasattr(torch.ops.condt_cpu, "dropout")
     except Exception as e:  # noqa: BLE001 - any build failure means: use the PyTorch path
         warnings.warn(f"condt: the fused CPU kernels did not build ({type(e).__name__}: "

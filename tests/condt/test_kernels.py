@@ -245,3 +245,21 @@ def test_with_the_kernels_off_training_runs_on_the_pytorch_path():
     env = {**os.environ, "CONDT_CPU_KERNELS": "0"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_a_failed_build_warns_once_and_training_falls_back(tmp_path):
+    """No compiler (CXX points nowhere, and an empty extension cache): one clear warning, and the
+    PyTorch path trains."""
+    code = ("import warnings, torch\nfrom condt.models import kernels\n"
+            "from condt.models.transformer import GPT, GPTConfig\n"
+            "with warnings.catch_warnings(record=True) as w:\n"
+            "    warnings.simplefilter('always')\n"
+            "    assert not kernels.available() and not kernels.available()\n"
+            "msgs = [str(x.message) for x in w if 'fused CPU kernels' in str(x.message)]\n"
+            "assert len(msgs) == 1, msgs\nprint(msgs[0])\n"
+            "m = GPT(GPTConfig(32, 2, 2)).train(); m(torch.randn(2, 5, 32)).sum().backward()\n")
+    env = {**os.environ, "CXX": str(tmp_path / "no-such-compiler"), "TORCH_EXTENSIONS_DIR": str(tmp_path / "ext")}
+    env.pop("CONDT_CPU_KERNELS", None)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "did not build" in out.stdout and "Install g++" in out.stdout
