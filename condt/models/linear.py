@@ -9,9 +9,11 @@ oneDNN's linear applies bias and ReLU inside the GEMM's write-out. Measured here
 The backward is the usual one (ReLU's mask from the saved output), written with plain matmuls;
 with the fused CPU kernels (`condt.models.kernels`) ReLU's backward and the bias gradient are one
 pass.
-Under CPU autocast the inputs are cast to the autocast dtype first, as autocast's own linear
-does, so gradients reach fp32 parameters in fp32. Anywhere the kernel is unavailable (another
-device, a torch without oneDNN, mixed dtypes) this is exactly `F.linear` (+ `F.relu`).
+Under CPU autocast the input is cast to the autocast dtype first, as autocast's own linear does;
+parameters in another dtype than the input (fp32 under autocast or the bf16 stream) are cast
+inside the autograd function, and their gradients leave it in the parameters' dtype. Anywhere
+the kernel is unavailable (another device, a torch without oneDNN) this is exactly `F.linear`
+(+ `F.relu`).
 """
 
 from __future__ import annotations

@@ -41,8 +41,9 @@ class GPTConfig:
     # under CPU autocast, keep the residual stream in the autocast dtype too (LayerNorm and
     # softmax still accumulate in fp32 inside their kernels; parameters stay fp32)
     low_precision_stream: bool = True
-    # CPU: the fused C++ kernels of condt.models.kernels (dropout in one pass with a hashed mask,
-    # ReLU backward + bias gradient); used only where they built. False = the PyTorch ops above
+    # CPU training: the fused C++ kernels of condt.models.kernels (dropout in one pass with a
+    # hashed mask; ReLU's backward + the bias gradient; every residual joint, dropout + add +
+    # LayerNorm, in one pass each way); used only where they built. False = the PyTorch ops
     cpu_kernels: bool = True
 
     def __post_init__(self) -> None:
