@@ -241,15 +241,18 @@ def bench_overhead(reps: int = 9, inner: int = 5) -> list[Figure]:
     res = interleaved({"dt": dt.step, "condt": condt.step, "pre": pre.step,
                         "main": main_after.step}, reps, inner)
     (t_dt, r_dt), (t_c, r_c) = _med(res["dt"]), _med(res["condt"])
-    t_pre, t_main = _med(res["pre"])[0], _med(res["main"])[0]
+    (t_pre, r_pre), (t_main, r_main) = _med(res["pre"]), _med(res["main"])
     total_pre = 100_000 * t_pre + 100_000 * t_main
     total_dt = 100_000 * t_dt
+    # the totals' spread: from the fastest and the slowest repetition of each part
+    range_pre = tuple(100_000 * (a + b) for a, b in zip(r_pre, r_main))
+    range_dt = tuple(100_000 * x for x in r_dt)
     return [
         Figure("ConDT overhead, parallel mode (DT time / ConDT time)", "ms/step", t_c * 1e3,
                t_dt * 1e3, t_dt / t_c, round(1 / 1.10, 3), tuple(x * 1e3 for x in r_c),
                tuple(x * 1e3 for x in r_dt), "paper: ConDT costs 1.23x DT (Table 7)"),
         Figure("ConDT overhead, pre-training mode (DT time / ConDT time)", "s per 100k+100k steps",
-               total_pre, total_dt, total_dt / total_pre, round(1 / 1.38, 3), note=(
+               total_pre, total_dt, total_dt / total_pre, round(1 / 1.38, 3), range_pre, range_dt, note=(
                    f"pre-train step {t_pre * 1e3:.1f} ms, main step {t_main * 1e3:.1f} ms; the paper's"
                    " pre-trained ConDT costs 1.38x DT; target here: no worse than the paper")),
     ]

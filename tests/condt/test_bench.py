@@ -25,6 +25,9 @@ def test_overhead_bench_prints_the_figures_as_json(capsys):
         assert f["ours"] > 0 and f["peer"] > 0
         assert abs(f["ratio"] - f["peer"] / f["ours"]) < 1e-2 * f["ratio"]
         assert f["pass"] == (f["ratio"] >= f["target"])
+        for side in ("ours", "peer"):  # every figure reports its spread, derived totals too
+            lo, hi = f[f"{side}_min_max"]
+            assert 0 < lo <= f[side] <= hi, (f["name"], side, lo, f[side], hi)
     assert figs[0]["target"] == round(1 / 1.10, 3)
 
 
