@@ -86,7 +86,8 @@ def available() -> bool:
 
 
 def usable(*ts: torch.Tensor) -> bool:
-    """The kernels take contiguous CPU float32/bfloat16 tensors of one dtype."""
+    """The kernels take CPU float32/bfloat16 tensors of one dtype (the entry points below make
+    them contiguous), and only once they are built."""
     return (all(t.device.type == "cpu" and t.dtype == ts[0].dtype for t in ts)
             and ts[0].dtype in _DTYPES and available())
 
