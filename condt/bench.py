@@ -18,7 +18,7 @@ import functools
 import json
 import statistics
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, replace
 from typing import Any, Callable
 
@@ -153,15 +153,25 @@ def _countable(model: torch.nn.Module):
             m.fused = f
 
 
-def _train_step_flops(trainer) -> float:
+def _flops(fn: Callable[[], Any], ours: torch.nn.Module | None = None) -> float:
+    """FLOPs that `fn` runs; through our model's fused linears too (`_countable`)."""
     from torch.utils.flop_counter import FlopCounterMode
 
+    with _countable(ours) if ours is not None else nullcontext(), FlopCounterMode(display=False) as fc:
+        fn()
+    return float(fc.get_total_flops())
+
+
+def _train_step_flops(trainer) -> float:
     b = trainer.dt_sampler.sample()
-    with _countable(trainer.model), FlopCounterMode(display=False) as fc:
+
+    def step() -> None:
         pred = trainer.model(b.states, b.actions, b.returns_to_go, b.timesteps, mask=b.mask)
         ((pred - b.actions) ** 2).mean().backward()
+
+    flops = _flops(step, trainer.model)
     trainer.model.zero_grad(set_to_none=True)
-    return float(fc.get_total_flops())
+    return flops
 
 
 def interleaved(fns: dict[str, Callable[[], Any]], reps: int, inner: int,
@@ -220,11 +230,7 @@ def bench_train_step(reps: int = 9, inner: int = 5) -> list[Figure]:
 
 
 def _peer_step_flops(peer: ReferencePipeline, batch) -> float:
-    from torch.utils.flop_counter import FlopCounterMode
-
-    with FlopCounterMode(display=False) as fc:
-        peer.model_step(batch)
-    return float(fc.get_total_flops())
+    return _flops(lambda: peer.model_step(batch))
 
 
 def bench_overhead(reps: int = 9, inner: int = 5) -> list[Figure]:
@@ -299,18 +305,16 @@ def bench_eval(episodes: int = 100, max_steps: int = 100, reps: int = 5) -> list
 
 def _eval_forward_flops(tr, rows: int) -> float:
     """FLOPs of one full-window (K steps) batched evaluation forward."""
-    from torch.utils.flop_counter import FlopCounterMode
-
     m, K = tr.model, tr.cfg.model.context_length
     s = torch.zeros(rows, K, *m.state_shape)
     a = torch.zeros(rows, K, dtype=torch.long) if m.discrete else torch.zeros(rows, K, m.act_dim)
     g, t = torch.zeros(rows, K), torch.zeros(rows, K, dtype=torch.long)
     was = m.training
     m.eval()
-    with torch.inference_mode(), _countable(m), FlopCounterMode(display=False) as fc:
-        m(s, a, g, t, last_only=True)
+    with torch.inference_mode():
+        flops = _flops(lambda: m(s, a, g, t, last_only=True), m)
     m.train(was)
-    return float(fc.get_total_flops())
+    return flops
 
 
 def _policy_inputs(tr):
@@ -366,12 +370,14 @@ def bench_sweep(steps: int = 25, episodes: int = 8, reps: int = 5) -> list[Figur
     with ctx.Pool(2) as two, ctx.Pool(1) as one:
         two.map(_sweep_trial, [("dt", 0, 2, 1, 1)] * 2, chunksize=1)  # warm the workers (imports)
         one.map(_sweep_trial, [("dt", 0, 2, 1, 1)])
+        # mode: (pool, threads per trial, repetitions); the context rows take 3, and the slow
+        # unpinned mode one
+        modes = {"concurrent": (two, 1, reps), "serial": (one, 1, reps), "serial_2t": (one, 2, 3),
+                 "unpinned": (two, 2, 1)}
         for r in range(reps):
-            for mode in times:
-                if (mode == "serial_2t" and r >= 3) or (mode == "unpinned" and r >= 1):
-                    continue  # context rows: 3 repetitions, and one of the slow unpinned mode
-                pool, threads = {"concurrent": (two, 1), "serial": (one, 1), "serial_2t": (one, 2),
-                                 "unpinned": (two, 2)}[mode]
+            for mode, (pool, threads, n) in modes.items():
+                if r >= n:
+                    continue
                 t0 = time.perf_counter()
                 pool.map(_sweep_trial, grid(threads), chunksize=1)
                 times[mode].append(time.perf_counter() - t0)
@@ -402,7 +408,7 @@ def run(which: str, reps: int | None = None) -> list[Figure]:
     figs: list[Figure] = []
     for name in names:
         fn = BENCHES[name]
-        figs += fn(reps=reps) if reps is not None and "reps" in fn.__code__.co_varnames else fn()
+        figs += fn() if reps is None else fn(reps=reps)
     return figs
 
 

@@ -19,7 +19,7 @@
 // A hash of the index, not a stream: any thread can compute any element's mask, and the
 // backward recomputes it instead of storing it.
 //
-// Only contiguous float32 / bfloat16 tensors reach these kernels (kernels.py checks); they run
+// Only contiguous float32 / bfloat16 tensors reach these kernels (each op checks); they run
 // on ATen's intra-op thread pool, so torch.set_num_threads (the sweep's pinning) applies.
 
 #include <ATen/Parallel.h>
@@ -69,6 +69,25 @@ template <> struct Io<uint16_t> {
   static inline void store(uint16_t* p, int64_t i, float v) { p[i] = float_to_bf16(v); }
 };
 
+template <typename T> const T* cptr(const at::Tensor& t) { return reinterpret_cast<const T*>(t.const_data_ptr()); }
+template <typename T> T* mptr(at::Tensor& t) { return reinterpret_cast<T*>(t.mutable_data_ptr()); }
+
+// f(T{}) with T the storage type of t's dtype (float, or uint16_t for bfloat16's bits).
+template <typename F> void by_dtype(const at::Tensor& t, const char* op, F&& f) {
+  if (t.scalar_type() == at::kFloat) {
+    f(float{});
+  } else if (t.scalar_type() == at::kBFloat16) {
+    f(uint16_t{});
+  } else {
+    TORCH_CHECK(false, "condt ", op, ": float32 or bfloat16 only, got ", t.scalar_type());
+  }
+}
+
+void check_like(const at::Tensor& t, const at::Tensor& like, const char* op, const char* name) {
+  TORCH_CHECK(t.is_contiguous() && t.sizes() == like.sizes() && t.scalar_type() == like.scalar_type(),
+              "condt ", op, ": ", name, " must be contiguous, of the same shape and dtype as its partner");
+}
+
 // The inner loops are functions of their own with restrict pointers and by-value scalars: inside
 // the parallel_for lambda, values captured by reference may alias the stores, and gcc then does
 // not vectorize.
@@ -100,6 +119,21 @@ inline void add_row(float* __restrict__ acc, const float* __restrict__ x, int64_
   for (int64_t c = 0; c < n; ++c) acc[c] += x[c];
 }
 
+// Column sums over blocks of `block` rows: body(r0, r1, acc) adds rows [r0, r1) into acc (width
+// floats, zeroed). Threads take whole blocks; the blocks' sums are then added in block order, so
+// `out` is the same bits for any thread count.
+template <typename F>
+void blocked_column_sums(int64_t rows, int64_t block, int64_t width, float* out, const F& body) {
+  const int64_t nblocks = (rows + block - 1) / block;
+  std::vector<float> partial(static_cast<size_t>(nblocks * width), 0.0f);
+  at::parallel_for(0, nblocks, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t blk = begin; blk < end; ++blk)
+      body(blk * block, std::min(rows, (blk + 1) * block), partial.data() + blk * width);
+  });
+  for (int64_t c = 0; c < width; ++c) out[c] = 0.0f;
+  for (int64_t blk = 0; blk < nblocks; ++blk) add_row(out, partial.data() + blk * width, width);
+}
+
 constexpr int64_t kBlock = 512;  // elements per inner block (their keep factors live on the stack)
 
 template <typename T>
@@ -118,58 +152,30 @@ at::Tensor dropout(const at::Tensor& x, int64_t seed, int64_t thr, double scale)
   TORCH_CHECK(x.is_contiguous(), "condt dropout kernel: x must be contiguous");
   TORCH_CHECK(thr >= 0 && thr <= 65536, "condt dropout kernel: threshold out of range");
   auto out = at::empty_like(x);
-  const int64_t n = x.numel();
-  const uint64_t s = static_cast<uint64_t>(seed);
-  if (x.scalar_type() == at::kFloat) {
-    dropout_impl<float>(x.const_data_ptr<float>(), out.mutable_data_ptr<float>(), n, s, thr, scale);
-  } else if (x.scalar_type() == at::kBFloat16) {
-    dropout_impl<uint16_t>(reinterpret_cast<const uint16_t*>(x.const_data_ptr<at::BFloat16>()),
-                           reinterpret_cast<uint16_t*>(out.mutable_data_ptr<at::BFloat16>()), n, s, thr,
-                           static_cast<float>(scale));
-  } else {
-    TORCH_CHECK(false, "condt dropout kernel: float32 or bfloat16 only, got ", x.scalar_type());
-  }
+  by_dtype(x, "dropout", [&](auto tag) {
+    using T = decltype(tag);
+    dropout_impl<T>(cptr<T>(x), mptr<T>(out), x.numel(), static_cast<uint64_t>(seed), thr,
+                    static_cast<float>(scale));
+  });
   return out;
 }
 
-// g, y: (rows, cols) row-major; gx = g where y > 0 else 0; gb[c] = sum_r gx[r, c] in fp32.
-// Threads take blocks of kRows rows (a contiguous stream each); every block writes its own
-// partial sums, added up in block order afterwards, so gb is the same for any thread count.
-template <typename T>
-void relu_grad_bias_impl(const T* __restrict__ g, const T* __restrict__ y, T* __restrict__ gx,
-                         float* __restrict__ gb, int64_t rows, int64_t cols) {
-  constexpr int64_t kRows = 32;
-  const int64_t nblocks = (rows + kRows - 1) / kRows;
-  std::vector<float> partial(static_cast<size_t>(nblocks * cols), 0.0f);
-  at::parallel_for(0, nblocks, 1, [&](int64_t begin, int64_t end) {
-    for (int64_t blk = begin; blk < end; ++blk) {
-      float* acc = partial.data() + blk * cols;
-      const int64_t r1 = std::min(rows, (blk + 1) * kRows);
-      for (int64_t r = blk * kRows; r < r1; ++r) relu_row<T>(g + r * cols, y + r * cols, gx + r * cols, acc, cols);
-    }
-  });
-  for (int64_t c = 0; c < cols; ++c) gb[c] = 0.0f;
-  for (int64_t blk = 0; blk < nblocks; ++blk) add_row(gb, partial.data() + blk * cols, cols);
-}
-
+// g, y: (rows, cols) row-major; gx = g where y > 0 else 0; gb[c] = sum_r gx[r, c] in fp32, over
+// blocks of 32 rows (`blocked_column_sums`: a contiguous stream per thread, thread-count invariant).
 std::tuple<at::Tensor, at::Tensor> relu_grad_bias(const at::Tensor& g, const at::Tensor& y) {
-  TORCH_CHECK(g.is_contiguous() && y.is_contiguous(), "condt relu_grad_bias: contiguous inputs only");
-  TORCH_CHECK(g.sizes() == y.sizes() && g.scalar_type() == y.scalar_type(),
-              "condt relu_grad_bias: g and y must have the same shape and dtype");
+  check_like(y, g, "relu_grad_bias", "y");
+  TORCH_CHECK(g.is_contiguous(), "condt relu_grad_bias: g must be contiguous");
   const int64_t cols = g.size(-1), rows = cols ? g.numel() / cols : 0;
   auto gx = at::empty_like(g);
   auto gb = at::empty({cols}, g.options().dtype(at::kFloat));
-  if (g.scalar_type() == at::kFloat) {
-    relu_grad_bias_impl<float>(g.const_data_ptr<float>(), y.const_data_ptr<float>(),
-                               gx.mutable_data_ptr<float>(), gb.mutable_data_ptr<float>(), rows, cols);
-  } else if (g.scalar_type() == at::kBFloat16) {
-    relu_grad_bias_impl<uint16_t>(reinterpret_cast<const uint16_t*>(g.const_data_ptr<at::BFloat16>()),
-                                  reinterpret_cast<const uint16_t*>(y.const_data_ptr<at::BFloat16>()),
-                                  reinterpret_cast<uint16_t*>(gx.mutable_data_ptr<at::BFloat16>()),
-                                  gb.mutable_data_ptr<float>(), rows, cols);
-  } else {
-    TORCH_CHECK(false, "condt relu_grad_bias: float32 or bfloat16 only, got ", g.scalar_type());
-  }
+  by_dtype(g, "relu_grad_bias", [&](auto tag) {
+    using T = decltype(tag);
+    const T *gp = cptr<T>(g), *yp = cptr<T>(y);
+    T* xp = mptr<T>(gx);
+    blocked_column_sums(rows, 32, cols, mptr<float>(gb), [&](int64_t r0, int64_t r1, float* acc) {
+      for (int64_t r = r0; r < r1; ++r) relu_row<T>(gp + r * cols, yp + r * cols, xp + r * cols, acc, cols);
+    });
+  });
   return {gx, gb};
 }
 
@@ -178,7 +184,7 @@ std::tuple<at::Tensor, at::Tensor> relu_grad_bias(const at::Tensor& g, const at:
 // stored; h = LayerNorm(x_new) * gamma + beta, with mean and rstd (fp32) kept for the backward.
 // The mask is `row_keep`'s, so a row's elements are dropped exactly as `dropout` would drop them.
 // Backward: g_x = g_xnew + LN'(g_h); g_y = drop(g_x); g_gamma, g_beta: column sums of
-// g_h * xhat and g_h, summed per block of rows and then in block order (thread-count invariant).
+// g_h * xhat and g_h (`blocked_column_sums`, thread-count invariant).
 
 template <typename T>
 void ln_fwd_row(const T* __restrict__ x, const T* __restrict__ y, const float* __restrict__ keep,
@@ -241,88 +247,59 @@ void ln_fwd_impl(const T* x, const T* y, const float* gamma, const float* beta, 
   });
 }
 
+// g_gamma and g_beta side by side: sums[0:D] and sums[D:2D].
 template <typename T>
 void ln_bwd_impl(const T* gxn, const T* gh, const T* xn, const float* gamma, const float* mean, const float* rstd,
-                 T* gx, T* gy, float* ggamma, float* gbeta, int64_t rows, int64_t D, uint64_t seed, uint32_t thr,
-                 float scale) {
-  const int64_t nblocks = (rows + kLnRows - 1) / kLnRows;
-  std::vector<float> partial(static_cast<size_t>(2 * nblocks * D), 0.0f);
-  at::parallel_for(0, nblocks, 1, [&](int64_t begin, int64_t end) {
-    std::vector<float> keep(static_cast<size_t>(D)), xhat(static_cast<size_t>(D)), dxhat(static_cast<size_t>(D));
-    for (int64_t blk = begin; blk < end; ++blk) {
-      float* pg = partial.data() + 2 * blk * D;
-      float* pb = pg + D;
-      const int64_t r1 = std::min(rows, (blk + 1) * kLnRows);
-      for (int64_t r = blk * kLnRows; r < r1; ++r) {
-        const int64_t o = r * D;
-        row_keep(keep.data(), o, D, seed, thr, scale);
-        ln_bwd_row<T>(gxn ? gxn + o : nullptr, gh + o, xn + o, keep.data(), gamma, mean[r], rstd[r],
-                      gx ? gx + o : nullptr, gy + o, pg, pb, xhat.data(), dxhat.data(), D);
-      }
+                 T* gx, T* gy, float* sums, int64_t rows, int64_t D, uint64_t seed, uint32_t thr, float scale) {
+  blocked_column_sums(rows, kLnRows, 2 * D, sums, [&](int64_t r0, int64_t r1, float* acc) {
+    thread_local std::vector<float> scratch;  // keep, xhat, dxhat: once per thread, not per block
+    scratch.resize(static_cast<size_t>(3 * D));
+    float *keep = scratch.data(), *xhat = keep + D, *dxhat = xhat + D;
+    for (int64_t r = r0; r < r1; ++r) {
+      const int64_t o = r * D;
+      row_keep(keep, o, D, seed, thr, scale);
+      ln_bwd_row<T>(gxn ? gxn + o : nullptr, gh + o, xn + o, keep, gamma, mean[r], rstd[r],
+                    gx ? gx + o : nullptr, gy + o, acc, acc + D, xhat, dxhat, D);
     }
   });
-  for (int64_t d = 0; d < D; ++d) ggamma[d] = gbeta[d] = 0.0f;
-  for (int64_t blk = 0; blk < nblocks; ++blk) {
-    add_row(ggamma, partial.data() + 2 * blk * D, D);
-    add_row(gbeta, partial.data() + 2 * blk * D + D, D);
-  }
-}
-
-template <typename T> const T* cptr(const at::Tensor& t) { return reinterpret_cast<const T*>(t.const_data_ptr()); }
-template <typename T> T* mptr(at::Tensor& t) { return reinterpret_cast<T*>(t.mutable_data_ptr()); }
-
-void check_stream(const at::Tensor& t, const at::Tensor& like, const char* name) {
-  TORCH_CHECK(t.is_contiguous() && t.sizes() == like.sizes() && t.scalar_type() == like.scalar_type(),
-              "condt add_dropout_ln: ", name, " must be contiguous, of y's shape and dtype");
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> add_dropout_ln(
     const std::optional<at::Tensor>& x, const at::Tensor& y, int64_t seed, int64_t thr, double scale,
     const at::Tensor& gamma, const at::Tensor& beta, double eps) {
   TORCH_CHECK(y.is_contiguous() && y.dim() >= 1, "condt add_dropout_ln: y must be contiguous");
-  if (x) check_stream(*x, y, "x");
+  if (x) check_like(*x, y, "add_dropout_ln", "x");
   const int64_t D = y.size(-1), rows = D ? y.numel() / D : 0;
   TORCH_CHECK(gamma.scalar_type() == at::kFloat && beta.scalar_type() == at::kFloat && gamma.is_contiguous() &&
                   beta.is_contiguous() && gamma.numel() == D && beta.numel() == D,
               "condt add_dropout_ln: gamma and beta must be contiguous float32 of size ", D);
   auto xn = at::empty_like(y), h = at::empty_like(y);
   auto mean = at::empty({rows}, y.options().dtype(at::kFloat)), rstd = at::empty({rows}, y.options().dtype(at::kFloat));
-  const uint64_t s = static_cast<uint64_t>(seed);
-  if (y.scalar_type() == at::kFloat) {
-    ln_fwd_impl<float>(x ? cptr<float>(*x) : nullptr, cptr<float>(y), cptr<float>(gamma), cptr<float>(beta),
-                       mptr<float>(xn), mptr<float>(h), mptr<float>(mean), mptr<float>(rstd), rows, D, s, thr,
-                       scale, eps);
-  } else if (y.scalar_type() == at::kBFloat16) {
-    ln_fwd_impl<uint16_t>(x ? cptr<uint16_t>(*x) : nullptr, cptr<uint16_t>(y), cptr<float>(gamma),
-                          cptr<float>(beta), mptr<uint16_t>(xn), mptr<uint16_t>(h), mptr<float>(mean),
-                          mptr<float>(rstd), rows, D, s, thr, scale, eps);
-  } else {
-    TORCH_CHECK(false, "condt add_dropout_ln: float32 or bfloat16 only, got ", y.scalar_type());
-  }
+  by_dtype(y, "add_dropout_ln", [&](auto tag) {
+    using T = decltype(tag);
+    ln_fwd_impl<T>(x ? cptr<T>(*x) : nullptr, cptr<T>(y), cptr<float>(gamma), cptr<float>(beta), mptr<T>(xn),
+                   mptr<T>(h), mptr<float>(mean), mptr<float>(rstd), rows, D, static_cast<uint64_t>(seed), thr,
+                   static_cast<float>(scale), static_cast<float>(eps));
+  });
   return {xn, h, mean, rstd};
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> add_dropout_ln_backward(
     const std::optional<at::Tensor>& g_xn, const at::Tensor& g_h, const at::Tensor& xn, const at::Tensor& mean,
     const at::Tensor& rstd, const at::Tensor& gamma, int64_t seed, int64_t thr, double scale, bool need_gx) {
-  check_stream(g_h, xn, "g_h");
-  if (g_xn) check_stream(*g_xn, xn, "g_x_new");
+  check_like(g_h, xn, "add_dropout_ln_backward", "g_h");
+  if (g_xn) check_like(*g_xn, xn, "add_dropout_ln_backward", "g_x_new");
   const int64_t D = xn.size(-1), rows = D ? xn.numel() / D : 0;
   auto gy = at::empty_like(xn);
   at::Tensor gx = need_gx ? at::empty_like(xn) : at::Tensor();
-  auto gg = at::empty({D}, xn.options().dtype(at::kFloat)), gb = at::empty({D}, xn.options().dtype(at::kFloat));
-  const uint64_t s = static_cast<uint64_t>(seed);
-  if (xn.scalar_type() == at::kFloat) {
-    ln_bwd_impl<float>(g_xn ? cptr<float>(*g_xn) : nullptr, cptr<float>(g_h), cptr<float>(xn), cptr<float>(gamma),
-                       cptr<float>(mean), cptr<float>(rstd), need_gx ? mptr<float>(gx) : nullptr, mptr<float>(gy),
-                       mptr<float>(gg), mptr<float>(gb), rows, D, s, thr, scale);
-  } else {
-    ln_bwd_impl<uint16_t>(g_xn ? cptr<uint16_t>(*g_xn) : nullptr, cptr<uint16_t>(g_h), cptr<uint16_t>(xn),
-                          cptr<float>(gamma), cptr<float>(mean), cptr<float>(rstd),
-                          need_gx ? mptr<uint16_t>(gx) : nullptr, mptr<uint16_t>(gy), mptr<float>(gg),
-                          mptr<float>(gb), rows, D, s, thr, scale);
-  }
-  return {gx, gy, gg, gb};
+  auto sums = at::empty({2, D}, xn.options().dtype(at::kFloat));  // g_gamma, g_beta
+  by_dtype(xn, "add_dropout_ln_backward", [&](auto tag) {
+    using T = decltype(tag);
+    ln_bwd_impl<T>(g_xn ? cptr<T>(*g_xn) : nullptr, cptr<T>(g_h), cptr<T>(xn), cptr<float>(gamma),
+                   cptr<float>(mean), cptr<float>(rstd), need_gx ? mptr<T>(gx) : nullptr, mptr<T>(gy),
+                   mptr<float>(sums), rows, D, static_cast<uint64_t>(seed), thr, static_cast<float>(scale));
+  });
+  return {gx, gy, sums[0], sums[1]};
 }
 
 }  // namespace

@@ -71,27 +71,20 @@ def dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
 class Dropout(nn.Module):
     """`nn.Dropout` with the cheap mask on CPU (`fast=False`, or any other device: torch's own).
 
-    With `use_kernels` (and the kernels built, `condt.models.kernels`) the CPU path is one fused
-    pass whose mask is a hash of a seed drawn from torch's generator: same rate, no stored mask.
-    """
+    Where the fused CPU kernels run (`condt.models.kernels`), the GPT's dropouts are not these
+    modules but part of its residual joints (`GPT._fused_blocks`)."""
 
-    def __init__(self, p: float = 0.1, fast: bool = True, use_kernels: bool = True) -> None:
+    def __init__(self, p: float = 0.1, fast: bool = True) -> None:
         super().__init__()
         if not 0.0 <= p < 1.0:
             raise ValueError(f"dropout probability must be in [0, 1), got {p}")
         self.p = float(p)
         self.fast = fast
-        self.use_kernels = use_kernels
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.fast and x.device.type == "cpu":  # on GPUs torch's dropout is already cheap
-            if self.training and self.p > 0 and self.use_kernels:
-                from condt.models import kernels
-
-                if kernels.usable(x):
-                    return kernels.dropout(x, self.p)
             return dropout(x, self.p, self.training)
         return nn.functional.dropout(x, self.p, self.training)
 
     def extra_repr(self) -> str:
-        return f"p={self.p}, fast={self.fast}, use_kernels={self.use_kernels}"
+        return f"p={self.p}, fast={self.fast}"

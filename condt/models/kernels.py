@@ -9,9 +9,10 @@ and a hash of the source (two checkouts of different versions never load each ot
 If the build fails (no compiler, another platform), a warning says why once and every caller
 keeps its plain PyTorch path; ``CONDT_CPU_KERNELS=0`` turns the kernels off outright.
 
-What the kernels compute is described in the C++ file. The autograd-aware entry points the
-model uses are `dropout`, `apply_mask` (attention's weights), `relu_grad_bias` (in
-`condt.models.linear`'s backward) and `add_dropout_layer_norm` (the GPT's residual joints).
+What the kernels compute is described in the C++ file. The entry points the model uses are
+`apply_mask` (attention's weights, forward and backward), `relu_grad_bias` (in
+`condt.models.linear`'s backward) and `add_dropout_layer_norm` (an autograd function: the GPT's
+residual joints, which hold every other dropout of the GPT).
 """
 
 from __future__ import annotations
@@ -101,22 +102,6 @@ def apply_mask(x: torch.Tensor, seed: int, p: float) -> torch.Tensor:
     """x times the scale mask of (seed, p), no autograd: the forward and the backward alike."""
     return torch.ops.condt_cpu.dropout(x.contiguous(), seed, round(p * 65536),
                                        1.0 / (1.0 - effective_p(p)))
-
-
-class _Dropout(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, x: torch.Tensor, p: float) -> torch.Tensor:
-        ctx.seed, ctx.p = draw_seed(), p
-        return apply_mask(x, ctx.seed, p)
-
-    @staticmethod
-    def backward(ctx, g: torch.Tensor):
-        return apply_mask(g, ctx.seed, ctx.p), None
-
-
-def dropout(x: torch.Tensor, p: float) -> torch.Tensor:
-    """Training-mode inverted dropout in one pass; the mask is recomputed, never stored."""
-    return _Dropout.apply(x, p)
 
 
 class _AddDropoutLayerNorm(torch.autograd.Function):

@@ -48,8 +48,7 @@ class _FusedLinear(torch.autograd.Function):
         x, w, y = ctx.saved_tensors
         gb = None
         if ctx.kernels:  # ReLU's backward and the bias gradient in one pass
-            g, gb = kernels.relu_grad_bias(g, y)
-            gb = gb.to(w.dtype)  # rounded as the bias gradient of the cast bias would be
+            g, gb = kernels.relu_grad_bias(g, y)  # gb in fp32, cast to the bias's dtype below
         elif ctx.relu:
             g = torch.ops.aten.threshold_backward(g, y, 0)
         g2 = g.reshape(-1, g.shape[-1])

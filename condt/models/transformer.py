@@ -83,7 +83,7 @@ class CausalSelfAttention(nn.Module):
         self.fused = cfg.fused_linear
         self.c_attn = nn.Linear(cfg.n_embd, 3 * cfg.n_embd)  # fused q, k, v
         self.c_proj = nn.Linear(cfg.n_embd, cfg.n_embd)
-        self.resid_drop = Dropout(cfg.dropout, cfg.fast_dropout, cfg.cpu_kernels)
+        self.resid_drop = Dropout(cfg.dropout, cfg.fast_dropout)
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None,
                 queries: slice | None = None, resid_dropout: bool = True) -> torch.Tensor:
@@ -203,7 +203,7 @@ class MLP(nn.Module):
         self.relu = cfg.activation == "relu"
         self.act = nn.ReLU() if self.relu else nn.GELU()
         self.c_proj = nn.Linear(inner, cfg.n_embd)
-        self.drop = Dropout(cfg.dropout, cfg.fast_dropout, cfg.cpu_kernels)
+        self.drop = Dropout(cfg.dropout, cfg.fast_dropout)
         self.fused = cfg.fused_linear
         self.use_kernels = cfg.cpu_kernels
 
@@ -242,7 +242,7 @@ class GPT(nn.Module):
     def __init__(self, cfg: GPTConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        self.drop = Dropout(cfg.dropout, cfg.fast_dropout, cfg.cpu_kernels)  # GPT-2's embd_pdrop on the input embeddings
+        self.drop = Dropout(cfg.dropout, cfg.fast_dropout)  # GPT-2's embd_pdrop on the input embeddings
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
         self.ln_f = nn.LayerNorm(cfg.n_embd)
         self.apply(_init_weights)

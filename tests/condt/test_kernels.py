@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 
 from condt.models import kernels
-from condt.models.dropout import Dropout, effective_p
+from condt.models.dropout import effective_p
 from condt.models.transformer import GPT, GPTConfig, _Attention
 
 needs_kernels = pytest.mark.skipif(not kernels.available(), reason="the CPU kernels did not build")
@@ -79,9 +79,11 @@ def test_kernel_dropout_is_x_times_its_mask_and_its_gradient_is_the_mask(dtype):
     kept = _mask(x.shape, 99, 0.3) != 0
     scale = 1 / (1 - effective_p(0.3))  # in fp32, rounded once with the product
     assert torch.equal(y, torch.where(kept, x.float() * scale, 0.0).to(dtype))
+    # the GPT's dropouts live in its residual joints: with no residual, x_new is dropout(x)
     xr = x.clone().requires_grad_()
+    ln = torch.nn.LayerNorm(x.shape[-1])
     torch.manual_seed(5)
-    out = kernels.dropout(xr, 0.3)
+    out, _ = kernels.add_dropout_layer_norm(None, xr, ln, 0.3)
     torch.manual_seed(5)
     seed = kernels.draw_seed()
     assert torch.equal(out, kernels.apply_mask(x, seed, 0.3))
@@ -90,8 +92,9 @@ def test_kernel_dropout_is_x_times_its_mask_and_its_gradient_is_the_mask(dtype):
 
 
 @needs_kernels
-def test_kernel_dropout_module_follows_the_torch_seed():
-    d = Dropout(0.1).train()
+def test_kernel_dropout_follows_the_torch_seed():
+    ln = torch.nn.LayerNorm(128)
+    d = lambda x: kernels.add_dropout_layer_norm(None, x, ln, 0.1)[0]  # noqa: E731
     x = torch.randn(64, 59, 128)
     torch.manual_seed(3)
     a = d(x)
