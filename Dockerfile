@@ -26,12 +26,14 @@ WORKDIR /app
 RUN if [ -n "$TORCH_INDEX_URL" ]; then \
       pip install "torch==${TORCH_VERSION}" --index-url "$TORCH_INDEX_URL"; \
     else pip install "torch==${TORCH_VERSION}"; fi
-COPY pyproject.toml README.md ./
+# every other package at the version of the lock that `make` installs (requirements.lock)
+RUN pip install "uv==0.13.15"
+COPY pyproject.toml README.md requirements.lock ./
 COPY condt ./condt
 COPY service ./service
 COPY worker ./worker
 COPY dashboard ./dashboard
-RUN pip install ".[postgres,atari,adroit]"
+RUN uv pip install --system --no-cache -c requirements.lock ".[postgres,atari,adroit]"
 
 VOLUME ["/data"]
 EXPOSE 8000

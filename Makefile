@@ -1,21 +1,38 @@
 # The README's two commands live here: `make demo` and `make test`.
 SHELL := /bin/bash
+PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
-PIP := $(VENV)/bin/pip
+UV := $(VENV)/bin/uv
+# Everything `make` installs comes from this lock (exact versions and hashes), made by `make lock`
+# from pyproject.toml. torch is the one package outside it (see TORCH).
+LOCK := requirements.lock
+LOCK_EXTRAS := dev atari adroit bench postgres
+LOCK_PYTHON := 3.11
+UV_VERSION := 0.13.15
+# torch==2.13.0 is the CPU build on this machine kind's disk (pip's find-links); any other spec
+# pulls a multi-GB CUDA build. On a GPU machine, install your torch into .venv before `make`.
+TORCH ?= torch==2.13.0
 export CONDT_HOME ?= $(CURDIR)/.condt
 export HF_HUB_OFFLINE := 1
 export MLFLOW_DISABLE_TELEMETRY := true
 export RAY_USAGE_STATS_ENABLED := 0
+export UV_NO_PROGRESS := 1
 
-.PHONY: setup demo test bench lint clean
+.PHONY: setup demo test test-latest bench lock clean
 
-# torch==2.13.0 first: it is the CPU build on this machine's disk; any other spec pulls CUDA (GBs).
-$(VENV)/.installed: pyproject.toml
-	test -x $(PY) || python3 -m venv $(VENV)
-	$(PIP) install -q -U pip setuptools wheel
-	$(PY) -c "import torch" 2>/dev/null || $(PIP) install -q torch==2.13.0
-	$(PIP) install -q -e ".[dev,atari,adroit]"
+# uv installs the lock (no resolution, every hash checked); pip, which reads this machine's pip
+# configuration, installs torch and uv itself.
+$(VENV)/.installed: pyproject.toml $(LOCK)
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -c 'import sys; v = "%d.%d" % sys.version_info[:2]; v == "$(LOCK_PYTHON)" or print( \
+	  f"make: warning: $(LOCK) was made for Python $(LOCK_PYTHON), this is {v}; if the install " \
+	  "fails, run `make lock` with this Python", file=sys.stderr)'
+	$(PY) -m pip install -q "uv==$(UV_VERSION)"
+	$(UV) pip install -q --python $(PY) --no-deps --require-hashes -r $(LOCK)
+	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q "$(TORCH)"
+	$(UV) pip install -q --python $(PY) --no-deps --no-build-isolation -e .
+	$(UV) pip check --python $(PY)
 	# the fused CPU kernels (condt/models/cpu_kernels.cpp), built once here rather than in the
 	# first train step; without a compiler this says so and training uses the PyTorch path
 	$(PY) -c "from condt.models import kernels; kernels.main()"
@@ -30,8 +47,38 @@ test: setup
 	$(PY) -m pytest -q
 
 bench: setup
-	$(PY) -c "import transformers" 2>/dev/null || $(PIP) install -q -e ".[bench]"
 	$(VENV)/bin/condt bench all
 
+# Regenerate the lock from pyproject.toml: the newest versions its ranges allow today, resolved
+# for CPython $(LOCK_PYTHON) on Linux with torch fixed to $(TORCH) (its CPU build, so no CUDA wheels).
+# uv reads pip's find-links (where the CPU torch wheel lies) only when told, so it is passed on.
+lock: setup
+	links=$$($(PY) -m pip config get global.find-links 2>/dev/null); \
+	echo "$(TORCH)" > $(VENV)/torch-constraint.txt; \
+	$(UV) pip compile pyproject.toml $(addprefix --extra ,$(LOCK_EXTRAS)) \
+	  --python-version $(LOCK_PYTHON) --python-platform x86_64-manylinux_2_28 \
+	  $${links:+--find-links $$links} -c $(VENV)/torch-constraint.txt --no-emit-package torch \
+	  --generate-hashes --upgrade --custom-compile-command "make lock" -o $(LOCK)
+
+# The canary: the newest versions pyproject allows (torch kept at $(TORCH)), in a scratch venv,
+# through the whole suite. Run it before `make lock`, and whenever an upstream release may have
+# broken something; it prints what differs from the lock first.
+LATEST := .venv-latest
+test-latest: setup
+	rm -rf $(LATEST)
+	$(PYTHON) -m venv $(LATEST)
+	$(LATEST)/bin/python -m pip install -q "$(TORCH)"
+	$(UV) pip install -q --python $(LATEST)/bin/python -e ".[$(subst $(space),$(comma),$(LOCK_EXTRAS))]"
+	$(UV) pip check --python $(LATEST)/bin/python
+	@echo "test-latest: newest versions that differ from $(LOCK) (< lock, > newest):"
+	@diff <(sed -n 's/^\([A-Za-z0-9._-]*==[^ ]*\).*/\1/p' $(LOCK) | tr 'A-Z_' 'a-z-' | sort) \
+	      <($(UV) pip freeze -q --python $(LATEST)/bin/python --exclude-editable | grep -v '^torch==' | \
+	        tr 'A-Z_' 'a-z-' | sort) && echo "  none" || true
+	$(LATEST)/bin/python -c "from condt.models import kernels; kernels.main()"
+	$(LATEST)/bin/python -m pytest -q
+
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) $(LATEST) .pytest_cache
+
+comma := ,
+space := $() $()

@@ -1,4 +1,4 @@
-"""Timing of full-size hopper generation: medium, medium-replay, medium-expert (issue 3 target:
+"""Timing of full-size hopper generation: medium, medium-replay, medium-expert (the target:
 all three at 1M transitions each in <= 15 minutes on 2 cores).
 
     CONDT_HOME=/tmp/condt-bench .venv/bin/python benchmarks/data_generate_hopper.py [--transitions N]

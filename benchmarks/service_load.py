@@ -13,7 +13,12 @@ request rate and the errors, and stops the server.
 
 Without --busy the scheduler is off (CONDT_SCHEDULER=0): the numbers are the API's own. With
 --busy the sweep really runs (the embedded Ray trains two runs at a time on this machine's two
-cores), so the API competes with training for CPU, as it does in use.
+cores), so the API competes with training for CPU, as it does in use. --busy measures two
+controllers one after the other: the scheduler in its own process (`condt serve`'s default) and,
+as the peer, in a thread of the API's process (CONDT_SCHEDULER_PROCESS=0). Each line gives the
+latencies and the training throughput meanwhile (steps/s summed over the sweep's runs).
+
+    .venv/bin/python benchmarks/service_load.py --busy --scheduler process   # one of the two
 """
 
 from __future__ import annotations
@@ -53,10 +58,12 @@ def _get(url: str, body: dict | None = None) -> dict:
         return json.loads(resp.read())
 
 
-def start_server(home: Path, busy: bool) -> tuple[subprocess.Popen, str]:
+def start_server(home: Path, busy: bool, scheduler: str = "process") -> tuple[subprocess.Popen, str]:
     port = _free_port()
     env = {**os.environ, "CONDT_HOME": str(home), "CONDT_SCHEDULER": "1" if busy else "0",
-           "RAY_AUTH_MODE": "disabled", "RAY_USAGE_STATS_ENABLED": "0",
+           "CONDT_SCHEDULER_PROCESS": "1" if scheduler == "process" else "0",
+           "CONDT_DATABASE_URL": f"sqlite:///{home / f'service-{scheduler}.db'}",
+           "RAY_USAGE_STATS_ENABLED": "0",
            "MLFLOW_DISABLE_TELEMETRY": "true"}
     env.pop("RAY_ADDRESS", None)
     env.pop("CONDT_API_TOKEN", None)
@@ -135,14 +142,49 @@ async def load(url: str, clients: int, seconds: float, interval: float) -> dict:
             "mean_ms": round(1000 * statistics.fmean(lat), 1) if lat else None}
 
 
+def measure(home: Path, args: argparse.Namespace, scheduler: str) -> dict:
+    """One controller: submit the sweep, poll it with the clients, note the training meanwhile."""
+    proc, url = start_server(home, args.busy, scheduler)
+    try:
+        sweep = _get(f"{url}/api/sweeps", {
+            "name": "load test", "variants": ["dt", "dt_rot", "dt_prod", "condt_wo_prod", "condt"],
+            "datasets": ["hopper-medium"], "seeds": [0, 1, 2, 3], "config": CONFIG})
+        target = f"{url}/api/sweeps/{sweep['id']}"
+        if args.busy:  # until both trials train, so the window sees steady training
+            deadline = time.monotonic() + 120
+            while (sum(r["status"] == "running" and r["step"] > 0 for r in _get(target)["runs"]) < 2
+                   and time.monotonic() < deadline):
+                time.sleep(1)
+        size = len(urllib.request.urlopen(target).read())
+        print(f"polling {target} ({len(sweep['runs'])} runs, {size} bytes) with {args.clients} "
+              f"clients for {args.seconds:.0f} s, {args.interval:g} s between polls"
+              f"{f', sweep training, scheduler in a {scheduler}' if args.busy else ''} ...", flush=True)
+        steps_before, t_before = sum(r["step"] for r in _get(target)["runs"]), time.monotonic()
+        result = asyncio.run(load(target, args.clients, args.seconds, args.interval))
+        t0 = time.perf_counter()
+        final = _get(target)
+        result["after_load_ms"] = round(1000 * (time.perf_counter() - t0), 1)
+        steps = sum(r["step"] for r in final["runs"]) - steps_before
+    finally:
+        stop_server(proc)
+    return result | {"busy": args.busy, "scheduler": scheduler if args.busy else None,
+                     "response_bytes": size, "sweep_status_after": final["status"],
+                     "runs_progressed": sum(1 for r in final["runs"] if r["step"] > 0),
+                     "train_steps_per_s": round(steps / (time.monotonic() - t_before), 1)}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--clients", type=int, default=200)
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--interval", type=float, default=1.0, help="seconds between a client's polls")
     parser.add_argument("--busy", action="store_true", help="let the sweep train on Ray meanwhile")
+    parser.add_argument("--scheduler", choices=["process", "thread", "both"], default="both",
+                        help="with --busy: where the scheduler runs (both: ours, then the peer)")
     args = parser.parse_args()
 
+    modes = (["process", "thread"] if args.scheduler == "both" else [args.scheduler]) if args.busy else ["-"]
+    results = []
     with tempfile.TemporaryDirectory(prefix="condt-load-") as tmp:
         home = Path(tmp)
         if args.busy:  # a small real dataset for the sweep to train on
@@ -153,28 +195,20 @@ def main() -> int:
             ds = rollout_dataset()
             ds.source = "generated:load-benchmark"
             save_dataset(ds)
-        proc, url = start_server(home, args.busy)
-        try:
-            sweep = _get(f"{url}/api/sweeps", {
-                "name": "load test", "variants": ["dt", "dt_rot", "dt_prod", "condt_wo_prod", "condt"],
-                "datasets": ["hopper-medium"], "seeds": [0, 1, 2, 3], "config": CONFIG})
-            target = f"{url}/api/sweeps/{sweep['id']}"
-            size = len(urllib.request.urlopen(target).read())
-            print(f"polling {target} ({len(sweep['runs'])} runs, {size} bytes) with {args.clients} "
-                  f"clients for {args.seconds:.0f} s, {args.interval:g} s between polls"
-                  f"{', sweep training' if args.busy else ''} ...", flush=True)
-            result = asyncio.run(load(target, args.clients, args.seconds, args.interval))
-            t0 = time.perf_counter()
-            final = _get(target)
-            result["after_load_ms"] = round(1000 * (time.perf_counter() - t0), 1)
-        finally:
-            stop_server(proc)
-    result |= {"busy": args.busy, "response_bytes": size, "sweep_status_after": final["status"],
-               "runs_progressed": sum(1 for r in final["runs"] if r["step"] > 0)}
-    print(f"p50 {result['p50_ms']} ms  p90 {result['p90_ms']} ms  p99 {result['p99_ms']} ms  "
-          f"max {result['max_ms']} ms  |  {result['rps']} req/s, {result['ok']} ok, "
-          f"errors: {result['errors'] or 'none'}")
-    print(json.dumps(result))
+        for mode in modes:
+            result = measure(home, args, mode)
+            results.append(result)
+            where = f"scheduler in a {mode}: " if args.busy else ""
+            training = f"  |  training {result['train_steps_per_s']} steps/s" if args.busy else ""
+            print(f"{where}p50 {result['p50_ms']} ms  p90 {result['p90_ms']} ms  p99 {result['p99_ms']} ms  "
+                  f"max {result['max_ms']} ms  |  {result['rps']} req/s, {result['ok']} ok, "
+                  f"errors: {result['errors'] or 'none'}{training}", flush=True)
+    if len(results) == 2:
+        ours, peer = results
+        print(f"process vs thread: p99 {peer['p99_ms'] / ours['p99_ms']:.1f}x lower, training "
+              f"throughput {ours['train_steps_per_s'] / peer['train_steps_per_s']:.2f}x")
+    for result in results:
+        print(json.dumps(result))
     return 0
 
 

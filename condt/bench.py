@@ -1,4 +1,4 @@
-"""Speed measurements as ratios against a peer measured in the same run (issue 6).
+"""Speed measurements as ratios against a peer measured in the same run.
 
 `condt bench train-step|overhead|eval|sweep|all [--json]`. Every figure is the median of
 `--reps` repetitions, with min and max; `ratio` is a speed-up (higher is better).

@@ -84,8 +84,7 @@ def cmd_presets(args: argparse.Namespace) -> int:
 def cmd_serve(args: argparse.Namespace) -> int:
     from service.server import serve
 
-    serve(args.host, args.port)
-    return 0
+    return serve(args.host, args.port)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

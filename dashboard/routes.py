@@ -27,7 +27,15 @@ from service.api.deps import get_session
 HERE = Path(__file__).resolve().parent
 STATIC = HERE / "static"
 STATIC_FILES = {"dashboard.css": "text/css", "dashboard.js": "text/javascript"}
-templates = Jinja2Templates(directory=str(HERE / "templates"))
+
+
+def _controller_problem(request: Request) -> dict[str, Any]:
+    """Every page says so when runs cannot start (Ray unreachable, the scheduler failed)."""
+    scheduler = getattr(request.app.state, "scheduler", None)
+    return {"controller_problem": scheduler.problem() if scheduler is not None else None}
+
+
+templates = Jinja2Templates(directory=str(HERE / "templates"), context_processors=[_controller_problem])
 templates.env.filters.update(fmt=tables.fmt, fmt_p=tables.fmt_p, label=figures.variant_label,
                              source=tables.describe_source)
 templates.env.globals.update(VARIANT_LABELS=VARIANT_LABELS, TABLE_TITLES=paper.TABLE_TITLES,

@@ -1,14 +1,15 @@
 """The composition root of the web app: API routers, the dashboard's router, the scheduler.
 
 `create_app()` reads the settings (`service.core.config`), opens the database, and on startup
-starts the scheduler thread (which starts or joins Ray); on shutdown it stops it. The dashboard
+starts the scheduler (a child process for `condt serve`, a thread in tests), which starts or
+joins Ray; on shutdown it stops it. The dashboard
 mounts its pages with its own router and reads through `service.queries`.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
@@ -21,6 +22,7 @@ from service.core.config import get_settings
 from service.db import Database
 from service.queries import Conflict, NotFound
 from service.scheduler import Scheduler
+from service.scheduler_process import SchedulerProcess
 
 log = logging.getLogger("condt.service")
 
@@ -36,7 +38,12 @@ def _dashboard_router():
     return router
 
 
-def create_app(*, scheduler: bool | None = None) -> FastAPI:
+def create_app(*, scheduler: bool | None = None, scheduler_process: bool = False,
+               on_fatal: Callable[[str], None] | None = None, log_level: str = "info") -> FastAPI:
+    """With `scheduler_process` the scheduler runs in a child process (`condt serve`: the API
+    stays responsive while Ray trains, see `service.scheduler_process`), else in a thread of
+    this one (tests, embedding). `on_fatal(message)` is called when the scheduler cannot run at
+    all, e.g. the embedded Ray did not start; `condt serve` then exits with the message."""
     settings = get_settings()
     db = Database(settings.resolved_database_url())
     run_scheduler = settings.scheduler if scheduler is None else scheduler
@@ -44,7 +51,12 @@ def create_app(*, scheduler: bool | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         db.create_all()
-        app.state.scheduler = Scheduler(db, settings) if run_scheduler else None
+        if not run_scheduler:
+            app.state.scheduler = None
+        elif scheduler_process:
+            app.state.scheduler = SchedulerProcess(db, on_fatal, log_level)
+        else:
+            app.state.scheduler = Scheduler(db, settings, on_fatal=on_fatal)
         if app.state.scheduler is not None:
             app.state.scheduler.start()
         try:

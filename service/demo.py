@@ -67,7 +67,8 @@ def _find_demo_sweep(base: str, seeds: list[int]) -> dict[str, Any] | None:
 
 def _drive(base: str, server, steps: int, seeds: list[int], token: str | None) -> None:
     if not _wait_until_up(base, server):
-        print("demo: the server did not come up; see the log above", file=sys.stderr)
+        if not server.should_exit:  # else the main thread says why it stopped
+            print("demo: the server did not come up; see the log above", file=sys.stderr)
         return
     sweep = _find_demo_sweep(base, seeds)
     if sweep is None:
@@ -122,19 +123,20 @@ def _port_free(host: str, port: int) -> bool:
 
 
 def run_demo(host: str = "127.0.0.1", port: int = 8000, steps: int = 300, seeds: int = 2) -> int:
-    import uvicorn
-
-    from service.app import create_app
     from service.core.config import get_settings
+    from service.server import make_server
 
     if not _port_free(host, port):
         print(f"demo: port {port} on {host} is in use (is `condt serve` already running?); "
               f"stop it or pass --port", file=sys.stderr)
         return 2
     base = f"http://{host}:{port}"
-    server = uvicorn.Server(uvicorn.Config(create_app(), host=host, port=port, log_level="warning"))
+    server, fatal = make_server(host, port, log_level="warning")
     driver = threading.Thread(target=_drive, args=(base, server, steps, list(range(seeds)),
                                                    get_settings().api_token), daemon=True)
     driver.start()
     server.run()
+    if fatal:
+        print(f"demo: stopped: {fatal[0]}", file=sys.stderr)
+        return 1
     return 0

@@ -46,7 +46,7 @@ from service.core.config import Settings
 from service.db import Database
 from service.models import ACTIVE_STATUSES, TERMINAL_STATUSES, Run, utcnow
 from service.queries import clean
-from worker.ray_backend import RayBackend, TrialHandle, WorkerLost
+from worker.ray_backend import EmbeddedRayFailed, RayBackend, TrialHandle, WorkerLost
 from worker.trial import TrialSpec, TrialState
 
 log = logging.getLogger("condt.service.scheduler")
@@ -73,8 +73,10 @@ def _set(obj: Any, **values: Any) -> None:
 
 
 class Scheduler:
-    def __init__(self, db: Database, settings: Settings, backend: RayBackend | None = None) -> None:
+    def __init__(self, db: Database, settings: Settings, backend: RayBackend | None = None,
+                 on_fatal: Callable[[str], None] | None = None) -> None:
         self.db = db
+        self.on_fatal = on_fatal  # told when the scheduler cannot work at all (state "failed")
         self.settings = settings
         self.backend = backend or RayBackend(settings.ray_address, settings.ray_num_cpus,
                                              linger_s=settings.worker_linger_s)
@@ -105,6 +107,10 @@ class Scheduler:
                 "last_tick_age_s": None if self.last_tick is None else round(time.time() - self.last_tick, 2),
                 "tracked_actors": len(self.tracked), "ray": self.ray_info}
 
+    def problem(self) -> str | None:
+        """What keeps runs from starting now (Ray unreachable, or the scheduler failed), if anything."""
+        return self.last_error if self.state in ("error", "failed") else None
+
     def _main(self) -> None:
         try:
             self._loop()
@@ -113,7 +119,8 @@ class Scheduler:
                 self.backend.shutdown()
             except Exception:
                 log.exception("ray shutdown failed")
-            self.state = "stopped"
+            if self.state != "failed":  # a failed scheduler keeps saying why
+                self.state = "stopped"
 
     def _loop(self) -> None:
         self.state = "connecting"
@@ -121,11 +128,15 @@ class Scheduler:
             try:
                 self.backend.connect()
                 break
-            except Exception as exc:
+            except EmbeddedRayFailed as exc:  # retrying would fail the same way: say why, stop
+                self._fail(str(exc))
+                return
+            except Exception as exc:  # a cluster that may come back
                 self.state = "error"
-                self.last_error = (f"cannot start or reach Ray ({type(exc).__name__}: {exc}); "
-                                   "retrying every 5 s. Set RAY_ADDRESS to a running cluster, or "
-                                   "unset it to start an embedded one")
+                self.last_error = (f"cannot reach the Ray cluster at {self.backend.address} "
+                                   f"({type(exc).__name__}: {exc}); retrying every 5 s. Check "
+                                   "that it runs and that RAY_ADDRESS (and its auth token) are "
+                                   "right, or unset RAY_ADDRESS to start an embedded Ray")
                 log.error(self.last_error)
                 self._stop.wait(5.0)
         while not self._stop.is_set():
@@ -145,6 +156,12 @@ class Scheduler:
         while not self._stop.is_set():
             self.tick()
             self._stop.wait(self.settings.poll_interval_s)
+
+    def _fail(self, message: str) -> None:
+        self.state, self.last_error = "failed", message
+        log.error("the scheduler cannot run: %s", message)
+        if self.on_fatal is not None:
+            self.on_fatal(message)
 
     # -- the loop ----------------------------------------------------------------------------------
     @property

@@ -45,7 +45,6 @@ def stored_hopper(condt_home):
 def local_ray(condt_home):
     import ray
 
-    os.environ.setdefault("RAY_AUTH_MODE", "disabled")
     if not ray.is_initialized():
         ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1",
                  namespace="condt", log_to_driver=False)

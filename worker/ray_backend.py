@@ -11,6 +11,9 @@ The actor reserves ``num_cpus`` (and ``num_gpus``) for its whole life, so the nu
 running at once is bounded by the cluster's resources: everything queued is submitted, and Ray
 starts each actor when its resources free up. A finished actor keeps its final state for
 ``linger_s`` so the controller can collect it, then exits by itself (the result is in MLflow too).
+
+Ray starts worker processes at niceness 15 (``RAY_worker_niceness``), below the controller's: on
+a laptop, training takes the CPU the controller's API leaves idle.
 """
 
 from __future__ import annotations
@@ -29,6 +32,10 @@ log = logging.getLogger(__name__)
 
 class WorkerLost(RuntimeError):
     """The actor (its process or its node) died before it reported a final state."""
+
+
+class EmbeddedRayFailed(RuntimeError):
+    """The embedded local Ray could not start: retrying will not help, the cause must be fixed."""
 
 
 class TrialActor:
@@ -78,6 +85,9 @@ class RayBackend:
 
     # -- connection --------------------------------------------------------------------------------
     def connect(self) -> None:
+        """Join the cluster at `address`, or start the embedded one. An embedded Ray that cannot
+        start raises `EmbeddedRayFailed` with the cause and what to do; a cluster that cannot be
+        reached raises Ray's own error (it may come back: the caller retries)."""
         import ray
 
         if ray.is_initialized():  # e.g. a test's cluster, or a host program's
@@ -85,11 +95,19 @@ class RayBackend:
         if self.address:
             ray.init(address=self.address, namespace=self.namespace, log_to_driver=False)
         else:
-            # an embedded cluster on loopback only; Ray 2.60 turns token auth on by default, which
-            # buys nothing when every process is ours on 127.0.0.1
-            os.environ.setdefault("RAY_AUTH_MODE", "disabled")
-            ray.init(num_cpus=self.num_cpus, include_dashboard=False, _node_ip_address="127.0.0.1",
-                     namespace=self.namespace, log_to_driver=False)
+            # loopback only, with Ray's own auth default (token auth since Ray 2.59: ray.init()
+            # writes ~/.ray/auth_token, and the processes it starts read it), so nothing depends
+            # on when `ray` was imported or which RAY_AUTH_MODE the environment had then
+            try:
+                ray.init(num_cpus=self.num_cpus, include_dashboard=False,
+                         _node_ip_address="127.0.0.1", namespace=self.namespace, log_to_driver=False)
+            except Exception as exc:
+                tmp = os.environ.get("RAY_TMPDIR") or "/tmp"
+                raise EmbeddedRayFailed(
+                    f"the embedded Ray did not start ({type(exc).__name__}: {_first_line(exc)}). "
+                    f"Ray keeps its sockets and logs under RAY_TMPDIR ({tmp}): it must be a "
+                    "writable directory with free space; its session logs there say more. Or set "
+                    "RAY_ADDRESS to a running Ray cluster.") from exc
         self._owns_ray = True
 
     def shutdown(self) -> None:

@@ -35,7 +35,10 @@ class Settings(BaseSettings):
         description="an existing Ray cluster ('auto', 'ray://head:10001', 'head:6379'); "
         "unset: start an embedded local Ray")
     ray_num_cpus: int | None = Field(None, ge=1, description="CPUs of the embedded Ray (default: all)")
-    scheduler: bool = Field(True, description="run the scheduler in this process (off: API only)")
+    scheduler: bool = Field(True, description="run the scheduler with this API (off: API only)")
+    scheduler_process: bool = Field(True, description="`condt serve` runs the scheduler (Ray's "
+                                    "driver) in a child process, so the API stays responsive "
+                                    "while trials train; off: a thread of the API's process")
     poll_interval_s: float = Field(0.5, gt=0, le=60, description="scheduler tick")
     status_cache_s: float = Field(0.5, ge=0, le=60, description="how long GET /api/sweeps/{id} "
                                   "may serve a rendered status to pollers (0: never)")

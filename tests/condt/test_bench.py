@@ -1,4 +1,4 @@
-"""`condt bench`: the JSON shape issue 6 asks for, and the interleaving of the timed calls."""
+"""`condt bench`: the JSON shape of its figures, and the interleaving of the timed calls."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """The speed paths of the train step are exact (or, for bf16, within seed noise): the cheap
 dropout mask, the masked attention with dropout, the fused oneDNN linear, the dropped last
-action token, and the bf16 loss curve against fp32 (issue 6: bf16 may count only with this)."""
+action token, and the bf16 loss curve against fp32 (bf16 counts as a speed-up only with this)."""
 
 from __future__ import annotations
 

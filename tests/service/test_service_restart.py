@@ -78,7 +78,7 @@ class Controller:
 def controller_env(stored_hopper, condt_home, tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "CONDT_API_TOKEN")}
     env.update(CONDT_HOME=str(condt_home), CONDT_DATABASE_URL=f"sqlite:///{tmp_path / 'controller.db'}",
-               CONDT_POLL_INTERVAL_S="0.2", CONDT_RAY_NUM_CPUS="2", RAY_AUTH_MODE="disabled",
+               CONDT_POLL_INTERVAL_S="0.2", CONDT_RAY_NUM_CPUS="2",
                RAY_USAGE_STATS_ENABLED="0", MLFLOW_DISABLE_TELEMETRY="true")
     return env
 

@@ -25,6 +25,17 @@ def _until_done(runner: TrialRunner, timeout: float = 60):
     return wait_for(lambda: (s := runner.poll()).done and s, timeout, "the trial to end")
 
 
+def _threads(pid: int) -> list[dict[str, int]]:
+    """CPU time and niceness of each thread of a process, from /proc."""
+    rows = []
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{tid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()  # after the command name, from field 3 on
+        rows.append({"tid": int(tid), "cpu_ticks": int(fields[11]) + int(fields[12]),
+                     "nice": int(fields[16])})
+    return rows
+
+
 def test_a_missing_dataset_fails_the_trial_with_the_way_to_get_it(stored_hopper, tmp_path):
     state = _until_done(TrialRunner(_spec(tmp_path, "w-missing", dataset="pen")))
     assert state.phase == "failed" and state.mlflow_run_id is None
@@ -60,6 +71,10 @@ def test_a_ray_actor_runs_the_trial_pinned_to_its_cpus_and_can_be_found_by_name(
     handle = backend.submit(name, _spec(tmp_path, name, overrides=LONG, num_cpus=1), num_cpus=1)
     state = wait_for(lambda: (s := backend.poll(handle)) and s.step >= 20 and s, 90, "20 steps")
     assert state.torch_threads == 1 and state.phase == "running" and handle.node
+    # the trial yields the CPU to the controller: the thread that trains (the one that has used
+    # the most CPU) runs at a lower priority than this process (Ray's worker niceness)
+    busiest = max(_threads(state.pid), key=lambda t: t["cpu_ticks"])
+    assert busiest["nice"] > os.getpriority(os.PRIO_PROCESS, 0), busiest
     assert name in backend.live_names()
     again = backend.attach(name)  # as a restarted controller would
     assert again is not None

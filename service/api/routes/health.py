@@ -24,6 +24,7 @@ def health(request: Request) -> dict[str, Any]:
     except Exception as exc:
         database = f"error: {type(exc).__name__}: {exc}"
     scheduler = request.app.state.scheduler
-    return {"status": "ok" if database == "ok" else "degraded", "version": service.__version__,
+    ok = database == "ok" and (scheduler is None or scheduler.problem() is None)
+    return {"status": "ok" if ok else "degraded", "version": service.__version__,
             "database": database, "condt_home": str(condt_home()), "mlflow_tracking_uri": tracking_uri(),
             "scheduler": scheduler.status() if scheduler is not None else {"state": "disabled"}}

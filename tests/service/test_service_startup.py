@@ -1,0 +1,77 @@
+"""A controller whose embedded Ray cannot start says why and stops, in seconds.
+
+Retrying is right for a remote cluster (it may come back); an embedded Ray that failed to start
+fails the same way every time, so `condt serve` exits non-zero with the cause instead of serving a
+dashboard where nothing ever runs. The Ray failure is real: RAY_TMPDIR names a path under a plain
+file, so Ray cannot create its session directory.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+
+@pytest.fixture
+def broken_ray_env(tmp_path):
+    blocker = tmp_path / "not-a-directory"
+    blocker.write_text("a plain file where Ray's temp dir should go\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "CONDT_API_TOKEN")}
+    env.update(CONDT_HOME=str(tmp_path / "home"), RAY_TMPDIR=str(blocker / "ray"),
+               CONDT_DATABASE_URL=f"sqlite:///{tmp_path / 'service.db'}")
+    return env
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_serve_exits_non_zero_within_30_s_naming_the_cause_when_the_embedded_ray_cannot_start(
+        broken_ray_env, tmp_path):
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "condt.cli", "serve", "--port", str(_free_port())],
+                          env=broken_ray_env, capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    elapsed = time.monotonic() - t0
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    assert elapsed < 30, f"took {elapsed:.1f} s"
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("condt serve: stopped: the embedded Ray did not start"), proc.stderr[-3000:]
+    assert "RAY_TMPDIR" in last and "not-a-directory" in last and "RAY_ADDRESS" in last
+
+
+HEALTH_AND_PAGE = textwrap.dedent("""
+    import json, time
+    from fastapi.testclient import TestClient
+    from service.app import create_app
+
+    told = []
+    with TestClient(create_app(scheduler_process=True, on_fatal=told.append)) as client:
+        deadline = time.monotonic() + 30
+        while not told and time.monotonic() < deadline:
+            time.sleep(0.1)
+        health = client.get("/api/health").json()
+        page = client.get("/results/gym").text
+    print(json.dumps({"told": told, "health": health, "banner": "Runs cannot start" in page,
+                      "cause_on_page": "embedded Ray did not start" in page}))
+""")
+
+
+def test_health_and_every_page_report_a_scheduler_process_that_cannot_start_ray(broken_ray_env, tmp_path):
+    proc = subprocess.run([sys.executable, "-c", HEALTH_AND_PAGE], env=broken_ray_env,
+                          capture_output=True, text=True, timeout=90, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert len(out["told"]) == 1 and "embedded Ray did not start" in out["told"][0]
+    assert out["health"]["status"] == "degraded" and out["health"]["database"] == "ok"
+    assert out["health"]["scheduler"]["state"] == "failed"
+    assert out["health"]["scheduler"]["last_error"] == out["told"][0]
+    assert out["banner"] and out["cause_on_page"]
