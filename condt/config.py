@@ -69,7 +69,15 @@ class ModelConfig(_Strict):
     rotation_keeps_return_token: bool | None = Field(
         None, description="Atari reference DT+Rot keeps the return token (3 tokens; spec §3.5, §13.6)"
     )
-    max_ep_len: int | None = Field(None, ge=1, description="size of the timestep table (from the dataset)")
+    layout: Literal["dt", "mingpt"] | None = Field(
+        None, description="positions and head: 'dt' = a learned vector per timestep on every token, "
+        "LayerNorm on the tokens, a biased head (the gym DT); 'mingpt' = the Atari DT of the "
+        "reference code: a learned vector per token position plus one per window-start timestep, "
+        "both zero-initialised, no input LayerNorm, a head without bias (docs/fidelity.md item 32)"
+    )
+    max_ep_len: int | None = Field(
+        None, ge=1, description="rows of the timestep table: Atari the dataset's longest episode "
+        "(steps past it clamp to its last row), gym/Adroit at least the env's horizon")
 
 
 class TrainConfig(_Strict):

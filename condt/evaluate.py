@@ -1,9 +1,15 @@
 """Batched return-conditioned rollouts (spec §9): N episodes at once, one forward per step.
 
 All live episodes of a group share the step index t, so the context window of every episode is
-the same slice of preallocated buffers (left-padded by K-1 zero rows): no per-step allocation,
-one batched forward over the live episodes, physics stepped only for episodes still running
-(unlike a gymnasium SyncVectorEnv, which keeps stepping/resetting finished sub-envs).
+the same slice of preallocated buffers: no per-step allocation, one batched forward over the live
+episodes, physics stepped only for episodes still running (unlike a gymnasium SyncVectorEnv,
+which keeps stepping/resetting finished sub-envs).
+
+Memory does not grow with the horizon: the buffers hold 2K steps, and when they fill, the last
+K−1 steps move to the front (one copy every K+1 steps). Atari frames stay uint8 in them and
+become floats only for the window the forward reads: 10 Breakout episodes at the full
+27,000-step horizon need 2·30 rows of 4×84×84 bytes each, not the 30 GB of float32 that a
+whole-horizon history would (`benchmarks/atari_eval_memory.py`).
 
 `batched=False` runs the same code one episode at a time; for a deterministic policy both give
 the same returns for the same seeds (tests/condt/test_evaluate.py).
@@ -109,29 +115,37 @@ def _rollout_group(model, spec: DatasetSpec, inp: PolicyInputs, seeds: list[int]
     discrete = spec.discrete
     state_shape = tuple(np.asarray(obs0[0]).shape)
     act_dim = int(envs[0].action_space.n) if discrete else int(envs[0].action_space.shape[0])
-    length = horizon + K - 1  # step t lives at row t + K - 1; rows 0..K-2 are left padding
-    states = torch.zeros((n, length, *state_shape), device=device)
-    actions = (torch.zeros((n, length), dtype=torch.long, device=device) if discrete
-               else torch.zeros((n, length, act_dim), device=device))
-    rtg = torch.zeros((n, length), device=device)
-    timesteps = torch.zeros((n, length), dtype=torch.long, device=device)
-    buckets = torch.zeros((n, length), dtype=torch.long, device=device)
+    cap = 2 * K  # rows of the rolling buffers: the window is the last min(t + 1, K) of them
+    frames = inp.frames
+    states = torch.zeros((n, cap, *state_shape), dtype=torch.uint8 if frames else torch.float32,
+                         device=device)
+    actions = (torch.zeros((n, cap), dtype=torch.long, device=device) if discrete
+               else torch.zeros((n, cap, act_dim), device=device))
+    rtg = torch.zeros((n, cap), device=device)
+    timesteps = torch.zeros((n, cap), dtype=torch.long, device=device)
+    buckets = torch.zeros((n, cap), dtype=torch.long, device=device)
+    buffers = (states, actions, rtg, timesteps, buckets)
     mean = torch.as_tensor(inp.state_mean, device=device)
     scale = torch.as_tensor(inp.state_std + inp.state_eps, device=device)
 
-    def to_state(o) -> torch.Tensor:  # one observation or a stack of them
-        x = torch.as_tensor(np.asarray(o), dtype=torch.float32, device=device)
-        return x / 255.0 if inp.frames else (x - mean) / scale
+    def to_state(o) -> torch.Tensor:  # one observation or a stack of them, as stored
+        x = torch.as_tensor(np.asarray(o), device=device)
+        return x.to(torch.uint8) if frames else (x.float() - mean) / scale
+
+    def model_states(x: torch.Tensor) -> torch.Tensor:
+        return x.float() / 255.0 if frames else x
 
     raw_rtg = np.full(n, float(target))
     ep_return = np.zeros(n)
     ep_len = np.zeros(n, dtype=np.int64)
     live = np.ones(n, dtype=bool)
     rngs = [np.random.default_rng(s) for s in seeds]  # per-episode: same draws batched or not
-    states[:, K - 1] = to_state(np.stack([np.asarray(o) for o in obs0]))
-    rtg[:, K - 1] = float(target) / inp.rtg_scale
+    last_timestep = inp.max_ep_len - 1  # the timestep table's last row: later steps reuse it
+    row = 0  # the buffer row of step t
+    states[:, 0] = to_state(np.stack([np.asarray(o) for o in obs0]))
+    rtg[:, 0] = float(target) / inp.rtg_scale
     if inp.bucket_edges is not None:
-        buckets[:, K - 1] = torch.from_numpy(assign_buckets(raw_rtg, inp.bucket_edges))
+        buckets[:, 0] = torch.from_numpy(assign_buckets(raw_rtg, inp.bucket_edges))
     obs_next = np.zeros((n, *state_shape), dtype=np.asarray(obs0[0]).dtype)
     rewards = np.zeros(n)
     for t in range(horizon):
@@ -139,11 +153,10 @@ def _rollout_group(model, spec: DatasetSpec, inp: PolicyInputs, seeds: list[int]
         n_live = len(live_idx)
         padded = np.concatenate([live_idx, np.full(max(0, min_rows - n_live), live_idx[0])])
         rows = torch.from_numpy(padded).to(device)
-        row = t + K - 1
         # the real steps only: before step K-1 the window is shorter instead of left-padded, so
         # no padding mask is needed (SDPA's causal path) and the first steps cost less
-        window = slice(max(t, K - 1), row + 1)
-        out = model(states[rows, window], actions[rows, window], rtg[rows, window],
+        window = slice(max(0, row - K + 1), row + 1)
+        out = model(model_states(states[rows, window]), actions[rows, window], rtg[rows, window],
                     timesteps[rows, window], mask=None,
                     buckets=buckets[rows, window] if inp.bucket_edges is not None else None,
                     last_only=True)
@@ -170,17 +183,21 @@ def _rollout_group(model, spec: DatasetSpec, inp: PolicyInputs, seeds: list[int]
         actions[li, row] = torch.as_tensor(act, device=device).to(actions.dtype)
         done |= t + 1 >= horizon
         live[live_idx[done]] = False
-        go = ~done
-        if go.any():
-            ci = li[torch.from_numpy(go).to(device)]
-            states[ci, row + 1] = to_state(obs_next[:n_live][go])
-            rtg[ci, row + 1] = rtg[ci, row] - torch.as_tensor(r[go] / inp.rtg_scale, dtype=torch.float32,
-                                                              device=device)
-            timesteps[ci, row + 1] = min(t + 1, inp.max_ep_len - 1)
-        if inp.bucket_edges is not None and row + 1 < length:
-            buckets[:, row + 1] = torch.from_numpy(assign_buckets(raw_rtg, inp.bucket_edges))
         if not live.any():
             break
+        if row + 1 == cap:  # full: keep the last K-1 steps, at the front
+            for buf in buffers:
+                buf[:, : K - 1] = buf[:, cap - K + 1:].clone()
+            row = K - 2
+        go = ~done
+        ci = li[torch.from_numpy(go).to(device)]
+        states[ci, row + 1] = to_state(obs_next[:n_live][go])
+        rtg[ci, row + 1] = rtg[ci, row] - torch.as_tensor(r[go] / inp.rtg_scale, dtype=torch.float32,
+                                                          device=device)
+        timesteps[ci, row + 1] = min(t + 1, last_timestep)
+        if inp.bucket_edges is not None:
+            buckets[:, row + 1] = torch.from_numpy(assign_buckets(raw_rtg, inp.bucket_edges))
+        row += 1
     for env in envs:
         env.close()
     return ep_return, ep_len

@@ -31,6 +31,7 @@ def run_experiment(config: RunConfig, *, progress: bool = False, track: bool = T
         from condt.tracking import MLflowRun
 
         tracker = MLflowRun(trainer.cfg, dataset.summary(), run_id=mlflow_run_id)
+        tracker.log_runtime(trainer.runtime)
         if ckpt_dir is None:
             ckpt_dir = runs_dir() / tracker.run_id
     if ckpt_dir is not None and (ckpt_dir / "checkpoint.pt").exists():

@@ -60,6 +60,8 @@ def _domain_defaults(cfg: RunConfig, domain: str, env: str, quality: str,
     d: dict[str, dict[str, Any]] = {"model": dict(GPT_CONFIG[domain]), "train": {}, "contrastive": {},
                                     "eval": {}}
     m, t, c, e = d["model"], d["train"], d["contrastive"], d["eval"]
+    # the Atari DT is the original DT's minGPT in both presets (docs/fidelity.md item 32)
+    m["layout"] = "mingpt" if domain == "atari" else "dt"
     e["target_return"] = (PAPER_TARGETS if paper else REFERENCE_TARGETS)[env]
     # Evaluation protocol. gym/Adroit: deterministic actions; the code runs 3 env seeds x 100
     # episodes (spec §9.1), the paper does not say - we default to 100 episodes. Atari: actions
@@ -96,7 +98,7 @@ def _domain_defaults(cfg: RunConfig, domain: str, env: str, quality: str,
         epochs = ATARI_EPOCHS[cfg.fidelity]
         t.update(steps=epochs * steps_per_epoch, batch_size=batch, lr=6e-4, weight_decay=0.1,
                  betas=(0.9, 0.95), warmup_steps=3, lr_decay="cosine", grad_clip=1.0,
-                 pretrain_lr=6e-4, trajectory_sampling="length" if paper else "uniform")
+                 pretrain_lr=6e-4, trajectory_sampling="length")
         e.update(every=steps_per_epoch)
         m["compress_dim"] = s_a
         if paper:

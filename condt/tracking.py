@@ -134,6 +134,15 @@ class MLflowRun:
             for m in batch:
                 self.last_step[m.key] = step
 
+    def log_runtime(self, facts: dict[str, Any]) -> None:
+        """`Trainer.runtime` as tags ``runtime.*`` (tags, not params: a resumed attempt on
+        another machine may differ, e.g. without a compiler for the CPU kernels)."""
+        from mlflow.entities import RunTag
+
+        self.client.log_batch(self.run_id, tags=[RunTag(f"runtime.{k}", str(v).lower() if
+                                                        isinstance(v, bool) else str(v))
+                                                 for k, v in facts.items()])
+
     def on_eval(self, step: int, result) -> None:
         self.log_metrics(step, result.summary())
 

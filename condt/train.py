@@ -12,6 +12,7 @@ accumulators: a resumed run continues bit-identically on CPU (tests/condt/test_t
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -38,6 +39,8 @@ from condt.losses import dt_loss, ntxent, rcrl, sim_rcrl
 from condt.models import DecisionTransformer
 from condt.presets import resolve
 
+log = logging.getLogger("condt.train")
+
 
 class TrainingCancelled(Exception):
     """Raised by `Trainer.run` when `hooks.should_stop()` says so (a checkpoint was written)."""
@@ -50,6 +53,7 @@ class TrainHooks:
     on_checkpoint: Callable[[int, Path], None] | None = None
     on_progress: Callable[[int, int], None] | None = None
     should_stop: Callable[[], bool] | None = None
+    on_start: Callable[[dict[str, Any]], None] | None = None  # told `Trainer.runtime` first
 
 
 @dataclass
@@ -116,7 +120,10 @@ def _adamw(groups: list[dict[str, Any]], **kw: Any) -> torch.optim.AdamW:
 class Trainer:
     def __init__(self, config: RunConfig, dataset: OfflineDataset) -> None:
         self.spec = get_spec(config.dataset)
-        max_ep_len = max(self.spec.max_ep_len, int(dataset.timesteps.max()) + 1)
+        # Atari: one row per timestep the data has, so evaluation past the longest episode
+        # reuses its last trained row instead of untrained ones (docs/fidelity.md item 33)
+        data_len = int(dataset.timesteps.max()) + 1
+        max_ep_len = data_len if self.spec.domain == "atari" else max(self.spec.max_ep_len, data_len)
         self.cfg = cfg = resolve(config, num_transitions=dataset.num_transitions, max_ep_len=max_ep_len)
         self._validate(cfg, dataset)
         self.ds = dataset
@@ -158,6 +165,7 @@ class Trainer:
                     dataset, c.window, c.batch_size, t.rtg_scale, c.samples_per_class,
                     c.include_padding, t.state_norm_eps, seed=seeds[1], states=states)
         self.states = states
+        self.runtime = self._runtime_facts()
 
         self.optimizer = _adamw(
             [{"params": self.model.embedding_parameters()}, {"params": self.model.other_parameters()}],
@@ -181,6 +189,25 @@ class Trainer:
         self.probe_buckets = probe_ids[self.probe_idx]
         self.export_rng_seed = seeds[3]
 
+    def _runtime_facts(self) -> dict[str, Any]:
+        """What this run really does where the config cannot say: whether the fused CPU kernels
+        run (the same seed draws other dropout masks without them) and the contrastive batch
+        size B_C the data allows (a return-bucket batch holds at most one class per eligible
+        bucket: Pong's ~43 distinct returns give fewer than Table 5's 64)."""
+        from condt.models import kernels
+
+        facts: dict[str, Any] = {"cpu_kernels": bool(
+            self.device.type == "cpu" and self.model.transformer.cfg.cpu_kernels
+            and self.cfg.model.dropout > 0 and kernels.available())}
+        if self.con_sampler is not None:
+            asked, got = self.cfg.contrastive.batch_size, self.con_sampler.B
+            facts["contrastive_batch_size"] = got
+            if got < asked:
+                log.warning("%s: contrastive.batch_size %d cut to %d: only %d return buckets hold "
+                            "%d steps each (B_C distinct buckets per batch, Alg. 2)", self.cfg.dataset,
+                            asked, got, got, self.cfg.contrastive.samples_per_class)
+        return facts
+
     @staticmethod
     def _validate(cfg: RunConfig, ds: OfflineDataset) -> None:
         spec = get_spec(cfg.dataset)
@@ -198,10 +225,18 @@ class Trainer:
             batch.states.reshape(C * m, *batch.states.shape[2:]).to(self.device),
             batch.actions.reshape(C * m, *batch.actions.shape[2:]).to(self.device),
             batch.returns_to_go.reshape(C * m).to(self.device)).reshape(C, m, -1)
+        # the loss itself in fp32, also under bf16 autocast: its logits are similarities / τ, which
+        # bf16 would round to about 0.03 at 1/τ = 10 (docs/fidelity.md item 35)
+        with torch.autocast(self.device.type, enabled=False):
+            return self._contrastive_objective(z.float(), batch.labels)
+
+    def _contrastive_objective(self, z: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        c = self.cfg.contrastive
+        C, m = z.shape[:2]
         if c.loss == "sim_rcrl":  # anchor = first tuple of a class, positive = second (Eq. 4)
             return sim_rcrl(z[:, 0], z[:, 1], c.temperature, c.similarity, c.reduction)
         if c.loss == "ntxent":
-            return ntxent(z.reshape(C * m, -1), batch.labels.repeat_interleave(m).to(self.device),
+            return ntxent(z.reshape(C * m, -1), labels.repeat_interleave(m).to(self.device),
                           c.temperature)
         # Eq. 2: negatives are the positives of the next class (a different bucket/window)
         return rcrl(self.model.discriminator, z[:, 0], z[:, 1], z.roll(1, dims=0)[:, 1])
@@ -343,6 +378,8 @@ class Trainer:
                        unit="step", dynamic_ncols=True)
         last_metrics: dict[str, float] = {}
         ckpt_path = (checkpoint_dir / "checkpoint.pt") if checkpoint_dir else None
+        if hooks.on_start:
+            hooks.on_start(dict(self.runtime))
         try:
             if self.step_count == 0 and hooks.on_metrics:
                 hooks.on_metrics(0, self.similarity())

@@ -302,7 +302,8 @@ class Scheduler:
             if getattr(state, key) is not None:
                 values[key] = getattr(state, key)
         values["worker"] = {"actor": tracked.handle.name, "attempt": run.attempts, "pid": state.pid,
-                            "node": tracked.handle.node, "torch_threads": state.torch_threads}
+                            "node": tracked.handle.node, "torch_threads": state.torch_threads,
+                            "runtime": state.runtime}
         _set(run, **values)
 
     def _apply(self, run: Run, state: TrialState, tracked: Tracked) -> After:

@@ -8,7 +8,8 @@ with the same scheduler in another (`benchmarks/service_load.py --busy`; docs/pe
 The child (`python -m service.scheduler_process`) builds the same `Scheduler` from the same
 settings (the environment), publishes its status to the database every second (the meta row
 ``scheduler_status``: the API answers /api/health and the dashboard's banner from it), stops on
-SIGTERM/SIGINT, and ends with its parent even when the parent is SIGKILLed (PR_SET_PDEATHSIG),
+SIGINT or SIGTERM (the parent sends SIGINT: Ray's crash handler reports a SIGTERM with a stack
+dump), and ends with its parent even when the parent is SIGKILLed (PR_SET_PDEATHSIG),
 so a restarted controller never meets an orphaned scheduler. It exits 1 when it cannot run at
 all (the embedded Ray did not start), and `SchedulerProcess` in the parent hands that message on.
 """
@@ -66,8 +67,9 @@ class SchedulerProcess:
     def start(self) -> None:
         publish(self.db, {"state": "starting", "last_error": None})  # not a dead one's last words
         env = {**os.environ, PARENT_ENV: str(os.getpid())}
+        # a session of its own: a Ctrl-C in the terminal reaches the API, which then stops it
         self.proc = subprocess.Popen([sys.executable, "-m", "service.scheduler_process",
-                                      "--log-level", self.log_level], env=env)
+                                      "--log-level", self.log_level], env=env, start_new_session=True)
         threading.Thread(target=self._watch, name="condt-scheduler-watch", daemon=True).start()
 
     def _watch(self) -> None:
@@ -84,7 +86,7 @@ class SchedulerProcess:
         self._stopping = True
         if self.proc is None or self.proc.poll() is not None:
             return
-        self.proc.send_signal(signal.SIGTERM)  # it stops its loop and shuts its Ray down
+        self.proc.send_signal(signal.SIGINT)  # it stops its loop and shuts its Ray down
         try:
             self.proc.wait(timeout)
         except subprocess.TimeoutExpired:
@@ -108,11 +110,11 @@ class SchedulerProcess:
 
 
 def _die_with_parent() -> None:
-    """Linux: SIGTERM when the parent dies, however it dies. Elsewhere the loop checks getppid."""
+    """Linux: SIGINT when the parent dies, however it dies. Elsewhere the loop checks getppid."""
     try:
         import ctypes
 
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGINT)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass
 

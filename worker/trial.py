@@ -59,6 +59,7 @@ class TrialState:
     resumed_from_step: int | None = None  # step this attempt started from (0: a fresh start)
     checkpoint_step: int | None = None
     torch_threads: int | None = None  # what the trial's process really uses
+    runtime: dict[str, Any] | None = None  # `condt.train.Trainer.runtime`: CPU kernels, B_C
     error: str | None = None
     traceback: str | None = None
     pid: int = field(default_factory=os.getpid)
@@ -192,7 +193,8 @@ class TrialRunner:
             result, _ = run_experiment(
                 config, checkpoint_dir=Path(self.spec.checkpoint_dir), mlflow_run_id=run_id,
                 extra_hooks={"on_progress": self._on_progress, "on_checkpoint": self._on_checkpoint,
-                             "should_stop": self._stop.is_set})
+                             "should_stop": self._stop.is_set,
+                             "on_start": lambda facts: self._update(runtime=facts)})
             with self._lock:
                 if self._state.resumed_from_step is None:  # resumed from a final checkpoint
                     self._state.resumed_from_step = result.steps

@@ -14,6 +14,12 @@ dt_rot             [R_b e_s(s) + τ, R_b e_a(a) + τ]  (b = bucket(g))  –
 =================  =================================================  ======================
 
 Then embed_ln → GPT → the action is predicted from the output at each step's state token.
+
+Positions (``model.layout``): ``dt`` adds τ_t, one learned vector per absolute timestep, to every
+token of step t and normalises the tokens (embed_ln), as the gym DT. ``mingpt`` is the Atari DT
+of the original DT's code (spec §3): no τ_t and no embed_ln; instead every token gets a learned
+vector for its position in the window plus one for the window's first timestep (both tables
+zero-initialised), and the action head has no bias.
 """
 
 from __future__ import annotations
@@ -36,6 +42,22 @@ from condt.models.transformer import GPT, GPTConfig
 
 # spec §2.7: parameters whose module is one of these form the "input" group
 INPUT_GROUP = ("embed_state", "embed_action", "embed_return", "compress", "discriminator")
+
+
+def rotate_by_bucket(z: torch.Tensor, buckets: torch.Tensor, rotations: torch.Tensor) -> torch.Tensor:
+    """z (B, K, m, h) with each step's m vectors multiplied by R_b (b = buckets (B, K)), i.e.
+    z @ rotations[buckets]ᵀ, without gathering a (B, K, h, h) matrix per step (about 1 GB, kept
+    for backward, at Atari's B = 512, K = 30): steps are grouped by bucket, one product each."""
+    B, K, m, h = z.shape
+    flat_b, flat_z = buckets.reshape(-1), z.reshape(B * K, m, h)
+    order = torch.argsort(flat_b, stable=True)
+    ids, counts = torch.unique_consecutive(flat_b[order], return_counts=True)
+    parts = torch.split(flat_z[order], counts.tolist())
+    rotated = torch.cat([part @ rotations[b].transpose(0, 1).to(part.dtype)
+                         for part, b in zip(parts, ids.tolist())])
+    inverse = torch.empty_like(order)
+    inverse[order] = torch.arange(order.numel(), device=order.device)
+    return rotated[inverse].reshape(B, K, m, h)
 
 
 class DecisionTransformer(nn.Module):
@@ -87,10 +109,15 @@ class DecisionTransformer(nn.Module):
             self.embed_return = return_embedding(h, "leaky_relu")
         elif self.return_token:
             self.embed_return = return_embedding(h, "tanh" if self.discrete else "none")
-        self.embed_timestep = TimestepEmbedding(self.max_ep_len, h)
-        self.embed_ln = nn.LayerNorm(h)
+        self.layout = cfg.layout or "dt"
+        if self.layout == "dt":
+            self.embed_timestep = TimestepEmbedding(self.max_ep_len, h)
+            self.embed_ln = nn.LayerNorm(h)
+        else:  # minGPT: a vector per token position and per window-start timestep, zeros at init
+            self.pos_emb = nn.Parameter(torch.zeros(cfg.context_length * self.tokens_per_step, h))
+            self.global_pos_emb = nn.Parameter(torch.zeros(self.max_ep_len, h))
         self.transformer = GPT(GPTConfig.from_model_config(cfg))
-        head = nn.Linear(h, self.act_dim)
+        head = nn.Linear(h, self.act_dim, bias=self.layout == "dt")
         self.predict_action = head if self.discrete else nn.Sequential(head, nn.Tanh())
 
         if self.is_contrastive:  # DTSA (Alg. 1) and RCRL's discriminator (Eq. 2)
@@ -148,13 +175,16 @@ class DecisionTransformer(nn.Module):
         if self.uses_rotation:  # T_g = R_b, applied before τ (spec §2.4)
             if mask is not None:
                 buckets = torch.where(mask, buckets, 0)
-            R = self.rotations[buckets]  # (B, K, h, h)
-            z_sa = torch.stack([z_s, z_a], dim=2) @ R.transpose(-1, -2)
-            z_s, z_a = z_sa.unbind(dim=2)
+            z_s, z_a = rotate_by_bucket(torch.stack([z_s, z_a], dim=2), buckets,
+                                        self.rotations).unbind(dim=2)
         tokens = (z_g, z_s, z_a) if self.return_token else (z_s, z_a)
         n = self.tokens_per_step
-        x = torch.stack(tokens, dim=2) + self.embed_timestep(timesteps).unsqueeze(2)
-        x = self.embed_ln(x.reshape(B, K * n, self.hidden))
+        x = torch.stack(tokens, dim=2)
+        if self.layout == "dt":
+            x = x + self.embed_timestep(timesteps).unsqueeze(2)
+            x = self.embed_ln(x.reshape(B, K * n, self.hidden))
+        else:
+            x = x.reshape(B, K * n, self.hidden) + self._mingpt_positions(timesteps, mask, n)
         token_mask = None if mask is None else mask.unsqueeze(-1).expand(B, K, n).reshape(B, K * n)
         # no state token attends to the last action token (causal): drop it (exact)
         x = x[:, :-1]
@@ -164,6 +194,22 @@ class DecisionTransformer(nn.Module):
         # only the state tokens' outputs predict actions: the last layer computes just those
         out = self.transformer(x, token_mask, outputs=slice(self._state_index, None, n))
         return self.predict_action(out)
+
+    def _mingpt_positions(self, timesteps: torch.Tensor, mask: torch.Tensor | None,
+                          n: int) -> torch.Tensor:
+        """(B, K·n, h): each token's position in the window plus the window's first timestep.
+        A left-padded window counts both from its first real step, as an unpadded one (the
+        original code never pads; our evaluation's early windows are short, not padded)."""
+        B, K = timesteps.shape
+        if mask is None:
+            local = self.pos_emb[: K * n].unsqueeze(0)
+            start = timesteps[:, 0]
+        else:
+            pad = (~mask).sum(1).clamp(max=K - 1)  # left padding, in steps
+            local = self.pos_emb[(torch.arange(K * n, device=mask.device) - n * pad[:, None]).clamp(min=0)]
+            start = timesteps.gather(1, pad[:, None]).squeeze(1)
+        glob = self.global_pos_emb[start.clamp(0, self.global_pos_emb.shape[0] - 1)]
+        return local + glob.unsqueeze(1)
 
     def state_action_latent(self, states: torch.Tensor, actions: torch.Tensor,
                             returns_to_go: torch.Tensor) -> torch.Tensor:
@@ -194,7 +240,7 @@ class DecisionTransformer(nn.Module):
         return [p for name, p in self.named_parameters() if name.split(".")[0] in INPUT_GROUP]
 
     def other_parameters(self) -> list[nn.Parameter]:
-        """Timestep embedding, embed_ln, the GPT and the action head."""
+        """Positions (timestep embedding and embed_ln, or minGPT's tables), the GPT and the head."""
         return [p for name, p in self.named_parameters() if name.split(".")[0] not in INPUT_GROUP]
 
     def num_parameters(self, trainable_only: bool = True) -> int:

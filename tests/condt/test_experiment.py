@@ -52,6 +52,12 @@ def test_a_trial_is_one_finished_mlflow_run_with_the_named_metrics(stored_hopper
     assert tags["dataset_source"] == "generated:test-rollouts"
     assert tags["git_sha"]
     assert run.data.params["train.lr"] == "0.0001" and run.data.params["model.embed_dim"] == "32"
+    # what the config cannot say: whether the fused CPU kernels ran (other dropout masks for the
+    # same seed without them), and the contrastive batch the data allowed
+    from condt.models import kernels
+
+    assert tags["runtime.cpu_kernels"] == str(kernels.available()).lower()
+    assert tags["runtime.contrastive_batch_size"] == "8"
     for key in NAMED_METRICS:
         assert key in run.data.metrics, key
     evals = _client().get_metric_history(run_id, "eval/return_mean")

@@ -332,3 +332,24 @@ def test_selected_outputs_equal_those_positions_of_the_full_pass(padded, stride,
     part = gpt(x, mask, outputs=slice(start, None, stride))
     assert part.shape == full.shape
     assert torch.allclose(part, full, atol=1e-6)
+
+
+def test_dt_rot_rotates_each_step_by_its_buckets_matrix_without_gathering_one_per_step():
+    import torch
+
+    from condt.models.decision_transformer import rotate_by_bucket
+
+    g = torch.Generator().manual_seed(0)
+    B, K, h, L = 8, 5, 32, 16
+    rotations = torch.linalg.qr(torch.randn(L, h, h, generator=g))[0]
+    z = torch.randn(B, K, 2, h, generator=g, requires_grad=True)
+    buckets = torch.randint(0, L, (B, K), generator=g)
+    naive = z @ rotations[buckets].transpose(-1, -2)
+    sizes = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: sizes.append(t.numel()) or t, lambda t: t):
+        out = rotate_by_bucket(z, buckets, rotations)
+    assert torch.allclose(out, naive, atol=1e-5)
+    assert max(sizes) < B * K * h * h  # nothing of the (B, K, h, h) gather is kept for backward
+    (grad,) = torch.autograd.grad(out.sum(), z)
+    (want,) = torch.autograd.grad(naive.sum(), z)
+    assert torch.allclose(grad, want, atol=1e-5)

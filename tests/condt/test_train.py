@@ -123,3 +123,27 @@ def test_pretraining_updates_only_the_embedding_layers(hopper_small):
         if id(p) not in emb:
             assert n not in changed, f"{n} changed during pre-training"
     assert changed, "pre-training changed nothing"
+
+
+@pytest.mark.parametrize("loss", ["sim_rcrl", "ntxent"])
+def test_the_contrastive_loss_is_computed_in_fp32_under_bf16_autocast(hopper_small, loss):
+    from condt.losses import ntxent, sim_rcrl
+
+    cfg = tiny("condt", 1, **{"train.precision": "bf16", "contrastive.loss": loss,
+                              "contrastive.temperature": 0.1})
+    trainer = Trainer(cfg, hopper_small)
+    batch = trainer.con_sampler.sample()
+    C, m = batch.states.shape[:2]
+    c = trainer.cfg.contrastive
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        actual = trainer.contrastive_loss(batch)
+        z = trainer.model.state_action_latent(batch.states.reshape(C * m, -1),
+                                              batch.actions.reshape(C * m, -1),
+                                              batch.returns_to_go.reshape(C * m))
+    z = z.float().reshape(C, m, -1)  # the bf16 latents, then the loss in fp32
+    if loss == "sim_rcrl":
+        expected = sim_rcrl(z[:, 0], z[:, 1], c.temperature, c.similarity, c.reduction)
+    else:
+        expected = ntxent(z.reshape(C * m, -1), batch.labels.repeat_interleave(m), c.temperature)
+    assert actual.dtype == torch.float32
+    assert abs(actual.item() - expected.item()) < 1e-5 * max(1.0, abs(expected.item()))
