@@ -49,7 +49,12 @@ class _StateSource:
         if self.table is not None:
             flat = torch.from_numpy(idx.reshape(-1))
             return self.table.index_select(0, flat).reshape(*idx.shape, -1)
-        return torch.from_numpy(self.ds.states(idx, eps=self.eps))
+        return torch.from_numpy(self.ds.frames(idx))  # uint8: the Nature CNN scales them
+
+
+def _model_states(x: torch.Tensor) -> torch.Tensor:
+    """Vector states as float32; frame stacks stay uint8 (4x less memory per batch)."""
+    return x if x.dtype == torch.uint8 else x.float()
 
 
 def trajectory_weights(ds: OfflineDataset, keep: np.ndarray, scheme: str) -> np.ndarray:
@@ -105,7 +110,7 @@ class DTBatchSampler:
         ts = torch.from_numpy(np.minimum(ds.timesteps[idx], self.max_ep_len - 1)) * mask_t
         buckets = (torch.from_numpy(self.bucket_ids[idx]) * mask_t
                    if self.bucket_ids is not None else None)
-        return Batch(states.float(), acts.long() if self.discrete else acts.float(), rtg.float(),
+        return Batch(_model_states(states), acts.long() if self.discrete else acts.float(), rtg.float(),
                      ts.long(), mask_t, buckets)
 
 
@@ -202,7 +207,7 @@ def _contrastive_batch(ds: OfflineDataset, states: _StateSource, idx: np.ndarray
                        labels: torch.Tensor) -> ContrastiveBatch:
     acts = torch.from_numpy(ds.actions[idx])
     return ContrastiveBatch(
-        states=states(idx).float(),
+        states=_model_states(states(idx)),
         actions=acts.long() if ds.discrete else acts.float(),
         returns_to_go=torch.from_numpy(ds.returns_to_go[idx] / np.float32(rtg_scale)).float(),
         labels=labels,

@@ -126,11 +126,17 @@ class OfflineDataset:
             return ((self.observations[indices] - self.state_mean) / (self.state_std + eps)).astype(
                 np.float32
             )
-        # frames t-k..t of the same episode; repeat the first frame before an episode's start
+        return self.frames(indices).astype(np.float32) / 255.0
+
+    def frames(self, indices: np.ndarray) -> np.ndarray:
+        """uint8 frame stacks (*indices.shape, frame_stack, 84, 84): frames t-k..t of the same
+        episode, the first frame repeated before an episode's start. A quarter of the float32
+        stacks' memory: the model scales them to [0, 1] in its CNN."""
+        indices = np.asarray(indices, dtype=np.int64)
         offsets = np.arange(-(self.frame_stack - 1), 1)
         start = self.episode_starts[self.episode_index[indices]]
         idx = np.maximum(indices[..., None] + offsets, start[..., None])
-        return self.observations[idx].astype(np.float32) / 255.0
+        return self.observations[idx]
 
     def summary(self) -> dict[str, Any]:
         ret = self.episode_returns
