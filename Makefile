@@ -72,7 +72,7 @@ test-latest: setup
 	$(UV) pip check --python $(LATEST)/bin/python
 	@echo "test-latest: newest versions that differ from $(LOCK) (< lock, > newest):"
 	@diff <(sed -n 's/^\([A-Za-z0-9._-]*==[^ ]*\).*/\1/p' $(LOCK) | tr 'A-Z_' 'a-z-' | sort) \
-	      <($(UV) pip freeze -q --python $(LATEST)/bin/python --exclude-editable | grep -v '^torch==' | \
+	      <($(UV) pip freeze -q --python $(LATEST)/bin/python --exclude-editable | grep -v -E '^(torch|pip)==' | \
 	        tr 'A-Z_' 'a-z-' | sort) && echo "  none" || true
 	$(LATEST)/bin/python -c "from condt.models import kernels; kernels.main()"
 	$(LATEST)/bin/python -m pytest -q

@@ -2,7 +2,7 @@
 
 Why a process: the scheduler is Ray's driver. Sharing a process with the API, it stalled the
 API's event loop for hundreds of milliseconds at a time, whatever the trials' CPU priority: with
-200 clients polling a sweep while it trained, p99 was 123–1800 ms in one process and 9–20 ms
+200 clients polling a sweep while it trained, p99 was 123–1780 ms in one process and 9–20 ms
 with the same scheduler in another (`benchmarks/service_load.py --busy`; docs/performance.md).
 
 The child (`python -m service.scheduler_process`) builds the same `Scheduler` from the same
