@@ -53,6 +53,12 @@ log = logging.getLogger("condt.service.scheduler")
 After = list[Callable[[], None]]
 KILL_CONFIRM_S = 30.0  # a killed actor that never reports its death is forgotten after this
 RAY_INFO_EVERY_S = 5.0
+SLOW_CONNECT_S = 15.0  # a cluster that has not answered by then is reported on every page
+
+
+def problem_of(status: dict[str, Any]) -> str | None:
+    """The message a status carries when runs cannot start (Ray unreachable, the scheduler failed)."""
+    return status.get("last_error") if status.get("state") in ("connecting", "error", "failed") else None
 
 
 @dataclass
@@ -83,6 +89,7 @@ class Scheduler:
         self.tracked: dict[int, Tracked] = {}
         self.state = "starting"
         self.last_error: str | None = None
+        self._connecting_since: float | None = None
         self.last_tick: float | None = None
         self.ray_info: dict[str, Any] = {"connected": False}
         self._ray_info_at = 0.0
@@ -103,13 +110,19 @@ class Scheduler:
             self._thread.join(timeout)
 
     def status(self) -> dict[str, Any]:
+        if self.state == "connecting" and self._connecting_since is not None:
+            waited = time.monotonic() - self._connecting_since
+            if waited > SLOW_CONNECT_S and self.backend.address:  # ray.init may hang for minutes
+                self.last_error = (f"still connecting to the Ray cluster at {self.backend.address} "
+                                   f"after {waited:.0f} s: check that it runs and that RAY_ADDRESS "
+                                   "(and its auth token) are right")
         return {"state": self.state, "last_error": self.last_error,
                 "last_tick_age_s": None if self.last_tick is None else round(time.time() - self.last_tick, 2),
                 "tracked_actors": len(self.tracked), "ray": self.ray_info}
 
     def problem(self) -> str | None:
         """What keeps runs from starting now (Ray unreachable, or the scheduler failed), if anything."""
-        return self.last_error if self.state in ("error", "failed") else None
+        return problem_of(self.status())
 
     def _main(self) -> None:
         try:
@@ -123,7 +136,7 @@ class Scheduler:
                 self.state = "stopped"
 
     def _loop(self) -> None:
-        self.state = "connecting"
+        self.state, self._connecting_since = "connecting", time.monotonic()
         while not self._stop.is_set():
             try:
                 self.backend.connect()

@@ -30,6 +30,7 @@ from typing import Any
 
 from service.db import Database
 from service.models import Meta
+from service.scheduler import Scheduler, problem_of
 
 STATUS_KEY = "scheduler_status"
 PUBLISH_EVERY_S = 1.0
@@ -105,8 +106,7 @@ class SchedulerProcess:
         return status
 
     def problem(self) -> str | None:
-        status = self.status()
-        return status.get("last_error") if status.get("state") in ("error", "failed") else None
+        return problem_of(self.status())
 
 
 def _die_with_parent() -> None:
@@ -128,7 +128,6 @@ def main(argv: list[str] | None = None) -> int:
     parent = int(os.environ.get(PARENT_ENV, "0"))
     _die_with_parent()
     from service.core.config import get_settings
-    from service.scheduler import Scheduler
 
     settings = get_settings()
     db = Database(settings.resolved_database_url())

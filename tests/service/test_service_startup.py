@@ -75,3 +75,42 @@ def test_health_and_every_page_report_a_scheduler_process_that_cannot_start_ray(
     assert out["health"]["scheduler"]["state"] == "failed"
     assert out["health"]["scheduler"]["last_error"] == out["told"][0]
     assert out["banner"] and out["cause_on_page"]
+
+
+def test_a_cluster_that_does_not_answer_is_reported_while_the_scheduler_still_waits(tmp_path, monkeypatch):
+    """ray.init to an unreachable RAY_ADDRESS can hang for minutes before it raises: after
+    SLOW_CONNECT_S the status already says so (and the banner shows it). The backend here stands
+    in for the network: its connect blocks until released, as Ray's does."""
+    import threading
+
+    from service import scheduler as scheduler_module
+    from service.core.config import Settings
+    from service.db import Database
+
+    class Unanswered:
+        address = "10.255.255.1:6379"  # never contacted: connect() below only waits
+        released = threading.Event()
+
+        def connect(self):
+            self.released.wait(30)
+            raise ConnectionError("no answer")
+
+        def shutdown(self):
+            pass
+
+    monkeypatch.setattr(scheduler_module, "SLOW_CONNECT_S", 0.3)
+    db = Database(f"sqlite:///{tmp_path / 'service.db'}")
+    db.create_all()
+    backend = Unanswered()
+    sched = scheduler_module.Scheduler(db, Settings(), backend=backend)
+    sched.start()
+    try:
+        assert sched.problem() is None  # connecting, not yet slow
+        time.sleep(0.6)
+        problem = sched.problem()
+        assert sched.status()["state"] == "connecting"
+        assert problem and "still connecting to the Ray cluster at 10.255.255.1:6379" in problem
+    finally:
+        backend.released.set()
+        sched.stop(10)
+        db.dispose()
