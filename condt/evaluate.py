@@ -6,8 +6,8 @@ episodes, physics stepped only for episodes still running (unlike a gymnasium Sy
 which keeps stepping/resetting finished sub-envs).
 
 Memory does not grow with the horizon: the buffers hold 2K steps, and when they fill, the last
-K−1 steps move to the front (one copy every K+1 steps). Atari frames stay uint8 in them and
-become floats only for the window the forward reads: 10 Breakout episodes at the full
+K−1 steps move to the front (one copy every K+1 steps). Atari frames stay uint8 in them; the
+model's CNN scales the window's frames to [0, 1] chunk by chunk: 10 Breakout episodes at the full
 27,000-step horizon need 2·30 rows of 4×84×84 bytes each, not the 30 GB of float32 that a
 whole-horizon history would (`benchmarks/atari_eval_memory.py`).
 
@@ -132,9 +132,6 @@ def _rollout_group(model, spec: DatasetSpec, inp: PolicyInputs, seeds: list[int]
         x = torch.as_tensor(np.asarray(o), device=device)
         return x.to(torch.uint8) if frames else (x.float() - mean) / scale
 
-    def model_states(x: torch.Tensor) -> torch.Tensor:
-        return x.float() / 255.0 if frames else x
-
     raw_rtg = np.full(n, float(target))
     ep_return = np.zeros(n)
     ep_len = np.zeros(n, dtype=np.int64)
@@ -156,7 +153,7 @@ def _rollout_group(model, spec: DatasetSpec, inp: PolicyInputs, seeds: list[int]
         # the real steps only: before step K-1 the window is shorter instead of left-padded, so
         # no padding mask is needed (SDPA's causal path) and the first steps cost less
         window = slice(max(0, row - K + 1), row + 1)
-        out = model(model_states(states[rows, window]), actions[rows, window], rtg[rows, window],
+        out = model(states[rows, window], actions[rows, window], rtg[rows, window],
                     timesteps[rows, window], mask=None,
                     buckets=buckets[rows, window] if inp.bucket_edges is not None else None,
                     last_only=True)

@@ -54,6 +54,8 @@ After = list[Callable[[], None]]
 KILL_CONFIRM_S = 30.0  # a killed actor that never reports its death is forgotten after this
 RAY_INFO_EVERY_S = 5.0
 SLOW_CONNECT_S = 15.0  # a cluster that has not answered by then is reported on every page
+CLUSTER_HINT = ("Check that it runs and that RAY_ADDRESS (and its auth token) are right, or unset "
+                "RAY_ADDRESS to start an embedded Ray")
 
 
 def problem_of(status: dict[str, Any]) -> str | None:
@@ -110,13 +112,13 @@ class Scheduler:
             self._thread.join(timeout)
 
     def status(self) -> dict[str, Any]:
-        if self.state == "connecting" and self._connecting_since is not None:
-            waited = time.monotonic() - self._connecting_since
-            if waited > SLOW_CONNECT_S and self.backend.address:  # ray.init may hang for minutes
-                self.last_error = (f"still connecting to the Ray cluster at {self.backend.address} "
-                                   f"after {waited:.0f} s: check that it runs and that RAY_ADDRESS "
-                                   "(and its auth token) are right")
-        return {"state": self.state, "last_error": self.last_error,
+        error = self.last_error
+        if error is None and self.state == "connecting" and self.backend.address:
+            waited = time.monotonic() - (self._connecting_since or time.monotonic())
+            if waited > SLOW_CONNECT_S:  # ray.init may hang for minutes before it raises
+                error = (f"still connecting to the Ray cluster at {self.backend.address} after "
+                         f"{waited:.0f} s. {CLUSTER_HINT}")
+        return {"state": self.state, "last_error": error,
                 "last_tick_age_s": None if self.last_tick is None else round(time.time() - self.last_tick, 2),
                 "tracked_actors": len(self.tracked), "ray": self.ray_info}
 
@@ -147,9 +149,7 @@ class Scheduler:
             except Exception as exc:  # a cluster that may come back
                 self.state = "error"
                 self.last_error = (f"cannot reach the Ray cluster at {self.backend.address} "
-                                   f"({type(exc).__name__}: {exc}); retrying every 5 s. Check "
-                                   "that it runs and that RAY_ADDRESS (and its auth token) are "
-                                   "right, or unset RAY_ADDRESS to start an embedded Ray")
+                                   f"({type(exc).__name__}: {exc}); retrying every 5 s. {CLUSTER_HINT}")
                 log.error(self.last_error)
                 self._stop.wait(5.0)
         while not self._stop.is_set():

@@ -36,8 +36,8 @@ class ContrastiveBatch:
 
 
 class _StateSource:
-    """Normalised states for flat indices. Vector states are normalised once and kept as a
-    torch tensor (gathers then cost one index_select); frame stacks are built per batch."""
+    """Model inputs for flat indices. Vector states are normalised once and kept as a torch
+    tensor (gathers then cost one index_select); uint8 frame stacks are built per batch."""
 
     def __init__(self, ds: OfflineDataset, eps: float) -> None:
         self.ds = ds

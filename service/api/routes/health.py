@@ -10,6 +10,7 @@ from sqlalchemy import text
 import service
 from condt.paths import condt_home
 from condt.tracking import tracking_uri
+from service.scheduler import problem_of
 
 router = APIRouter(tags=["health"])
 
@@ -24,7 +25,8 @@ def health(request: Request) -> dict[str, Any]:
     except Exception as exc:
         database = f"error: {type(exc).__name__}: {exc}"
     scheduler = request.app.state.scheduler
-    ok = database == "ok" and (scheduler is None or scheduler.problem() is None)
+    status = scheduler.status() if scheduler is not None else {"state": "disabled"}  # one read
+    ok = database == "ok" and problem_of(status) is None
     return {"status": "ok" if ok else "degraded", "version": service.__version__,
             "database": database, "condt_home": str(condt_home()), "mlflow_tracking_uri": tracking_uri(),
-            "scheduler": scheduler.status() if scheduler is not None else {"state": "disabled"}}
+            "scheduler": status}
