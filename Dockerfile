@@ -16,7 +16,7 @@ ENV PIP_NO_CACHE_DIR=1 \
     HF_HUB_OFFLINE=1
 
 # git: runs record the code's commit; libgl/libglib: MuJoCo and OpenCV import cleanly headless;
-# g++: the fused CPU kernels (condt/models/cpu_kernels.cpp) compile on first use, for the CPU the
+# g++: the fused CPU kernels (condt/models/fast/cpu_kernels.cpp) compile on first use, for the CPU the
 # container runs on (not at build time: -march=native would fit the build machine instead)
 RUN apt-get update \
  && apt-get install -y --no-install-recommends git libgl1 libglib2.0-0 curl g++ \

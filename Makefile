@@ -19,7 +19,7 @@ export MLFLOW_DISABLE_TELEMETRY := true
 export RAY_USAGE_STATS_ENABLED := 0
 export UV_NO_PROGRESS := 1
 
-.PHONY: setup demo test test-latest bench lock clean
+.PHONY: setup demo test test-latest bench lock lint clean
 
 # uv installs the lock (no resolution, every hash checked); pip, which reads this machine's pip
 # configuration, installs torch and uv itself.
@@ -33,9 +33,9 @@ $(VENV)/.installed: pyproject.toml $(LOCK)
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q "$(TORCH)"
 	$(UV) pip install -q --python $(PY) --no-deps --no-build-isolation -e .
 	$(UV) pip check --python $(PY)
-	# the fused CPU kernels (condt/models/cpu_kernels.cpp), built once here rather than in the
+	# the fused CPU kernels (condt/models/fast/cpu_kernels.cpp), built once here rather than in the
 	# first train step; without a compiler this says so and training uses the PyTorch path
-	$(PY) -c "from condt.models import kernels; kernels.main()"
+	$(PY) -c "from condt.models.fast import kernels; kernels.main()"
 	touch $@
 
 setup: $(VENV)/.installed
@@ -46,8 +46,13 @@ demo: setup
 test: setup
 	$(PY) -m pytest -q
 
+# ruff's rules and settings are in pyproject.toml ([tool.ruff]); `ruff check --fix` applies the safe
+# fixes. No `ruff format --check`: the code is not in ruff's format (it would rewrite most files).
+lint: setup
+	$(VENV)/bin/ruff check .
+
 bench: setup
-	$(VENV)/bin/condt bench all
+	$(PY) benchmarks/figures.py all
 
 # Regenerate the lock from pyproject.toml: the newest versions its ranges allow today, resolved
 # for CPython $(LOCK_PYTHON) on Linux with torch fixed to $(TORCH) (its CPU build, so no CUDA wheels).
@@ -74,7 +79,7 @@ test-latest: setup
 	@diff <(sed -n 's/^\([A-Za-z0-9._-]*==[^ ]*\).*/\1/p' $(LOCK) | tr 'A-Z_' 'a-z-' | sort) \
 	      <($(UV) pip freeze -q --python $(LATEST)/bin/python --exclude-editable | grep -v -E '^(torch|pip)==' | \
 	        tr 'A-Z_' 'a-z-' | sort) && echo "  none" || true
-	$(LATEST)/bin/python -c "from condt.models import kernels; kernels.main()"
+	$(LATEST)/bin/python -c "from condt.models.fast import kernels; kernels.main()"
 	$(LATEST)/bin/python -m pytest -q
 
 clean:

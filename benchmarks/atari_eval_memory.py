@@ -29,7 +29,8 @@ def rss_bytes() -> int:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--transitions", type=int, default=3000, help="size of the generated set")
     args = parser.parse_args()
@@ -38,13 +39,14 @@ def main() -> int:
         os.environ["CONDT_HOME"] = home
         from condt.config import RunConfig
         from condt.data.generators import generate
+        from condt.experiment import resolve_config
         from condt.train import Trainer
 
         dataset = generate("breakout", transitions=args.transitions, seed=0, progress=False)
         cfg = RunConfig(variant="dt", dataset="breakout").with_overrides({
             "model.embed_dim": 64, "model.n_layer": 2, "model.n_head": 4, "train.steps": 20,
             "train.batch_size": 8, "eval.episodes": args.episodes, "eval.every": 0})
-        trainer = Trainer(cfg, dataset)
+        trainer = Trainer(resolve_config(cfg, dataset), dataset)
         trainer.run()
 
         before = rss_bytes()

@@ -8,7 +8,7 @@ frames), then, each in a fresh process so peak RSS is clean:
   load    — `registry.load_dataset("breakout")` from the Minari store.
 Reports the in-memory dataset's bytes per transition (all arrays, derived ones included), the
 peak RSS above the interpreter's baseline, disk bytes per transition, and the 500k projection
-against the issue's 4 GB budget (the reference loader needs about 14 GB).
+against the 4 GB budget (the reference loader needs about 14 GB).
 """
 
 from __future__ import annotations
@@ -52,7 +52,8 @@ def make_replay(logs: Path, frames_per_ckpt: int, seed: int = 0) -> None:
                 block.reshape(n, -1)[np.arange(n)[:, None], idx] = 200
                 f.write(block.tobytes())
         for key, arr in (("action", rng.integers(0, 4, frames_per_ckpt).astype(np.int32)),
-                         ("reward", rng.choice([0.0, 1.0], frames_per_ckpt, p=[0.95, 0.05]).astype(np.float32)),
+                         ("reward", rng.choice([0.0, 1.0], frames_per_ckpt,
+                                               p=[0.95, 0.05]).astype(np.float32)),
                          ("terminal", term)):
             with gzip.open(logs / f"$store$_{key}_ckpt.{ckpt}.gz", "wb", compresslevel=1) as f:
                 np.save(f, arr, allow_pickle=False)

@@ -78,7 +78,7 @@ def start_server(home: Path, busy: bool, scheduler: str = "process") -> tuple[su
             return proc, url
         except OSError:
             if proc.poll() is not None:
-                raise SystemExit(f"the server exited; see {home / 'server.log'}")
+                raise SystemExit(f"the server exited; see {home / 'server.log'}") from None
             time.sleep(0.3)
     raise SystemExit("the server did not come up in 90 s")
 
@@ -174,7 +174,8 @@ def measure(home: Path, args: argparse.Namespace, scheduler: str) -> dict:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--clients", type=int, default=200)
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--interval", type=float, default=1.0, help="seconds between a client's polls")
@@ -189,7 +190,8 @@ def main() -> int:
         home = Path(tmp)
         if args.busy:  # a small real dataset for the sweep to train on
             os.environ["CONDT_HOME"] = str(home)
-            from condt.data.fixtures import rollout_dataset
+            from common import rollout_dataset
+
             from condt.data.store import save_dataset
 
             ds = rollout_dataset()

@@ -14,10 +14,10 @@ import json
 import statistics
 
 import torch
+from common import interleaved, rollout_dataset
 
-from condt.bench import interleaved
 from condt.config import VARIANT_LABELS, VARIANTS, RunConfig
-from condt.data.fixtures import rollout_dataset
+from condt.experiment import resolve_config
 from condt.train import Trainer
 
 
@@ -35,7 +35,7 @@ def main() -> None:
         cfg = RunConfig(variant=variant, dataset="hopper-medium", fidelity=args.fidelity).with_overrides(
             {"train.pretrain_steps": 0, "train.beta": 0.1 if variant.startswith("condt") else 0.0,
              "train.precision": args.precision, "eval.episodes": 0})
-        trainers[variant] = Trainer(cfg, ds)
+        trainers[variant] = Trainer(resolve_config(cfg, ds), ds)
     # the variants take turns within each repetition, so a slow spell of the machine hits all
     times = interleaved({v: tr.step for v, tr in trainers.items()}, args.reps, args.steps, warmup=5)
     rows = [{"variant": v, "label": VARIANT_LABELS[v], "median_ms": statistics.median(times[v]) * 1000,

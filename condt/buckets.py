@@ -2,8 +2,7 @@
 
 One function pair, used by DT+Rot (which rotation a token gets) and by the contrastive samplers
 (which tuples are positives). Buckets are 0-based here; values outside the edges are clamped to
-the first/last bucket, as the reference code does for negative rtg and rtg above the target
-(spec §5.1).
+the first/last bucket, as the reference code does for negative rtg and rtg above the target.
 """
 
 from __future__ import annotations

@@ -3,8 +3,8 @@
 The same object is the CLI's `--config` file, the `--set` overrides, the REST payload's `config`
 and the MLflow params (flattened with dots). Unknown keys are errors everywhere.
 
-Fields whose paper and reference-code behaviour differ (spec §13) default to ``None`` where the
-right value depends on the fidelity preset or the dataset; `condt.presets.resolve` fills them in.
+Fields whose paper and reference-code behaviour differ default to ``None`` where the right value
+depends on the fidelity preset or the dataset; `condt.presets.resolve` fills them in.
 `docs/fidelity.md` is the decision table.
 """
 
@@ -61,13 +61,14 @@ class ModelConfig(_Strict):
     embedding: Literal["linear", "mlp"] | None = Field(
         None,
         description="state/action embeddings of the contrastive variants: paper Alg. 1 'linear'; "
-        "reference code: 2-layer LeakyReLU MLPs (spec §2.5, §13.5)",
+        "reference code: 2-layer LeakyReLU MLPs (docs/fidelity.md item 5)",
     )
     rotation: Literal["haar", "shifted_gaussian"] | None = Field(
-        None, description="DT+Rot matrices: true Haar (paper) or the code's shifted Gaussian (§5.2)"
+        None, description="DT+Rot matrices: true Haar (paper) or the code's shifted Gaussian "
+        "(docs/fidelity.md item 7)"
     )
     rotation_keeps_return_token: bool | None = Field(
-        None, description="Atari reference DT+Rot keeps the return token (3 tokens; spec §3.5, §13.6)"
+        None, description="Atari reference DT+Rot keeps the return token (3 tokens; docs/fidelity.md item 6)"
     )
     layout: Literal["dt", "mingpt"] | None = Field(
         None, description="positions and head: 'dt' = a learned vector per timestep on every token, "
@@ -101,7 +102,7 @@ class TrainConfig(_Strict):
     lr_schedule: Literal["paper", "reference"] | None = Field(
         None,
         description="reference reproduces the code's LambdaLR behaviour with pre-training "
-        "(pre-training at pretrain_lr/warmup, embeddings warm up to pretrain_lr; spec §8.1)",
+        "(pre-training at pretrain_lr/warmup, embeddings warm up to pretrain_lr; docs/fidelity.md item 8)",
     )
     beta: float | None = Field(None, ge=0, description="weight of L_SimRCRL in parallel mode (Eq. 5)")
     beta_after_pretrain: float | None = Field(
@@ -110,7 +111,7 @@ class TrainConfig(_Strict):
     contrastive_every: int = Field(1, ge=1, description="add the contrastive term every N steps")
     rtg_scale: float | None = Field(None, gt=0, description="g_t is divided by this (scaled g_t)")
     trajectory_sampling: Literal["length", "uniform", "return"] | None = Field(
-        None, description="how DT batches pick trajectories (spec §6.2, §13.14)"
+        None, description="how DT batches pick trajectories (docs/fidelity.md item 14)"
     )
     min_trajectory_length: int | None = Field(
         None, ge=1, description="trajectories shorter than this are dropped (reference drops <= 3)"
@@ -121,6 +122,14 @@ class TrainConfig(_Strict):
     checkpoint_every: int = Field(0, ge=0, description="0: only at the end")
     precision: Literal["fp32", "bf16"] = Field("fp32", description="autocast dtype for the train step")
     threads: int | None = Field(None, ge=1, description="torch threads (None: leave as is)")
+
+    @property
+    def total_steps(self) -> int:
+        """Gradient steps of the whole run: pre-training first, then the main phase."""
+        if self.steps is None or self.pretrain_steps is None:
+            raise ValueError("train.steps / train.pretrain_steps are unset: resolve the config first "
+                             "(condt.experiment.resolve_config)")
+        return self.pretrain_steps + self.steps
 
 
 class ContrastiveConfig(_Strict):
@@ -142,7 +151,8 @@ class ContrastiveConfig(_Strict):
     window: int | None = Field(None, ge=1, description="trajectory_window classes: window length")
     samples_per_class: int | None = Field(None, ge=2, description="tuples drawn per class")
     include_padding: bool | None = Field(
-        None, description="reference quirk: left-padded rows of short windows can be drawn (§13.18)"
+        None, description="reference quirk: left-padded rows of short windows can be drawn "
+        "(docs/fidelity.md item 18)"
     )
 
 
@@ -178,6 +188,10 @@ class RunConfig(_Strict):
             raise ValueError("dataset must be a registry name such as 'hopper-medium'")
         return v.strip()
 
+    def unresolved(self) -> list[str]:
+        """Dotted keys the presets still have to fill (empty once resolved)."""
+        return [k for k, v in self.flat().items() if v is None and k not in OPTIONAL_FIELDS]
+
     # -- conversions -------------------------------------------------------------------------
     def flat(self) -> dict[str, Any]:
         """Dotted keys -> values, the MLflow params."""
@@ -189,6 +203,10 @@ class RunConfig(_Strict):
         for key, value in overrides.items():
             _set_dotted(data, key, value)
         return RunConfig.model_validate(data)
+
+
+# fields that stay None in a resolved config: None is a setting there ("leave as is", "the env's own")
+OPTIONAL_FIELDS: frozenset[str] = frozenset({"train.threads", "eval.max_steps"})
 
 
 def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:

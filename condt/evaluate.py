@@ -1,4 +1,7 @@
-"""Batched return-conditioned rollouts (spec §9): N episodes at once, one forward per step.
+"""Batched return-conditioned rollouts: N episodes at once, one forward per step.
+
+The protocol (episodes, seeds, greedy or sampled actions) is docs/fidelity.md's "Evaluation
+protocol" note and items 23 and 27.
 
 All live episodes of a group share the step index t, so the context window of every episode is
 the same slice of preallocated buffers: no per-step allocation, one batched forward over the live
@@ -106,7 +109,7 @@ def _rollout_group(model, spec: DatasetSpec, inp: PolicyInputs, seeds: list[int]
                    horizon: int, deterministic: bool, device: torch.device,
                    min_rows: int = 32) -> tuple[np.ndarray, np.ndarray]:
     n, K = len(seeds), inp.context_length
-    atari = spec.domain == "atari"  # frame stacks and DT's up-to-30 no-op starts (spec §9.2)
+    atari = spec.domain == "atari"  # frame stacks and up-to-30 no-op starts, as DT's Atari eval
     # the Atari base env counts raw frames (frameskip=1 under the preprocessing wrapper), so its
     # horizon is left to ALE (108k frames) and the loop below stops at `horizon` agent steps
     envs = [make_env(spec, frame_stack=4 if atari else 1, noop_max=30 if atari else 0,

@@ -1,44 +1,95 @@
-"""One trial end to end: load the dataset, train, evaluate, log to MLflow, checkpoint.
+"""One trial end to end: prepare (config, dataset, MLflow run), train, evaluate, log, checkpoint.
 
-`run_experiment` is the core's entry point; the CLI's `condt train` and (later) the Ray worker
-call it. It is the only place that joins the training loop with MLflow.
+Every way of running a trial goes through here: the CLI's `condt train` and the Ray worker call
+`prepare` and then `run`; the service resolves a sweep's configs at submission with
+`resolve_config`, so its workers receive configs that need nothing more.
+
+* `resolve_config(config, facts)` is the one place where the presets meet the dataset (Atari's
+  epoch length and the timestep table's rows depend on it); `condt.presets.resolve` is called
+  nowhere else.
+* `prepare(config)` loads the dataset, resolves the config if it is not resolved yet, and opens
+  the trial's MLflow run (a new one, the one given, or the one carrying the trial's key).
+* `run(prepared)` trains with the MLflow hooks plus the caller's, resumes from a checkpoint in
+  `checkpoint_dir`, and closes the MLflow run as finished, killed (cancelled) or failed.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
+from condt import presets
 from condt.config import RunConfig
-from condt.data.registry import load_dataset
+from condt.data.catalog import get_spec
+from condt.data.registry import DatasetFacts, load_dataset
+from condt.data.trajectories import OfflineDataset
 from condt.paths import runs_dir
 from condt.train import Trainer, TrainHooks, TrainingCancelled, TrainResult
 
+if TYPE_CHECKING:
+    from condt.tracking import MLflowRun
 
-def run_experiment(config: RunConfig, *, progress: bool = False, track: bool = True,
-                   checkpoint_dir: Path | None = None, mlflow_run_id: str | None = None,
-                   extra_hooks: dict[str, Any] | None = None) -> tuple[TrainResult, str | None]:
-    """Train one (variant, dataset, seed). Returns the result and the MLflow run id.
 
-    With `checkpoint_dir` holding a checkpoint of the same config, training resumes from it and
-    (with `mlflow_run_id`) keeps logging into the same MLflow run without duplicate points.
-    """
-    dataset = load_dataset(config.dataset)
-    trainer = Trainer(config, dataset)
-    ckpt_dir = checkpoint_dir
+def resolve_config(config: RunConfig, facts: DatasetFacts | OfflineDataset) -> RunConfig:
+    """`config` with every preset field filled for this dataset (user-set values stay)."""
+    if isinstance(facts, OfflineDataset):
+        facts = DatasetFacts.of(facts)
+    spec = get_spec(config.dataset)
+    # Atari: one timestep row per step the data has, so evaluation past the longest episode reuses
+    # its last trained row (docs/fidelity.md item 33); gym/Adroit: at least the env's horizon
+    rows = facts.max_episode_length
+    max_ep_len = rows if spec.domain == "atari" else max(spec.max_ep_len, rows)
+    return presets.resolve(config, num_transitions=facts.num_transitions, max_ep_len=max_ep_len)
+
+
+@dataclass
+class Prepared:
+    """A trial ready to train: its resolved config, its dataset and its MLflow run (if tracked)."""
+
+    config: RunConfig
+    dataset: OfflineDataset
+    tracker: MLflowRun | None = None
+
+    @property
+    def run_id(self) -> str | None:
+        return self.tracker.run_id if self.tracker else None
+
+
+def prepare(config: RunConfig, *, dataset: OfflineDataset | None = None, track: bool = True,
+            mlflow_run_id: str | None = None, run_key: str | None = None,
+            tags: dict[str, str] | None = None) -> Prepared:
+    """Load the dataset (unless given), resolve `config` unless it already is, and open the
+    MLflow run: `mlflow_run_id` re-attaches to that run; else `run_key` finds the run an earlier
+    attempt made with that key, or makes one tagged with it (plus `tags`)."""
+    dataset = dataset if dataset is not None else load_dataset(config.dataset)
+    if config.unresolved():
+        config = resolve_config(config, dataset)
     tracker = None
     if track:
         from condt.tracking import MLflowRun
 
-        tracker = MLflowRun(trainer.cfg, dataset.summary(), run_id=mlflow_run_id)
+        tracker = MLflowRun(config, dataset.summary(), run_id=mlflow_run_id, key=run_key, tags=tags)
+    return Prepared(config, dataset, tracker)
+
+
+def run(prepared: Prepared, *, checkpoint_dir: Path | None = None, hooks: TrainHooks | None = None,
+        progress: bool = False) -> TrainResult:
+    """Train the prepared trial. A checkpoint in `checkpoint_dir` (default: the MLflow run's
+    directory under `$CONDT_HOME/runs`) is resumed from; the MLflow run then skips the metric
+    steps it already holds, so no point is logged twice."""
+    trainer = Trainer(prepared.config, prepared.dataset)
+    tracker = prepared.tracker
+    if checkpoint_dir is None and tracker is not None:
+        checkpoint_dir = runs_dir() / tracker.run_id
+    if checkpoint_dir is not None and (checkpoint_dir / "checkpoint.pt").exists():
+        trainer.load_checkpoint(checkpoint_dir / "checkpoint.pt")
+    hooks = hooks or TrainHooks()
+    if tracker is not None:
         tracker.log_runtime(trainer.runtime)
-        if ckpt_dir is None:
-            ckpt_dir = runs_dir() / tracker.run_id
-    if ckpt_dir is not None and (ckpt_dir / "checkpoint.pt").exists():
-        trainer.load_checkpoint(ckpt_dir / "checkpoint.pt")
-    hooks = tracker.hooks(**(extra_hooks or {})) if tracker else TrainHooks(**(extra_hooks or {}))
+        hooks = tracker.wrap(hooks)
     try:
-        result = trainer.run(hooks, checkpoint_dir=ckpt_dir, progress=progress)
+        result = trainer.run(hooks, checkpoint_dir=checkpoint_dir, progress=progress)
     except TrainingCancelled:
         if tracker is not None:
             tracker.cancel()
@@ -49,4 +100,12 @@ def run_experiment(config: RunConfig, *, progress: bool = False, track: bool = T
         raise
     if tracker is not None:
         tracker.finish(result)
-    return result, tracker.run_id if tracker else None
+    return result
+
+
+def run_experiment(config: RunConfig, *, progress: bool = False, track: bool = True,
+                   checkpoint_dir: Path | None = None, mlflow_run_id: str | None = None,
+                   hooks: TrainHooks | None = None) -> tuple[TrainResult, str | None]:
+    """`prepare` then `run`, for one call from a script; returns the result and the MLflow run id."""
+    prepared = prepare(config, track=track, mlflow_run_id=mlflow_run_id)
+    return run(prepared, checkpoint_dir=checkpoint_dir, hooks=hooks, progress=progress), prepared.run_id

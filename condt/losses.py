@@ -1,6 +1,7 @@
-"""Losses: L_DT (Eq. 1), L_SimRCRL (Eq. 4), the reference code's NT-Xent (spec §4.1), L_RCRL (Eq. 2).
+"""Losses: L_DT (Eq. 1), L_SimRCRL (Eq. 4), the reference code's NT-Xent, L_RCRL (Eq. 2).
 
-All are written as tensor ops (no Python loops, no host syncs) and are stable via logsumexp.
+How NT-Xent differs from Eq. 4: docs/fidelity.md item 2. All are written as tensor ops (no Python
+loops, no host syncs) and are stable via logsumexp.
 """
 
 from __future__ import annotations
@@ -80,7 +81,7 @@ def sim_rcrl(z_anchor: torch.Tensor, z_positive: torch.Tensor, temperature: floa
 
 
 def ntxent(z: torch.Tensor, labels: torch.Tensor, temperature: float = 0.1) -> torch.Tensor:
-    """pytorch-metric-learning's ``NTXentLoss`` as the reference code uses it (spec §4.1).
+    """pytorch-metric-learning's ``NTXentLoss`` as the reference code uses it (docs/fidelity.md item 2).
 
     Cosine similarity s. Every ordered pair (i, j), i ≠ j, y_i = y_j is a positive; the negatives
     of anchor i are all k with y_k ≠ y_i (other positives are not in the denominator);

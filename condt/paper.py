@@ -1,6 +1,6 @@
 """The numbers the paper reports, transcribed exactly, for side-by-side tables and verdicts.
 
-Sources (``shared/paper/condt-paper.txt``):
+Sources (the paper, Konan et al., "Contrastive Decision Transformers", CoRL 2022):
 
 * Table 1: gym locomotion, 9 datasets x 5 variants, mu +- SE of the return (3 seeds, §5.1).
 * Table 2: Atari, 4 games x 5 variants, plus the evaluation target g_t.

@@ -1,12 +1,15 @@
-"""MLflow logging of one trial, as `TrainHooks` (the training loop itself knows no MLflow).
+"""MLflow, the core's one room for it: the client, the experiment, and one trial's run as hooks.
 
 One MLflow run per trial: params = the flattened resolved RunConfig; tags variant, dataset, seed,
-fidelity, dataset_source, git_sha; metrics loss/*, similarity/*, eval/*, time/*; artifacts: the
-run config, the final checkpoint, the per-episode eval returns and the embedding export.
+fidelity, dataset_source, git_sha (and ``condt.run_key`` when a controller runs the trial);
+metrics loss/*, similarity/*, eval/*, time/*; artifacts: the run config, the final checkpoint,
+the per-episode eval returns and the embedding export. The training loop itself knows no MLflow:
+`MLflowRun.wrap` adds the logging to its `TrainHooks`.
 
 Tracking URI: ``MLFLOW_TRACKING_URI``, default ``sqlite:///$CONDT_HOME/mlflow.db`` with artifacts
 under ``$CONDT_HOME/mlartifacts``. Uses `MlflowClient` with explicit run ids (no global active
-run), so several trials can log from one process.
+run), so several trials can log from one process. `client()` is the one way anything in the
+project makes a client (the service's reader included).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from typing import Any
 from condt.paths import condt_home
 
 EXPERIMENT = "condt"
+RUN_KEY_TAG = "condt.run_key"  # a controller's unique key for a trial, shared by all its attempts
 
 
 def tracking_uri() -> str:
@@ -38,7 +42,8 @@ def git_sha() -> str:
         return "unknown"
 
 
-def _client():
+def client():
+    """An `MlflowClient` for `tracking_uri()` (made under the store lock: see `_store_lock`)."""
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     from mlflow.tracking import MlflowClient
 
@@ -84,23 +89,42 @@ def _experiment_id(client, name: str) -> str:
         return exp.experiment_id
 
 
+def find_run(mlflow, key: str) -> str | None:
+    """The id of the MLflow run tagged with trial key `key`, if an earlier attempt made one."""
+    exp = mlflow.get_experiment_by_name(EXPERIMENT)
+    if exp is None:
+        return None
+    runs = mlflow.search_runs([exp.experiment_id], filter_string=f"tags.`{RUN_KEY_TAG}` = '{key}'",
+                              max_results=1)
+    return runs[0].info.run_id if runs else None
+
+
 class MLflowRun:
-    """Hooks that log one trial. `run_id` re-attaches to an existing run (resume): metrics at
-    steps already logged are skipped, so a resumed trial never duplicates a point."""
+    """One trial's MLflow run. `run_id` re-attaches to an existing run (resume); else `key` finds
+    the run an earlier attempt made with that key, so a crash between "run created" and "the
+    controller learnt its id" never leaves a second run behind; else a new run is made (tagged
+    with `key` and `tags`). On re-attaching, metrics at steps already logged are skipped, so a
+    resumed trial never duplicates a point."""
 
     def __init__(self, config, dataset_summary: dict[str, Any], experiment: str = EXPERIMENT,
-                 run_id: str | None = None, run_name: str | None = None) -> None:
+                 run_id: str | None = None, run_name: str | None = None, key: str | None = None,
+                 tags: dict[str, str] | None = None) -> None:
         from mlflow.entities import Param, RunTag
 
-        self.client = _client()
+        self.client = client()
         self.config = config
+        if run_id is None and key is not None:
+            run_id = find_run(self.client, key)
         if run_id is None:
             exp = experiment_id(self.client, experiment)
-            tags = {"variant": config.variant, "dataset": config.dataset, "seed": str(config.seed),
-                    "fidelity": config.fidelity, "dataset_source": dataset_summary.get("source", "unknown"),
-                    "git_sha": git_sha(), "mlflow.runName": run_name or
-                    f"{config.variant}-{config.dataset}-s{config.seed}"}
-            run = self.client.create_run(exp, tags=tags)
+            all_tags = {"variant": config.variant, "dataset": config.dataset, "seed": str(config.seed),
+                        "fidelity": config.fidelity,
+                        "dataset_source": dataset_summary.get("source", "unknown"),
+                        "git_sha": git_sha(), "mlflow.runName": run_name or
+                        f"{config.variant}-{config.dataset}-s{config.seed}", **(tags or {})}
+            if key is not None:
+                all_tags[RUN_KEY_TAG] = key
+            run = self.client.create_run(exp, tags=all_tags)
             self.run_id = run.info.run_id
             params = [Param(k, json.dumps(v) if isinstance(v, (list, dict)) else str(v))
                       for k, v in config.flat().items()]
@@ -146,10 +170,21 @@ class MLflowRun:
     def on_eval(self, step: int, result) -> None:
         self.log_metrics(step, result.summary())
 
-    def hooks(self, **extra):
-        from condt.train import TrainHooks
+    def wrap(self, hooks):
+        """`hooks` with this run's logging first in `on_metrics` and `on_eval`."""
+        import dataclasses
 
-        return TrainHooks(on_metrics=self.log_metrics, on_eval=self.on_eval, **extra)
+        def chain(ours, theirs):
+            if theirs is None:
+                return ours
+
+            def both(*args):
+                ours(*args)
+                theirs(*args)
+            return both
+
+        return dataclasses.replace(hooks, on_metrics=chain(self.log_metrics, hooks.on_metrics),
+                                   on_eval=chain(self.on_eval, hooks.on_eval))
 
     def finish(self, result) -> None:
         """Time metrics and artifacts; marks the run FINISHED."""

@@ -22,7 +22,6 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from condt import analysis
 from condt.buckets import bucket_midpoints
 from condt.config import RunConfig, TrainConfig, is_contrastive, uses_rotation
 from condt.data.catalog import get_spec, normalized_score
@@ -37,7 +36,7 @@ from condt.data.trajectories import OfflineDataset
 from condt.evaluate import EvalResult, PolicyInputs, evaluate
 from condt.losses import dt_loss, ntxent, rcrl, sim_rcrl
 from condt.models import DecisionTransformer
-from condt.presets import resolve
+from condt.probes import RunProbes
 
 log = logging.getLogger("condt.train")
 
@@ -87,7 +86,7 @@ def learning_rates(tc: TrainConfig, step: int) -> tuple[float, float]:
 
     paper: pre-training at Pre-Train lr, then linear warmup (+ optional cosine) to Main lr with
     the embedding layers slowed by `embedding_lr_scale` when they were pre-trained.
-    reference: the code's LambdaLR reality (spec §8.1) - pre-training runs at pretrain_lr x
+    reference: the code's LambdaLR reality (docs/fidelity.md item 8) - pre-training runs at pretrain_lr x
     factor(0) = pretrain_lr / warmup; afterwards the embedding group warms up to pretrain_lr (its
     manual reset to lr lasts one step).
     """
@@ -119,12 +118,9 @@ def _adamw(groups: list[dict[str, Any]], **kw: Any) -> torch.optim.AdamW:
 
 class Trainer:
     def __init__(self, config: RunConfig, dataset: OfflineDataset) -> None:
+        """`config` must be resolved (`condt.experiment.resolve_config` or `prepare`)."""
         self.spec = get_spec(config.dataset)
-        # Atari: one row per timestep the data has, so evaluation past the longest episode
-        # reuses its last trained row instead of untrained ones (docs/fidelity.md item 33)
-        data_len = int(dataset.timesteps.max()) + 1
-        max_ep_len = data_len if self.spec.domain == "atari" else max(self.spec.max_ep_len, data_len)
-        self.cfg = cfg = resolve(config, num_transitions=dataset.num_transitions, max_ep_len=max_ep_len)
+        self.cfg = cfg = config
         self._validate(cfg, dataset)
         self.ds = dataset
         self.device = torch.device(cfg.device)
@@ -140,7 +136,8 @@ class Trainer:
             dataset, c.num_buckets, c.bucket_scheme, c.bucket_range, cfg.eval.target_return)
         rotation_loc, rotation_std = None, 1.0
         if uses_rotation(cfg.variant) and m.rotation == "shifted_gaussian":
-            # spec §5.2: gym loc = bucket midpoint / 1000, std 1; Atari: raw midpoint, std 10
+            # the code's loc/std (docs/fidelity.md item 7): gym bucket midpoint / 1000, std 1;
+            # Atari raw midpoint, std 10
             rotation_loc = bucket_midpoints(self.bucket_edges) / t.rtg_scale
             rotation_std = 10.0 if self.spec.domain == "atari" else 1.0
         self.model = DecisionTransformer(
@@ -171,7 +168,7 @@ class Trainer:
             [{"params": self.model.embedding_parameters()}, {"params": self.model.other_parameters()}],
             lr=t.lr, betas=tuple(t.betas), weight_decay=t.weight_decay)
         self.step_count = 0
-        self.total_steps = t.pretrain_steps + t.steps
+        self.total_steps = t.total_steps
         self._accum: dict[str, torch.Tensor] = {}
         self._accum_n: dict[str, int] = {}
         self.evals: list[dict[str, Any]] = []
@@ -180,25 +177,21 @@ class Trainer:
         self._prior_total = 0.0  # wall seconds of earlier sessions of this run (resumes)
         self._session_start = time.perf_counter()
 
-        # a fixed probe set across return buckets for the similarity curves (Fig. 3)
-        probe_edges, probe_ids = dataset_buckets(dataset, cfg.eval.similarity_probe_buckets, "equal_width",
-                                                 "data")
-        self.probe_idx = analysis.make_probe(probe_ids, cfg.eval.similarity_probe_buckets,
-                                             cfg.eval.similarity_probe_size,
-                                             np.random.default_rng(seeds[2]))
-        self.probe_buckets = probe_ids[self.probe_idx]
-        self.export_rng_seed = seeds[3]
+        # the Fig. 3 probe set and the Fig. 4 export, over equal-width return buckets of the data
+        self.probes = RunProbes(
+            lambda n: dataset_buckets(dataset, n, "equal_width", "data")[1], self.latents,
+            num_buckets=cfg.eval.similarity_probe_buckets, per_bucket=cfg.eval.similarity_probe_size,
+            probe_seed=seeds[2], export_seed=seeds[3], tsne_seed=cfg.seed)
 
     def _runtime_facts(self) -> dict[str, Any]:
         """What this run really does where the config cannot say: whether the fused CPU kernels
         run (the same seed draws other dropout masks without them) and the contrastive batch
         size B_C the data allows (a return-bucket batch holds at most one class per eligible
         bucket: Pong's ~43 distinct returns give fewer than Table 5's 64)."""
-        from condt.models import kernels
+        from condt.models import fast
 
         facts: dict[str, Any] = {"cpu_kernels": bool(
-            self.device.type == "cpu" and self.model.transformer.cfg.cpu_kernels
-            and self.cfg.model.dropout > 0 and kernels.available())}
+            self.cfg.model.dropout > 0 and fast.uses_cpu_kernels(self.model.transformer, self.device))}
         if self.con_sampler is not None:
             asked, got = self.cfg.contrastive.batch_size, self.con_sampler.B
             facts["contrastive_batch_size"] = got
@@ -210,6 +203,11 @@ class Trainer:
 
     @staticmethod
     def _validate(cfg: RunConfig, ds: OfflineDataset) -> None:
+        missing = cfg.unresolved()
+        if missing:
+            raise ValueError(f"the config is not resolved ({', '.join(missing[:4])}"
+                             f"{', ...' if len(missing) > 4 else ''} unset): pass it through "
+                             "condt.experiment.resolve_config(config, dataset) first")
         spec = get_spec(cfg.dataset)
         if spec.discrete != ds.discrete:
             raise ValueError(f"dataset '{ds.name}' has {'discrete' if ds.discrete else 'continuous'} "
@@ -287,18 +285,10 @@ class Trainer:
         return z.float().cpu()
 
     def similarity(self) -> dict[str, float]:
-        pos, neg = analysis.similarity_stats(self.latents(self.probe_idx), self.probe_buckets)
-        return {"similarity/positive": float(pos), "similarity/negative": float(neg)}
+        return self.probes.similarity()
 
     def embedding_export(self) -> dict[str, Any]:
-        """Fig. 4: 10 buckets x 30 state-action latents, their bucket ids and a 2-D t-SNE."""
-        _, ids = dataset_buckets(self.ds, 10, "equal_width", "data")
-        idx = analysis.embedding_export_indices(ids, 10, 30, np.random.default_rng(self.export_rng_seed))
-        z = self.latents(idx).numpy()
-        xy = analysis.tsne_2d(z, seed=self.cfg.seed)
-        return {"variant": self.cfg.variant, "buckets": ids[idx].tolist(), "x": xy[:, 0].tolist(),
-                "y": xy[:, 1].tolist(), "latent_dim": int(z.shape[1]),
-                "quality": analysis.cluster_quality(z, ids[idx], metric="cosine")}
+        return {"variant": self.cfg.variant, **self.probes.export()}
 
     def evaluate(self, progress: bool = False) -> EvalResult:
         e, m, t = self.cfg.eval, self.cfg.model, self.cfg.train

@@ -1,6 +1,6 @@
 """Plotly figure builders for the dashboard: Fig. 3, Fig. 4 and a run's learning curves.
 
-Every builder takes the plain dicts of `service.queries` (see docs/service-contract.md) and
+Every builder takes the plain dicts of `service.sweeps` / `service.results` (see docs/service-contract.md) and
 returns a `plotly.graph_objects.Figure`; nothing here reads a database or MLflow. Pages embed
 `figure_json(fig)` and `static/dashboard.js` draws it with the locally served plotly.min.js
 (never the CDN: the machines are offline).
@@ -211,9 +211,10 @@ def eval_figure(metrics: Mapping[str, Points], score: str = "return") -> go.Figu
     return fig
 
 
-def run_similarity_curve(run: Mapping[str, Any], metrics: Mapping[str, Points]) -> dict[str, Any]:
-    """A run's own similarity/* histories in the shape of `service.queries.similarity_curves`."""
-    loss = ((run.get("config") or {}).get("contrastive") or {}).get("loss")
+def run_similarity_curve(run: Mapping[str, Any], metrics: Mapping[str, Points],
+                         loss: str | None) -> dict[str, Any]:
+    """A run's own similarity/* histories in the shape of `service.results.similarity_curves`
+    (`loss`: its contrastive.loss)."""
     return {"run_id": run["id"], "variant": run["variant"], "dataset": run["dataset"],
             "seed": run["seed"], "loss": loss,
             "positive": list(metrics.get("similarity/positive") or []),

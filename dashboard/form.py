@@ -35,7 +35,7 @@ def variant_choices() -> list[dict[str, str]]:
 
 
 def dataset_groups(choices: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """`service.queries.dataset_choices()` as groups per domain in the paper's order. Accepts
+    """`service.results.dataset_choices()` as groups per domain in the paper's order. Accepts
     flat rows ``{name, domain, available, source, ...}`` or groups ``{domain, datasets: [...]}``."""
     rows: list[Mapping[str, Any]] = []
     for c in choices:

@@ -1,5 +1,5 @@
 """The dashboard's pages. `service/app.py` mounts `router`; every page reads its data through
-`service.queries` (docs/service-contract.md), never the database or MLflow directly.
+`service.sweeps` and `service.results` (docs/service-contract.md), never the database or MLflow directly.
 
 Pages are server-rendered Jinja2; `static/dashboard.js` draws the plotly figures (plotly.min.js
 served from the plotly package, never a CDN), polls the API for live progress and submits the
@@ -17,11 +17,11 @@ from fastapi.responses import FileResponse, HTMLResponse, Response
 from fastapi.templating import Jinja2Templates
 
 from condt import paper
-from condt.config import VARIANT_LABELS, is_contrastive
+from condt.config import VARIANT_LABELS, RunConfig, is_contrastive
 from condt.data.catalog import DATASETS
 from condt.tracking import tracking_uri
 from dashboard import figures, form, tables
-from service import queries
+from service import results, sweeps
 from service.api.deps import get_session
 
 HERE = Path(__file__).resolve().parent
@@ -83,18 +83,18 @@ def static_file(name: str) -> FileResponse:
 # -- sweeps ---------------------------------------------------------------------------------------
 @router.get("/", response_class=HTMLResponse)
 def sweeps_page(request: Request, session=Session) -> HTMLResponse:
-    return _page(request, "sweeps.html", sweeps=queries.list_sweeps(session), nav="sweeps")
+    return _page(request, "sweeps.html", sweeps=sweeps.list_sweeps(session), nav="sweeps")
 
 
 @router.get("/sweeps/rows", response_class=HTMLResponse)
 def sweeps_rows(request: Request, session=Session) -> HTMLResponse:
     """The live part of `/`, re-fetched by the page when `/api/sweeps` changes."""
-    return _page(request, "_sweeps_rows.html", sweeps=queries.list_sweeps(session))
+    return _page(request, "_sweeps_rows.html", sweeps=sweeps.list_sweeps(session))
 
 
 @router.get("/sweeps/new", response_class=HTMLResponse)
 def new_sweep_page(request: Request, preset: str | None = None) -> HTMLResponse:
-    groups = form.dataset_groups(queries.dataset_choices())
+    groups = form.dataset_groups(results.dataset_choices())
     presets = form.presets(groups)
     return _page(request, "sweep_new.html", nav="new", variants=form.variant_choices(),
                  groups=groups, presets=presets, presets_json=json.dumps(presets),
@@ -105,7 +105,7 @@ def new_sweep_page(request: Request, preset: str | None = None) -> HTMLResponse:
 
 @router.get("/sweeps/{sweep_id}", response_class=HTMLResponse)
 def sweep_page(request: Request, sweep_id: int, session=Session) -> HTMLResponse:
-    sweep = queries.get_sweep(session, sweep_id)
+    sweep = sweeps.get_sweep(session, sweep_id)
     if sweep is None:
         return _not_found(request, f"sweep {sweep_id}")
     result_tables = sorted({DATASETS[d].domain for d in sweep.get("datasets") or [] if d in DATASETS},
@@ -115,17 +115,21 @@ def sweep_page(request: Request, sweep_id: int, session=Session) -> HTMLResponse
 
 @router.get("/sweeps/{sweep_id}/live", response_class=HTMLResponse)
 def sweep_live(request: Request, sweep_id: int, session=Session) -> HTMLResponse:
-    sweep = queries.get_sweep(session, sweep_id)
+    sweep = sweeps.get_sweep(session, sweep_id)
     if sweep is None:
         return _not_found(request, f"sweep {sweep_id}")
     return _page(request, "_sweep_live.html", sweep=sweep)
 
 
 # -- runs -----------------------------------------------------------------------------------------
+def _run_config(run: dict[str, Any]) -> RunConfig:
+    return RunConfig.model_validate(run.get("config") or {})
+
+
 def _run_figures(run: dict[str, Any], metrics: dict[str, list[dict]], export: dict | None) -> list[dict]:
-    curve = figures.run_similarity_curve(run, metrics)
-    pretrain = ((run.get("config") or {}).get("train") or {}).get("pretrain_steps")
-    shade = lambda fig: figures.mark_pretraining(fig, pretrain)  # noqa: E731
+    cfg = _run_config(run)
+    curve = figures.run_similarity_curve(run, metrics, cfg.contrastive.loss)
+    shade = lambda fig: figures.mark_pretraining(fig, cfg.train.pretrain_steps)  # noqa: E731
     out = [_figure(figures.eval_figure(metrics), "fig-eval", "evaluation return over training steps"),
            _figure(shade(figures.loss_figure(metrics)), "fig-loss", "training losses over steps"),
            _figure(shade(figures.similarity_figure([curve], "positive", "Positive cosine similarity")),
@@ -143,17 +147,17 @@ def _run_figures(run: dict[str, Any], metrics: dict[str, list[dict]], export: di
 
 @router.get("/runs/{run_id}", response_class=HTMLResponse)
 def run_page(request: Request, run_id: int, session=Session) -> HTMLResponse:
-    run = queries.get_run(session, run_id)
+    run = sweeps.get_run(session, run_id)
     if run is None:
         return _not_found(request, f"run {run_id}")
-    metrics = queries.run_metrics(session, run_id)
-    export = queries.run_embedding_export(session, run_id)
+    metrics = results.run_metrics(session, run_id)
+    export = results.run_embedding_export(session, run_id)
     config = run.get("config") or {}
     sections = {"run": {k: v for k, v in config.items() if not isinstance(v, dict)},
                 **{k: v for k, v in config.items() if isinstance(v, dict)}}
     return _page(request, "run.html", run=run, nav="sweeps", export=export,
                  figures=_run_figures(run, metrics, export), config_sections=sections,
-                 tracking_uri=tracking_uri(),
+                 tracking_uri=tracking_uri(), asked_bc=_run_config(run).contrastive.batch_size,
                  config_json=json.dumps(config, indent=2), source=tables.describe_source(
                      run.get("dataset_source") or ""), contrastive=is_contrastive(run["variant"]))
 
@@ -161,10 +165,10 @@ def run_page(request: Request, run_id: int, session=Session) -> HTMLResponse:
 @router.get("/runs/{run_id}/figures")
 def run_figures(run_id: int, session=Session) -> Response:
     """The run page's figures as JSON, re-fetched while the run is live."""
-    run = queries.get_run(session, run_id)
+    run = sweeps.get_run(session, run_id)
     if run is None:
         raise HTTPException(404, f"run {run_id} does not exist")
-    figs = _run_figures(run, queries.run_metrics(session, run_id), queries.run_embedding_export(session, run_id))
+    figs = _run_figures(run, results.run_metrics(session, run_id), results.run_embedding_export(session, run_id))
     body = "{" + ",".join(f'"{f["id"]}":{f["json"]}' for f in figs) + "}"
     return Response(body, media_type="application/json")
 
@@ -176,7 +180,7 @@ Score = Literal["return", "normalized"]
 
 @router.get("/results/overhead", response_class=HTMLResponse)
 def overhead_page(request: Request, session=Session) -> HTMLResponse:
-    result = queries.results_table(session, "overhead")
+    result = results.results_table(session, "overhead")
     return _page(request, "overhead.html", result=result, grid=tables.pivot(result),
                  nav="overhead", title=result.get("title") or paper.TABLE_TITLES["overhead"],
                  average=paper.OVERHEAD_AVERAGE)
@@ -187,8 +191,8 @@ def results_page(request: Request, table: Literal["gym", "atari", "adroit"],
                  view: View = "last", score: Score = "return", session=Session) -> HTMLResponse:
     if score == "normalized" and table not in tables.NORMALISABLE:
         score = "return"  # Atari is reported as raw returns (Table 2)
-    result = queries.results_table(session, table, view=view, score=score)
-    from condt.analysis import average_gains
+    result = results.results_table(session, table, view=view, score=score)
+    from condt.tables import average_gains
 
     return _page(request, "results.html", result=result, grid=tables.pivot(result), nav=table,
                  table=table, view=view, score=score, normalisable=table in tables.NORMALISABLE,
@@ -212,7 +216,7 @@ def _choose_dataset(items: list[dict], dataset: str | None) -> tuple[list[str], 
 
 @router.get("/figures/similarity", response_class=HTMLResponse)
 def similarity_page(request: Request, dataset: str | None = Query(None), session=Session) -> HTMLResponse:
-    curves = queries.similarity_curves(session)
+    curves = results.similarity_curves(session)
     names, chosen = _choose_dataset(curves, dataset)
     shown = [c for c in curves if c["dataset"] == chosen]
     figs = [] if not shown else [
@@ -231,7 +235,7 @@ def similarity_page(request: Request, dataset: str | None = Query(None), session
 @router.get("/figures/tsne", response_class=HTMLResponse)
 def tsne_page(request: Request, dataset: str | None = Query(None), seed: int | None = Query(None),
               session=Session) -> HTMLResponse:
-    exports = queries.tsne_exports(session)
+    exports = results.tsne_exports(session)
     names, chosen = _choose_dataset(exports, dataset)
     shown = [e for e in exports if e["dataset"] == chosen]
     seeds = sorted({int(e["seed"]) for e in shown})

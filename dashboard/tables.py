@@ -1,6 +1,6 @@
 """Presentation of the service's results: pivot rows into the paper's dataset x variant grid,
 format numbers, and describe where the data came from. No aggregation happens here: every mean,
-SE, p-value and verdict arrives computed by `service.queries.results_table` (`condt.analysis`).
+SE, p-value and verdict arrives computed by `service.results.results_table` (`condt.tables`).
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """The experiment service: the only code that knows HTTP and the database.
 
-`service.app` is the composition root (API routers + the dashboard's router); `service.queries`
-is what the dashboard and the REST routes read; `service.scheduler` drives the runs on Ray through
-`worker.ray_backend`.
+`service.app` is the composition root (API routers + the dashboard's router); `service.sweeps`
+(sweeps and runs) and `service.results` (tables, figures, histories) are what the dashboard and
+the REST routes read and do; `service.scheduler` drives the runs on Ray through `worker.ray_backend`.
 """
 
 __version__ = "0.1.0"

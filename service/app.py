@@ -3,7 +3,7 @@
 `create_app()` reads the settings (`service.core.config`), opens the database, and on startup
 starts the scheduler (a child process for `condt serve`, a thread in tests), which starts or
 joins Ray; on shutdown it stops it. The dashboard
-mounts its pages with its own router and reads through `service.queries`.
+mounts its pages with its own router and reads through `service.sweeps` and `service.results`.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from service.api.cache import StatusCache
 from service.api.main import api_router
 from service.core.config import get_settings
 from service.db import Database
-from service.queries import Conflict, NotFound
+from service.sweeps import Conflict, NotFound
 from service.scheduler import Scheduler
 from service.scheduler_process import SchedulerProcess
 
@@ -50,7 +50,6 @@ def create_app(*, scheduler: bool | None = None, scheduler_process: bool = False
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        db.create_all()
         if not run_scheduler:
             app.state.scheduler = None
         elif scheduler_process:

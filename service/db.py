@@ -11,8 +11,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from sqlalchemy import create_engine, event
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy import create_engine, event, inspect, text
+from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -60,6 +60,24 @@ def instance_id(session: Session) -> str:
     return row.value
 
 
+# columns earlier versions made and this one does not use: a NOT NULL column without a server
+# default would make every insert by this version fail
+OBSOLETE_COLUMNS = {"runs": ("cancel_requested",)}
+
+
+def drop_obsolete_columns(engine: Engine) -> None:
+    for table, columns in OBSOLETE_COLUMNS.items():
+        present = {c["name"] for c in inspect(engine).get_columns(table)}
+        for column in columns:
+            if column in present:
+                try:
+                    with engine.begin() as conn:
+                        conn.execute(text(f'ALTER TABLE {table} DROP COLUMN "{column}"'))
+                except DBAPIError:  # dropped meanwhile by another process
+                    if column in {c["name"] for c in inspect(engine).get_columns(table)}:
+                        raise
+
+
 class Database:
     def __init__(self, url: str) -> None:
         self.url = url
@@ -68,7 +86,10 @@ class Database:
         self._instance_id: str | None = None
 
     def create_all(self) -> None:
+        """Create missing tables and drop columns this version no longer has; safe to repeat
+        and to run from several processes at once."""
         Base.metadata.create_all(self.engine)
+        drop_obsolete_columns(self.engine)
 
     @contextmanager
     def session(self) -> Iterator[Session]:

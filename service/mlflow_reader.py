@@ -1,14 +1,15 @@
-"""What the controller reads back from MLflow: a finished trial's outcome and metric histories.
+"""What the service reads back from MLflow: metric histories for the curves, and a trial's
+record when its worker is gone.
 
-MLflow is the record of every trial (the core logs there); the database copies the few numbers
-the paper tables need when a run finishes. Histories for the dashboard's curves are read on
-demand; those of finished runs never change, so they are cached.
+The trial writes MLflow (`condt.tracking`) and hands the controller its numbers directly; MLflow
+is read here only for the dashboard's curves (histories of finished runs never change, so they are
+cached) and, after a controller restart found a run's actor gone, to learn whether the trial had
+finished meanwhile. The client comes from `condt.tracking.client`.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import os
 import tempfile
 import threading
@@ -17,9 +18,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from condt.tracking import tracking_uri
+from condt import tracking
+from service.jsonsafe import clean
+from worker.trial import TrialOutcome
 
-# the controller downloads two small JSON artifacts per finished run: no progress bars for that
+# the controller downloads a small JSON artifact per recovered run: no progress bars for that
 os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
 
 EVAL_RETURN = "eval/return_mean"
@@ -28,34 +31,22 @@ TOTAL_SECONDS = "time/total_seconds"
 
 
 def client():
-    from mlflow.tracking import MlflowClient
-
-    return MlflowClient(tracking_uri=tracking_uri())
-
-
-def finite(value: Any) -> float | None:
-    if value is None:
-        return None
-    v = float(value)
-    return v if math.isfinite(v) else None
+    return tracking.client()
 
 
 @dataclass
-class Outcome:
+class Recorded:
+    """A trial as its MLflow run records it."""
+
     status: str  # MLflow's: RUNNING, FINISHED, FAILED, KILLED, SCHEDULED
     error: str | None
-    dataset_source: str | None
-    eval_history: list[float | None]
-    normalized_history: list[float | None]
-    total_seconds: float | None
     metrics: dict[str, float | None]
-    embeddings: dict[str, Any] | None
-    resolved_config: dict[str, Any] | None
+    outcome: TrialOutcome | None  # for a FINISHED run
 
 
 def _history(c, run_id: str, name: str) -> list[dict[str, Any]]:
     points = sorted(c.get_metric_history(run_id, name), key=lambda m: (m.step, m.timestamp))
-    return [{"step": int(m.step), "value": finite(m.value)} for m in points]
+    return [{"step": int(m.step), "value": clean(float(m.value))} for m in points]
 
 
 def _artifact_json(c, run_id: str, path: str) -> Any | None:
@@ -67,32 +58,26 @@ def _artifact_json(c, run_id: str, path: str) -> Any | None:
         return json.loads(Path(local).read_text())
 
 
-def read_outcome(run_id: str, *, with_artifacts: bool = True) -> Outcome:
-    """The MLflow run's status and the numbers the service keeps. Raises if MLflow is unreachable
-    or the run does not exist (the caller retries later)."""
+def read_record(run_id: str) -> Recorded:
+    """The MLflow run's status, error, latest metrics and (finished) outcome. Raises if MLflow is
+    unreachable or the run does not exist (the caller retries later)."""
     c = client()
     run = c.get_run(run_id)
-    metrics = {k: finite(v) for k, v in run.data.metrics.items()}
-    finished = run.info.status == "FINISHED"
-    return Outcome(
-        status=run.info.status,
-        error=run.data.tags.get("error"),
-        dataset_source=run.data.tags.get("dataset_source"),
-        eval_history=[p["value"] for p in _history(c, run_id, EVAL_RETURN)],
-        normalized_history=[p["value"] for p in _history(c, run_id, EVAL_NORMALIZED)],
-        total_seconds=metrics.get(TOTAL_SECONDS),
-        metrics=metrics,
-        embeddings=_artifact_json(c, run_id, "embeddings.json") if finished and with_artifacts else None,
-        resolved_config=_artifact_json(c, run_id, "run_config.json") if finished and with_artifacts else None,
-    )
+    metrics = clean(dict(run.data.metrics))
+    outcome = None
+    if run.info.status == "FINISHED":
+        outcome = TrialOutcome(
+            eval_history=[p["value"] for p in _history(c, run_id, EVAL_RETURN)],
+            normalized_history=[p["value"] for p in _history(c, run_id, EVAL_NORMALIZED)],
+            total_seconds=metrics.get(TOTAL_SECONDS), embeddings=_artifact_json(c, run_id, "embeddings.json"),
+            dataset_source=run.data.tags.get("dataset_source"))
+    return Recorded(run.info.status, run.data.tags.get("error"), metrics, outcome)
 
 
 def ensure_store() -> str:
     """Create the MLflow store and the 'condt' experiment once, here, before any worker starts:
     a fresh SQLite store migrated by two trials at the same moment fails ('duplicate column')."""
-    from condt.tracking import experiment_id as condt_experiment
-
-    return condt_experiment(client())
+    return tracking.experiment_id(client())
 
 
 def mark_killed(run_id: str) -> None:

@@ -11,8 +11,10 @@ from __future__ import annotations
 from datetime import datetime, timezone
 from typing import Any
 
-from sqlalchemy import JSON, Boolean, DateTime, Float, ForeignKey, Integer, String, Text
+from sqlalchemy import JSON, DateTime, Float, ForeignKey, Integer, String, Text
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+from condt.config import RunConfig
 
 RUN_STATUSES: tuple[str, ...] = ("queued", "running", "succeeded", "failed", "cancelled")
 ACTIVE_STATUSES: frozenset[str] = frozenset({"queued", "running"})
@@ -71,6 +73,7 @@ class Run(Base):
     status: Mapped[str] = mapped_column(String(16), default="queued", index=True)
     # the large columns load only when read (a sweep's status page never reads them)
     config: Mapped[dict[str, Any]] = mapped_column(JSON, deferred=True)  # as submitted, presets unresolved
+    # resolved at submission (None only while its dataset is not available)
     resolved_config: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True, deferred=True)
 
     step: Mapped[int] = mapped_column(Integer, default=0)
@@ -87,9 +90,8 @@ class Run(Base):
     failures: Mapped[int] = mapped_column(Integer, default=0)  # worker deaths (counted for retries)
     resumed_from_step: Mapped[int | None] = mapped_column(Integer, nullable=True)
     worker: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)  # pid, node
-    cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
 
-    # results, copied from MLflow when the run succeeds
+    # results, reported by the trial when it succeeds
     dataset_source: Mapped[str | None] = mapped_column(String(256), nullable=True)
     eval_history: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True, deferred=True)
     normalized_history: Mapped[list[Any] | None] = mapped_column(JSON, nullable=True, deferred=True)
@@ -108,5 +110,7 @@ class Run(Base):
     sweep: Mapped[Sweep] = relationship(back_populates="runs")
 
     @property
-    def progress(self) -> float:
-        return run_progress(self.status, self.step, self.total_steps)
+    def run_config(self) -> RunConfig:
+        """The run's config: resolved (at submission), or as submitted where its dataset was
+        missing then."""
+        return RunConfig.model_validate(self.resolved_config or self.config)

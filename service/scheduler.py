@@ -6,8 +6,9 @@ controller turns it into Ray work, one small transaction per run per tick:
 * **submit** a queued run: first persist its attempt number and actor name (its checkpoint
   directory was stored at submission), *then* create the actor. Everything queued is submitted at
   once; Ray starts each actor when its CPUs free up, so the cluster bounds the concurrency.
-* **poll** every live actor (non-blocking) and copy progress, latest metrics, the MLflow run id
-  and the resolved config into the row. A finished trial's numbers are read back from MLflow.
+* **poll** every live actor (non-blocking) and copy progress, latest metrics and the MLflow run
+  id into the row; a finished trial reports its numbers itself (`worker.trial.TrialOutcome`).
+  How the row changes is `service.transitions` (pure, tested without Ray).
 * **stop** work the database no longer wants (a cancelled run, or an old attempt of a retried
   run): a cooperative stop first (the trial checkpoints), a kill after ``cancel_grace_s``. A new
   attempt is never submitted while the previous one may still be alive.
@@ -40,12 +41,20 @@ from sqlalchemy.orm import Session
 from sqlalchemy.orm.exc import StaleDataError
 
 from condt.paths import condt_home
-from condt.tracking import tracking_uri
+from condt.tracking import find_run, tracking_uri
 from service import mlflow_reader
 from service.core.config import Settings
 from service.db import Database
 from service.models import ACTIVE_STATUSES, TERMINAL_STATUSES, Run, utcnow
-from service.queries import clean
+from service.transitions import (
+    copy_progress,
+    needs,
+    on_report,
+    resources_problem,
+    set_changed,
+    succeed,
+    worker_gone,
+)
 from worker.ray_backend import EmbeddedRayFailed, RayBackend, TrialHandle, WorkerLost
 from worker.trial import TrialSpec, TrialState
 
@@ -71,13 +80,6 @@ class Tracked:
     started: bool = False  # the actor has reported at least once (it runs, not waits)
     stop_deadline: float | None = None  # cooperative stop asked; kill after this
     killed_at: float | None = None
-
-
-def _set(obj: Any, **values: Any) -> None:
-    """Assign only what changed: an unchanged row is not rewritten (nor its version bumped)."""
-    for key, value in values.items():
-        if getattr(obj, key) != value:
-            setattr(obj, key, value)
 
 
 class Scheduler:
@@ -279,14 +281,11 @@ class Scheduler:
 
     # -- transitions -------------------------------------------------------------------------------
     def _submit(self, s: Session, run: Run) -> None:
-        cfg = run.config
-        num_cpus = int((cfg.get("train") or {}).get("threads") or self.settings.cpus_per_run)
-        num_gpus = 1 if str(cfg.get("device", "cpu")).startswith("cuda") else 0
-        have_cpu, have_gpu = self._resources.get("CPU", 0.0), self._resources.get("GPU", 0.0)
-        if self._resources and (num_cpus > have_cpu or num_gpus > have_gpu):
-            _set(run, error=f"waiting for resources: the run needs {num_cpus} CPU and {num_gpus} GPU "
-                 f"but the Ray cluster has {have_cpu:g} CPU and {have_gpu:g} GPU in all; add nodes, "
-                 "or lower train.threads / use device 'cpu'")
+        cfg = run.run_config
+        num_cpus, num_gpus = needs(cfg, self.settings.cpus_per_run)
+        problem = resources_problem(num_cpus, num_gpus, self._resources)
+        if problem:
+            set_changed(run, error=problem)
             return
         run.attempts += 1
         run.actor_name = self.actor_name(run)
@@ -305,77 +304,32 @@ class Scheduler:
         self.tracked[run.id] = Tracked(handle)
         log.info("run %s: submitted attempt %s as %s", run.id, run.attempts, run.actor_name)
 
-    def _copy_progress(self, run: Run, state: TrialState, tracked: Tracked) -> None:
-        values: dict[str, Any] = {"step": state.step}
-        if state.total_steps:
-            values["total_steps"] = state.total_steps
-        if state.metrics:
-            values["latest_metrics"] = clean(state.metrics)
-        for key in ("mlflow_run_id", "resolved_config", "dataset_source", "resumed_from_step"):
-            if getattr(state, key) is not None:
-                values[key] = getattr(state, key)
-        values["worker"] = {"actor": tracked.handle.name, "attempt": run.attempts, "pid": state.pid,
-                            "node": tracked.handle.node, "torch_threads": state.torch_threads,
-                            "runtime": state.runtime}
-        _set(run, **values)
+    def _worker(self, run: Run, state: TrialState, tracked: Tracked) -> dict[str, Any]:
+        return {"actor": tracked.handle.name, "attempt": run.attempts, "pid": state.pid,
+                "node": tracked.handle.node, "torch_threads": state.torch_threads,
+                "runtime": state.runtime}
 
     def _apply(self, run: Run, state: TrialState, tracked: Tracked) -> After:
-        self._copy_progress(run, state, tracked)
-        if run.status == "queued":  # the actor got its resources and reports
-            _set(run, status="running", started_at=run.started_at or utcnow(), error=None)
-        done = [lambda: self._forget(run.id, kill=True)]
-        if state.phase == "succeeded":
-            self._succeed(run, mlflow_reader.read_outcome(state.mlflow_run_id))
-            return done
-        if state.phase == "failed":
-            _set(run, status="failed", error=state.error, error_detail=state.traceback,
-                 finished_at=utcnow())
-            return done
-        if state.phase == "cancelled":
-            _set(run, status="cancelled", finished_at=run.finished_at or utcnow())
-            return done
+        if on_report(run, state, self._worker(run, state, tracked)) == "done":
+            log.info("run %s: %s", run.id, run.status)
+            return [lambda: self._forget(run.id, kill=True)]
         return []
-
-    def _succeed(self, run: Run, outcome: mlflow_reader.Outcome) -> None:
-        _set(run, status="succeeded", finished_at=utcnow(), error=None,
-             eval_history=outcome.eval_history, normalized_history=outcome.normalized_history,
-             total_seconds=outcome.total_seconds, latest_metrics=clean(outcome.metrics),
-             embeddings=clean(outcome.embeddings) if outcome.embeddings else None)
-        if outcome.dataset_source:
-            _set(run, dataset_source=outcome.dataset_source)
-        if outcome.resolved_config:
-            cfg = outcome.resolved_config
-            total = (cfg.get("train") or {}).get("steps", 0) + (cfg.get("train") or {}).get("pretrain_steps", 0)
-            _set(run, resolved_config=cfg, total_steps=total or run.total_steps, step=total or run.step)
-        log.info("run %s: succeeded", run.id)
 
     def _work_gone(self, run: Run, reason: str, *, failure: bool) -> After:
         """The run's actor is dead. MLflow says whether the trial had finished; if not, resubmit."""
-        from worker.trial import find_mlflow_run
-
-        mlflow_id = run.mlflow_run_id or find_mlflow_run(mlflow_reader.client(), self.run_key(run))
-        outcome = mlflow_reader.read_outcome(mlflow_id, with_artifacts=False) if mlflow_id else None
+        mlflow_id = run.mlflow_run_id or find_run(mlflow_reader.client(), self.run_key(run))
+        record = mlflow_reader.read_record(mlflow_id) if mlflow_id else None
         if mlflow_id:
-            _set(run, mlflow_run_id=mlflow_id)
-        if outcome is not None and outcome.status == "FINISHED":
-            self._succeed(run, mlflow_reader.read_outcome(mlflow_id))
+            set_changed(run, mlflow_run_id=mlflow_id)
+        if record is not None and record.outcome is not None:
+            succeed(run, record.outcome, record.metrics)
+            log.info("run %s: had finished (its MLflow run says so)", run.id)
             return []
-        if outcome is not None and outcome.status == "FAILED" and outcome.error:
-            _set(run, status="failed", error=outcome.error, finished_at=utcnow())
+        if record is not None and record.status == "FAILED" and record.error:
+            set_changed(run, status="failed", error=record.error, finished_at=utcnow())
             return []
-        if failure:
-            run.failures += 1
-            if run.failures > self.settings.max_retries:
-                _set(run, status="failed", actor_name=None, finished_at=utcnow(),
-                     error=f"the worker died {run.failures} times (last: {reason}); "
-                           f"POST /api/runs/{run.id}/retry to try again")
-                return []
-            error = (f"worker lost ({reason}); resubmitted, resuming from its last checkpoint "
-                     f"(retry {run.failures} of {self.settings.max_retries})")
-        else:
-            error = None
         log.info("run %s: %s; resubmitting from its checkpoint", run.id, reason)
-        _set(run, status="queued", actor_name=None, error=error)
+        worker_gone(run, reason, failure=failure, max_retries=self.settings.max_retries)
         return []
 
     def _stop_work(self, run: Run, tracked: Tracked) -> After:
@@ -403,7 +357,7 @@ class Scheduler:
             return after + [lambda: self._forget(run.id, kill=False)]
         if state is not None and state.done:
             if run.status == "cancelled":
-                self._copy_progress(run, state, tracked)
+                copy_progress(run, state, self._worker(run, state, tracked))
             return after + [lambda: self._forget(run.id, kill=True)]
         if tracked.killed_at is not None and now - tracked.killed_at > KILL_CONFIRM_S:
             return after + [lambda: self._forget(run.id, kill=False)]

@@ -104,10 +104,6 @@ class SweepCreate(BaseModel):
                 "(CONDT_MAX_GRID_SIZE): split it into several sweeps")
         return self
 
-    @property
-    def size(self) -> int:
-        return len(self.variants) * len(self.datasets) * len(self.seeds)
-
 
 class RunBrief(BaseModel):
     id: int

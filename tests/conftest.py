@@ -5,8 +5,7 @@ from __future__ import annotations
 import os
 
 import pytest
-
-from condt.data.fixtures import rollout_dataset
+from small_datasets import rollout_dataset
 
 os.environ["HF_HUB_OFFLINE"] = "1"
 os.environ["MLFLOW_DISABLE_TELEMETRY"] = "true"

@@ -1,12 +1,12 @@
 """Shared by tests/service and tests/worker: a stored small dataset, a real local Ray, a live app.
 
-The fixtures are re-exported by those directories' conftest.py. Everything is real: Ray (`ray.init(num_cpus=2)` on 127.0.0.1), the MLflow SQLite store under the
-session's $CONDT_HOME, a SQLite service database per app. Sizes are tiny.
+The fixtures are re-exported by those directories' conftest.py. Everything is real: Ray
+(`ray.init(num_cpus=2)` on 127.0.0.1), the MLflow SQLite store under the session's $CONDT_HOME, a
+SQLite service database per app. Sizes are tiny.
 """
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -33,7 +33,8 @@ LONG: dict[str, Any] = {**TINY, "train": {**TINY["train"], "steps": 600, "checkp
 @pytest.fixture(scope="session")
 def stored_hopper(condt_home):
     """A small real Hopper dataset in the store under the registry name hopper-medium."""
-    from condt.data.fixtures import rollout_dataset
+    from small_datasets import rollout_dataset
+
     from condt.data.store import save_dataset
 
     ds = rollout_dataset()

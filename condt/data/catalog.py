@@ -5,8 +5,8 @@ collected in ``*-v2``/mujoco-py; numbers are therefore comparable only approxima
 dashboard labels the source of every number), ALE ``*-v5`` with the paper's App. 2 settings, and
 gymnasium-robotics ``AdroitHand*-v1``.
 
-Normalisation constants: D4RL ``infos.py`` REF_MIN/MAX_SCORE (anchors §3.3); Atari: the DQN
-paper's random/human-gamer scores (anchors §3.3, marked unverified there).
+Normalisation constants: D4RL's ``d4rl/infos.py`` REF_MIN/MAX_SCORE; Atari: the random and
+professional-gamer scores of the DQN paper as commonly used with DT (not checked against that paper).
 """
 
 from __future__ import annotations

@@ -216,6 +216,36 @@ def load_dataset(name: str) -> OfflineDataset:
     return ds
 
 
+# -- facts -------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DatasetFacts:
+    """What the presets need of a dataset (Atari's epoch length, the timestep table's rows),
+    read without loading its observations."""
+
+    name: str
+    num_transitions: int
+    max_episode_length: int
+    source: str
+
+    @classmethod
+    def of(cls, ds: OfflineDataset) -> DatasetFacts:
+        return cls(ds.name, ds.num_transitions, int(ds.episode_lengths.max()), ds.source)
+
+
+def dataset_facts(name: str) -> DatasetFacts:
+    """The facts of registry dataset `name` from its first available source; raises
+    `DatasetNotAvailable` (with the ways to get it) like `load_dataset`."""
+    res = resolve(name)
+    if res is None:
+        raise DatasetNotAvailable(not_available_message(name))
+    lengths = [store.episode_lengths(i) for i in res.ids]
+    if res.combine == "adroit-mix":
+        keep = mix_selection({p: len(x) for (p, _), x in zip(ADROIT_MIX, lengths)})
+        lengths = [x[keep[p]] for (p, _), x in zip(ADROIT_MIX, lengths)]
+    every = np.concatenate(lengths)
+    return DatasetFacts(name, int(every.sum()), int(every.max()), source_tag(res))
+
+
 # -- listing -----------------------------------------------------------------------------------
 def _episode_returns(res: Resolution) -> np.ndarray:
     """Episode returns of a resolution from rewards alone (no observations read)."""

@@ -1,4 +1,4 @@
-"""Vectorised mini-batch samplers: DT windows (spec §6.3) and contrastive batches (Alg. 2).
+"""Vectorised mini-batch samplers: DT windows (DT's `get_batch`) and contrastive batches (Alg. 2).
 
 No per-sample Python loop: every batch is a handful of numpy gathers. Each sampler owns a
 `numpy.random.Generator`; its state goes into checkpoints so a resumed run draws the same batches.
@@ -59,7 +59,8 @@ def _model_states(x: torch.Tensor) -> torch.Tensor:
 
 def trajectory_weights(ds: OfflineDataset, keep: np.ndarray, scheme: str) -> np.ndarray:
     """Sampling probability per kept episode: by length (original DT and both reference codes),
-    uniformly, or by return (what the paper's §5.3 says DT does; shifted to be positive)."""
+    uniformly, or by return (what the paper's §5.3 says DT does, docs/fidelity.md item 14; shifted to
+    be positive)."""
     if scheme == "length":
         w = ds.episode_lengths[keep].astype(np.float64)
     elif scheme == "uniform":
@@ -73,7 +74,8 @@ def trajectory_weights(ds: OfflineDataset, keep: np.ndarray, scheme: str) -> np.
 
 
 class DTBatchSampler:
-    """(B, K) windows: trajectory by weight, start uniform in [0, T-1], left-padded (spec §6.3)."""
+    """(B, K) windows: trajectory by weight, start uniform in [0, T-1], left-padded (as the reference
+    code's `get_batch`)."""
 
     def __init__(self, ds: OfflineDataset, context_length: int, batch_size: int, rtg_scale: float,
                  max_ep_len: int, sampling: str = "length", min_trajectory_length: int = 1,
@@ -154,7 +156,7 @@ class ReturnBucketSampler:
 
 
 class TrajectoryWindowSampler:
-    """Reference code (spec §4.2): classes are windows of one trajectory.
+    """Reference code (docs/fidelity.md items 1 and 18): classes are windows of one trajectory.
 
     B_C trajectories uniformly with replacement; a start uniform in [0, T-1-m]; a window of
     `window` steps, left-padded (state 0, action -10, rtg 0, as the code pads); `m` positions
@@ -219,7 +221,7 @@ def dataset_buckets(ds: OfflineDataset, num_buckets: int, scheme: str = "equal_w
     """Return-bucket edges and the bucket id of every step's g_t (raw units).
 
     ``data``: edges over the dataset's [g_min, g_max] (paper §3). ``target``: [0, target + 1],
-    the reference code's DT+Rot edges (spec §5.1)."""
+    the reference code's DT+Rot edges (docs/fidelity.md item 29)."""
     if bucket_range == "target":
         if target_return is None:
             raise ValueError("bucket_range='target' needs eval.target_return")

@@ -453,6 +453,20 @@ def _view(ds: OfflineDataset, name: str | None) -> OfflineDataset:
     return out
 
 
+def episode_lengths(dataset_id: str) -> np.ndarray:
+    """Steps per episode, from the HDF5 shapes alone (nothing is read but the file's index)."""
+    meta = read_metadata(dataset_id)
+    if meta.get("data_format") != "hdf5":
+        return np.asarray(load_minari(dataset_id).episode_lengths)
+    path = dataset_path(dataset_id) / "data" / MAIN_FILE
+    try:
+        with h5py.File(path, "r") as f:
+            return np.array([f[f"episode_{i}"]["rewards"].shape[0]
+                             for i in range(int(meta["total_episodes"]))], dtype=np.int64)
+    except (OSError, KeyError) as e:
+        raise StoreError(f"{path}: cannot read the episodes of {dataset_id!r} ({e})") from e
+
+
 def episode_rewards(dataset_id: str) -> list[np.ndarray]:
     """Per-episode reward arrays only (cheap: for listings without loading observations)."""
     meta = read_metadata(dataset_id)

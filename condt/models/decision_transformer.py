@@ -1,4 +1,4 @@
-"""One Decision Transformer for the paper's five variants (paper §4-5, Alg. 1; spec §2-3, §12).
+"""One Decision Transformer for the paper's five variants (paper §4-5, Alg. 1).
 
 The variants differ only in how the return enters the tokens of step t (τ_t = timestep embedding):
 
@@ -17,7 +17,7 @@ Then embed_ln → GPT → the action is predicted from the output at each step's
 
 Positions (``model.layout``): ``dt`` adds τ_t, one learned vector per absolute timestep, to every
 token of step t and normalises the tokens (embed_ln), as the gym DT. ``mingpt`` is the Atari DT
-of the original DT's code (spec §3): no τ_t and no embed_ln; instead every token gets a learned
+of the original DT's code (docs/fidelity.md item 32): no τ_t and no embed_ln; instead every token gets a learned
 vector for its position in the window plus one for the window's first timestep (both tables
 zero-initialised), and the action head has no bias.
 """
@@ -40,7 +40,7 @@ from condt.models.embeddings import (
 )
 from condt.models.transformer import GPT, GPTConfig
 
-# spec §2.7: parameters whose module is one of these form the "input" group
+# as in the reference code: parameters whose module is one of these form the "input" group
 INPUT_GROUP = ("embed_state", "embed_action", "embed_return", "compress", "discriminator")
 
 
@@ -98,7 +98,7 @@ class DecisionTransformer(nn.Module):
         self._state_index = self.tokens_per_step - 2  # the state token of each step
 
         # Alg. 1 says linear embeddings; the reference code gives the contrastive variants
-        # 2-layer MLPs (spec §2.5, §13.5). Frames always use the CNN, discrete actions a table.
+        # 2-layer MLPs (docs/fidelity.md item 5). Frames always use the CNN, discrete actions a table.
         kind = "mlp" if (cfg.embedding == "mlp" and self.is_contrastive) else "linear"
         self.embed_state = state_embedding(self.state_shape, h, kind)
         self.embed_action = action_embedding(self.act_dim, h, self.discrete, kind)
@@ -137,7 +137,7 @@ class DecisionTransformer(nn.Module):
                                      f"{None if rotation_loc is None else np.shape(rotation_loc)}")
                 rotations = shifted_gaussian_rotations(rotation_loc, rotation_std, h, gen)
             rotations = rotations.float()
-        # a buffer, so checkpoints carry the matrices (the reference code loses them, spec §13.20)
+        # a buffer, so checkpoints carry the matrices (the reference code loses them, docs/fidelity.md item 20)
         self.register_buffer("rotations", rotations)
 
     # -- Alg. 1 ---------------------------------------------------------------------------------
@@ -172,7 +172,7 @@ class DecisionTransformer(nn.Module):
         if mask is not None and self.discrete:
             actions = torch.where(mask, actions, 0)  # padded ids may be out of range
         z_s, z_a, z_g = self.embeddings(states, actions, returns_to_go)
-        if self.uses_rotation:  # T_g = R_b, applied before τ (spec §2.4)
+        if self.uses_rotation:  # T_g = R_b, applied before τ, as in the reference code
             if mask is not None:
                 buckets = torch.where(mask, buckets, 0)
             z_s, z_a = rotate_by_bucket(torch.stack([z_s, z_a], dim=2), buckets,
@@ -234,7 +234,7 @@ class DecisionTransformer(nn.Module):
         z = torch.cat([z_s, z_a], dim=-1)
         return self.compress(z) if self.is_contrastive else z
 
-    # -- parameter groups (spec §2.7) -------------------------------------------------------------
+    # -- parameter groups (docs/fidelity.md item 8) -----------------------------------------------
     def embedding_parameters(self) -> list[nn.Parameter]:
         """State/action/return embeddings, compress and discriminator (the pre-trained group)."""
         return [p for name, p in self.named_parameters() if name.split(".")[0] in INPUT_GROUP]

@@ -1,6 +1,6 @@
 """Input embeddings: states, actions, returns, timesteps, and DT+Rot's fixed rotations.
 
-Layers outside the GPT keep PyTorch's default init, as in the reference code (spec §2.1, §3),
+Layers outside the GPT keep PyTorch's default init, as in the reference code,
 except the discrete action table, which the Atari code draws from N(0, 0.02).
 """
 
@@ -17,13 +17,13 @@ ReturnActivation = Literal["none", "tanh", "leaky_relu"]
 
 
 def mlp_embedding(in_dim: int, hidden: int) -> nn.Sequential:
-    """Reference-code encoder of the contrastive variants (spec §2.5): Linear → LReLU → Linear → LReLU."""
+    """Reference-code encoder of the contrastive variants (docs/fidelity.md item 5): Linear → LReLU → Linear → LReLU."""
     return nn.Sequential(nn.Linear(in_dim, hidden), nn.LeakyReLU(0.01),
                          nn.Linear(hidden, hidden), nn.LeakyReLU(0.01))
 
 
 class NatureCNN(nn.Module):
-    """Nature-DQN encoder for stacked frames (spec §3): (..., C, H, W) in [0, 1] -> (..., hidden).
+    """Nature-DQN encoder for stacked frames: (..., C, H, W) in [0, 1] -> (..., hidden).
 
     Conv 8/4 32 → Conv 4/2 64 → Conv 3/1 64 (ReLU each) → Flatten (3136 for 84×84) → Linear → Tanh.
     uint8 frames are accepted and divided by 255, chunk by chunk: a batch of frames is never
@@ -70,7 +70,7 @@ def _conv_out(n: int) -> int:
 
 
 class DiscreteActionEmbedding(nn.Module):
-    """Atari action embedding: Embedding(n_actions, h) + Tanh, weights N(0, 0.02) (spec §3)."""
+    """Atari action embedding: Embedding(n_actions, h) + Tanh, weights N(0, 0.02), as in the Atari DT code."""
 
     def __init__(self, n_actions: int, hidden: int) -> None:
         super().__init__()
@@ -82,7 +82,7 @@ class DiscreteActionEmbedding(nn.Module):
 
 
 class TimestepEmbedding(nn.Embedding):
-    """τ_t: one learned vector per absolute timestep, clipped to max_ep_len − 1 (spec §2.1)."""
+    """τ_t: one learned vector per absolute timestep, clipped to max_ep_len − 1, as the gym DT code does."""
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
         return super().forward(t.clamp(0, self.num_embeddings - 1))
@@ -113,7 +113,7 @@ def _vector_embedding(in_dim: int, hidden: int, kind: str) -> nn.Module:
 
 def return_embedding(hidden: int, activation: ReturnActivation) -> nn.Module:
     """(..., 1) -> (..., h). ``leaky_relu``: Alg. 1's non-linear embed_g (product variants);
-    ``tanh``: Atari DT; ``none``: gym DT (spec §2.2, §2.3, §3)."""
+    ``tanh``: Atari DT; ``none``: gym DT, as in the reference code."""
     acts: dict[str, nn.Module] = {"none": nn.Identity(), "tanh": nn.Tanh(),
                                   "leaky_relu": nn.LeakyReLU(0.01)}
     if activation not in acts:
@@ -136,7 +136,7 @@ class PairDiscriminator(nn.Module):
         return self.net(torch.cat([x, y, x * y], dim=-1)).squeeze(-1)
 
 
-# -- DT+Rot's fixed orthogonal matrices (paper §4; spec §5.2) --------------------------------
+# -- DT+Rot's fixed orthogonal matrices (paper §4; docs/fidelity.md item 7) ------------------
 
 
 def haar_rotations(num: int, dim: int, generator: torch.Generator) -> torch.Tensor:
@@ -149,7 +149,7 @@ def haar_rotations(num: int, dim: int, generator: torch.Generator) -> torch.Tens
 
 def shifted_gaussian_rotations(loc: np.ndarray | torch.Tensor, std: float, dim: int,
                                generator: torch.Generator) -> torch.Tensor:
-    """The reference code's sampler (spec §5.2): the Householder-product construction behind
+    """The reference code's sampler (docs/fidelity.md item 7): the Householder-product construction behind
     scipy's ``ortho_group``, with the Gaussian vectors drawn N(loc_b, std) instead of N(0, 1).
 
     H starts at I; for n = 0 … dim−1 draw x ∈ R^{dim−n}, set D = sign(x₀), x₀ += D‖x‖,

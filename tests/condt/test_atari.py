@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from condt.config import RunConfig
+from condt.experiment import resolve_config
 from condt.train import Trainer
 
 
@@ -24,7 +25,7 @@ def test_atari_variants_train_and_roll_out(breakout, variant):
         "model.embed_dim": 32, "model.n_layer": 1, "model.n_head": 2, "model.context_length": 5,
         "train.steps": 6, "train.pretrain_steps": 2, "train.batch_size": 4,
         "contrastive.batch_size": 4, "eval.episodes": 2, "eval.max_steps": 40, "train.log_every": 2})
-    trainer = Trainer(cfg, breakout)
+    trainer = Trainer(resolve_config(cfg, breakout), breakout)
     result = trainer.run()
     assert trainer.model.tokens_per_step == (3 if variant == "dt_rot" else 2)  # Atari reference Rot
     assert not trainer.cfg.eval.deterministic  # DT's Atari protocol samples actions
@@ -42,7 +43,7 @@ TINY_ATARI = {"model.embed_dim": 32, "model.n_layer": 1, "model.n_head": 2, "mod
 def _atari_trainer(breakout, variant="dt", fidelity="paper", **extra):
     cfg = RunConfig(variant=variant, dataset="breakout", fidelity=fidelity).with_overrides(
         {**TINY_ATARI, **extra})
-    return Trainer(cfg, breakout)
+    return Trainer(resolve_config(cfg, breakout), breakout)
 
 
 @pytest.mark.parametrize("fidelity", ["paper", "reference"])
@@ -87,6 +88,17 @@ def test_the_atari_timestep_table_ends_at_the_datasets_longest_episode(breakout)
     assert trainer.cfg.model.max_ep_len == int(breakout.timesteps.max()) + 1  # not 27,000 rows
 
 
+def test_atari_totals_are_exact_from_the_stored_datasets_facts(breakout):
+    """The service resolves at submission from the facts alone: the same config as from the data."""
+    from condt.data.registry import dataset_facts
+
+    cfg = RunConfig(variant="condt", dataset="breakout")
+    from_facts = resolve_config(cfg, dataset_facts("breakout"))
+    assert from_facts == resolve_config(cfg, breakout)
+    # Table 5: 10 epochs of (transitions / B) steps, plus Breakout's 2,000 pre-training steps
+    assert from_facts.train.total_steps == 10 * (breakout.num_transitions // 128) + 2_000
+
+
 def test_the_reference_atari_batches_weigh_trajectories_by_length_as_its_shuffled_steps_do(breakout):
     trainer = _atari_trainer(breakout, fidelity="reference")
     assert trainer.cfg.train.trajectory_sampling == "length"
@@ -112,9 +124,11 @@ RSS_SCRIPT = """
 import json, resource, sys
 from condt.config import RunConfig
 from condt.data.registry import load_dataset
+from condt.experiment import resolve_config
 from condt.train import Trainer
 cfg = RunConfig(variant=sys.argv[1], dataset="breakout").with_overrides(json.loads(sys.argv[2]))
-trainer = Trainer(cfg, load_dataset("breakout"))
+ds = load_dataset("breakout")
+trainer = Trainer(resolve_config(cfg, ds), ds)
 trainer.run()
 result = trainer.evaluate()
 print(json.dumps({"lengths": result.lengths.tolist(), "horizon": trainer.spec.max_ep_len,

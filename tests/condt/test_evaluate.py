@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from condt.config import RunConfig
+from condt.experiment import resolve_config
 from condt.train import Trainer
 
 SMALL = {"model.embed_dim": 32, "model.n_layer": 1, "model.context_length": 5, "train.steps": 20,
@@ -17,7 +18,7 @@ SMALL = {"model.embed_dim": 32, "model.n_layer": 1, "model.context_length": 5, "
 @pytest.mark.parametrize("variant", ["dt", "dt_rot", "condt"])
 def test_batched_and_sequential_evaluation_give_identical_returns(variant, hopper_small):
     cfg = RunConfig(variant=variant, dataset="hopper-medium").with_overrides(SMALL)
-    trainer = Trainer(cfg, hopper_small)
+    trainer = Trainer(resolve_config(cfg, hopper_small), hopper_small)
     trainer.run()
     batched = trainer.evaluate()
     trainer.cfg = trainer.cfg.with_overrides({"eval.batched": False})
@@ -34,7 +35,7 @@ def test_batch_invariance_holds_above_the_padding_threshold(hopper_small):
     """40 episodes at once: rows go unpadded from 40 down to 32, then padded."""
     cfg = RunConfig(variant="dt", dataset="hopper-medium").with_overrides(
         {**SMALL, "eval.episodes": 40, "eval.max_steps": 40})
-    trainer = Trainer(cfg, hopper_small)
+    trainer = Trainer(resolve_config(cfg, hopper_small), hopper_small)
     trainer.run()
     batched = trainer.evaluate()
     trainer.cfg = trainer.cfg.with_overrides({"eval.batched": False})

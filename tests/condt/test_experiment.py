@@ -8,9 +8,9 @@ import subprocess
 import sys
 
 import pytest
+from small_datasets import rollout_dataset
 
 from condt.config import RunConfig
-from condt.data.fixtures import rollout_dataset
 
 QUICK = {"model.embed_dim": 32, "model.n_layer": 1, "model.context_length": 5, "train.steps": 30,
          "train.pretrain_steps": 10, "train.warmup_steps": 5, "train.log_every": 5,
@@ -54,7 +54,7 @@ def test_a_trial_is_one_finished_mlflow_run_with_the_named_metrics(stored_hopper
     assert run.data.params["train.lr"] == "0.0001" and run.data.params["model.embed_dim"] == "32"
     # what the config cannot say: whether the fused CPU kernels ran (other dropout masks for the
     # same seed without them), and the contrastive batch the data allowed
-    from condt.models import kernels
+    from condt.models.fast import kernels
 
     assert tags["runtime.cpu_kernels"] == str(kernels.available()).lower()
     assert tags["runtime.contrastive_batch_size"] == "8"
@@ -71,7 +71,7 @@ def test_a_trial_is_one_finished_mlflow_run_with_the_named_metrics(stored_hopper
 
 def test_a_cancelled_trial_resumes_into_the_same_run_without_duplicate_points(stored_hopper, tmp_path):
     from condt.experiment import run_experiment
-    from condt.train import TrainingCancelled
+    from condt.train import TrainHooks, TrainingCancelled
 
     cfg = RunConfig(variant="dt", dataset="hopper-medium", seed=1).with_overrides(
         {**QUICK, "train.pretrain_steps": 0, "eval.every": 0})
@@ -82,7 +82,7 @@ def test_a_cancelled_trial_resumes_into_the_same_run_without_duplicate_points(st
         return calls["n"] >= 2
 
     with pytest.raises(TrainingCancelled):
-        run_experiment(cfg, checkpoint_dir=tmp_path, extra_hooks={"should_stop": stop_after_two_checks})
+        run_experiment(cfg, checkpoint_dir=tmp_path, hooks=TrainHooks(should_stop=stop_after_two_checks))
     run = _client().search_runs([_client().get_experiment_by_name("condt").experiment_id],
                                 "tags.seed = '1' and tags.variant = 'dt'")[0]
     assert run.info.status == "KILLED"

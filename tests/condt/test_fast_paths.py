@@ -12,9 +12,11 @@ import torch
 import torch.nn.functional as F
 
 from condt.config import RunConfig
-from condt.models.dropout import Dropout, drop_threshold, effective_p, keep_mask
-from condt.models.linear import fused_available, linear
-from condt.models.transformer import GPT, GPTConfig, _attention_with_dropout, attention_mask
+from condt.experiment import resolve_config
+from condt.models.fast.attention import attention_with_dropout
+from condt.models.fast.dropout import drop_threshold, dropout, effective_p, keep_mask
+from condt.models.fast.linear import fused_available, linear
+from condt.models.transformer import GPT, GPTConfig, attention_mask
 from condt.train import Trainer
 
 
@@ -37,7 +39,7 @@ def test_effective_p_is_within_2e_5_of_p_and_the_scale_keeps_the_expectation():
         assert -32768 <= drop_threshold(p) <= 32767
     torch.manual_seed(1)
     x = torch.ones(2000, 1000)
-    y = Dropout(0.1).train()(x)
+    y = dropout(x, 0.1)
     assert abs(y.mean().item() - 1.0) < 3e-3
     values = torch.unique(y).tolist()
     assert len(values) == 2 and values[0] == 0.0
@@ -46,22 +48,21 @@ def test_effective_p_is_within_2e_5_of_p_and_the_scale_keeps_the_expectation():
 
 def test_dropout_is_reproducible_from_the_torch_seed_and_the_identity_in_eval():
     x = torch.randn(64, 60, 128)
-    d = Dropout(0.1)
     torch.manual_seed(3)
-    a = d(x)
+    a = dropout(x, 0.1)
     torch.manual_seed(3)
-    b = d(x)
+    b = dropout(x, 0.1)
     assert torch.equal(a, b) and not torch.equal(a, x)
-    assert d.eval()(x) is x
-    assert Dropout(0.0).train()(x) is x
+    assert dropout(x, 0.1, training=False) is x
+    assert dropout(x, 0.0) is x
     with pytest.raises(ValueError, match=r"\[0, 1\)"):
-        Dropout(1.0)
+        GPTConfig(n_embd=32, n_layer=2, n_head=2, dropout=1.0)
 
 
 def test_dropout_gradient_is_the_same_mask():
     torch.manual_seed(4)
     x = torch.randn(32, 50, requires_grad=True)
-    y = Dropout(0.3)(x)
+    y = dropout(x, 0.3)
     y.sum().backward()
     kept = y.detach() != 0
     assert torch.allclose(x.grad[kept], torch.full_like(x.grad[kept], 1 / (1 - effective_p(0.3))))
@@ -90,7 +91,7 @@ def test_attention_with_dropout_equals_sdpa_without_dropout(kind, heads):
         q = q[:, :, rows]
         mask = allowed[..., rows, :]
         ref = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-    out = _attention_with_dropout(q, k, v, mask, 0.0)
+    out = attention_with_dropout(q, k, v, mask, 0.0)
     assert out.shape == ref.shape
     assert torch.allclose(out, ref, atol=1e-5)
 
@@ -101,8 +102,7 @@ def test_the_gpt_in_training_mode_uses_the_fast_paths_and_learns_the_same_functi
     torch.manual_seed(6)
     cfg = GPTConfig(n_embd=32, n_layer=2, n_head=2, dropout=0.1)
     fast = GPT(cfg).train()
-    slow = GPT(GPTConfig(n_embd=32, n_layer=2, n_head=2, dropout=0.1, fast_dropout=False,
-                         fused_linear=False)).train()
+    slow = GPT(GPTConfig(n_embd=32, n_layer=2, n_head=2, dropout=0.1, fast=False)).train()
     slow.load_state_dict(fast.state_dict())
     x = torch.randn(2, 9, 32)
     pad = torch.ones(2, 9, dtype=torch.bool)
@@ -114,6 +114,28 @@ def test_the_gpt_in_training_mode_uses_the_fast_paths_and_learns_the_same_functi
     real = pad.unsqueeze(-1).expand_as(a)
     assert (a - b)[real].abs().mean() < 0.05
     assert (a - exact)[real].abs().mean() < 0.1  # the mean of the noisy passes nears the eval pass
+
+
+@pytest.mark.parametrize("mode", ["train", "eval"])
+@pytest.mark.parametrize("activation", ["relu", "gelu"])
+def test_the_fast_path_is_the_plain_gpt_without_dropout(mode, activation):
+    """p = 0 (no masks to differ): `GPTConfig.fast` on CPU and the plain PyTorch GPT give the same
+    outputs and gradients, with padding and the last layer's query rows, kernels built or not."""
+    torch.manual_seed(15)
+    kw = dict(n_embd=32, n_layer=2, n_head=2, dropout=0.0, activation=activation)
+    fast = GPT(GPTConfig(**kw)).train(mode == "train")
+    plain = GPT(GPTConfig(**kw, fast=False)).train(mode == "train")
+    plain.load_state_dict(fast.state_dict())
+    x = torch.randn(3, 9, 32, requires_grad=True)
+    pad = torch.ones(3, 9, dtype=torch.bool)
+    pad[2, :4] = False
+    for mask, outputs in ((None, None), (pad, None), (pad, slice(1, None, 3))):
+        results = []
+        for model in (fast, plain):
+            y = model(x, mask, outputs=outputs)
+            results.append([y, *torch.autograd.grad(y.square().sum(), [x, *model.parameters()])])
+        for a, b in zip(*results, strict=True):
+            assert torch.allclose(a, b, atol=1e-5)
 
 
 # -- fused linear ----------------------------------------------------------------------------------
@@ -131,7 +153,11 @@ def test_fused_linear_matches_f_linear_forward_and_backward(relu, autocast):
         for p in (x, w, b):
             p.grad = None
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
-            y = linear(x, w, b, relu=relu, fused=fused)
+            if fused:
+                y = linear(x, w, b, relu=relu)
+            else:
+                y = F.linear(x, w, b)
+                y = F.relu(y) if relu else y
         y.backward(g.to(y.dtype))
         results.append([y.float(), x.grad.clone(), w.grad.clone(), b.grad.clone()])
         assert x.grad.dtype == w.grad.dtype == torch.float32
@@ -174,7 +200,7 @@ def _curve(precision: str, seed: int, ds) -> np.ndarray:
         "train.pretrain_steps": 0, "train.precision": precision, "eval.episodes": 0,
         "eval.export_embeddings": False})
     torch.manual_seed(seed)
-    tr = Trainer(cfg, ds)
+    tr = Trainer(resolve_config(cfg, ds), ds)
     losses = [float(tr.step()["loss/dt"]) for _ in range(cfg.train.steps)]
     return np.asarray(losses).reshape(-1, 50).mean(1)  # 8 windows of 50 steps
 
@@ -194,8 +220,8 @@ def test_bf16_dt_loss_curve_matches_fp32_within_seed_noise(hopper_small):
 
 @pytest.mark.parametrize("p", [0.0, 0.3])
 def test_attention_backward_matches_autograd_of_the_same_graph(p):
-    from condt.models.dropout import scale_mask
-    from condt.models.transformer import _Attention
+    from condt.models.fast.attention import _Attention
+    from condt.models.fast.dropout import scale_mask
 
     torch.manual_seed(9)
     N, Tq, T, hd = 3, 5, 7, 4
@@ -219,7 +245,7 @@ def test_attention_backward_matches_autograd_of_the_same_graph(p):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float64])
 def test_scale_mask_holds_zero_and_the_scale_in_the_dtype(dtype):
-    from condt.models.dropout import scale_mask
+    from condt.models.fast.dropout import scale_mask
 
     torch.manual_seed(11)
     m = scale_mask((300, 200), 0.1, dtype)

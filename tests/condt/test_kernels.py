@@ -1,4 +1,4 @@
-"""The fused CPU kernels (condt/models/cpu_kernels.cpp) compute what the PyTorch ops they replace
+"""The fused CPU kernels (condt/models/fast/cpu_kernels.cpp) compute what the PyTorch ops they replace
 compute: the dropout mask's rate and independence, ReLU's backward with the bias gradient, and
 the residual add + dropout + LayerNorm joint with its backward, against float64 references that
 use the very same mask. Plus: thread-count invariance, and the fallback when they are off."""
@@ -14,9 +14,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from condt.models import kernels
-from condt.models.dropout import effective_p
-from condt.models.transformer import GPT, GPTConfig, _Attention
+from condt.models import fast
+from condt.models.fast import kernels
+from condt.models.fast.attention import _Attention
+from condt.models.fast.dropout import effective_p
+from condt.models.transformer import GPT, GPTConfig
 
 needs_kernels = pytest.mark.skipif(not kernels.available(), reason="the CPU kernels did not build")
 DTYPES = [torch.float32, torch.bfloat16]
@@ -25,7 +27,7 @@ DTYPES = [torch.float32, torch.bfloat16]
 def test_the_kernels_build_where_there_is_a_compiler():
     if shutil.which("g++") is None and shutil.which("c++") is None:
         pytest.skip("no C++ compiler here: the PyTorch fallback is what runs")
-    assert kernels.available(), "g++ is here but condt/models/cpu_kernels.cpp did not build"
+    assert kernels.available(), "g++ is here but condt/models/fast/cpu_kernels.cpp did not build"
 
 
 def _mask(shape, seed: int, p: float, dtype=torch.float32) -> torch.Tensor:
@@ -199,13 +201,15 @@ def test_add_dropout_layer_norm_in_bf16_is_the_fp32_result_rounded():
 @needs_kernels
 @pytest.mark.parametrize("outputs", [None, slice(1, None, 3)])
 def test_the_gpt_with_fused_joints_is_the_plain_stack_at_p_0(outputs):
-    """Training mode, p = 0: every joint fused vs nn.LayerNorm and the adds, forward and grads."""
+    """Training mode, p = 0: every joint fused vs the plain PyTorch GPT (nn.LayerNorm and the
+    adds), forward and grads."""
     torch.manual_seed(12)
     cfg = GPTConfig(n_embd=32, n_layer=2, n_head=2, dropout=0.0)
     fused = GPT(cfg).train()
-    plain = GPT(GPTConfig(n_embd=32, n_layer=2, n_head=2, dropout=0.0, cpu_kernels=False)).train()
+    plain = GPT(GPTConfig(n_embd=32, n_layer=2, n_head=2, dropout=0.0, fast=False)).train()
     plain.load_state_dict(fused.state_dict())
-    assert fused._fused_joints(torch.zeros(1)) and not plain._fused_joints(torch.zeros(1))
+    assert fast.fused_joints(fused, torch.zeros(1)) and not fast.fused_joints(plain, torch.zeros(1))
+    assert fast.uses_cpu_kernels(fused, "cpu") and not fast.uses_cpu_kernels(plain, "cpu")
     x = torch.randn(4, 9, 32, requires_grad=True)
     pad = torch.ones(4, 9, dtype=torch.bool)
     pad[0, :3] = False
@@ -241,10 +245,11 @@ def test_attention_with_the_kernel_mask_matches_autograd_of_the_same_graph():
 
 # -- off switch ------------------------------------------------------------------------------------
 def test_with_the_kernels_off_training_runs_on_the_pytorch_path():
-    code = ("import torch; from condt.models import kernels; from condt.models.transformer import "
-            "GPT, GPTConfig; assert not kernels.available(); m = GPT(GPTConfig(32, 2, 2)).train(); "
-            "x = torch.randn(2, 5, 32); assert not m._fused_joints(x); m(x).sum().backward(); "
-            "print('ok')")
+    code = ("import torch; from condt.models import fast; from condt.models.fast import kernels; "
+            "from condt.models.transformer import GPT, GPTConfig; assert not kernels.available(); "
+            "m = GPT(GPTConfig(32, 2, 2)).train(); x = torch.randn(2, 5, 32); "
+            "assert not fast.fused_joints(m, x) and not fast.uses_cpu_kernels(m, 'cpu'); "
+            "m(x).sum().backward(); print('ok')")
     env = {**os.environ, "CONDT_CPU_KERNELS": "0"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
@@ -253,7 +258,7 @@ def test_with_the_kernels_off_training_runs_on_the_pytorch_path():
 def test_a_failed_build_warns_once_and_training_falls_back(tmp_path):
     """No compiler (CXX points nowhere, and an empty extension cache): one clear warning, and the
     PyTorch path trains."""
-    code = ("import warnings, torch\nfrom condt.models import kernels\n"
+    code = ("import warnings, torch\nfrom condt.models.fast import kernels\n"
             "from condt.models.transformer import GPT, GPTConfig\n"
             "with warnings.catch_warnings(record=True) as w:\n"
             "    warnings.simplefilter('always')\n"

@@ -116,7 +116,7 @@ def test_sim_rcrl_rejects_bad_inputs():
         sim_rcrl(torch.ones(3, 3), torch.ones(3, 3), reduction="max")
 
 
-# -- NT-Xent (reference code, spec §4.1) ----------------------------------------------------------
+# -- NT-Xent (reference code, docs/fidelity.md item 2) --------------------------------------------
 
 
 def _ntxent_loop(z, labels, tau):

@@ -1,4 +1,5 @@
-"""The vectorised samplers against hand-computed windows (spec §6.3, Alg. 2, spec §4.2)."""
+"""The vectorised samplers against hand-computed windows (DT's `get_batch`, Alg. 2, and the
+reference code's trajectory windows, docs/fidelity.md item 1)."""
 
 from __future__ import annotations
 

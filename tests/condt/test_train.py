@@ -1,5 +1,6 @@
 """The training loop on a small real dataset: every variant learns, ConDT's contrastive
-objective separates return buckets, resume is exact, the LR schedules match the spec."""
+objective separates return buckets, resume is exact, the LR schedules match the reference
+code's (docs/fidelity.md item 8)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import pytest
 import torch
 
 from condt.config import VARIANTS, RunConfig
+from condt.experiment import resolve_config
 from condt.train import Trainer, TrainHooks, learning_rates
 
 TINY = {
@@ -37,7 +39,7 @@ class Recorder:
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_every_variant_trains_and_its_dt_loss_falls(variant, hopper_small):
     rec = Recorder()
-    trainer = Trainer(tiny(variant, 150), hopper_small)
+    trainer = Trainer(resolve_config(tiny(variant, 150), hopper_small), hopper_small)
     trainer.run(TrainHooks(on_metrics=rec))
     losses = [v for _, v in rec.series("loss/dt")]
     assert len(losses) == 30
@@ -50,7 +52,7 @@ def test_condt_pretraining_separates_return_buckets(hopper_small):
     rec = Recorder()
     cfg = tiny("condt", 0, **{"train.pretrain_steps": 200, "train.pretrain_lr": 3e-3,
                               "contrastive.num_buckets": 8, "eval.similarity_probe_buckets": 8})
-    trainer = Trainer(cfg, hopper_small)
+    trainer = Trainer(resolve_config(cfg, hopper_small), hopper_small)
     trainer.run(TrainHooks(on_metrics=rec))
     con = [v for _, v in rec.series("loss/contrastive")]
     assert np.mean(con[-5:]) < np.mean(con[:3]) - 0.1, con
@@ -65,10 +67,10 @@ def test_resume_from_checkpoint_is_bit_identical(hopper_small, tmp_path):
     cfg = tiny("condt", 40, **{"train.log_every": 1, "train.checkpoint_every": 20,
                                "model.dropout": 0.1})
     straight = Recorder()
-    Trainer(cfg, hopper_small).run(TrainHooks(on_metrics=straight))
+    Trainer(resolve_config(cfg, hopper_small), hopper_small).run(TrainHooks(on_metrics=straight))
 
     first = Recorder()
-    t1 = Trainer(cfg, hopper_small)
+    t1 = Trainer(resolve_config(cfg, hopper_small), hopper_small)
 
     def stop_at_20():
         return t1.step_count >= 20
@@ -78,7 +80,7 @@ def test_resume_from_checkpoint_is_bit_identical(hopper_small, tmp_path):
     with pytest.raises(TrainingCancelled):
         t1.run(TrainHooks(on_metrics=first, should_stop=stop_at_20), checkpoint_dir=tmp_path)
     resumed = Recorder()
-    t2 = Trainer(cfg, hopper_small)
+    t2 = Trainer(resolve_config(cfg, hopper_small), hopper_small)
     t2.load_checkpoint(tmp_path / "checkpoint.pt")
     assert t2.step_count == 20
     t2.run(TrainHooks(on_metrics=resumed), checkpoint_dir=tmp_path)
@@ -88,7 +90,7 @@ def test_resume_from_checkpoint_is_bit_identical(hopper_small, tmp_path):
     for s in want:
         assert want[s]["loss/dt"] == got[s]["loss/dt"], s
         assert want[s]["loss/contrastive"] == got[s]["loss/contrastive"], s
-    ref = Trainer(cfg, hopper_small)
+    ref = Trainer(resolve_config(cfg, hopper_small), hopper_small)
     ref.run(TrainHooks())
     for (k, a), b in zip(ref.model.state_dict().items(), t2.model.state_dict().values()):
         assert torch.equal(a, b), k
@@ -105,7 +107,7 @@ def test_learning_rate_schedules_paper_and_reference():
     assert learning_rates(paper, 100_000)[1] == pytest.approx(1e-4 / 10_000)  # warmup
 
     ref = resolve(RunConfig(variant="condt", dataset="hopper-medium", fidelity="reference")).train
-    # the code's LambdaLR is never stepped during pre-training: 6e-3 x 1/10000 (spec §8.1)
+    # the code's LambdaLR is never stepped during pre-training: 6e-3 x 1/10000 (docs/fidelity.md item 8)
     assert learning_rates(ref, 5)[0] == pytest.approx(0.00603217 / 10_000)
     assert learning_rates(ref, 100_000)[0] == pytest.approx(1e-4)  # the manual reset, one step
     assert learning_rates(ref, 100_000 + 50_000)[0] == pytest.approx(0.00603217)  # then up to 6e-3
@@ -114,7 +116,7 @@ def test_learning_rate_schedules_paper_and_reference():
 
 def test_pretraining_updates_only_the_embedding_layers(hopper_small):
     cfg = tiny("condt", 0, **{"train.pretrain_steps": 5})
-    trainer = Trainer(cfg, hopper_small)
+    trainer = Trainer(resolve_config(cfg, hopper_small), hopper_small)
     before = {n: p.detach().clone() for n, p in trainer.model.named_parameters()}
     trainer.run(TrainHooks())
     emb = {id(p) for p in trainer.model.embedding_parameters()}
@@ -131,7 +133,7 @@ def test_the_contrastive_loss_is_computed_in_fp32_under_bf16_autocast(hopper_sma
 
     cfg = tiny("condt", 1, **{"train.precision": "bf16", "contrastive.loss": loss,
                               "contrastive.temperature": 0.1})
-    trainer = Trainer(cfg, hopper_small)
+    trainer = Trainer(resolve_config(cfg, hopper_small), hopper_small)
     batch = trainer.con_sampler.sample()
     C, m = batch.states.shape[:2]
     c = trainer.cfg.contrastive
@@ -147,3 +149,11 @@ def test_the_contrastive_loss_is_computed_in_fp32_under_bf16_autocast(hopper_sma
         expected = ntxent(z.reshape(C * m, -1), batch.labels.repeat_interleave(m), c.temperature)
     assert actual.dtype == torch.float32
     assert abs(actual.item() - expected.item()) < 1e-5 * max(1.0, abs(expected.item()))
+
+
+def test_the_trainer_takes_only_a_resolved_config_and_says_how_to_get_one(hopper_small):
+    with pytest.raises(ValueError, match="resolve_config"):
+        Trainer(tiny("dt", 10), hopper_small)
+    resolved = resolve_config(tiny("dt", 10), hopper_small)
+    assert resolved.unresolved() == [] and resolved.train.total_steps == 10
+    assert resolve_config(resolved, hopper_small) == resolved  # nothing left to fill

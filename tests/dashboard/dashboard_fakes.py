@@ -1,6 +1,6 @@
-"""A stand-in for `service.queries` with data shaped exactly as docs/service-contract.md says,
+"""A stand-in for `service.sweeps` and `service.results` with data shaped exactly as docs/service-contract.md says,
 for page-rendering unit tests that need no database, Ray or MLflow. The tables are made by the
-real `condt.analysis` functions from synthetic run records, as the service makes them."""
+real `condt.tables` / `condt.probes` functions from synthetic run records, as the service makes them."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from condt import analysis
+from condt import probes, tables
 from condt.config import VARIANTS
 from condt.data.catalog import DATASETS
 
@@ -64,7 +64,7 @@ class FakeQueries:
             xy = centres[buckets] + rng.normal(0, spread, (300, 2))
             self.exports[r] = {"variant": run["variant"], "buckets": buckets.tolist(), "x": xy[:, 0].tolist(),
                                "y": xy[:, 1].tolist(), "latent_dim": 50,
-                               "quality": analysis.cluster_quality(xy, buckets)}
+                               "quality": probes.cluster_quality(xy, buckets)}
 
     # -- sweeps and runs -------------------------------------------------------------------
     def _sweep_row(self, sweep_id: int) -> dict:
@@ -120,7 +120,7 @@ class FakeQueries:
     # -- tables and figures ----------------------------------------------------------------
     def results_table(self, session, table, view="last", score="return"):
         records = [r for r in self.runs.values() if r["status"] == "succeeded"]
-        rows = analysis.aggregate_table(records, table, view, score)
+        rows = tables.aggregate_table(records, table, view, score)
         from condt import paper
 
         sources: dict[str, list[str]] = {}
@@ -129,7 +129,7 @@ class FakeQueries:
             if r["dataset_source"] not in sources[r["dataset"]]:
                 sources[r["dataset"]].append(r["dataset_source"])
         return {"table": table, "title": paper.TABLE_TITLES[table], "view": view, "score": score, "rows": rows,
-                "verdicts": analysis.verdicts(rows) if table != "overhead" else [], "sources": sources}
+                "verdicts": tables.verdicts(rows) if table != "overhead" else [], "sources": sources}
 
     def similarity_curves(self, session, dataset=None):
         out = []

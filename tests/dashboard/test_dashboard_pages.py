@@ -1,4 +1,4 @@
-"""Every page renders from contract-shaped data (a stand-in for `service.queries`), with real
+"""Every page renders from contract-shaped data (a stand-in for `service.sweeps` and `service.results`), with real
 table markup, the paper's numbers, and plotly served locally."""
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ def client():
     app.include_router(routes.router)
     app.dependency_overrides[routes.get_session] = lambda: None
     mp = pytest.MonkeyPatch()
-    mp.setattr(routes, "queries", fake)
+    mp.setattr(routes, "sweeps", fake)
+    mp.setattr(routes, "results", fake)
     with TestClient(app) as c:
         yield c
     mp.undo()

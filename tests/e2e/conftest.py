@@ -33,8 +33,10 @@ def _prepare_home(home: Path) -> str:
     """Real Hopper-v5 rollouts of noisy linear policies (seconds), imported as hopper-medium, and
     the MLflow store created once: two trials that both find no store race to migrate it
     (sqlite "duplicate column name: step"), so the first sweep's runs must not be the ones to."""
-    code = ("from condt.data.fixtures import rollout_dataset; from condt.data import store; "
-            "from condt import tracking; tracking.experiment_id(tracking._client()); "
+    tests = str(Path(__file__).resolve().parents[1])  # where small_datasets.py lives
+    code = ("from condt.data import store; from condt import tracking; "
+            f"import sys; sys.path.append({tests!r}); from small_datasets import rollout_dataset; "
+            "tracking.experiment_id(tracking.client()); "
             "print(store.save_dataset(rollout_dataset(episodes=40), "
             "store.dataset_id_for('hopper-medium', 'imported')))")
     out = subprocess.run([sys.executable, "-c", code], env=_env(home), capture_output=True, text=True,
@@ -43,7 +45,8 @@ def _prepare_home(home: Path) -> str:
 
 
 def _env(home: Path) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("CONDT_", "MLFLOW_TRACKING", "RAY_ADDRESS"))}
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith(("CONDT_", "MLFLOW_TRACKING", "RAY_ADDRESS"))}
     env.update(CONDT_HOME=str(home), MINARI_DATASETS_PATH=str(home / "datasets"), HF_HUB_OFFLINE="1",
                MLFLOW_DISABLE_TELEMETRY="true", RAY_USAGE_STATS_ENABLED="0", PYTHONUNBUFFERED="1")
     return env
@@ -65,14 +68,16 @@ def live_service(tmp_path_factory):
         deadline = time.monotonic() + 90
         while True:
             if proc.poll() is not None:
-                raise RuntimeError(f"condt serve exited ({proc.returncode}):\n{(home / 'serve.log').read_text()[-3000:]}")
+                raise RuntimeError(f"condt serve exited ({proc.returncode}):\n"
+                                   f"{(home / 'serve.log').read_text()[-3000:]}")
             try:
                 if httpx.get(f"{base}/api/health", timeout=2).status_code == 200:
                     break
             except httpx.HTTPError:
                 pass
             if time.monotonic() > deadline:
-                raise RuntimeError(f"condt serve did not answer in 90 s:\n{(home / 'serve.log').read_text()[-3000:]}")
+                raise RuntimeError("condt serve did not answer in 90 s:\n"
+                                   f"{(home / 'serve.log').read_text()[-3000:]}")
             time.sleep(0.3)
         yield base
     finally:

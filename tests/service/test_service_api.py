@@ -12,7 +12,7 @@ GOOD = {"variants": ["dt", "condt"], "datasets": ["hopper-medium"], "seeds": [0,
 
 
 @pytest.fixture(scope="module")
-def api(tmp_path_factory):
+def api(tmp_path_factory, stored_hopper):
     with live_client(tmp_path_factory.mktemp("api") / "service.db", scheduler=False,
                      CONDT_MAX_GRID_SIZE="20") as client:
         yield client
@@ -40,8 +40,22 @@ def test_a_valid_sweep_is_201_with_one_queued_run_per_grid_point(api):
     run = api.get(f"/api/runs/{body['runs'][0]['id']}").json()
     assert run["config"]["train"]["steps"] == 60 and run["config"]["variant"] == "dt"
     assert run["total_steps"] == 60  # dt: no pre-training
+    # resolved once, at submission: the presets' values are there before any worker ran
+    assert run["config_resolved"] and run["config"]["train"]["lr"] == 1e-4
+    assert run["config"]["model"]["max_ep_len"] == 1000 and run["dataset_source"] == "generated:test-rollouts"
     assert api.get(f"/api/runs/{body['runs'][2]['id']}").json()["total_steps"] == 80
     assert any(s["id"] == body["id"] for s in api.get("/api/sweeps").json())
+
+
+def test_a_run_whose_dataset_is_missing_fails_at_submission_and_retry_says_why(api):
+    body = api.post("/api/sweeps", json={**GOOD, "variants": ["dt"], "seeds": [0],
+                                         "datasets": ["hopper-medium", "walker2d-medium-expert"]}).json()
+    ok, missing = (api.get(f"/api/runs/{r['id']}").json() for r in body["runs"])
+    assert ok["status"] == "queued" and missing["status"] == "failed"
+    assert "condt data generate walker2d-medium-expert" in missing["error"]
+    assert not missing["config_resolved"] and missing["total_steps"] is None
+    r = api.post(f"/api/runs/{missing['id']}/retry")
+    assert r.status_code == 409 and "condt data generate walker2d-medium-expert" in r.json()["detail"]
 
 
 def test_unknown_variant_names_the_field_and_the_five_variants(api):
@@ -215,21 +229,22 @@ def test_mutations_need_the_bearer_token_when_one_is_set(tmp_path):
 
 def test_the_contract_functions_exist_with_their_names():
     """docs/service-contract.md: the dashboard calls these."""
-    from service import queries
+    from service import results, sweeps
 
-    for name in ("list_sweeps", "get_sweep", "get_run", "metric_history", "run_metrics",
-                 "run_embedding_export", "submit_sweep", "cancel_sweep", "retry_run", "results_table",
+    for name in ("list_sweeps", "get_sweep", "get_run", "submit_sweep", "cancel_sweep", "retry_run"):
+        assert callable(getattr(sweeps, name)), name
+    for name in ("metric_history", "run_metrics", "run_embedding_export", "results_table",
                  "similarity_curves", "tsne_exports", "dataset_choices"):
-        assert callable(getattr(queries, name)), name
+        assert callable(getattr(results, name)), name
 
 
 def test_the_demo_sweep_is_a_valid_payload():
-    from service.demo import DATASET, demo_config
+    from condt.cli.demo import DATASET, demo_config
     from service.schemas import SweepCreate
 
     sweep = SweepCreate(variants=["dt", "dt_rot", "dt_prod", "condt_wo_prod", "condt"],
                         datasets=[DATASET], seeds=[0, 1], config=demo_config(300))
-    assert sweep.size == 10
+    assert len(sweep.variants) * len(sweep.datasets) * len(sweep.seeds) == 10
 
 
 def test_the_cli_has_serve_and_demo_commands():

@@ -11,13 +11,14 @@ from service_testing import LONG, TINY, assert_no_duplicate_points, mlflow_clien
 
 from condt.config import RunConfig
 from worker.ray_backend import RayBackend, WorkerLost
-from worker.trial import TrialRunner, TrialSpec, find_mlflow_run
+from condt.tracking import find_run
+from worker.trial import TrialRunner, TrialSpec
 
 
 def _spec(tmp_path, key: str, variant: str = "dt", dataset: str = "hopper-medium",
           overrides=TINY, **extra) -> TrialSpec:
     cfg = RunConfig(variant=variant, dataset=dataset, seed=3).with_overrides(overrides)
-    return TrialSpec(key=key, config=cfg.model_dump(mode="json"), checkpoint_dir=str(tmp_path / key),
+    return TrialSpec(key=key, config=cfg, checkpoint_dir=str(tmp_path / key),
                      **extra)
 
 
@@ -53,7 +54,7 @@ def test_a_cancelled_trial_checkpoints_and_a_new_attempt_finds_its_mlflow_run_by
     assert stopped.step % LONG["train"]["log_every"] == 0  # stops at its next check
     run_id = stopped.mlflow_run_id
     assert mlflow_client().get_run(run_id).info.status == "KILLED"
-    assert find_mlflow_run(mlflow_client(), key) == run_id
+    assert find_run(mlflow_client(), key) == run_id
 
     # no run id given: the key leads the new attempt back to the same MLflow run
     second = _until_done(TrialRunner(_spec(tmp_path, key, overrides=LONG)), 120)

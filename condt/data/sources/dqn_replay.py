@@ -2,12 +2,12 @@
 
 A run's ``replay_logs`` folder holds, per checkpoint N, gzip-compressed ``np.save`` files
 ``$store$_{observation,action,reward,terminal}_ckpt.N.gz`` (single 84x84 uint8 frames, int32
-actions, float32 rewards, uint8 terminal flags; anchors §3.4).
+actions, float32 rewards, uint8 terminal flags: dopamine's ``circular_replay_buffer.py`` format).
 
 We follow DT's convention (``atari/create_dataset.py``): pick a random checkpoint, read whole
 trajectories from where the last visit to it stopped, at most ``trajectories_per_buffer`` per visit
 and only within the first 100k indices, until about 1 % of the data (500k transitions) is
-collected. Differences, on purpose (condt-reference-spec §7.1, §13.22, §13.24):
+collected. Differences, on purpose (docs/fidelity.md items 22 and 24):
 
 * exactly ``trajectories_per_buffer`` trajectories per visit (the reference takes one more);
 * a trajectory cut by the 100k limit is dropped together with its bookkeeping, and a checkpoint

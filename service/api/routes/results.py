@@ -6,7 +6,7 @@ from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query
 
-from service import queries
+from service import results
 from service.api.deps import SessionDep
 from service.schemas import ResultsTable
 
@@ -19,27 +19,27 @@ DatasetFilter = Annotated[str | None, Query(max_length=64, description="only thi
 
 @router.get("/results/{table}", response_model=ResultsTable,
             summary="Table 1 (gym), 2 (atari), 3 (adroit) or 7 (overhead): ours vs the paper")
-def results(table: Table, session: SessionDep,
-            view: Annotated[View, Query(description="which evaluation of each seed counts")] = "last",
-            score: Annotated[Score, Query(description="raw return or D4RL-normalised score")] = "return",
-            sweep_id: Annotated[int | None, Query(ge=1, le=2**31 - 1,
-                                                  description="only this sweep's runs")] = None) -> dict:
-    return queries.results_table(session, table, view, score, sweep_id=sweep_id)
+def paper_table(table: Table, session: SessionDep,
+                view: Annotated[View, Query(description="which evaluation of each seed counts")] = "last",
+                score: Annotated[Score, Query(description="raw return or D4RL-normalised score")] = "return",
+                sweep_id: Annotated[int | None, Query(ge=1, le=2**31 - 1,
+                                                      description="only this sweep's runs")] = None) -> dict:
+    return results.results_table(session, table, view, score, sweep_id=sweep_id)
 
 
 @router.get("/figures/similarity", response_model=list[dict[str, Any]],
             summary="Fig. 3: positive/negative cosine similarity over training, per run")
 def similarity(session: SessionDep, dataset: DatasetFilter = None) -> list[dict]:
-    return queries.similarity_curves(session, dataset)
+    return results.similarity_curves(session, dataset)
 
 
 @router.get("/figures/tsne", response_model=list[dict[str, Any]],
             summary="Fig. 4: t-SNE of state-action embeddings coloured by return bucket, per run")
 def tsne(session: SessionDep, dataset: DatasetFilter = None) -> list[dict]:
-    return queries.tsne_exports(session, dataset)
+    return results.tsne_exports(session, dataset)
 
 
 @router.get("/datasets", response_model=list[dict[str, Any]],
             summary="The 16 registry datasets with availability and provenance")
 def datasets() -> list[dict]:
-    return queries.dataset_choices()
+    return results.dataset_choices()

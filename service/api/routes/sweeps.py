@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Path, Request, Response
 from fastapi.concurrency import run_in_threadpool
 
-from service import queries
+from service import sweeps
 from service.api.deps import SessionDep, TokenDep
 from service.schemas import Problem, SweepCreate, SweepCreated, SweepDetail, SweepRow
 
@@ -22,12 +22,12 @@ AUTH = {401: {"model": Problem, "description": "a bearer token is required (COND
              summary="Submit a grid of variants x datasets x seeds")
 def create_sweep(payload: SweepCreate, session: SessionDep, request: Request) -> dict:
     request.app.state.status_cache.clear()
-    return queries.submit_sweep(session, payload)
+    return sweeps.submit_sweep(session, payload)
 
 
 @router.get("", response_model=list[SweepRow], summary="Every sweep, newest first, with run counts")
 def list_sweeps(session: SessionDep) -> list[dict]:
-    return queries.list_sweeps(session)
+    return sweeps.list_sweeps(session)
 
 
 @router.get("/{sweep_id}", response_model=SweepDetail, responses=NOT_FOUND,
@@ -46,7 +46,7 @@ async def get_sweep(sweep_id: SweepId, session: SessionDep, request: Request) ->
 
 
 def _render_sweep(session, sweep_id: int) -> bytes:
-    sweep = queries.get_sweep(session, sweep_id)
+    sweep = sweeps.get_sweep(session, sweep_id)
     if sweep is None:
         raise HTTPException(404, f"sweep {sweep_id} does not exist")
     return SweepDetail.model_validate(sweep).model_dump_json().encode()
@@ -56,4 +56,4 @@ def _render_sweep(session, sweep_id: int) -> bytes:
              responses=NOT_FOUND | AUTH, summary="Cancel every queued or running run of the sweep")
 def cancel_sweep(sweep_id: SweepId, session: SessionDep, request: Request) -> dict:
     request.app.state.status_cache.clear()
-    return queries.cancel_sweep(session, sweep_id)
+    return sweeps.cancel_sweep(session, sweep_id)

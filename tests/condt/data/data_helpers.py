@@ -7,8 +7,8 @@ from pathlib import Path
 
 
 def run_cli(*argv: str) -> int:
-    """Drive the real `condt data ...` parser (as condt/cli.py wires it) and return the exit code."""
-    from condt.data.commands import add_data_commands
+    """Drive the real `condt data ...` parser (as condt/cli wires it) and return the exit code."""
+    from condt.cli.data import add_data_commands
 
     parser = argparse.ArgumentParser(prog="condt")
     add_data_commands(parser.add_subparsers(dest="command", required=True))

@@ -64,6 +64,8 @@ def test_official_minari_medium_resolves_and_loads_exactly(home: Path):
     assert ds.source == "minari:mujoco/hopper/medium-v0"
     assert ds.metadata["ref_max_score"] == pytest.approx(3234.3)  # D4RL table when Minari has none
     check_same(ds, eps)
+    # what the presets need, read without loading the observations, is what loading gives
+    assert registry.dataset_facts("hopper-medium") == registry.DatasetFacts.of(ds)
 
 
 def test_medium_expert_concatenates_minari_medium_and_expert(home: Path):
@@ -72,6 +74,7 @@ def test_medium_expert_concatenates_minari_medium_and_expert(home: Path):
     ds = load_dataset("walker2d-medium-expert")
     assert ds.source == "minari:mujoco/walker2d/medium-v0+mujoco/walker2d/expert-v0"
     check_same(ds, med + exp)
+    assert registry.dataset_facts("walker2d-medium-expert") == registry.DatasetFacts.of(ds)
     with pytest.raises(registry.DatasetNotAvailable):  # Minari has no medium-replay
         load_dataset("walker2d-medium-replay")
 
@@ -89,6 +92,8 @@ def test_real_adroit_mix_takes_75_25_from_cloned_and_expert(home: Path, monkeypa
     row = registry.describe("pen")
     assert row["episodes"] == 4 and row["transitions"] == ds.num_transitions
     assert row["return_mean"] == pytest.approx(ds.episode_returns.mean())
+    facts = registry.dataset_facts("pen")
+    assert facts == registry.DatasetFacts.of(ds) and facts.max_episode_length == 9
 
 
 def test_save_then_plain_minari_load_round_trips(home: Path, hopper_small: OfflineDataset):

@@ -1,15 +1,13 @@
-"""Results and representation analysis: mu +- SE tables, significance, verdicts, Fig. 3 and Fig. 4.
+"""The paper's results tables from run records: mu +- SE per cell, significance, verdicts.
 
-Pure numpy / torch / scipy / scikit-learn: no web, Ray or MLflow here. Callers hand in plain run
-records and arrays; the model enters only as a callable (``state_action_latent``), so nothing
-here depends on the model classes.
+Pure numpy / scipy: no web, Ray or MLflow here. Callers hand in plain run records.
 
 **How a table cell is made (Tables 1-3).** Each run record is one *training* seed. Its
 evaluation history (one mean episode return per evaluation) is reduced to one number by
 `select_eval` (``last``, ``best`` or ``avg_last_3``); the cell is then the mean of those numbers
 across seeds with SE = sample std (ddof=1) / sqrt(n). The paper's "mu +- SE over three random
-seeds" leaves open which seeds and which iteration (spec §9.1, §13.27); ``docs/fidelity.md``
-explains our choice.
+seeds" leaves open which seeds and which iteration; ``docs/fidelity.md`` item 27 explains
+our choice.
 
 A run record is a mapping with ``dataset``, ``variant``, ``seed``, ``eval_history`` (list of
 floats) and optionally ``normalized_history``, ``time/total_seconds`` (or ``total_seconds``),
@@ -24,7 +22,6 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any, Literal
 
 import numpy as np
-import torch
 from scipy import stats
 
 from condt import paper
@@ -339,165 +336,3 @@ def average_gains(rows: Sequence[Row]) -> list[dict[str, Any]]:
                     "paper_pct": claim.gain_pct, "ours_pct": float(np.mean(gains)) if gains else None,
                     "datasets_used": len(gains), "datasets_total": len(paper.table_datasets(claim.table))})
     return out
-
-
-# -- Fig. 3 / Fig. 4: probes over return buckets -----------------------------------------------
-def _rng(rng: np.random.Generator | int | None) -> np.random.Generator:
-    return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-
-
-def _spread(candidates: np.ndarray, k: int) -> np.ndarray:
-    """Up to `k` of the sorted bucket ids `candidates`, spread evenly over their value range."""
-    if candidates.size <= k:
-        return candidates
-    chosen: list[int] = []
-    free = list(candidates)
-    for target in np.linspace(candidates[0], candidates[-1], k):
-        i = int(np.argmin([abs(c - target) for c in free]))
-        chosen.append(free.pop(i))
-    return np.sort(np.asarray(chosen, dtype=np.int64))
-
-
-def _sample_across_buckets(bucket_ids: np.ndarray, num_buckets: int, per_bucket: int,
-                           min_count: int, rng: np.random.Generator | int | None) -> np.ndarray:
-    ids = np.asarray(bucket_ids).astype(np.int64).ravel()
-    uniq, counts = np.unique(ids, return_counts=True)
-    candidates = uniq[counts >= min_count]
-    if candidates.size == 0:
-        raise ValueError(f"no return bucket holds {min_count} or more steps; cannot build a probe")
-    gen = _rng(rng)
-    picks = []
-    for b in _spread(candidates, num_buckets):
-        members = np.flatnonzero(ids == b)
-        picks.append(np.sort(gen.choice(members, size=min(per_bucket, members.size), replace=False)))
-    return np.concatenate(picks)
-
-
-def make_probe(bucket_ids: np.ndarray, num_probe_buckets: int = 10, per_bucket: int = 32,
-               rng: np.random.Generator | int | None = None) -> np.ndarray:
-    """A fixed probe set for the cosine-similarity curves (Fig. 3): dataset step indices.
-
-    `bucket_ids` is the return bucket of every dataset step. Among buckets with at least two
-    steps (a positive pair needs two), `num_probe_buckets` are chosen spread evenly over the
-    occupied bucket range (not the most populous ones), and `per_bucket` distinct steps are drawn
-    from each (all of them if fewer). Build it once per run with a seeded `rng` and reuse it at
-    every logging step, so the curves track the same samples. Indices come grouped by bucket.
-    """
-    return _sample_across_buckets(bucket_ids, num_probe_buckets, per_bucket, 2, rng)
-
-
-def embedding_export_indices(bucket_ids: np.ndarray, num_buckets: int = 10, per_bucket: int = 30,
-                             rng: np.random.Generator | int | None = None) -> np.ndarray:
-    """Steps for the t-SNE plot (Fig. 4): "ten return bins, with 30 samples per bin", spread over
-    the occupied bucket range as in `make_probe`."""
-    return _sample_across_buckets(bucket_ids, num_buckets, per_bucket, 1, rng)
-
-
-LatentFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
-
-
-@torch.no_grad()
-def compute_latents(latent_fn: LatentFn, states: torch.Tensor, actions: torch.Tensor,
-                    rtg: torch.Tensor, batch_size: int = 1024) -> torch.Tensor:
-    """State-action latents (N, d) of single steps, in chunks, without gradients.
-
-    `latent_fn` is the model's ``state_action_latent(states, actions, rtg)``: z_sa, the output of
-    the compression layer (DTSA, Alg. 1) for the contrastive variants; for DT, which has no
-    compression layer, the concatenated state and action embeddings.
-    """
-    parts = [latent_fn(states[i:i + batch_size], actions[i:i + batch_size], rtg[i:i + batch_size])
-             for i in range(0, len(states), batch_size)]
-    return torch.cat(parts).reshape(len(states), -1)
-
-
-def _as_matrix(x: torch.Tensor | np.ndarray) -> torch.Tensor:
-    """(N, ...) latents as a float64 (N, d) tensor on the CPU, detached."""
-    t = torch.as_tensor(x).detach().to("cpu", torch.float64)
-    if t.ndim == 1:
-        return t[:, None]
-    return t.reshape(t.shape[0], -1) if t.shape[0] else t.reshape(0, int(np.prod(t.shape[1:])))
-
-
-def similarity_stats(latents: torch.Tensor | np.ndarray,
-                     bucket_ids: torch.Tensor | np.ndarray) -> tuple[float, float]:
-    """(positive, negative) cosine similarity of a probe set (Fig. 3, §5.2).
-
-    positive: mean cosine over ordered pairs of distinct samples in the same bucket (self pairs
-    excluded); negative: mean cosine over pairs in different buckets. Both are pooled over pairs.
-    ``nan`` where no such pair exists.
-    """
-    z = _as_matrix(latents)
-    b = torch.as_tensor(np.asarray(bucket_ids)).reshape(-1)
-    if z.shape[0] != b.shape[0]:
-        raise ValueError(f"{z.shape[0]} latents but {b.shape[0]} bucket ids")
-    u = torch.nn.functional.normalize(z, dim=1)
-    sim = u @ u.T
-    same = b[:, None] == b[None, :]
-    pos = same & ~torch.eye(len(b), dtype=torch.bool)
-    neg = ~same
-    positive = sim[pos].mean().item() if pos.any() else float("nan")
-    negative = sim[neg].mean().item() if neg.any() else float("nan")
-    return float(positive), float(negative)
-
-
-def probe_similarity(latent_fn: LatentFn, states: torch.Tensor, actions: torch.Tensor,
-                     rtg: torch.Tensor, bucket_ids: np.ndarray) -> tuple[float, float]:
-    """`similarity_stats` of the latents of a probe set (the ``similarity/*`` metrics)."""
-    return similarity_stats(compute_latents(latent_fn, states, actions, rtg), bucket_ids)
-
-
-def tsne_2d(latents: torch.Tensor | np.ndarray, seed: int = 0) -> np.ndarray:
-    """2-D t-SNE of the latents (Fig. 4), (N, 2) float64.
-
-    Perplexity is min(30, (N - 1) / 3), at least 1, so small exports work; N < 3 gives zeros.
-    Exact gradients up to 1000 points (faster than Barnes-Hut at the export's 300, measured).
-    """
-    from sklearn.manifold import TSNE
-
-    x = _as_matrix(latents).numpy()
-    n = x.shape[0]
-    if n < 3:
-        return np.zeros((n, 2))
-    perplexity = float(max(1.0, min(30.0, (n - 1) / 3.0)))
-    tsne = TSNE(n_components=2, perplexity=perplexity, init="pca", learning_rate="auto",
-                method="exact" if n <= 1000 else "barnes_hut", random_state=seed)
-    return np.asarray(tsne.fit_transform(x), dtype=np.float64)
-
-
-def cluster_quality(points: torch.Tensor | np.ndarray, bucket_ids: np.ndarray,
-                    metric: str = "euclidean", k: int = 5) -> dict[str, float | None]:
-    """How well points cluster by return bucket, a number to print beside Fig. 4.
-
-    ``silhouette``: scikit-learn's silhouette score with the buckets as labels (-1..1; about 0 for
-    no clustering); ``knn_purity``: the share of each point's `k` nearest neighbours in its own
-    bucket, beside ``chance_purity``, the same share for randomly shuffled labels. Use
-    ``metric="cosine"`` on raw latents and ``"euclidean"`` on t-SNE coordinates. ``None`` when the
-    labels make a score undefined (one bucket, or every point its own bucket).
-    """
-    from sklearn.metrics import pairwise_distances, silhouette_score
-
-    x = _as_matrix(points).numpy()
-    labels = np.asarray(bucket_ids).ravel()
-    n, n_labels = len(labels), len(np.unique(labels))
-    out: dict[str, float | None] = {"silhouette": None, "knn_purity": None, "chance_purity": None}
-    if not 2 <= n_labels <= n - 1:
-        return out
-    out["silhouette"] = float(silhouette_score(x, labels, metric=metric))
-    d = pairwise_distances(x, metric=metric)
-    np.fill_diagonal(d, np.inf)
-    k = max(1, min(k, n - 1))
-    neighbours = np.argsort(d, axis=1)[:, :k]
-    out["knn_purity"] = float((labels[neighbours] == labels[:, None]).mean())
-    _, counts = np.unique(labels, return_counts=True)
-    out["chance_purity"] = float((counts * (counts - 1)).sum() / (n * (n - 1)))
-    return out
-
-
-def embedding_report(latents: torch.Tensor | np.ndarray, bucket_ids: np.ndarray,
-                     seed: int = 0) -> dict[str, Any]:
-    """The embedding export artifact (Fig. 4), JSON-ready: bucket ids, t-SNE points, quality."""
-    points = tsne_2d(latents, seed)
-    return {"bucket_ids": [int(b) for b in np.asarray(bucket_ids).ravel()],
-            "tsne": points.tolist(),
-            "latent_quality": cluster_quality(latents, bucket_ids, metric="cosine"),
-            "tsne_quality": cluster_quality(points, bucket_ids, metric="euclidean")}

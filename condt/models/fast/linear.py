@@ -7,8 +7,8 @@ oneDNN's linear applies bias and ReLU inside the GEMM's write-out. Measured here
 3840 x 128 -> 512: fp32 8.4 -> 3.7 ms, bf16 1.3 -> 0.5 ms for linear + ReLU.
 
 The backward is the usual one (ReLU's mask from the saved output), written with plain matmuls;
-with the fused CPU kernels (`condt.models.kernels`) ReLU's backward and the bias gradient are one
-pass.
+with the fused CPU kernels (`condt.models.fast.kernels`) ReLU's backward and the bias gradient
+are one pass.
 Under CPU autocast the input is cast to the autocast dtype first, as autocast's own linear does;
 parameters in another dtype than the input (fp32 under autocast or the bf16 stream) are cast
 inside the autograd function, and their gradients leave it in the parameters' dtype. Anywhere
@@ -21,15 +21,15 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from condt.models import kernels
+from condt.models.fast import kernels
 
-_POINTWISE = getattr(torch.ops.mkldnn, "_linear_pointwise", None) if torch.backends.mkldnn.is_available() else None
+_POINTWISE = (getattr(torch.ops.mkldnn, "_linear_pointwise", None) if torch.backends.mkldnn.is_available()
+              else None)
 
 
 class _FusedLinear(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, relu: bool,
-                use_kernels: bool) -> torch.Tensor:
+    def forward(ctx, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, relu: bool) -> torch.Tensor:
         # parameters in another dtype (fp32 under bf16) are cast here rather than by autograd's
         # `.to`: the same casts and gradients, two autograd nodes fewer per layer
         ctx.w_dtype = w.dtype
@@ -38,7 +38,7 @@ class _FusedLinear(torch.autograd.Function):
         b = None if b is None else b.to(x.dtype)
         y = _POINTWISE(x, w, b, "relu" if relu else "none", [], "")
         ctx.relu = relu
-        ctx.kernels = use_kernels and relu and b is not None and kernels.usable(x)
+        ctx.kernels = relu and b is not None and kernels.usable(x)
         ctx.has_bias = b is not None
         ctx.save_for_backward(x, w, y if relu else None)
         return y
@@ -61,18 +61,18 @@ class _FusedLinear(torch.autograd.Function):
             gb = g2.sum(0)
         gw = None if gw is None else gw.to(ctx.w_dtype)
         gb = None if gb is None else gb.to(ctx.b_dtype)
-        return gx, gw, gb, None, None
+        return gx, gw, gb, None
 
 
 def fused_available(x: torch.Tensor) -> bool:
     return _POINTWISE is not None and x.device.type == "cpu"
 
 
-def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None, relu: bool = False,
-           fused: bool = True, use_kernels: bool = True) -> torch.Tensor:
-    """F.linear(x, w, b), then ReLU if `relu`; one fused kernel on CPU when `fused` (and, with
-    `use_kernels`, ReLU's backward fused with the bias gradient: `condt.models.kernels`)."""
-    if fused and fused_available(x):
+def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None,
+           relu: bool = False) -> torch.Tensor:
+    """F.linear(x, w, b), then ReLU if `relu`; one fused kernel on CPU (and, where the fused CPU
+    kernels run, ReLU's backward fused with the bias gradient: `condt.models.fast.kernels`)."""
+    if fused_available(x):
         autocast = torch.is_autocast_enabled("cpu")
         if autocast:
             x = x.to(torch.get_autocast_dtype("cpu"))
@@ -81,8 +81,8 @@ def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None, relu
         ok = x.dtype in (torch.float32, torch.bfloat16, torch.float16) and w.is_floating_point()
         if ok and autocast:
             with torch.autocast("cpu", enabled=False):
-                return _FusedLinear.apply(x.contiguous(), w.contiguous(), b, relu, use_kernels)
+                return _FusedLinear.apply(x.contiguous(), w.contiguous(), b, relu)
         if ok:
-            return _FusedLinear.apply(x.contiguous(), w.contiguous(), b, relu, use_kernels)
+            return _FusedLinear.apply(x.contiguous(), w.contiguous(), b, relu)
     y = F.linear(x, w, b)
     return F.relu(y) if relu else y

@@ -1,15 +1,19 @@
 """The `condt` command: train, data, presets, serve, demo.
 
 Composition root of the command line: it wires the core's entry points to argparse and imports
-the heavy modules lazily so `condt --help` is instant.
+the heavy modules lazily so `condt --help` is instant. `condt data ...` lives in `condt.cli.data`,
+`condt demo` (and its HTTP client of the service) in `condt.cli.demo`. This package is the only
+part of `condt` that imports `service`, and only inside the command functions.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import sys
+from collections.abc import Callable
 from typing import Any
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -87,21 +91,13 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return serve(args.host, args.port)
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    """The README's demo: a generated hopper dataset (if none is there), the service with the
-    dashboard, and a small sweep of the five variants on it; serves until Ctrl-C."""
-    from condt.data.registry import resolve
+def _command(module: str, name: str) -> Callable[[argparse.Namespace], int]:
+    """A command's ``func`` that imports its module only when the command runs."""
 
-    if resolve("hopper-medium") is None:
-        from condt.data.generators import generate
+    def run(args: argparse.Namespace) -> int:
+        return getattr(importlib.import_module(module), name)(args)
 
-        print("demo: generating a small hopper-medium dataset (ARS behaviour policy) ...", flush=True)
-        # a 300k-step ARS search (~40 s here) instead of the full budget (~100 s): a weaker
-        # expert (return ~970 vs ~3300), which is plenty for a demo of the pipeline
-        generate("hopper-medium", transitions=args.transitions, seed=0, ars_steps=300_000)
-    from service.demo import run_demo
-
-    return run_demo(host=args.host, port=args.port, steps=args.steps, seeds=args.seeds)
+    return run
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -146,17 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--transitions", type=int, default=20_000)
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
-    p.set_defaults(func=cmd_demo)
+    p.set_defaults(func=_command("condt.cli.demo", "cmd_demo"))
 
-    p = sub.add_parser("bench", help="speed figures as ratios against a peer measured in the same run")
-    p.add_argument("which", choices=["train-step", "overhead", "eval", "sweep", "all"])
-    p.add_argument("--reps", type=int, default=None,
-                   help="repetitions (median, min, max reported); default 9 for the train-step "
-                        "figures, 5 for evaluation and the sweep")
-    p.add_argument("--json", action="store_true")
-    p.set_defaults(func=lambda a: __import__("condt.bench", fromlist=["main"]).main(a.which, a.json, a.reps))
-
-    from condt.data.commands import add_data_commands
+    from condt.cli.data import add_data_commands
 
     add_data_commands(sub)
     return parser
@@ -165,7 +153,3 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     return int(args.func(args) or 0)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -4,6 +4,7 @@ The server runs in the main thread (uvicorn handles Ctrl-C and shuts the schedul
 a helper thread waits for it, submits the sweep over HTTP like any client, prints the URLs and
 reports progress until the sweep is done. Running the demo again reuses an unfinished or finished
 demo sweep rather than starting another (after a crash, the scheduler resumes its runs).
+The service is imported inside `run_demo` only, so the CLI's help does not load it.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import threading
 import time
 import urllib.error
 import urllib.request
+from argparse import Namespace
 from typing import Any
 
 from condt.config import VARIANTS
@@ -140,3 +142,18 @@ def run_demo(host: str = "127.0.0.1", port: int = 8000, steps: int = 300, seeds:
         print(f"demo: stopped: {fatal[0]}", file=sys.stderr)
         return 1
     return 0
+
+
+def cmd_demo(args: Namespace) -> int:
+    """The README's demo: a generated hopper dataset (if none is there), the service with the
+    dashboard, and a small sweep of the five variants on it; serves until Ctrl-C."""
+    from condt.data.registry import resolve
+
+    if resolve(DATASET) is None:
+        from condt.data.generators import generate
+
+        print(f"demo: generating a small {DATASET} dataset (ARS behaviour policy) ...", flush=True)
+        # a 300k-step ARS search (~40 s here) instead of the full budget (~100 s): a weaker
+        # expert (return ~970 vs ~3300), which is plenty for a demo of the pipeline
+        generate(DATASET, transitions=args.transitions, seed=0, ars_steps=300_000)
+    return run_demo(host=args.host, port=args.port, steps=args.steps, seeds=args.seeds)

@@ -1,4 +1,8 @@
-"""Small real datasets made in seconds, for tests and benchmarks (not for experiments)."""
+"""Small real datasets made in seconds, for tests and benchmarks (not for experiments).
+
+Tests import it by name (pytest puts tests/ on the path, as for `service_testing`); the scripts in
+benchmarks/ through `benchmarks/common.py`.
+"""
 
 from __future__ import annotations
 

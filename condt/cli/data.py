@@ -197,14 +197,3 @@ def add_data_commands(subparsers: Any) -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_generate)
     return data
 
-
-def main(argv: list[str] | None = None) -> int:
-    """Stand-alone entry (``python -m condt.data.commands data list``) until condt.cli wires it."""
-    parser = argparse.ArgumentParser(prog="condt")
-    add_data_commands(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return int(args.func(args))
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -10,6 +10,11 @@ torch's default generator (`torch.manual_seed` and `torch.get_rng_state` cover i
 
 The chunks of `random_(-2**63, 2**63 - 1)` are uniform 16-bit integers (plain `random_()` leaves
 the top bit of every word 0, which would bias one chunk in four).
+
+The fast path applies `dropout` where the plain GPT has its `nn.Dropout` modules (with their `p`
+and `training`); where the fused CPU kernels run (`condt.models.fast.kernels`), the GPT's
+dropouts are part of its residual joints instead (`condt.models.fast.blocks`), and attention's
+weights use the kernels' hashed mask.
 """
 
 from __future__ import annotations
@@ -17,7 +22,6 @@ from __future__ import annotations
 import math
 
 import torch
-from torch import nn
 
 _LEVELS = 1 << 16
 
@@ -31,7 +35,8 @@ def effective_p(p: float) -> float:
     return round(p * _LEVELS) / _LEVELS
 
 
-def keep_mask(shape: torch.Size | tuple[int, ...], p: float, device: torch.device | str = "cpu") -> torch.Tensor:
+def keep_mask(shape: torch.Size | tuple[int, ...], p: float,
+              device: torch.device | str = "cpu") -> torch.Tensor:
     """Bool tensor of `shape`, True with probability 1 - effective_p(p)."""
     n = math.prod(shape)
     words = torch.empty((n + 3) // 4, dtype=torch.int64, device=device)
@@ -66,25 +71,3 @@ def dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
         return x * 0
     # one scaled mask, saved by autograd for the backward (g * mask)
     return x * scale_mask(x.shape, p, x.dtype, x.device)
-
-
-class Dropout(nn.Module):
-    """`nn.Dropout` with the cheap mask on CPU (`fast=False`, or any other device: torch's own).
-
-    Where the fused CPU kernels run (`condt.models.kernels`), the GPT's dropouts are not these
-    modules but part of its residual joints (`GPT._fused_blocks`)."""
-
-    def __init__(self, p: float = 0.1, fast: bool = True) -> None:
-        super().__init__()
-        if not 0.0 <= p < 1.0:
-            raise ValueError(f"dropout probability must be in [0, 1), got {p}")
-        self.p = float(p)
-        self.fast = fast
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.fast and x.device.type == "cpu":  # on GPUs torch's dropout is already cheap
-            return dropout(x, self.p, self.training)
-        return nn.functional.dropout(x, self.p, self.training)
-
-    def extra_repr(self) -> str:
-        return f"p={self.p}, fast={self.fast}"

@@ -1,4 +1,4 @@
-// Fused CPU kernels for the train step (condt/models/kernels.py builds and loads this file).
+// Fused CPU kernels for the train step (condt/models/fast/kernels.py builds and loads this file).
 //
 // Each one replaces a chain of memory-bound ATen passes whose cost, on the small tensors of the
 // paper's configs (B x T x 4h = 64 x 59 x 512), is dominated by going over memory several times:
@@ -15,7 +15,7 @@
 //
 // The mask: element i is kept when the top 16 bits of SplitMix64's output function applied to
 // seed + (i + 1) * golden-ratio constant (Steele, Lea & Flood, OOPSLA 2014) are >= thr, i.e.
-// with probability 1 - thr / 65536: the same effective rate as condt.models.dropout.keep_mask.
+// with probability 1 - thr / 65536: the same effective rate as condt.models.fast.dropout.keep_mask.
 // A hash of the index, not a stream: any thread can compute any element's mask, and the
 // backward recomputes it instead of storing it.
 //

@@ -1,22 +1,26 @@
-"""`condt bench`: the JSON shape of its figures, and the interleaving of the timed calls."""
+"""`benchmarks/figures.py` (what `make bench` runs): the JSON shape of its figures, the
+interleaving of the timed calls, and its command line."""
 
 from __future__ import annotations
 
 import json
 
-from condt import bench
+import common
+import figures
+import pytest
+import small_datasets
 
 
 def test_interleaved_alternates_the_candidates_within_each_repetition():
     calls: list[str] = []
-    res = bench.interleaved({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")},
+    res = common.interleaved({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")},
                              reps=3, inner=2, warmup=1)
     assert calls == ["a", "b"] + ["a", "a", "b", "b"] * 3
     assert set(res) == {"a", "b"} and all(len(v) == 3 for v in res.values())
 
 
 def test_overhead_bench_prints_the_figures_as_json(capsys):
-    assert bench.main("overhead", as_json=True, reps=1) == 0
+    assert figures.main(["overhead", "--json", "--reps", "1"]) == 0
     out = json.loads(capsys.readouterr().out)
     figs = out["figures"]
     assert len(figs) == 2
@@ -32,5 +36,21 @@ def test_overhead_bench_prints_the_figures_as_json(capsys):
 
 
 def test_format_table_marks_failures():
-    fig = bench.Figure("x", "s", ours=2.0, peer=3.0, ratio=1.5, target=2.0)
-    assert not fig.passed and "NO" in bench.format_table([fig])
+    fig = figures.Figure("x", "s", ours=2.0, peer=3.0, ratio=1.5, target=2.0)
+    assert not fig.passed and "NO" in figures.format_table([fig])
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["overhead", "--reps", "0"], "must be at least 1, got 0"),
+    (["overhead", "--reps", "two"], "not an integer: 'two'"),
+    (["train"], "invalid choice: 'train'"),
+])
+def test_bad_arguments_are_refused_with_a_message(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        figures.main(argv)
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_the_benchmarks_use_the_tests_dataset_not_a_copy():
+    assert common.rollout_dataset is small_datasets.rollout_dataset

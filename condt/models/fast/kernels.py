@@ -9,10 +9,11 @@ and a hash of the source (two checkouts of different versions never load each ot
 If the build fails (no compiler, another platform), a warning says why once and every caller
 keeps its plain PyTorch path; ``CONDT_CPU_KERNELS=0`` turns the kernels off outright.
 
-What the kernels compute is described in the C++ file. The entry points the model uses are
-`apply_mask` (attention's weights, forward and backward), `relu_grad_bias` (in
-`condt.models.linear`'s backward) and `add_dropout_layer_norm` (an autograd function: the GPT's
-residual joints, which hold every other dropout of the GPT).
+What the kernels compute is described in the C++ file. The entry points the fast path uses are
+`apply_mask` (attention's weights, forward and backward: `condt.models.fast.attention`),
+`relu_grad_bias` (in `condt.models.fast.linear`'s backward) and `add_dropout_layer_norm` (an
+autograd function: the GPT's residual joints, which hold every other dropout of the GPT:
+`condt.models.fast.blocks`).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from pathlib import Path
 
 import torch
 
-from condt.models.dropout import effective_p
+from condt.models.fast.dropout import effective_p
 
 _SOURCE = Path(__file__).with_name("cpu_kernels.cpp")
 _DTYPES = (torch.float32, torch.bfloat16)
@@ -61,7 +62,8 @@ def _load() -> bool:
         from torch.utils import cpp_extension
 
         if shutil.which("ninja") is None:  # the pip ninja sits beside this interpreter
-            os.environ["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])
+            os.environ["PATH"] = os.pathsep.join([str(Path(sys.executable).parent),
+                                                  os.environ.get("PATH", "")])
         name = f"condt_cpu_{_cpu_fingerprint()}_{hashlib.sha1(_SOURCE.read_bytes()).hexdigest()[:8]}"
         try:
             built = (Path(cpp_extension._get_build_directory(name, False)) / f"{name}.so").exists()

@@ -1,13 +1,15 @@
-"""What the dashboard and the REST routes read and do (docs/service-contract.md).
+"""Sweeps and runs in the database: submit, list, inspect, cancel, retry (docs/service-contract.md).
 
-Every function takes a SQLAlchemy `Session` and returns plain JSON-able dicts (non-finite floats
-become ``None``). Mutations (`submit_sweep`, `cancel_sweep`, `retry_run`) only change the
-database; the scheduler makes Ray follow.
+Every function takes a SQLAlchemy `Session` and returns plain JSON-able dicts. Mutations only
+change the database; the scheduler makes Ray follow. A run's config is resolved here, once, at
+submission (`condt.experiment.resolve_config` with the dataset's facts): the run page shows the
+exact config and total steps before the run starts, and the worker receives a config that needs
+nothing more. A run whose dataset is not available fails at once with the ways to get it; a retry
+resolves it again.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
@@ -17,13 +19,14 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, undefer
 from sqlalchemy.orm.exc import StaleDataError
 
-from condt import analysis, paper
 from condt.config import RunConfig, flatten
-from condt.data.catalog import DOMAINS
+from condt.data.registry import DatasetFacts, DatasetNotAvailable, dataset_facts
+from condt.experiment import resolve_config
 from condt.paths import condt_home, runs_dir
 from service import mlflow_reader
 from service.core.config import get_settings
 from service.db import instance_id
+from service.jsonsafe import clean
 from service.models import (
     ACTIVE_STATUSES,
     RUN_STATUSES,
@@ -47,17 +50,6 @@ class Conflict(RuntimeError):
 
 
 # -- shaping -------------------------------------------------------------------------------------
-def clean(value: Any) -> Any:
-    """JSON-safe: NaN and infinities become None, recursively."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {str(k): clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [clean(v) for v in value]
-    return value
-
-
 def _iso(dt: datetime | None) -> str | None:
     return None if dt is None else dt.replace(tzinfo=timezone.utc).isoformat()
 
@@ -178,40 +170,17 @@ def get_run(session: Session, run_id: int) -> dict[str, Any] | None:
     }
 
 
-def _require_run(session: Session, run_id: int) -> Run:
+def require_run(session: Session, run_id: int) -> Run:
     run = session.get(Run, run_id)
     if run is None:
         raise NotFound(f"run {run_id} does not exist")
     return run
 
 
-def metric_history(session: Session, run_id: int, name: str) -> list[dict[str, Any]]:
-    """[{step, value}] of one metric from MLflow (empty before the run logged it)."""
-    run = _require_run(session, run_id)
-    if run.mlflow_run_id is None:
-        return []
-    return mlflow_reader.metric_history(run.mlflow_run_id, name,
-                                        final=run.status in TERMINAL_STATUSES)
-
-
-def run_metrics(session: Session, run_id: int) -> dict[str, list[dict[str, Any]]]:
-    run = _require_run(session, run_id)
-    if run.mlflow_run_id is None:
-        return {}
-    final = run.status in TERMINAL_STATUSES
-    return {name: mlflow_reader.metric_history(run.mlflow_run_id, name, final=final)
-            for name in mlflow_reader.metric_names(run.mlflow_run_id)}
-
-
-def run_embedding_export(session: Session, run_id: int) -> dict[str, Any] | None:
-    """The run's embeddings.json (Fig. 4 data), once it has finished."""
-    return clean(_require_run(session, run_id).embeddings)
-
-
 def run_file(session: Session, run_id: int, relative: str) -> Path:
     """A file of the run's checkpoint directory. Never anything outside it, nor outside
     $CONDT_HOME: `..`, absolute paths and symlinks that lead out are NotFound."""
-    run = _require_run(session, run_id)
+    run = require_run(session, run_id)
     try:
         home = condt_home().resolve()
         base = Path(run.checkpoint_dir).resolve()
@@ -228,16 +197,6 @@ def _default_name(payload: SweepCreate) -> str:
     return f"{', '.join(payload.variants)} on {', '.join(payload.datasets)} x {seeds}"[:200]
 
 
-def _estimated_total(cfg: RunConfig) -> int | None:
-    from condt.presets import resolve
-
-    try:
-        r = resolve(cfg)
-        return int(r.train.pretrain_steps + r.train.steps)
-    except Exception:  # the worker reports the exact number once it has loaded the data
-        return None
-
-
 def run_config(payload: SweepCreate, variant: str, dataset: str, seed: int) -> RunConfig:
     """One grid point's RunConfig: the sweep's overrides, plus a checkpoint interval when the
     overrides leave it unset, so that a run whose worker dies resumes from somewhere."""
@@ -248,8 +207,31 @@ def run_config(payload: SweepCreate, variant: str, dataset: str, seed: int) -> R
     return base.with_overrides(overrides)
 
 
+def _facts(dataset: str) -> DatasetFacts | str:
+    """The dataset's facts, or why it cannot be used (not available here, unreadable)."""
+    try:
+        return dataset_facts(dataset)
+    except DatasetNotAvailable as exc:
+        return str(exc)
+    except Exception as exc:  # an unreadable store: the run fails with the reason
+        return f"dataset '{dataset}' cannot be read: {type(exc).__name__}: {exc}"
+
+
+def resolve_run(run: Run, config: RunConfig, facts: DatasetFacts | str) -> None:
+    """Give `run` its resolved config and exact total, or fail it with the dataset's problem."""
+    if isinstance(facts, str):
+        run.status, run.error, run.finished_at = "failed", facts, utcnow()
+        run.resolved_config, run.total_steps = None, None
+        return
+    resolved = resolve_config(config, facts)
+    run.resolved_config = resolved.model_dump(mode="json")
+    run.total_steps = resolved.train.total_steps
+    run.dataset_source = facts.source
+
+
 def submit_sweep(session: Session, payload: SweepCreate) -> dict[str, Any]:
-    """Store the sweep and its runs (all `queued`); the body of POST /api/sweeps' 201."""
+    """Store the sweep and its runs, each with its resolved config (`queued`), or `failed` with
+    the reason where its dataset is not available; the body of POST /api/sweeps' 201."""
     instance = instance_id(session)
     sweep = Sweep(name=payload.name or _default_name(payload), fidelity=payload.fidelity,
                   variants=list(payload.variants), datasets=list(payload.datasets),
@@ -257,12 +239,13 @@ def submit_sweep(session: Session, payload: SweepCreate) -> dict[str, Any]:
     session.add(sweep)
     runs = []
     for dataset in payload.datasets:
+        facts = _facts(dataset)
         for variant in payload.variants:
             for seed in payload.seeds:
                 cfg = run_config(payload, variant, dataset, seed)
                 run = Run(variant=variant, dataset=dataset, seed=seed, status="queued",
-                          config=cfg.model_dump(mode="json"), total_steps=_estimated_total(cfg),
-                          checkpoint_dir="", latest_metrics={})
+                          config=cfg.model_dump(mode="json"), checkpoint_dir="", latest_metrics={})
+                resolve_run(run, cfg, facts)
                 sweep.runs.append(run)
                 runs.append(run)
     session.flush()
@@ -285,7 +268,7 @@ def cancel_sweep(session: Session, sweep_id: int) -> dict[str, Any]:
         sweep.cancelled_at = sweep.cancelled_at or now
         for run in session.scalars(select(Run).where(Run.sweep_id == sweep_id,
                                                      Run.status.in_(ACTIVE_STATUSES))):
-            run.status, run.cancel_requested, run.finished_at = "cancelled", True, now
+            run.status, run.finished_at = "cancelled", now
 
     _with_retries(session, cancel)
     return get_sweep(session, sweep_id)  # type: ignore[return-value]
@@ -295,104 +278,20 @@ def retry_run(session: Session, run_id: int) -> dict[str, Any]:
     """A failed or cancelled run goes back to `queued`; it resumes from its checkpoint into the
     same MLflow run."""
     def retry() -> None:
-        run = _require_run(session, run_id)
+        run = require_run(session, run_id)
         if run.status not in ("failed", "cancelled"):
             raise Conflict(f"run {run_id} is {run.status}; only failed or cancelled runs can be "
                            "retried" + (" (submit a new sweep to run it again)"
                                         if run.status == "succeeded" else ""))
+        if run.resolved_config is None:  # its dataset was missing: perhaps it is here now
+            facts = _facts(run.dataset)
+            if isinstance(facts, str):
+                raise Conflict(f"run {run_id} cannot start: {facts}")
+            resolve_run(run, RunConfig.model_validate(run.config), facts)
         run.status, run.error, run.error_detail = "queued", None, None
-        run.failures, run.cancel_requested, run.actor_name = 0, False, None
-        run.finished_at = None
+        run.failures, run.actor_name, run.finished_at = 0, None, None
 
     _with_retries(session, retry)
     return get_run(session, run_id)  # type: ignore[return-value]
 
 
-# -- paper tables and figures --------------------------------------------------------------------
-def _pretrain_steps(run: Run) -> int:
-    cfg = run.resolved_config or run.config
-    return int((cfg.get("train") or {}).get("pretrain_steps") or 0)
-
-
-def _finished_runs(session: Session, sweep_id: int | None = None) -> list[Run]:
-    query = select(Run).where(Run.status == "succeeded").options(
-        undefer(Run.eval_history), undefer(Run.normalized_history), undefer(Run.config),
-        undefer(Run.resolved_config))
-    if sweep_id is not None:
-        query = query.where(Run.sweep_id == sweep_id)
-    return list(session.scalars(query.order_by(Run.finished_at, Run.id)))
-
-
-def run_record(run: Run) -> dict[str, Any]:
-    """A run as `condt.analysis` reads it."""
-    return {"dataset": run.dataset, "variant": run.variant, "seed": run.seed,
-            "eval_history": run.eval_history or [], "normalized_history": run.normalized_history or [],
-            "dataset_source": run.dataset_source, "time/total_seconds": run.total_seconds,
-            "pretrain_steps": _pretrain_steps(run), "run_id": run.id}
-
-
-def results_table(session: Session, table: str, view: str = "last", score: str = "return", *,
-                  sweep_id: int | None = None) -> dict[str, Any]:
-    """Table 1 (gym), 2 (atari), 3 (adroit) or 7 (overhead): every cell the paper reports, ours
-    (mean, SE over training seeds, Welch p against DT) beside the paper's, and a verdict per claim.
-    Later runs of the same (dataset, variant, seed) replace earlier ones."""
-    if table not in paper.TABLE_NAMES:
-        raise ValueError(f"unknown table '{table}'; tables: {', '.join(paper.TABLE_NAMES)}")
-    records = [run_record(r) for r in _finished_runs(session, sweep_id)]
-    rows = analysis.aggregate_table(records, table, view, score)  # type: ignore[arg-type]
-    sources: dict[str, set[str]] = {}
-    for row in rows:
-        sources.setdefault(row["dataset"], set()).update(row.get("sources") or [])
-    return clean({"table": table, "title": paper.TABLE_TITLES[table], "view": view, "score": score,
-                  "rows": rows, "verdicts": analysis.verdicts(rows),
-                  "sources": {d: sorted(s) for d, s in sources.items() if s}})
-
-
-def _figure_runs(session: Session, dataset: str | None) -> list[Run]:
-    query = select(Run).where(Run.status.in_(("succeeded", "running")), Run.mlflow_run_id.is_not(None)
-                              ).options(undefer(Run.config), undefer(Run.resolved_config))
-    if dataset is not None:
-        query = query.where(Run.dataset == dataset)
-    return list(session.scalars(query.order_by(Run.id)))
-
-
-def similarity_curves(session: Session, dataset: str | None = None) -> list[dict[str, Any]]:
-    """Fig. 3: each run's positive/negative cosine similarity over training steps."""
-    out = []
-    for run in _figure_runs(session, dataset):
-        final = run.status in TERMINAL_STATUSES
-        positive = mlflow_reader.metric_history(run.mlflow_run_id, "similarity/positive", final=final)
-        negative = mlflow_reader.metric_history(run.mlflow_run_id, "similarity/negative", final=final)
-        if not positive and not negative:
-            continue
-        cfg = run.resolved_config or run.config
-        out.append({"run_id": run.id, "variant": run.variant, "dataset": run.dataset, "seed": run.seed,
-                    "loss": (cfg.get("contrastive") or {}).get("loss"), "positive": positive,
-                    "negative": negative})
-    return clean(out)
-
-
-def tsne_exports(session: Session, dataset: str | None = None) -> list[dict[str, Any]]:
-    """Fig. 4: the t-SNE of each finished run's state-action embeddings."""
-    query = select(Run).where(Run.status == "succeeded", Run.embeddings.is_not(None)
-                              ).options(undefer(Run.embeddings))
-    if dataset is not None:
-        query = query.where(Run.dataset == dataset)
-    out = []
-    for run in session.scalars(query.order_by(Run.id)):
-        e = run.embeddings or {}
-        if not e.get("x"):
-            continue
-        out.append({"run_id": run.id, "variant": run.variant, "dataset": run.dataset, "seed": run.seed,
-                    "x": e["x"], "y": e["y"], "buckets": e.get("buckets", []),
-                    "quality": e.get("quality")})
-    return clean(out)
-
-
-def dataset_choices() -> list[dict[str, Any]]:
-    """Every registry dataset with availability and source, gym first, then Atari, Adroit."""
-    from condt.data.registry import available_datasets
-
-    order = {d: i for i, d in enumerate(DOMAINS)}
-    rows = available_datasets()
-    return clean(sorted(rows, key=lambda r: order.get(r["domain"], len(order))))

@@ -1,12 +1,14 @@
-"""Speed measurements as ratios against a peer measured in the same run.
+"""Speed measurements as ratios against a peer measured in the same run (what `make bench` runs).
 
-`condt bench train-step|overhead|eval|sweep|all [--json]`. Every figure is the median of
-`--reps` repetitions, with min and max; `ratio` is a speed-up (higher is better).
+    .venv/bin/python benchmarks/figures.py train-step|overhead|eval|sweep|all [--json] [--reps N]
+
+Every figure is the median of `--reps` repetitions, with min and max; `ratio` is a speed-up
+(higher is better). The train-step peer needs the `bench` extra (transformers).
 
 Peers:
 * train-step: `transformers.DecisionTransformerModel` (the original DT architecture as a pip
   package, same config) fed by a per-sample Python batch loop that behaves like the reference
-  code's `get_batch` (spec §6.3: draw a trajectory by length, slice, left-pad, normalise, stack).
+  code's `get_batch` (draw a trajectory by length, slice, left-pad, normalise, stack).
 * eval: the same model and seeds, one episode at a time with a batch-1 forward.
 * sweep: the same trials run one after the other with the same resources (and, as context,
   with both cores each, and concurrently without thread pinning).
@@ -14,16 +16,19 @@ Peers:
 
 from __future__ import annotations
 
+import argparse
 import functools
 import json
 import statistics
+import sys
 import time
 from contextlib import contextmanager, nullcontext
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, is_dataclass, replace
 from typing import Any, Callable
 
 import numpy as np
 import torch
+from common import interleaved, rollout_dataset
 
 from condt.config import RunConfig
 
@@ -66,8 +71,6 @@ def matmul_peak(dtype: torch.dtype, n: int = 1024, reps: int = 5) -> float:
 
 # -- the data ----------------------------------------------------------------------------------
 def bench_dataset():
-    from condt.data.fixtures import rollout_dataset
-
     return rollout_dataset(episodes=80, max_steps=400, seed=1)
 
 
@@ -78,9 +81,17 @@ def gym_config(variant: str, **overrides: Any) -> RunConfig:
     return RunConfig(variant=variant, dataset="hopper-medium").with_overrides({**base, **overrides})
 
 
+def make_trainer(cfg: RunConfig, ds):
+    """A Trainer for `cfg` on `ds`, the preset fields resolved for that dataset."""
+    from condt.experiment import resolve_config
+    from condt.train import Trainer
+
+    return Trainer(resolve_config(cfg, ds), ds)
+
+
 # -- the reference-style peer ------------------------------------------------------------------
 class ReferencePipeline:
-    """HF DecisionTransformerModel + a per-sample Python `get_batch` loop (spec §6.3)."""
+    """HF DecisionTransformerModel + a per-sample Python `get_batch` loop, as the reference code's."""
 
     def __init__(self, ds, K: int = 20, batch_size: int = 64, scale: float = 1000.0) -> None:
         from transformers import DecisionTransformerConfig, DecisionTransformerModel
@@ -90,7 +101,7 @@ class ReferencePipeline:
         self.K, self.B, self.scale = K, batch_size, scale
         self.trajs = [{"observations": ds.observations[s:s + n], "actions": ds.actions[s:s + n],
                        "rtg": ds.returns_to_go[s:s + n]}
-                      for s, n in zip(ds.episode_starts, ds.episode_lengths)]
+                      for s, n in zip(ds.episode_starts, ds.episode_lengths, strict=True)]
         self.lengths = ds.episode_lengths
         self.p = self.lengths / self.lengths.sum()
         self.mean, self.std = ds.state_mean, ds.state_std + 1e-6
@@ -140,17 +151,18 @@ class ReferencePipeline:
 
 @contextmanager
 def _countable(model: torch.nn.Module):
-    """FlopCounterMode does not see oneDNN's fused linear: count with plain F.linear (the same
-    FLOPs) for the duration."""
-    mods = [m for m in model.modules() if hasattr(m, "fused")]
-    old = [m.fused for m in mods]
-    for m in mods:
-        m.fused = False
+    """FlopCounterMode does not see the fast path's oneDNN linear: count the plain GPT (the same
+    FLOPs, `GPTConfig.fast` off) for the duration."""
+    gpts = [m for m in model.modules() if is_dataclass(getattr(m, "cfg", None))
+            and hasattr(m.cfg, "fast")]
+    old = [m.cfg for m in gpts]
+    for m in gpts:
+        m.cfg = replace(m.cfg, fast=False)
     try:
         yield
     finally:
-        for m, f in zip(mods, old):
-            m.fused = f
+        for m, cfg in zip(gpts, old, strict=True):
+            m.cfg = cfg
 
 
 def _flops(fn: Callable[[], Any], ours: torch.nn.Module | None = None) -> float:
@@ -174,31 +186,12 @@ def _train_step_flops(trainer) -> float:
     return flops
 
 
-def interleaved(fns: dict[str, Callable[[], Any]], reps: int, inner: int,
-                 warmup: int = 3) -> dict[str, list[float]]:
-    """Seconds per call of each fn, one number per repetition; within a repetition every fn
-    runs `inner` times in turn, so a slow spell of the machine hits all of them alike."""
-    for fn in fns.values():
-        for _ in range(warmup):
-            fn()
-    out: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(reps):
-        for k, fn in fns.items():
-            t0 = time.perf_counter()
-            for _ in range(inner):
-                fn()
-            out[k].append((time.perf_counter() - t0) / inner)
-    return out
-
-
 def bench_train_step(reps: int = 9, inner: int = 5) -> list[Figure]:
-    from condt.train import Trainer
-
     ds = bench_dataset()
     peer = ReferencePipeline(ds)
     fixed = peer.get_batch()
-    ours = {p: Trainer(gym_config("dt", **{"train.precision": p}), ds) for p in ("fp32", "bf16")}
-    model_only = Trainer(gym_config("dt"), ds)
+    ours = {p: make_trainer(gym_config("dt", **{"train.precision": p}), ds) for p in ("fp32", "bf16")}
+    model_only = make_trainer(gym_config("dt"), ds)
     b = model_only.dt_sampler.sample()
     model_only.dt_sampler.sample = lambda b=b: b  # model-only: the same batch every step
     res = interleaved({"peer": peer.step, "peer_model": lambda: peer.model_step(fixed),
@@ -236,14 +229,12 @@ def _peer_step_flops(peer: ReferencePipeline, batch) -> float:
 def bench_overhead(reps: int = 9, inner: int = 5) -> list[Figure]:
     """ConDT parallel-mode step vs DT step (target <= 1.10, paper 1.23), and the pre-training
     mode's total cost over a paper-length run (100k pre-train + 100k main steps) vs the paper's 1.38."""
-    from condt.train import Trainer
-
     ds = bench_dataset()
-    dt = Trainer(gym_config("dt"), ds)
-    condt = Trainer(gym_config("condt"), ds)
-    pre = Trainer(gym_config("condt", **{"train.pretrain_steps": 10 ** 9}), ds)
+    dt = make_trainer(gym_config("dt"), ds)
+    condt = make_trainer(gym_config("condt"), ds)
+    pre = make_trainer(gym_config("condt", **{"train.pretrain_steps": 10 ** 9}), ds)
     # pre-training mode: pretrain steps (contrastive only) + main steps with beta_after_pretrain=0
-    main_after = Trainer(gym_config("condt", **{"train.beta": 0.0}), ds)
+    main_after = make_trainer(gym_config("condt", **{"train.beta": 0.0}), ds)
     res = interleaved({"dt": dt.step, "condt": condt.step, "pre": pre.step,
                         "main": main_after.step}, reps, inner)
     (t_dt, r_dt), (t_c, r_c) = _med(res["dt"]), _med(res["condt"])
@@ -251,7 +242,7 @@ def bench_overhead(reps: int = 9, inner: int = 5) -> list[Figure]:
     total_pre = 100_000 * t_pre + 100_000 * t_main
     total_dt = 100_000 * t_dt
     # the totals' spread: from the fastest and the slowest repetition of each part
-    range_pre = tuple(100_000 * (a + b) for a, b in zip(r_pre, r_main))
+    range_pre = tuple(100_000 * (a + b) for a, b in zip(r_pre, r_main, strict=True))
     range_dt = tuple(100_000 * x for x in r_dt)
     return [
         Figure("ConDT overhead, parallel mode (DT time / ConDT time)", "ms/step", t_c * 1e3,
@@ -265,9 +256,7 @@ def bench_overhead(reps: int = 9, inner: int = 5) -> list[Figure]:
 
 
 def _eval_model(ds):
-    from condt.train import Trainer
-
-    tr = Trainer(gym_config("dt", **{"train.steps": 200, "train.warmup_steps": 20}), ds)
+    tr = make_trainer(gym_config("dt", **{"train.steps": 200, "train.warmup_steps": 20}), ds)
     for _ in range(200):
         tr.step()
     return tr
@@ -342,12 +331,10 @@ def _sweep_trial(args: tuple[str, int, int, int, int]) -> float:
     """One whole trial in a worker process: data, model, training, a final evaluation."""
     variant, seed, steps, episodes, threads = args
     torch.set_num_threads(threads)
-    from condt.train import Trainer
-
     t0 = time.perf_counter()
     cfg = gym_config(variant, **{"seed": seed, "train.steps": steps, "train.warmup_steps": 10,
                                  "eval.episodes": episodes, "eval.max_steps": 100})
-    Trainer(cfg, bench_dataset()).run()
+    make_trainer(cfg, bench_dataset()).run()
     return time.perf_counter() - t0
 
 
@@ -423,8 +410,9 @@ def format_table(figs: list[Figure]) -> str:
     return "\n".join(lines)
 
 
-def main(which: str, as_json: bool = False, reps: int | None = None) -> int:
-    from condt.models import kernels
+def report(which: str, as_json: bool = False, reps: int | None = None) -> int:
+    """Run the figures of `which` (a name in BENCHES, or "all") and print them."""
+    from condt.models.fast import kernels
 
     on = kernels.available()  # built before any timing starts
     figs = run(which, reps=reps)
@@ -436,3 +424,30 @@ def main(which: str, as_json: bool = False, reps: int | None = None) -> int:
               f"{'on' if on else 'off (PyTorch path)'}")
         print(format_table(figs))
     return 0
+
+
+def _positive(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
+    return n
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="benchmarks/figures.py",
+        description="speed figures as ratios against a peer measured in the same run")
+    parser.add_argument("which", choices=[*BENCHES, "all"])
+    parser.add_argument("--reps", type=_positive, default=None,
+                        help="repetitions (median, min, max reported); default 9 for the "
+                             "train-step figures, 5 for evaluation and the sweep")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    return report(args.which, args.json, args.reps)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

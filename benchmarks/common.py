@@ -1,0 +1,55 @@
+"""What the scripts in benchmarks/ share: the tests' small real dataset and interleaved timing.
+
+`rollout_dataset` lives in tests/small_datasets.py (the tests make their datasets with it); a
+benchmark imports it from here:
+
+    from common import interleaved, rollout_dataset
+
+That file is loaded by its path rather than by putting tests/ on `sys.path`: tests/ holds folders
+named like the packages (tests/condt, tests/service, ...), which would shadow them.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+import time
+from pathlib import Path
+from types import ModuleType
+from typing import Any, Callable
+
+SMALL_DATASETS = Path(__file__).resolve().parents[1] / "tests" / "small_datasets.py"
+
+
+def _small_datasets() -> ModuleType:
+    """tests/small_datasets.py as the module `small_datasets` (the one already imported, under
+    pytest)."""
+    if "small_datasets" in sys.modules:
+        return sys.modules["small_datasets"]
+    spec = importlib.util.spec_from_file_location("small_datasets", SMALL_DATASETS)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot load {SMALL_DATASETS}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["small_datasets"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+rollout_dataset = _small_datasets().rollout_dataset
+
+
+def interleaved(fns: dict[str, Callable[[], Any]], reps: int, inner: int,
+                warmup: int = 3) -> dict[str, list[float]]:
+    """Seconds per call of each fn, one number per repetition; within a repetition every fn
+    runs `inner` times in turn, so a slow spell of the machine hits all of them alike."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    out: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(reps):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            for _ in range(inner):
+                fn()
+            out[k].append((time.perf_counter() - t0) / inner)
+    return out

@@ -1,0 +1,145 @@
+"""The GPT of `condt.models.transformer` on CPU, fast: the same modules and parameters, the same
+block stack, computed with the pieces of this package.
+
+`forward(gpt, ...)` is what `GPT.forward` hands over to on CPU (`GPTConfig.fast`). Compared with
+the plain PyTorch of `transformer.py`:
+
+- every linear is `condt.models.fast.linear.linear` (oneDNN, bias and ReLU in the GEMM);
+- dropout draws `condt.models.fast.dropout`'s cheap mask, and attention with dropout runs
+  `condt.models.fast.attention` instead of SDPA;
+- under CPU autocast the whole block stack, the residual stream included, runs in the autocast
+  dtype (LayerNorm and softmax still accumulate in fp32 inside their kernels; parameters stay
+  fp32), where autocast alone keeps the stream in fp32 and casts it around every linear;
+- in training, where the fused CPU kernels built (`condt.models.fast.kernels`), every residual
+  joint (dropout + add + LayerNorm) is one kernel each way, and so are ReLU's backward with the
+  bias gradient and the dropout of attention's weights.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from condt.models.fast import kernels
+from condt.models.fast.attention import additive_mask, attention_with_dropout, manual_attention
+from condt.models.fast.dropout import dropout
+from condt.models.fast.linear import linear
+
+if TYPE_CHECKING:
+    from condt.models.transformer import GPT, MLP, CausalSelfAttention
+
+
+def uses_cpu_kernels(gpt: GPT, device: torch.device | str) -> bool:
+    """Whether training `gpt` on `device` runs the fused CPU kernels (builds them on first call).
+
+    Where they run, the same seed draws other dropout masks than without them."""
+    return gpt.cfg.fast and torch.device(device).type == "cpu" and kernels.available()
+
+
+def fused_joints(gpt: GPT, x: torch.Tensor) -> bool:
+    """Training on CPU with the kernels: every residual joint is one `add_dropout_layer_norm`."""
+    return (gpt.cfg.fast and gpt.training and kernels.usable(x)
+            and all(kernels.layer_norm_usable(ln) for ln in _layer_norms(gpt)))
+
+
+def forward(gpt: GPT, x: torch.Tensor, attn_mask: torch.Tensor | None, queries: slice | None,
+            last_only: bool) -> torch.Tensor:
+    """`GPT.forward` on CPU: x (B, T, C), `attn_mask` from `transformer.attention_mask` (or None,
+    causal), the last layer computing only the positions `queries`; ln_f's output."""
+    if attn_mask is not None and manual_attention(gpt.training, gpt.cfg.dropout):
+        attn_mask = additive_mask(attn_mask)  # once for all layers (`attention_with_dropout`)
+    if torch.is_autocast_enabled("cpu"):  # the whole block stack in the autocast dtype
+        dt = torch.get_autocast_dtype("cpu")
+        with torch.autocast("cpu", enabled=False):
+            if attn_mask is not None and attn_mask.is_floating_point():
+                attn_mask = attn_mask.to(dt)
+            return _stack(gpt, x.to(dt), attn_mask, queries, last_only)
+    return _stack(gpt, x, attn_mask, queries, last_only)
+
+
+def _stack(gpt: GPT, x: torch.Tensor, attn_mask: torch.Tensor | None, queries: slice | None,
+           last_only: bool) -> torch.Tensor:
+    """`GPT`'s stack: embedding dropout, x += drop(attn(ln_1 x)), x += drop(mlp(ln_2 x)), ln_f."""
+    if fused_joints(gpt, x):
+        return _fused_stack(gpt, x, attn_mask, queries, last_only)
+    x = dropout(x, gpt.drop.p, gpt.drop.training)
+    last = len(gpt.blocks) - 1
+    for i, block in enumerate(gpt.blocks):
+        q = queries if i == last else None
+        if q is not None:  # only these positions' outputs are needed after this block
+            x = x[:, q] + attention(block.attn, block.ln_1(x), attn_mask, queries=q)
+        else:
+            x = x + attention(block.attn, block.ln_1(x), attn_mask)
+        x = x + mlp(block.mlp, block.ln_2(x))
+    x = gpt.ln_f(x)
+    return x[:, -1] if last_only else x
+
+
+def _layer_norms(gpt: GPT) -> list[nn.LayerNorm]:
+    """The LayerNorm after each joint: ln_1, ln_2 of every block, then ln_f."""
+    return [ln for b in gpt.blocks for ln in (b.ln_1, b.ln_2)] + [gpt.ln_f]
+
+
+def _fused_stack(gpt: GPT, x: torch.Tensor, attn_mask: torch.Tensor | None, queries: slice | None,
+                 last_only: bool) -> torch.Tensor:
+    """The same stack as `_stack`, with each dropout + add + LayerNorm fused: x, h = joint(None,
+    embeddings), then per block x, h = joint(x, attn(h)) and x, h = joint(x, mlp(h)), the second
+    LayerNorm of each pair being the next block's ln_1 (ln_f after the last block)."""
+    p = gpt.cfg.dropout
+    lns = _layer_norms(gpt)
+    x, h = kernels.add_dropout_layer_norm(None, x, lns[0], p)
+    last = len(gpt.blocks) - 1
+    for i, block in enumerate(gpt.blocks):
+        q = queries if i == last else None
+        a = attention(block.attn, h, attn_mask, queries=q, resid_dropout=False)
+        x, h = kernels.add_dropout_layer_norm(x if q is None else x[:, q], a, lns[2 * i + 1], p)
+        x, h = kernels.add_dropout_layer_norm(x, mlp(block.mlp, h, resid_dropout=False), lns[2 * i + 2], p)
+    return h[:, -1] if last_only else h
+
+
+def attention(attn: CausalSelfAttention, x: torch.Tensor, attn_mask: torch.Tensor | None,
+              queries: slice | None = None, resid_dropout: bool = True) -> torch.Tensor:
+    """`CausalSelfAttention.forward` on CPU. `resid_dropout=False` leaves the output's dropout to
+    the caller (the fused residual joint)."""
+    B, T, C = x.shape
+    if queries is not None:
+        w_q, w_kv = attn.c_attn.weight.split([C, 2 * C])
+        b_q, b_kv = attn.c_attn.bias.split([C, 2 * C])
+        q = linear(x[:, queries], w_q, b_q)
+        k, v = linear(x, w_kv, b_kv).split(C, dim=2)
+        if attn_mask is not None:
+            mask = attn_mask[..., queries, :]
+        else:  # the causal rows of the chosen queries
+            pos = torch.arange(T, device=x.device)
+            mask = pos[None, :] <= pos[queries][:, None]
+        is_causal = False
+    else:
+        q, k, v = linear(x, attn.c_attn.weight, attn.c_attn.bias).split(C, dim=2)
+        mask = attn_mask
+        is_causal = attn_mask is None
+    Tq = q.shape[1]
+    hd = C // attn.n_head
+    q = q.view(B, Tq, attn.n_head, hd).transpose(1, 2)
+    k = k.view(B, T, attn.n_head, hd).transpose(1, 2)
+    v = v.view(B, T, attn.n_head, hd).transpose(1, 2)
+    if manual_attention(attn.training, attn.dropout):
+        y = attention_with_dropout(q, k, v, mask, attn.dropout)
+    else:
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
+                                           dropout_p=attn.dropout if attn.training else 0.0)
+    y = y.transpose(1, 2).reshape(B, Tq, C)
+    y = linear(y, attn.c_proj.weight, attn.c_proj.bias)
+    return dropout(y, attn.resid_drop.p, attn.resid_drop.training) if resid_dropout else y
+
+
+def mlp(m: MLP, x: torch.Tensor, resid_dropout: bool = True) -> torch.Tensor:
+    """`MLP.forward` on CPU; a ReLU runs inside c_fc's kernel."""
+    if isinstance(m.act, nn.ReLU):
+        h = linear(x, m.c_fc.weight, m.c_fc.bias, relu=True)
+    else:
+        h = m.act(linear(x, m.c_fc.weight, m.c_fc.bias))
+    y = linear(h, m.c_proj.weight, m.c_proj.bias)
+    return dropout(y, m.drop.p, m.drop.training) if resid_dropout else y

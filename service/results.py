@@ -1,0 +1,127 @@
+"""What the results pages read: the paper's tables, the figures' data and metric histories.
+
+Tables and the t-SNE exports come from the numbers the database keeps for every finished run
+(results pages never wait on MLflow); curves are MLflow metric histories read on demand through
+`service.mlflow_reader`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session, undefer
+
+from condt import paper, tables
+from condt.data.catalog import DOMAINS
+from service import mlflow_reader
+from service.jsonsafe import clean
+from service.models import TERMINAL_STATUSES, Run
+from service.sweeps import require_run
+
+
+def metric_history(session: Session, run_id: int, name: str) -> list[dict[str, Any]]:
+    """[{step, value}] of one metric from MLflow (empty before the run logged it)."""
+    run = require_run(session, run_id)
+    if run.mlflow_run_id is None:
+        return []
+    return mlflow_reader.metric_history(run.mlflow_run_id, name,
+                                        final=run.status in TERMINAL_STATUSES)
+
+
+def run_metrics(session: Session, run_id: int) -> dict[str, list[dict[str, Any]]]:
+    run = require_run(session, run_id)
+    if run.mlflow_run_id is None:
+        return {}
+    final = run.status in TERMINAL_STATUSES
+    return {name: mlflow_reader.metric_history(run.mlflow_run_id, name, final=final)
+            for name in mlflow_reader.metric_names(run.mlflow_run_id)}
+
+
+def run_embedding_export(session: Session, run_id: int) -> dict[str, Any] | None:
+    """The run's embeddings.json (Fig. 4 data), once it has finished."""
+    return clean(require_run(session, run_id).embeddings)
+
+
+# -- paper tables and figures --------------------------------------------------------------------
+def _finished_runs(session: Session, sweep_id: int | None = None) -> list[Run]:
+    query = select(Run).where(Run.status == "succeeded").options(
+        undefer(Run.eval_history), undefer(Run.normalized_history), undefer(Run.config),
+        undefer(Run.resolved_config))
+    if sweep_id is not None:
+        query = query.where(Run.sweep_id == sweep_id)
+    return list(session.scalars(query.order_by(Run.finished_at, Run.id)))
+
+
+def run_record(run: Run) -> dict[str, Any]:
+    """A run as `condt.tables` reads it."""
+    return {"dataset": run.dataset, "variant": run.variant, "seed": run.seed,
+            "eval_history": run.eval_history or [], "normalized_history": run.normalized_history or [],
+            "dataset_source": run.dataset_source, "time/total_seconds": run.total_seconds,
+            "pretrain_steps": run.run_config.train.pretrain_steps or 0, "run_id": run.id}
+
+
+def results_table(session: Session, table: str, view: str = "last", score: str = "return", *,
+                  sweep_id: int | None = None) -> dict[str, Any]:
+    """Table 1 (gym), 2 (atari), 3 (adroit) or 7 (overhead): every cell the paper reports, ours
+    (mean, SE over training seeds, Welch p against DT) beside the paper's, and a verdict per claim.
+    Later runs of the same (dataset, variant, seed) replace earlier ones."""
+    if table not in paper.TABLE_NAMES:
+        raise ValueError(f"unknown table '{table}'; tables: {', '.join(paper.TABLE_NAMES)}")
+    records = [run_record(r) for r in _finished_runs(session, sweep_id)]
+    rows = tables.aggregate_table(records, table, view, score)  # type: ignore[arg-type]
+    sources: dict[str, set[str]] = {}
+    for row in rows:
+        sources.setdefault(row["dataset"], set()).update(row.get("sources") or [])
+    return clean({"table": table, "title": paper.TABLE_TITLES[table], "view": view, "score": score,
+                  "rows": rows, "verdicts": tables.verdicts(rows),
+                  "sources": {d: sorted(s) for d, s in sources.items() if s}})
+
+
+def _figure_runs(session: Session, dataset: str | None) -> list[Run]:
+    query = select(Run).where(Run.status.in_(("succeeded", "running")), Run.mlflow_run_id.is_not(None)
+                              ).options(undefer(Run.config), undefer(Run.resolved_config))
+    if dataset is not None:
+        query = query.where(Run.dataset == dataset)
+    return list(session.scalars(query.order_by(Run.id)))
+
+
+def similarity_curves(session: Session, dataset: str | None = None) -> list[dict[str, Any]]:
+    """Fig. 3: each run's positive/negative cosine similarity over training steps."""
+    out = []
+    for run in _figure_runs(session, dataset):
+        final = run.status in TERMINAL_STATUSES
+        positive = mlflow_reader.metric_history(run.mlflow_run_id, "similarity/positive", final=final)
+        negative = mlflow_reader.metric_history(run.mlflow_run_id, "similarity/negative", final=final)
+        if not positive and not negative:
+            continue
+        out.append({"run_id": run.id, "variant": run.variant, "dataset": run.dataset, "seed": run.seed,
+                    "loss": run.run_config.contrastive.loss, "positive": positive,
+                    "negative": negative})
+    return clean(out)
+
+
+def tsne_exports(session: Session, dataset: str | None = None) -> list[dict[str, Any]]:
+    """Fig. 4: the t-SNE of each finished run's state-action embeddings."""
+    query = select(Run).where(Run.status == "succeeded", Run.embeddings.is_not(None)
+                              ).options(undefer(Run.embeddings))
+    if dataset is not None:
+        query = query.where(Run.dataset == dataset)
+    out = []
+    for run in session.scalars(query.order_by(Run.id)):
+        e = run.embeddings or {}
+        if not e.get("x"):
+            continue
+        out.append({"run_id": run.id, "variant": run.variant, "dataset": run.dataset, "seed": run.seed,
+                    "x": e["x"], "y": e["y"], "buckets": e.get("buckets", []),
+                    "quality": e.get("quality")})
+    return clean(out)
+
+
+def dataset_choices() -> list[dict[str, Any]]:
+    """Every registry dataset with availability and source, gym first, then Atari, Adroit."""
+    from condt.data.registry import available_datasets
+
+    order = {d: i for i, d in enumerate(DOMAINS)}
+    rows = available_datasets()
+    return clean(sorted(rows, key=lambda r: order.get(r["domain"], len(order))))

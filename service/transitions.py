@@ -1,0 +1,109 @@
+"""How a run's row follows its trial: the scheduler's state transitions as pure functions.
+
+No Ray and no database session here: each function takes a run row (a `service.models.Run`,
+attached or not) and what was observed of its trial, and changes the row's fields. The scheduler
+(`service.scheduler`) does the observing and the committing; tests drive these functions with
+plain objects (tests/service/test_transitions.py).
+
+Statuses: ``queued`` → ``running`` (its actor reported) → ``succeeded`` | ``failed`` |
+``cancelled``. A lost worker sends the run back to ``queued`` (resumed from its checkpoint)
+until ``max_retries`` losses, then ``failed``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from condt.config import RunConfig
+from service.jsonsafe import clean
+from service.models import Run, utcnow
+from worker.trial import TrialOutcome, TrialState
+
+Verdict = Literal["done", "running"]
+
+
+def set_changed(obj: Any, **values: Any) -> None:
+    """Assign only what changed: an unchanged row is not rewritten (nor its version bumped)."""
+    for key, value in values.items():
+        if getattr(obj, key) != value:
+            setattr(obj, key, value)
+
+
+def needs(config: RunConfig, cpus_per_run: int) -> tuple[int, int]:
+    """(CPUs, GPUs) the run's actor reserves: train.threads (else the service's default) and one
+    GPU for a CUDA device."""
+    return int(config.train.threads or cpus_per_run), 1 if config.device.startswith("cuda") else 0
+
+
+def resources_problem(num_cpus: int, num_gpus: int, resources: dict[str, float]) -> str | None:
+    """Why the run can never start on this cluster, if it asks for more than the cluster has."""
+    have_cpu, have_gpu = resources.get("CPU", 0.0), resources.get("GPU", 0.0)
+    if resources and (num_cpus > have_cpu or num_gpus > have_gpu):
+        return (f"waiting for resources: the run needs {num_cpus} CPU and {num_gpus} GPU but the Ray "
+                f"cluster has {have_cpu:g} CPU and {have_gpu:g} GPU in all; add nodes, or lower "
+                "train.threads / use device 'cpu'")
+    return None
+
+
+def copy_progress(run: Run, state: TrialState, worker: dict[str, Any]) -> None:
+    """Progress, latest metrics (merged: a resumed attempt reports only what it logged since) and
+    where the trial runs."""
+    values: dict[str, Any] = {"step": state.step, "worker": worker}
+    if state.total_steps:
+        values["total_steps"] = state.total_steps
+    if state.metrics:
+        values["latest_metrics"] = clean({**(run.latest_metrics or {}), **state.metrics})
+    for key in ("mlflow_run_id", "dataset_source", "resumed_from_step"):
+        if getattr(state, key) is not None:
+            values[key] = getattr(state, key)
+    set_changed(run, **values)
+
+
+def on_report(run: Run, state: TrialState, worker: dict[str, Any]) -> Verdict:
+    """The trial reported `state`: copy it; "done" when it has ended (its actor can go)."""
+    copy_progress(run, state, worker)
+    if run.status == "queued":  # the actor got its resources and reports
+        set_changed(run, status="running", started_at=run.started_at or utcnow(), error=None)
+    if state.phase == "succeeded" and state.outcome is not None:
+        succeed(run, state.outcome)
+        return "done"
+    if state.phase == "failed":
+        set_changed(run, status="failed", error=state.error, error_detail=state.traceback,
+                    finished_at=utcnow())
+        return "done"
+    if state.phase == "cancelled":
+        set_changed(run, status="cancelled", finished_at=run.finished_at or utcnow())
+        return "done"
+    return "running"
+
+
+def succeed(run: Run, outcome: TrialOutcome, metrics: dict[str, Any] | None = None) -> None:
+    """The trial finished: keep the numbers the results pages aggregate."""
+    total = run.total_steps or run.step
+    set_changed(run, status="succeeded", finished_at=utcnow(), error=None, step=total,
+                eval_history=clean(outcome.eval_history),
+                normalized_history=clean(outcome.normalized_history),
+                total_seconds=outcome.total_seconds,
+                embeddings=clean(outcome.embeddings) if outcome.embeddings else None)
+    if metrics:
+        set_changed(run, latest_metrics=clean({**(run.latest_metrics or {}), **metrics}))
+    if outcome.dataset_source:
+        set_changed(run, dataset_source=outcome.dataset_source)
+
+
+def worker_gone(run: Run, reason: str, *, failure: bool, max_retries: int) -> None:
+    """The run's actor died before reporting an end (its MLflow run said nothing conclusive):
+    back to the queue, resuming from its checkpoint, or `failed` after `max_retries` losses.
+    `failure=False` (the controller restarted, the worker did nothing wrong) never counts."""
+    if failure:
+        run.failures += 1
+        if run.failures > max_retries:
+            set_changed(run, status="failed", actor_name=None, finished_at=utcnow(),
+                        error=f"the worker died {run.failures} times (last: {reason}); "
+                              f"POST /api/runs/{run.id}/retry to try again")
+            return
+        error = (f"worker lost ({reason}); resubmitted, resuming from its last checkpoint "
+                 f"(retry {run.failures} of {max_retries})")
+    else:
+        error = None
+    set_changed(run, status="queued", actor_name=None, error=error)
