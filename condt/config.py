@@ -164,7 +164,8 @@ class EvalConfig(_Strict):
     batched: bool = True
     deterministic: bool | None = Field(None, description="greedy actions (gym) or sampled (Atari)")
     max_steps: int | None = Field(None, ge=1, description="cap on episode length (None: env default)")
-    similarity_every: int = Field(0, ge=0, description="similarity probe every N steps (0: every train.log_every)")
+    similarity_every: int = Field(
+        0, ge=0, description="similarity probe every N steps (0: every train.log_every)")
     similarity_probe_size: int = Field(32, ge=2, description="probe samples per bucket")
     similarity_probe_buckets: int = Field(10, ge=2)
     export_embeddings: bool = True

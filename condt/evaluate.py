@@ -114,7 +114,7 @@ def _rollout_group(model, spec: DatasetSpec, inp: PolicyInputs, seeds: list[int]
     # horizon is left to ALE (108k frames) and the loop below stops at `horizon` agent steps
     envs = [make_env(spec, frame_stack=4 if atari else 1, noop_max=30 if atari else 0,
                      **({} if atari else {"max_episode_steps": horizon})) for _ in seeds]
-    obs0 = [env.reset(seed=s)[0] for env, s in zip(envs, seeds)]
+    obs0 = [env.reset(seed=s)[0] for env, s in zip(envs, seeds, strict=True)]
     discrete = spec.discrete
     state_shape = tuple(np.asarray(obs0[0]).shape)
     act_dim = int(envs[0].action_space.n) if discrete else int(envs[0].action_space.shape[0])

@@ -43,7 +43,7 @@ class PaperCell:
 def _cells(variants: tuple[str, ...], *pairs: tuple[float, float]) -> dict[str, PaperCell]:
     if len(pairs) != len(variants):
         raise ValueError("one (mean, se) pair per variant")
-    return {v: PaperCell(float(m), float(s)) for v, (m, s) in zip(variants, pairs)}
+    return {v: PaperCell(float(m), float(s)) for v, (m, s) in zip(variants, pairs, strict=True)}
 
 
 _FIVE = ("dt", "dt_rot", "dt_prod", "condt_wo_prod", "condt")

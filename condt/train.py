@@ -217,7 +217,6 @@ class Trainer:
 
     # -- one gradient step ---------------------------------------------------------------------
     def contrastive_loss(self, batch) -> torch.Tensor:
-        c = self.cfg.contrastive
         C, m = batch.states.shape[:2]
         z = self.model.state_action_latent(
             batch.states.reshape(C * m, *batch.states.shape[2:]).to(self.device),
@@ -280,7 +279,8 @@ class Trainer:
         z = self.model.state_action_latent(
             self.states(idx).to(self.device),
             (acts.long() if self.ds.discrete else acts.float()).to(self.device),
-            torch.from_numpy(self.ds.returns_to_go[idx] / np.float32(self.cfg.train.rtg_scale)).to(self.device))
+            torch.from_numpy(self.ds.returns_to_go[idx]
+                             / np.float32(self.cfg.train.rtg_scale)).to(self.device))
         self.model.train(was)
         return z.float().cpu()
 

@@ -22,7 +22,7 @@ Points = Sequence[Mapping[str, Any]]  # [{step, value}]
 LOSS_LABELS = {"sim_rcrl": "L_SimRCRL", "rcrl": "L_RCRL", "ntxent": "NT-Xent"}
 # Okabe-Ito: distinguishable for colour-blind readers, one colour per variant (and loss).
 PALETTE = ("#0072B2", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#F0E442", "#000000")
-VARIANT_COLOURS = dict(zip(VARIANTS, PALETTE))
+VARIANT_COLOURS = dict(zip(VARIANTS, PALETTE, strict=False))
 _FONT = "system-ui, -apple-system, 'Segoe UI', Roboto, sans-serif"
 
 
@@ -193,10 +193,10 @@ def eval_figure(metrics: Mapping[str, Points], score: str = "return") -> go.Figu
     fig = go.Figure()
     if score == "return" and x:
         sx, sd = _xy(metrics.get("eval/return_std"))
-        std = dict(zip(sx, sd))
+        std = dict(zip(sx, sd, strict=True))
         if all(s in std for s in x):
-            upper = [m + std[s] for s, m in zip(x, y)]
-            lower = [m - std[s] for s, m in zip(x, y)]
+            upper = [m + std[s] for s, m in zip(x, y, strict=True)]
+            lower = [m - std[s] for s, m in zip(x, y, strict=True)]
             fig.add_trace(go.Scatter(x=x + x[::-1], y=upper + lower[::-1], fill="toself", mode="lines",
                                      fillcolor="rgba(0,114,178,0.15)", line={"width": 0},
                                      hoverinfo="skip", name="± std over episodes"))

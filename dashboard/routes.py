@@ -168,7 +168,8 @@ def run_figures(run_id: int, session=Session) -> Response:
     run = sweeps.get_run(session, run_id)
     if run is None:
         raise HTTPException(404, f"run {run_id} does not exist")
-    figs = _run_figures(run, results.run_metrics(session, run_id), results.run_embedding_export(session, run_id))
+    figs = _run_figures(run, results.run_metrics(session, run_id),
+                        results.run_embedding_export(session, run_id))
     body = "{" + ",".join(f'"{f["id"]}":{f["json"]}' for f in figs) + "}"
     return Response(body, media_type="application/json")
 

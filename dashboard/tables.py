@@ -108,7 +108,8 @@ def pivot(result: Mapping[str, Any]) -> dict[str, Any]:
     out_rows = []
     for dataset, cells in grid.items():
         ours = {v: c for v, c in cells.items() if c.get("n") and c.get("mean") is not None}
-        best = None if table == "overhead" else _best({v: {"mean": c["mean"]} for v, c in ours.items()}, "mean")
+        best = (None if table == "overhead"
+                else _best({v: {"mean": c["mean"]} for v, c in ours.items()}, "mean"))
         best_paper = None if table == "overhead" else _best(cells, "paper_mean")
         out_rows.append({
             "dataset": dataset, "cells": cells, "best": best, "best_paper": best_paper,

@@ -20,9 +20,9 @@ from service.api.cache import StatusCache
 from service.api.main import api_router
 from service.core.config import get_settings
 from service.db import Database
-from service.sweeps import Conflict, NotFound
 from service.scheduler import Scheduler
 from service.scheduler_process import SchedulerProcess
+from service.sweeps import Conflict, NotFound
 
 log = logging.getLogger("condt.service")
 

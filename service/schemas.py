@@ -100,7 +100,8 @@ class SweepCreate(BaseModel):
         if size > limit:
             raise ValueError(
                 f"the grid has {size} runs ({_count(self.variants, 'variant')} x "
-                f"{_count(self.datasets, 'dataset')} x {_count(self.seeds, 'seed')}); at most {limit} are allowed "
+                f"{_count(self.datasets, 'dataset')} x {_count(self.seeds, 'seed')}); "
+                f"at most {limit} are allowed "
                 "(CONDT_MAX_GRID_SIZE): split it into several sweeps")
         return self
 

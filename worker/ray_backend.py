@@ -43,9 +43,9 @@ class TrialActor:
     node it runs on, and an exit `linger_s` seconds after the trial ends."""
 
     def __init__(self, spec: TrialSpec, linger_s: float = 600.0) -> None:
-        import ray
-
         import socket
+
+        import ray
 
         self.node = f"{socket.gethostname()}/{ray.get_runtime_context().get_node_id()[:12]}"
         self.linger_s = linger_s

@@ -163,7 +163,7 @@ def mix_selection(num_episodes: dict[str, int], seed: int = MIX_SEED) -> dict[st
 def select_episodes(ds: OfflineDataset, keep: np.ndarray) -> OfflineDataset:
     """A new dataset holding only episodes `keep` (vectorised gather)."""
     idx = np.concatenate([np.arange(s, s + n) for s, n in
-                          zip(ds.episode_starts[keep], ds.episode_lengths[keep])])
+                          zip(ds.episode_starts[keep], ds.episode_lengths[keep], strict=True)])
     lengths = ds.episode_lengths[keep]
     return OfflineDataset(
         name=ds.name, env_id=ds.env_id, observations=ds.observations[idx],
@@ -187,8 +187,8 @@ def load_resolution(res: Resolution) -> OfflineDataset:
     if res.combine == "concat":  # D4RL medium-expert = all of medium followed by all of expert
         extra = {"combined_from": list(res.ids), "generator": "medium+expert concatenation"}
         return _concat(parts, res.name, spec, source_tag(res), extra)
-    keep = mix_selection({p: d.num_episodes for (p, _), d in zip(ADROIT_MIX, parts)})
-    chosen = [select_episodes(d, keep[p]) for (p, _), d in zip(ADROIT_MIX, parts)]
+    keep = mix_selection({p: d.num_episodes for (p, _), d in zip(ADROIT_MIX, parts, strict=True)})
+    chosen = [select_episodes(d, keep[p]) for (p, _), d in zip(ADROIT_MIX, parts, strict=True)]
     extra = {
         "combined_from": list(res.ids),
         "generator": "adroit 75/25 mix (paper App. 2)",
@@ -240,8 +240,8 @@ def dataset_facts(name: str) -> DatasetFacts:
         raise DatasetNotAvailable(not_available_message(name))
     lengths = [store.episode_lengths(i) for i in res.ids]
     if res.combine == "adroit-mix":
-        keep = mix_selection({p: len(x) for (p, _), x in zip(ADROIT_MIX, lengths)})
-        lengths = [x[keep[p]] for (p, _), x in zip(ADROIT_MIX, lengths)]
+        keep = mix_selection({p: len(x) for (p, _), x in zip(ADROIT_MIX, lengths, strict=True)})
+        lengths = [x[keep[p]] for (p, _), x in zip(ADROIT_MIX, lengths, strict=True)]
     every = np.concatenate(lengths)
     return DatasetFacts(name, int(every.sum()), int(every.max()), source_tag(res))
 
@@ -252,16 +252,16 @@ def _episode_returns(res: Resolution) -> np.ndarray:
     per_part = [np.array([r.sum(dtype=np.float64) for r in store.episode_rewards(i) if len(r)])
                 for i in res.ids]
     if res.combine == "adroit-mix":
-        keep = mix_selection({p: len(r) for (p, _), r in zip(ADROIT_MIX, per_part)})
-        per_part = [r[keep[p]] for (p, _), r in zip(ADROIT_MIX, per_part)]
+        keep = mix_selection({p: len(r) for (p, _), r in zip(ADROIT_MIX, per_part, strict=True)})
+        per_part = [r[keep[p]] for (p, _), r in zip(ADROIT_MIX, per_part, strict=True)]
     return np.concatenate(per_part)
 
 
 def _steps(res: Resolution) -> tuple[int, int]:
     if res.combine == "adroit-mix":
         lens = [np.array([len(r) for r in store.episode_rewards(i) if len(r)]) for i in res.ids]
-        keep = mix_selection({p: len(x) for (p, _), x in zip(ADROIT_MIX, lens)})
-        sel = [x[keep[p]] for (p, _), x in zip(ADROIT_MIX, lens)]
+        keep = mix_selection({p: len(x) for (p, _), x in zip(ADROIT_MIX, lens, strict=True)})
+        sel = [x[keep[p]] for (p, _), x in zip(ADROIT_MIX, lens, strict=True)]
         return sum(len(x) for x in sel), int(sum(x.sum() for x in sel))
     metas = [store.read_metadata(i) for i in res.ids]
     return (sum(int(m.get("total_episodes", 0)) for m in metas),

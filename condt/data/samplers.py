@@ -217,7 +217,8 @@ def _contrastive_batch(ds: OfflineDataset, states: _StateSource, idx: np.ndarray
 
 
 def dataset_buckets(ds: OfflineDataset, num_buckets: int, scheme: str = "equal_width",
-                    bucket_range: str = "data", target_return: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    bucket_range: str = "data",
+                    target_return: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Return-bucket edges and the bucket id of every step's g_t (raw units).
 
     ``data``: edges over the dataset's [g_min, g_max] (paper §3). ``target``: [0, target + 1],

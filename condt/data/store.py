@@ -145,7 +145,7 @@ def _episode_buffers(ds: OfflineDataset) -> Iterator[Any]:
 
     ends = ds.episode_starts + ds.episode_lengths
     seeds = ds.metadata.get("episode_seeds")
-    for i, (s, e) in enumerate(zip(ds.episode_starts, ends)):
+    for i, (s, e) in enumerate(zip(ds.episode_starts, ends, strict=True)):
         final = (ds.final_observations[i] if ds.final_observations is not None
                  else ds.observations[e - 1])  # no true next state: repeat the last one
         obs = np.concatenate([ds.observations[s:e], final[None]], axis=0)
@@ -305,7 +305,7 @@ def _read_hdf5(path: Path, total_episodes: int) -> dict[str, Any]:
         names = [f"episode_{i}" for i in range(total_episodes)]
         rows = lambda nm, key: h5py.h5d.open(f.id, f"{nm}/{key}".encode()).shape[0]  # noqa: E731
         lengths = np.array([rows(nm, "rewards") for nm in names], dtype=np.int64)
-        names = [n for n, t in zip(names, lengths) if t > 0]
+        names = [n for n, t in zip(names, lengths, strict=True) if t > 0]
         lengths = lengths[lengths > 0]
         n = int(lengths.sum())
         g0 = f[names[0]]
@@ -327,7 +327,7 @@ def _read_hdf5(path: Path, total_episodes: int) -> dict[str, Any]:
             "seeds": [f[nm].attrs.get("seed") for nm in names],
         }
         fid, s = f.id, 0
-        for i, (nm, t) in enumerate(zip(names, lengths.tolist())):
+        for i, (nm, t) in enumerate(zip(names, lengths.tolist(), strict=True)):
             e = s + t
             key = nm.encode() + b"/"
             n_obs = rows(nm, "observations")

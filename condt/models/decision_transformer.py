@@ -17,8 +17,8 @@ Then embed_ln → GPT → the action is predicted from the output at each step's
 
 Positions (``model.layout``): ``dt`` adds τ_t, one learned vector per absolute timestep, to every
 token of step t and normalises the tokens (embed_ln), as the gym DT. ``mingpt`` is the Atari DT
-of the original DT's code (docs/fidelity.md item 32): no τ_t and no embed_ln; instead every token gets a learned
-vector for its position in the window plus one for the window's first timestep (both tables
+of the original DT's code (docs/fidelity.md item 32): no τ_t and no embed_ln; instead every token gets a
+learned vector for its position in the window plus one for the window's first timestep (both tables
 zero-initialised), and the action head has no bias.
 """
 
@@ -54,7 +54,7 @@ def rotate_by_bucket(z: torch.Tensor, buckets: torch.Tensor, rotations: torch.Te
     ids, counts = torch.unique_consecutive(flat_b[order], return_counts=True)
     parts = torch.split(flat_z[order], counts.tolist())
     rotated = torch.cat([part @ rotations[b].transpose(0, 1).to(part.dtype)
-                         for part, b in zip(parts, ids.tolist())])
+                         for part, b in zip(parts, ids.tolist(), strict=True)])
     inverse = torch.empty_like(order)
     inverse[order] = torch.arange(order.numel(), device=order.device)
     return rotated[inverse].reshape(B, K, m, h)
@@ -137,7 +137,8 @@ class DecisionTransformer(nn.Module):
                                      f"{None if rotation_loc is None else np.shape(rotation_loc)}")
                 rotations = shifted_gaussian_rotations(rotation_loc, rotation_std, h, gen)
             rotations = rotations.float()
-        # a buffer, so checkpoints carry the matrices (the reference code loses them, docs/fidelity.md item 20)
+        # a buffer, so checkpoints carry the matrices
+        # (the reference code loses them, docs/fidelity.md item 20)
         self.register_buffer("rotations", rotations)
 
     # -- Alg. 1 ---------------------------------------------------------------------------------

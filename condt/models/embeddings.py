@@ -17,7 +17,8 @@ ReturnActivation = Literal["none", "tanh", "leaky_relu"]
 
 
 def mlp_embedding(in_dim: int, hidden: int) -> nn.Sequential:
-    """Reference-code encoder of the contrastive variants (docs/fidelity.md item 5): Linear → LReLU → Linear → LReLU."""
+    """Reference-code encoder of the contrastive variants (docs/fidelity.md item 5):
+    Linear → LReLU → Linear → LReLU."""
     return nn.Sequential(nn.Linear(in_dim, hidden), nn.LeakyReLU(0.01),
                          nn.Linear(hidden, hidden), nn.LeakyReLU(0.01))
 

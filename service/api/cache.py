@@ -3,8 +3,8 @@
 A sweep's status changes when the scheduler writes, which it does every `poll_interval_s`; a
 dashboard tab polls about once a second. Two hundred pollers of one sweep therefore ask the same
 question a few hundred times between two answers changing. The first request in a window renders
-the JSON (one database read, one validation) while the others wait for it; all get those bytes. Mutations through the
-API clear it, so a client never reads its own change late.
+the JSON (one database read, one validation) while the others wait for it; all get those bytes.
+Mutations through the API clear it, so a client never reads its own change late.
 """
 
 from __future__ import annotations

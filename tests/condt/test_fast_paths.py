@@ -162,7 +162,7 @@ def test_fused_linear_matches_f_linear_forward_and_backward(relu, autocast):
         results.append([y.float(), x.grad.clone(), w.grad.clone(), b.grad.clone()])
         assert x.grad.dtype == w.grad.dtype == torch.float32
     tol = 1e-2 if autocast else 1e-5
-    for fused_t, ref_t in zip(*results):
+    for fused_t, ref_t in zip(*results, strict=True):
         assert torch.allclose(fused_t, ref_t, atol=tol, rtol=tol)
 
 
@@ -239,7 +239,7 @@ def test_attention_backward_matches_autograd_of_the_same_graph(p):
     ref = torch.bmm(probs, v)
     ref_grads = torch.autograd.grad(ref, (q, k, v), g)
     assert torch.allclose(y, ref)
-    for a, b in zip(grads, ref_grads):
+    for a, b in zip(grads, ref_grads, strict=True):
         assert torch.allclose(a, b, atol=1e-10)
 
 

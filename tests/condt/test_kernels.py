@@ -123,7 +123,7 @@ def test_the_kernels_give_the_same_bits_on_one_thread_and_on_two():
         return [kernels.apply_mask(x, 7, 0.1), *kernels.relu_grad_bias(g, h), xn, hn, xr.grad,
                 yr.grad, ln.weight.grad.clone(), ln.bias.grad.clone()]
 
-    for a, b in zip(_threads(1, run), _threads(2, run)):
+    for a, b in zip(_threads(1, run), _threads(2, run), strict=True):
         assert torch.equal(a, b)
 
 
@@ -169,7 +169,8 @@ def test_add_dropout_layer_norm_matches_float64_with_the_same_mask(with_x, p, D)
     got = [y.grad, ln.weight.grad, ln.bias.grad] + ([x.grad] if with_x else [])
 
     torch.manual_seed(9)  # the same seed, hence the same mask
-    mask = _mask(y.shape, kernels.draw_seed(), p).double() if p > 0 else torch.ones(y.shape, dtype=torch.float64)
+    mask = (_mask(y.shape, kernels.draw_seed(), p).double() if p > 0
+            else torch.ones(y.shape, dtype=torch.float64))
     ln64 = torch.nn.LayerNorm(D).double()
     ln64.load_state_dict(ln.state_dict())
     x64 = None if x is None else x.detach().double().requires_grad_()
@@ -179,7 +180,7 @@ def test_add_dropout_layer_norm_matches_float64_with_the_same_mask(with_x, p, D)
     want = [y64.grad, ln64.weight.grad, ln64.bias.grad] + ([x64.grad] if with_x else [])
     assert torch.allclose(xn.double(), rxn, atol=1e-5)
     assert torch.allclose(h.double(), rh, atol=1e-4)
-    for a, b in zip(got, want):
+    for a, b in zip(got, want, strict=True):
         assert torch.allclose(a.double(), b, atol=1e-4, rtol=1e-4)
 
 
@@ -218,7 +219,7 @@ def test_the_gpt_with_fused_joints_is_the_plain_stack_at_p_0(outputs):
         y = model(x, pad, outputs=outputs)
         g = torch.ones_like(y)
         results.append([y, *torch.autograd.grad(y, [x, *model.parameters()], g)])
-    for a, b in zip(*results):
+    for a, b in zip(*results, strict=True):
         assert torch.allclose(a, b, atol=1e-5)
 
 
@@ -239,7 +240,7 @@ def test_attention_with_the_kernel_mask_matches_autograd_of_the_same_graph():
     probs = torch.baddbmm(mask, q, k.transpose(1, 2), alpha=hd ** -0.5).softmax(-1)
     ref = torch.bmm(probs * drop, v)
     assert torch.allclose(y, ref, atol=1e-6)
-    for a, b in zip(grads, torch.autograd.grad(ref, (q, k, v), g)):
+    for a, b in zip(grads, torch.autograd.grad(ref, (q, k, v), g), strict=True):
         assert torch.allclose(a, b, atol=1e-5)
 
 
@@ -266,7 +267,8 @@ def test_a_failed_build_warns_once_and_training_falls_back(tmp_path):
             "msgs = [str(x.message) for x in w if 'fused CPU kernels' in str(x.message)]\n"
             "assert len(msgs) == 1, msgs\nprint(msgs[0])\n"
             "m = GPT(GPTConfig(32, 2, 2)).train(); m(torch.randn(2, 5, 32)).sum().backward()\n")
-    env = {**os.environ, "CXX": str(tmp_path / "no-such-compiler"), "TORCH_EXTENSIONS_DIR": str(tmp_path / "ext")}
+    env = {**os.environ, "CXX": str(tmp_path / "no-such-compiler"),
+           "TORCH_EXTENSIONS_DIR": str(tmp_path / "ext")}
     env.pop("CONDT_CPU_KERNELS", None)
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr

@@ -61,7 +61,7 @@ def test_dt_loss_rejects_mismatched_shapes():
 
 
 def _sim(x: torch.Tensor, y: torch.Tensor, similarity: str) -> float:
-    dot = sum(a * b for a, b in zip(x.tolist(), y.tolist()))
+    dot = sum(a * b for a, b in zip(x.tolist(), y.tolist(), strict=True))
     if similarity == "dot":
         return dot
     return dot / (math.sqrt(sum(a * a for a in x.tolist())) * math.sqrt(sum(b * b for b in y.tolist())))

@@ -125,7 +125,8 @@ def test_rotations_survive_a_state_dict_round_trip():
 
 
 def test_shifted_gaussian_far_from_origin_gives_near_identical_matrices():
-    """docs/fidelity.md item 7: with loc >> std (Atari Qbert), the reference's 'Haar' matrices nearly coincide."""
+    """docs/fidelity.md item 7: with loc >> std (Atari Qbert), the reference's 'Haar' matrices
+    nearly coincide."""
     cfg = resolve(RunConfig(variant="dt_rot", dataset="qbert", fidelity="reference")).model
     model = DecisionTransformer("dt_rot", cfg.model_copy(update={"embed_dim": 16, "n_layer": 1}),
                                 ATARI_STATE, 6, True, num_buckets=4, rotation_std=10.0,

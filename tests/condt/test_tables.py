@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from condt import tables as A
 from condt import paper
+from condt import tables as A
 from condt.data.catalog import normalized_score
 
 

@@ -92,7 +92,7 @@ def test_resume_from_checkpoint_is_bit_identical(hopper_small, tmp_path):
         assert want[s]["loss/contrastive"] == got[s]["loss/contrastive"], s
     ref = Trainer(resolve_config(cfg, hopper_small), hopper_small)
     ref.run(TrainHooks())
-    for (k, a), b in zip(ref.model.state_dict().items(), t2.model.state_dict().values()):
+    for (k, a), b in zip(ref.model.state_dict().items(), t2.model.state_dict().values(), strict=True):
         assert torch.equal(a, b), k
 
 

@@ -1,6 +1,7 @@
-"""A stand-in for `service.sweeps` and `service.results` with data shaped exactly as docs/service-contract.md says,
-for page-rendering unit tests that need no database, Ray or MLflow. The tables are made by the
-real `condt.tables` / `condt.probes` functions from synthetic run records, as the service makes them."""
+"""A stand-in for `service.sweeps` and `service.results` with data shaped exactly as
+docs/service-contract.md says, for page-rendering unit tests that need no database, Ray or MLflow.
+The tables are made by the real `condt.tables` / `condt.probes` functions from synthetic run records,
+as the service makes them."""
 
 from __future__ import annotations
 
@@ -29,16 +30,18 @@ class FakeQueries:
         self.submitted: list[dict] = []
         self.runs: dict[int, dict] = {}
         rid = 0
-        for sweep_id, status in ((1, "succeeded"), (2, "running")):
+        for sweep_id in (1, 2):  # 1: finished, 2: still running
             for variant in ("dt", "condt"):
                 for seed in range(3 if sweep_id == 1 else 1):
                     rid += 1
                     done = sweep_id == 1
                     self.runs[rid] = {
                         "id": rid, "sweep_id": sweep_id, "variant": variant, "dataset": "hopper-medium",
-                        "seed": seed, "status": "succeeded" if done else ("running" if variant == "dt" else "failed"),
+                        "seed": seed,
+                        "status": "succeeded" if done else ("running" if variant == "dt" else "failed"),
                         "step": 500 if done else 120, "total_steps": 500, "progress": 1.0 if done else 0.24,
-                        "latest_metrics": {"loss/dt": 0.31, "eval/return_mean": 900.0 + 300 * (variant == "condt") + seed,
+                        "latest_metrics": {"loss/dt": 0.31,
+                                           "eval/return_mean": 900.0 + 300 * (variant == "condt") + seed,
                                            "similarity/positive": 0.8, "similarity/negative": 0.2},
                         "mlflow_run_id": f"{rid:032x}", "error": None if done or variant == "dt" else
                         "DatasetNotAvailable: dataset 'hopper-medium' is not available locally",
@@ -49,9 +52,11 @@ class FakeQueries:
                         "time/total_seconds": 60.0 * (1.3 if variant == "condt" else 1.0) + seed,
                     }
         self.metrics = {r: {"loss/dt": _history(11, 1.0, 0.2, 0.02, rng),
-                            "loss/contrastive": _history(11, 4.0, 2.5, 0.05, rng) if self.runs[r]["variant"] == "condt" else [],
+                            "loss/contrastive": (_history(11, 4.0, 2.5, 0.05, rng)
+                                                 if self.runs[r]["variant"] == "condt" else []),
                             "eval/return_mean": _history(3, 300, 1100, 20, rng),
-                            "eval/return_std": [{"step": p["step"], "value": 50.0} for p in _history(3, 0, 0, 0, rng)],
+                            "eval/return_std": [{"step": p["step"], "value": 50.0}
+                                                for p in _history(3, 0, 0, 0, rng)],
                             "similarity/positive": _history(11, 0.3, 0.9, 0.01, rng),
                             "similarity/negative": _history(11, 0.3, 0.1, 0.01, rng)} for r in self.runs}
         self.exports = {}
@@ -69,9 +74,12 @@ class FakeQueries:
     # -- sweeps and runs -------------------------------------------------------------------
     def _sweep_row(self, sweep_id: int) -> dict:
         runs = [r for r in self.runs.values() if r["sweep_id"] == sweep_id]
-        counts = {k: sum(r["status"] == k for r in runs) for k in ("queued", "running", "succeeded", "failed", "cancelled")}
-        status = "running" if counts["running"] or counts["queued"] else ("failed" if counts["failed"] else "succeeded")
-        return {"id": sweep_id, "name": f"sweep {sweep_id}", "created_at": ISO, "status": status, "fidelity": "paper",
+        counts = {k: sum(r["status"] == k for r in runs)
+                  for k in ("queued", "running", "succeeded", "failed", "cancelled")}
+        status = ("running" if counts["running"] or counts["queued"]
+                  else ("failed" if counts["failed"] else "succeeded"))
+        return {"id": sweep_id, "name": f"sweep {sweep_id}", "created_at": ISO, "status": status,
+                "fidelity": "paper",
                 "variants": sorted({r["variant"] for r in runs}, key=VARIANTS.index),
                 "datasets": ["hopper-medium"], "seeds": sorted({r["seed"] for r in runs}), "counts": counts,
                 "progress": sum(r["progress"] for r in runs) / len(runs), "n_runs": len(runs)}
@@ -128,7 +136,8 @@ class FakeQueries:
             sources.setdefault(r["dataset"], [])
             if r["dataset_source"] not in sources[r["dataset"]]:
                 sources[r["dataset"]].append(r["dataset_source"])
-        return {"table": table, "title": paper.TABLE_TITLES[table], "view": view, "score": score, "rows": rows,
+        return {"table": table, "title": paper.TABLE_TITLES[table], "view": view, "score": score,
+                "rows": rows,
                 "verdicts": tables.verdicts(rows) if table != "overhead" else [], "sources": sources}
 
     def similarity_curves(self, session, dataset=None):
@@ -137,8 +146,9 @@ class FakeQueries:
             if dataset and r["dataset"] != dataset:
                 continue
             m = self.metrics[r["id"]]
-            out.append({"run_id": r["id"], "variant": r["variant"], "dataset": r["dataset"], "seed": r["seed"],
-                        "loss": "sim_rcrl", "positive": m["similarity/positive"], "negative": m["similarity/negative"]})
+            out.append({"run_id": r["id"], "variant": r["variant"], "dataset": r["dataset"],
+                        "seed": r["seed"], "loss": "sim_rcrl",
+                        "positive": m["similarity/positive"], "negative": m["similarity/negative"]})
         return out
 
     def tsne_exports(self, session, dataset=None):
@@ -149,5 +159,6 @@ class FakeQueries:
     def dataset_choices(self):
         return [{"name": n, "domain": s.domain, "available": n == "hopper-medium",
                  "source": "generated:ars-seed0" if n == "hopper-medium" else "",
-                 "episodes": 20 if n == "hopper-medium" else 0, "transitions": 20000 if n == "hopper-medium" else 0}
+                 "episodes": 20 if n == "hopper-medium" else 0,
+                 "transitions": 20000 if n == "hopper-medium" else 0}
                 for n, s in DATASETS.items()]

@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 
 import pytest
+from dashboard_fakes import FakeQueries
 
 from dashboard import figures, tables
-from dashboard_fakes import FakeQueries
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +77,8 @@ def test_pivot_keeps_the_papers_order_and_marks_the_best_cells(fake):
     assert first["cells"]["dt"]["paper_mean"] == 2097
     assert first["sources"][0]["kind"] == "generated"
     assert grid["provenance"]["not_paper_data"]
-    assert [r["dataset"] for r in grid["rows"]][:3] == ["hopper-medium", "halfcheetah-medium", "walker2d-medium"]
+    assert ([r["dataset"] for r in grid["rows"]][:3]
+            == ["hopper-medium", "halfcheetah-medium", "walker2d-medium"])
 
 
 def test_provenance_flags_a_row_that_pools_different_data():
@@ -88,5 +89,6 @@ def test_provenance_flags_a_row_that_pools_different_data():
 
 
 def test_numbers_print_like_the_paper():
-    assert [tables.fmt(v) for v in (2097.0, 38.9, 13.6, 0.07, None, 704.2)] == ["2097", "38.9", "13.6", "0.07", "–", "704"]
+    assert [tables.fmt(v) for v in (2097.0, 38.9, 13.6, 0.07, None, 704.2)] == [
+        "2097", "38.9", "13.6", "0.07", "–", "704"]
     assert tables.fmt_p(0.0004) == "< 0.001" and tables.fmt_p(0.0123) == "0.012"

@@ -1,17 +1,17 @@
-"""Every page renders from contract-shaped data (a stand-in for `service.sweeps` and `service.results`), with real
-table markup, the paper's numbers, and plotly served locally."""
+"""Every page renders from contract-shaped data (a stand-in for `service.sweeps` and
+`service.results`), with real table markup, the paper's numbers, and plotly served locally."""
 
 from __future__ import annotations
 
 import re
 
 import pytest
+from dashboard_fakes import FakeQueries
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from condt.config import VARIANT_LABELS, VARIANTS
 from dashboard import routes
-from dashboard_fakes import FakeQueries
 
 PAGES = ["/", "/sweeps/new", "/sweeps/1", "/sweeps/2", "/runs/4", "/runs/8", "/results/gym",
          "/results/atari", "/results/adroit", "/results/overhead", "/figures/similarity", "/figures/tsne"]
@@ -44,8 +44,9 @@ def test_page_renders_and_loads_plotly_only_from_this_server(client, url):
 
 
 def test_plotly_js_is_the_packaged_copy(client):
-    import plotly
     from pathlib import Path
+
+    import plotly
 
     r = client.get("/static/plotly.min.js")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/javascript")

@@ -10,10 +10,10 @@ import time
 
 import httpx
 import pytest
+from service_testing import TINY  # the service tests' tiny trial: about a second of training
 
 from condt.config import flatten
 from dashboard.form import BUDGET_FIELDS
-from service_testing import TINY  # the service tests' tiny trial: about a second of training
 
 pytestmark = pytest.mark.slow
 # TINY as the form takes it: the budget fields, and the rest as "More overrides" lines
@@ -92,7 +92,8 @@ def finished_sweep(browser, live_service, screenshot_dir):
     deadline = time.monotonic() + SWEEP_TIMEOUT_S
     shot = False
     while time.monotonic() < deadline:
-        statuses = page.eval_on_selector_all("#runs-table tbody tr", "rows => rows.map(r => r.dataset.status)")
+        statuses = page.eval_on_selector_all("#runs-table tbody tr",
+                                             "rows => rows.map(r => r.dataset.status)")
         seen_status.update(statuses)
         seen_progress.add(page.eval_on_selector(".sweep-summary progress", "p => p.value"))
         seen_run_progress.update(page.eval_on_selector_all(
@@ -138,13 +139,14 @@ def test_table_1_renders_our_rows_beside_the_papers_numbers(page, live_service, 
     from dashboard.tables import fmt
 
     assert fmt(ours["condt"]["mean"]) in condt.inner_text()
-    assert page.locator('#results-table tr[data-dataset="walker2d-medium"] td[data-variant="dt"]').inner_text() \
-        .endswith("paper 3466 ± 56.3")
+    assert page.locator('#results-table tr[data-dataset="walker2d-medium"] td[data-variant="dt"]') \
+        .inner_text().endswith("paper 3466 ± 56.3")
     verdict = page.locator('#verdicts-table tr[data-dataset="hopper-medium"]').inner_text()
     assert "ConDT > DT on hopper-medium" in verdict and "inconclusive" in verdict  # one seed each: no test
     assert "not comparable" in page.inner_text("aside.notice")
     page.click("text=normalised score (D4RL ×100)")
-    assert "score=normalized" in page.url and "paper 65.1" in row.locator('td[data-variant="dt"]').inner_text()
+    assert ("score=normalized" in page.url
+            and "paper 65.1" in row.locator('td[data-variant="dt"]').inner_text())
     assert not page.errors
 
 
@@ -184,7 +186,8 @@ def test_run_page_draws_learning_curves_and_links_its_mlflow_run(page, live_serv
     page.goto(f"{live_service}/runs/{run['id']}")
     assert _plot_points(page, "#fig-eval") >= 2
     page.wait_for_selector("#fig-loss svg.main-svg")
-    assert page.eval_on_selector_all("#fig-loss .scatterlayer .trace", "ts => ts.length") == 2  # L_DT, contrastive
+    # L_DT, contrastive
+    assert page.eval_on_selector_all("#fig-loss .scatterlayer .trace", "ts => ts.length") == 2
     assert _plot_points(page, "#fig-tsne") > 20
     assert run["mlflow_run_id"] in page.inner_text("#mlflow")
     assert "train.steps" in page.inner_text("main") and "test:rollouts-seed0" in page.inner_text("main")
@@ -195,14 +198,15 @@ PAGES = ["/", "/sweeps/new", "/sweeps/{sweep}", "/runs/{run}", "/results/gym", "
          "/results/adroit", "/results/overhead", "/figures/similarity", "/figures/tsne"]
 
 
-def test_every_page_renders_at_desktop_and_phone_widths(browser, live_service, finished_sweep, screenshot_dir):
+def test_every_page_renders_at_desktop_and_phone_widths(browser, live_service, finished_sweep,
+                                                         screenshot_dir):
     ids = {"sweep": finished_sweep["id"], "run": finished_sweep["runs"][1]["id"]}
     for width, height in ((1280, 800), (390, 844)):
         context = browser.new_context(viewport={"width": width, "height": height})
         page = context.new_page()
         errors: list[str] = []
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        page.on("pageerror", lambda e, errors=errors: errors.append(str(e)))
+        page.on("console", lambda m, errors=errors: errors.append(m.text) if m.type == "error" else None)
         for path in PAGES:
             url = path.format(**ids)
             page.goto(live_service + url)
@@ -217,10 +221,12 @@ def test_every_page_renders_at_desktop_and_phone_widths(browser, live_service, f
         assert not errors, errors
 
 
-def test_cancel_and_retry_buttons_act_through_the_api_and_the_page_follows(page, live_service, finished_sweep):
+def test_cancel_and_retry_buttons_act_through_the_api_and_the_page_follows(page, live_service,
+                                                                            finished_sweep):
     """Runs last: a long run is cancelled from its sweep page, then retried from the same page."""
     payload = {"name": "e2e: cancel me", "variants": ["dt"], "datasets": ["hopper-medium"], "seeds": [7],
-               "config": {"train": {"steps": 50_000, "log_every": 10}, "eval": {"episodes": 1, "max_steps": 50},
+               "config": {"train": {"steps": 50_000, "log_every": 10},
+                          "eval": {"episodes": 1, "max_steps": 50},
                           "model": {"embed_dim": 32, "n_layer": 1}}}
     page.goto(live_service + "/")
     page.evaluate("window.__noReload = true")

@@ -10,8 +10,8 @@ import pytest
 from service_testing import LONG, TINY, assert_no_duplicate_points, mlflow_client, wait_for
 
 from condt.config import RunConfig
-from worker.ray_backend import RayBackend, WorkerLost
 from condt.tracking import find_run
+from worker.ray_backend import RayBackend, WorkerLost
 from worker.trial import TrialRunner, TrialSpec
 
 

@@ -107,7 +107,8 @@ def _run(task: _Task) -> dict[str, Any]:
     envs = _envs(task.env_id, task.env_kwargs, k)
     space = envs[0].action_space
     low, high = space.low.astype(np.float64), space.high.astype(np.float64)
-    obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, task.seeds)]).astype(np.float64)
+    obs = np.stack([env.reset(seed=int(s))[0]
+                    for env, s in zip(envs, task.seeds, strict=True)]).astype(np.float64)
     noise_rngs = [np.random.default_rng([int(s), 7]) for s in task.seeds]
     active = np.ones(k, dtype=bool)
     returns, shifted = np.zeros(k), np.zeros(k)

@@ -31,8 +31,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from condt.data.catalog import DatasetSpec
-from condt.envs import make_env
 from condt.data.trajectories import OfflineDataset
+from condt.envs import make_env
 
 EPSILON_LADDER = (1.0, 0.75, 0.5, 0.3, 0.15, 0.05, 0.02)
 NUM_ACTIONS = {"breakout": 4, "pong": 6, "qbert": 6, "seaquest": 18}

@@ -120,7 +120,7 @@ def _load(path: Path) -> BehaviourPolicies | None:
         obs, act, rew, term = z["h_obs"], z["h_act"], z["h_rew"], z["h_term"]
         hist = [Episode(obs[s:e], act[s:e], rew[s:e], bool(term[e - 1]), z["h_final"][i],
                         int(z["h_seed"][i]))
-                for i, (s, e) in enumerate(zip(starts, ends))]
+                for i, (s, e) in enumerate(zip(starts, ends, strict=True))]
         return BehaviourPolicies(LinearPolicy.from_arrays(z, "expert"),
                                  LinearPolicy.from_arrays(z, "medium"),
                                  float(z["expert_return"]), float(z["medium_return"]),

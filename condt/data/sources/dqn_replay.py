@@ -95,7 +95,8 @@ class NpyStream:
             raise DataInputError(f"{self.path}: decompression failed after row {self.rows_read} "
                                  f"({e}); the file is truncated or corrupt") from e
         if len(raw) != rows * self.row_bytes:
-            raise DataInputError(f"{self.path}: ends after {self.rows_read + len(raw) // max(self.row_bytes, 1)} "
+            raise DataInputError(f"{self.path}: ends after "
+                                 f"{self.rows_read + len(raw) // max(self.row_bytes, 1)} "
                                  f"of {self.shape[0]} rows; the file is truncated")
         self.rows_read += rows
         return np.frombuffer(raw, dtype=self.dtype).reshape((rows, *self.row_shape))

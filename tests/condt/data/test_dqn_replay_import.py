@@ -56,7 +56,7 @@ def expected_trajectories(logs: Path) -> dict[tuple[int, int], dict[str, np.ndar
     for ckpt, ends in ((0, [4, 12, 20, 33, 40]), (1, [2, 9, 19, 25])):
         arrays = {k: load_gz(logs / f"$store$_{k}_ckpt.{ckpt}.gz")
                   for k in ("observation", "action", "reward")}
-        for a, b in zip(ends[:-1], ends[1:]):
+        for a, b in zip(ends[:-1], ends[1:], strict=True):
             out[(ckpt, a + 1)] = {k: v[a + 1:b + 1] for k, v in arrays.items()}
     return out
 
@@ -71,8 +71,9 @@ def test_dqn_replay_import_then_load_gives_whole_trajectories_frames_and_rtg(hom
     assert ds.num_episodes == len(expected) == 7
     assert ds.observations.dtype == np.uint8 and ds.observations.shape[1:] == (84, 84)
     seen = set()
-    for s, n in zip(ds.episode_starts, ds.episode_lengths):
-        key = (int(ds.observations[s, 0, 0]), int(ds.observations[s, 0, 1]) * 256 + int(ds.observations[s, 0, 2]))
+    for s, n in zip(ds.episode_starts, ds.episode_lengths, strict=True):
+        key = (int(ds.observations[s, 0, 0]),
+               int(ds.observations[s, 0, 1]) * 256 + int(ds.observations[s, 0, 2]))
         seen.add(key)
         want = expected[key]
         np.testing.assert_array_equal(ds.observations[s:s + n], want["observation"])
