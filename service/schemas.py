@@ -168,8 +168,8 @@ class SweepDetail(SweepRow):
 
 
 class RunDetail(RunRow):
-    config: dict[str, Any] = Field(description="the resolved RunConfig once the worker resolved "
-                                   "its presets, else the config as submitted")
+    config: dict[str, Any] = Field(description="the RunConfig, resolved at submission (the config as "
+                                   "submitted only where its dataset was missing then)")
     config_resolved: bool
     mlflow_url: str | None
     failures: int
