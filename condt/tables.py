@@ -9,9 +9,16 @@ across seeds with SE = sample std (ddof=1) / sqrt(n). The paper's "mu +- SE over
 seeds" leaves open which seeds and which iteration; ``docs/fidelity.md`` item 27 explains
 our choice.
 
+**Budgets are part of the result.** A record's ``budget`` (fidelity, main steps, pre-training
+steps, evaluation episodes) says how much training its number cost. A cell never averages runs of
+different budgets: it takes one, by default the largest with at least two seeds (the budgets a
+cell holds are listed beside it), and reports it with its fraction of the paper's protocol. A
+comparison between cells of different main budgets is not tested, and a verdict on budgets
+shorter than the paper's says so.
+
 A run record is a mapping with ``dataset``, ``variant``, ``seed``, ``eval_history`` (list of
 floats) and optionally ``normalized_history``, ``time/total_seconds`` (or ``total_seconds``),
-``pretrain_steps`` (or ``train.pretrain_steps``), ``dataset_source`` and ``domain``.
+``pretrain_steps`` (or ``train.pretrain_steps``), ``budget``, ``dataset_source`` and ``domain``.
 """
 
 from __future__ import annotations
@@ -128,30 +135,153 @@ def _belongs_to(run: RunRecord, table: str) -> bool:
     return domain == table
 
 
+AUTO_BUDGET = "auto"
+
+
+def budget_key(budget: Mapping[str, Any] | None) -> str:
+    """A cell's budget as a string: ``fidelity/main steps/pre-training steps/episodes``."""
+    if not budget:
+        return "unknown"
+    return (f"{budget['fidelity']}/{budget['steps']}/{budget.get('pretrain_steps') or 0}/"
+            f"{budget['eval_episodes']}")
+
+
+def main_budget(key: str) -> str:
+    """The budget without its pre-training part: what a view control picks and what makes two
+    cells comparable (the baselines never pre-train)."""
+    if key == "unknown":
+        return key
+    fidelity, steps, _, episodes = key.split("/")
+    return f"{fidelity}/{steps}/{episodes}"
+
+
+def _size(key: str) -> tuple[int, int, int]:
+    if key == "unknown":
+        return (-1, -1, -1)
+    _, steps, pretrain, episodes = key.split("/")
+    return (int(steps) + int(pretrain), int(episodes), int(pretrain))
+
+
+def paper_protocol(dataset: str, variant: str) -> tuple[int, int] | None:
+    """(training steps, evaluation episodes) of the paper's protocol for this cell: Tables 5-6
+    and App. 3 as the paper preset resolves them (Atari at DQN-replay's 500k transitions)."""
+    from condt.config import RunConfig
+    from condt.presets import resolve
+
+    if dataset not in DATASETS or variant not in VARIANTS:
+        return None
+    cfg = resolve(RunConfig(dataset=dataset, variant=variant, fidelity="paper"))
+    return cfg.train.total_steps, int(cfg.eval.episodes)
+
+
+def describe_budget(key: str, dataset: str, variant: str) -> dict[str, Any] | None:
+    """``{key, fidelity, steps, pretrain_steps, eval_episodes, paper_steps, paper_episodes,
+    fraction, short, label}`` for a cell's budget; ``fraction`` = its steps / the paper's."""
+    if key == "unknown":
+        return None
+    fidelity, steps, pretrain, episodes = key.split("/")
+    out: dict[str, Any] = {"key": key, "main": main_budget(key), "fidelity": fidelity,
+                           "steps": int(steps), "pretrain_steps": int(pretrain),
+                           "eval_episodes": int(episodes)}
+    total = out["steps"] + out["pretrain_steps"]
+    protocol = paper_protocol(dataset, "condt" if variant == "condt_pretrain" else variant)
+    label = f"{out['steps']:,}" + (f" + {out['pretrain_steps']:,} pre-train" if out["pretrain_steps"] else "")
+    label += f" steps, {out['eval_episodes']} eval episodes"
+    if protocol is None:
+        out.update(paper_steps=None, paper_episodes=None, fraction=None, short=None, label=label)
+        return out
+    paper_steps, paper_episodes = protocol
+    fraction = total / paper_steps if paper_steps else None
+    short = bool(fraction is not None and fraction < 1.0) or out["eval_episodes"] < paper_episodes
+    if fraction is not None:
+        label += f" ({_percent(fraction)} of the paper's {paper_steps:,} steps)"
+    out.update(paper_steps=paper_steps, paper_episodes=paper_episodes, fraction=fraction,
+               short=short, label=label)
+    return out
+
+
+def _percent(fraction: float) -> str:
+    pct = 100.0 * fraction
+    return f"{pct:.0f} %" if pct >= 10 else f"{pct:.2g} %"
+
+
+Cell = dict[str, dict[int, tuple[float, RunRecord]]]  # budget key -> seed -> (value, record)
+
+
 def _per_seed(runs: Iterable[RunRecord], value: Callable[[RunRecord], float | None],
               keep: Callable[[RunRecord], bool], column: Callable[[RunRecord], str]
-              ) -> dict[tuple[str, str], dict[int, tuple[float, RunRecord]]]:
-    """(dataset, column) -> seed -> (value, record). A later record of the same seed wins."""
-    out: dict[tuple[str, str], dict[int, tuple[float, RunRecord]]] = {}
+              ) -> dict[tuple[str, str], Cell]:
+    """(dataset, column) -> budget -> seed -> (value, record). A later record of the same seed
+    and budget wins."""
+    out: dict[tuple[str, str], Cell] = {}
     for run in runs:
         if not keep(run):
             continue
         v = value(run)
         if v is None or not math.isfinite(v):
             continue
-        out.setdefault((run["dataset"], column(run)), {})[int(run["seed"])] = (float(v), run)
+        cell = out.setdefault((run["dataset"], column(run)), {})
+        cell.setdefault(budget_key(run.get("budget")), {})[int(run["seed"])] = (float(v), run)
     return out
 
 
-def _row(table: str, dataset: str, variant: str, seeds: Mapping[int, tuple[float, RunRecord]],
+def _choose(cell: Cell, selector: str) -> str | None:
+    """The budget a cell shows: with `selector` "auto" the largest with 2+ seeds (else the
+    largest); else the largest whose main budget is `selector`."""
+    keys = sorted(cell, key=_size, reverse=True)
+    if selector != AUTO_BUDGET:
+        keys = [k for k in keys if main_budget(k) == selector]
+        return keys[0] if keys else None
+    return next((k for k in keys if len(cell[k]) >= 2), keys[0] if keys else None)
+
+
+def table_budgets(runs: Iterable[RunRecord], table: str) -> list[dict[str, Any]]:
+    """The main budgets present in a table's runs, largest first, with their run counts: the
+    choices of a view control."""
+    counts: dict[str, int] = {}
+    for run in runs:
+        if table == "overhead" or _belongs_to(run, table):
+            key = main_budget(budget_key(run.get("budget")))
+            counts[key] = counts.get(key, 0) + 1
+    out = []
+    for key, n in counts.items():
+        if key == "unknown":
+            label = "budget unknown"
+        else:
+            fidelity, steps, episodes = key.split("/")
+            label = f"{int(steps):,} main steps, {episodes} eval episodes ({fidelity})"
+        out.append({"key": key, "runs": n, "label": label})
+    return sorted(out, key=lambda b: _main_size(b["key"]), reverse=True)
+
+
+def _main_size(key: str) -> tuple[int, int]:
+    if key == "unknown":
+        return (-1, -1)
+    _, steps, episodes = key.split("/")
+    return (int(steps), int(episodes))
+
+
+def _row(table: str, dataset: str, variant: str, cell: Cell, selector: str,
          paper_mean: float | None, paper_se: float | None, in_paper: bool) -> Row:
-    ordered = sorted(seeds.items())
+    chosen = _choose(cell, selector)
+    ordered = sorted(cell.get(chosen, {}).items()) if chosen is not None else []
     values = [v for _, (v, _) in ordered]
     mean, se, n = mean_se(values)
     sources = sorted({str(r["dataset_source"]) for _, (_, r) in ordered if r.get("dataset_source")})
+    others = [{"budget": describe_budget(k, dataset, variant), "n": len(cell[k])}
+              for k in sorted(cell, key=_size, reverse=True) if k != chosen]
     return {"table": table, "dataset": dataset, "variant": variant, "mean": mean, "se": se, "n": n,
             "paper_mean": paper_mean, "paper_se": paper_se, "p_vs_dt": None, "in_paper": in_paper,
-            "seeds": [s for s, _ in ordered], "values": values, "sources": sources}
+            "seeds": [s for s, _ in ordered], "values": values, "sources": sources,
+            "budget": describe_budget(chosen, dataset, variant) if chosen else None,
+            "other_budgets": others}
+
+
+def comparable(a: Row | None, b: Row | None) -> bool:
+    """Two cells compare when their runs had the same main budget (or one is unknown to both)."""
+    ka = (a or {}).get("budget") or {}
+    kb = (b or {}).get("budget") or {}
+    return ka.get("main") == kb.get("main")
 
 
 def _order(table: str, cells: Iterable[tuple[str, str]]) -> list[tuple[str, str]]:
@@ -164,7 +294,7 @@ def _order(table: str, cells: Iterable[tuple[str, str]]) -> list[tuple[str, str]
 
 
 def aggregate_table(runs: Iterable[RunRecord], table: str, view: View = "last",
-                    score: Score = "return") -> list[Row]:
+                    score: Score = "return", budget: str = AUTO_BUDGET) -> list[Row]:
     """Rows ``{dataset, variant, mean, se, n, paper_mean, paper_se, p_vs_dt, ...}`` for a table.
 
     Every cell the paper reports is a row even without runs (``mean`` None, ``n`` 0), in the
@@ -173,11 +303,14 @@ def aggregate_table(runs: Iterable[RunRecord], table: str, view: View = "last",
     and no paper numbers. ``p_vs_dt`` is the two-sided Welch p of the variant's per-seed values
     against DT's on the same dataset. ``score="normalized"`` uses D4RL-normalised scores (x100) for
     ours and for the paper's numbers. Extra keys: ``table``, ``in_paper``, ``seeds``, ``values``,
-    ``sources`` (the runs' ``dataset_source`` tags: numbers from different data do not compare).
+    ``sources`` (the runs' ``dataset_source`` tags: numbers from different data do not compare),
+    ``budget`` (`describe_budget` of the runs the cell averages, chosen by `budget`: "auto" or a
+    `main_budget` key) and ``other_budgets`` (the cell's other budgets with their seed counts).
+    ``p_vs_dt`` is None between cells of different main budgets.
     ``table="overhead"`` gives `overhead_table` (Table 7).
     """
     if table == "overhead":
-        return overhead_table(runs)
+        return overhead_table(runs, budget)
     if table not in paper.TABLES:
         raise ValueError(f"unknown table '{table}'; tables: {', '.join(paper.TABLE_NAMES)}")
     if score not in ("return", "normalized"):
@@ -188,12 +321,13 @@ def aggregate_table(runs: Iterable[RunRecord], table: str, view: View = "last",
     for dataset, variant in _order(table, groups):
         p_mean, p_se = _paper_numbers(table, dataset, variant, score)
         in_paper = paper.paper_cell(table, dataset, variant) is not None
-        rows.append(_row(table, dataset, variant, groups.get((dataset, variant), {}), p_mean, p_se,
-                         in_paper))
-    dt_values = {r["dataset"]: r["values"] for r in rows if r["variant"] == "dt"}
+        rows.append(_row(table, dataset, variant, groups.get((dataset, variant), {}), budget,
+                         p_mean, p_se, in_paper))
+    dt_rows = {r["dataset"]: r for r in rows if r["variant"] == "dt"}
     for r in rows:
-        if r["variant"] != "dt":
-            r["p_vs_dt"] = welch_t_test(r["values"], dt_values.get(r["dataset"], []))
+        dt = dt_rows.get(r["dataset"])
+        if r["variant"] != "dt" and dt is not None and comparable(r, dt):
+            r["p_vs_dt"] = welch_t_test(r["values"], dt["values"])
     return rows
 
 
@@ -209,7 +343,7 @@ def overhead_column(run: RunRecord) -> str:
     return "condt_pretrain" if variant == "condt" and int(pretrain) > 0 else variant
 
 
-def overhead_table(runs: Iterable[RunRecord]) -> list[Row]:
+def overhead_table(runs: Iterable[RunRecord], budget: str = AUTO_BUDGET) -> list[Row]:
     """Table 7: mean minutes per run (training + evaluation, from ``time/total_seconds``).
 
     Rows have the `aggregate_table` keys (``paper_se`` is always None; ``p_vs_dt`` compares run
@@ -221,7 +355,7 @@ def overhead_table(runs: Iterable[RunRecord]) -> list[Row]:
     rows = []
     for dataset, column in _order("overhead", groups):
         cell = paper.paper_cell("overhead", dataset, column)
-        row = _row("overhead", dataset, column, groups.get((dataset, column), {}),
+        row = _row("overhead", dataset, column, groups.get((dataset, column), {}), budget,
                    None if cell is None else cell.mean, None, cell is not None)
         paper_row = paper.OVERHEAD.get(dataset)
         row["paper_gain_pct"] = None if paper_row is None else paper_row.gain_pct(column)
@@ -230,7 +364,7 @@ def overhead_table(runs: Iterable[RunRecord]) -> list[Row]:
     for r in rows:
         base = dt.get(r["dataset"])
         r["gain_pct"] = None
-        if r["variant"] == "dt" or base is None:
+        if r["variant"] == "dt" or base is None or not comparable(r, base):
             continue
         if base["mean"] and r["mean"] is not None:
             r["gain_pct"] = 100.0 * (r["mean"] - base["mean"]) / base["mean"]
@@ -290,8 +424,11 @@ def verdicts(rows: Sequence[Row], claims: Iterable[paper.Claim] | None = None,
         na, nb = (a or {}).get("n", 0), (b or {}).get("n", 0)
         diff = None if not (na and nb) else a["mean"] - b["mean"]
         p = None
+        same_budget = comparable(a, b)
         if diff is None:
             verdict = "no data"
+        elif not same_budget:  # different training budgets: no fair comparison
+            verdict, diff = "inconclusive", None
         else:
             p = _one_sided(welch_t_test(a["values"], b["values"]), diff)
             if p is None:
@@ -306,10 +443,19 @@ def verdicts(rows: Sequence[Row], claims: Iterable[paper.Claim] | None = None,
         text = f"{label} on {c.dataset}: {verdict}"
         if p is not None:
             text += f" (p = {p:.3g}, one-sided Welch, n = {na} vs {nb})"
+        budgets = [((r or {}).get("budget") or {}) for r in (a, b)]
+        short = any(b_.get("short") for b_ in budgets)
+        if na and nb and not same_budget:
+            text += " (the two cells were trained on different budgets: pick one above)"
+        elif short and na and nb:
+            fraction = budgets[0].get("fraction")
+            text += (" — short budget" + (f" ({_percent(fraction)} of the paper's steps)"
+                                          if fraction is not None else ""))
         direction = None if diff is None else ("same" if diff > 0 else "opposite")
         out.append({"table": c.table, "dataset": c.dataset, "better": c.better, "than": c.than,
                     "verdict": verdict, "p_value": p, "diff": diff, "direction": direction,
-                    "n_better": na, "n_than": nb,
+                    "n_better": na, "n_than": nb, "short_budget": short, "same_budget": same_budget,
+                    "budget": budgets[0] or None,
                     "paper_diff": _paper_diff(a, b), "paper_p": _paper_p(a, b), "text": text})
     return out
 

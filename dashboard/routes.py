@@ -9,6 +9,7 @@ sweep form to ``POST /api/sweeps`` so its errors are the API's own 422 messages.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any, Literal
 
@@ -42,6 +43,7 @@ templates.env.globals.update(VARIANT_LABELS=VARIANT_LABELS, TABLE_TITLES=paper.T
                              VIEW_LABELS=tables.VIEW_LABELS, SCORE_LABELS=tables.SCORE_LABELS)
 
 router = APIRouter(include_in_schema=False)
+BUDGET_KEY = re.compile(r"^(auto|unknown|[a-z]+/\d+/\d+)$")
 
 
 # -- the service, through its query functions only ----------------------------------------------
@@ -179,20 +181,27 @@ View = Literal["last", "best", "avg_last_3"]
 Score = Literal["return", "normalized"]
 
 
+def _budget(budget: str) -> str:
+    """A budget key from the page's query, or "auto" for anything else (a stale link)."""
+    return budget if BUDGET_KEY.match(budget) else "auto"
+
+
 @router.get("/results/overhead", response_class=HTMLResponse)
-def overhead_page(request: Request, session=Session) -> HTMLResponse:
-    result = results.results_table(session, "overhead")
+def overhead_page(request: Request, budget: str = "auto", session=Session) -> HTMLResponse:
+    result = results.results_table(session, "overhead", budget=_budget(budget))
     return _page(request, "overhead.html", result=result, grid=tables.pivot(result),
                  nav="overhead", title=result.get("title") or paper.TABLE_TITLES["overhead"],
-                 average=paper.OVERHEAD_AVERAGE)
+                 average=paper.OVERHEAD_AVERAGE, budget=result.get("budget", "auto"),
+                 budgets=result.get("budgets") or [], query="")
 
 
 @router.get("/results/{table}", response_class=HTMLResponse)
 def results_page(request: Request, table: Literal["gym", "atari", "adroit"],
-                 view: View = "last", score: Score = "return", session=Session) -> HTMLResponse:
+                 view: View = "last", score: Score = "return", budget: str = "auto",
+                 session=Session) -> HTMLResponse:
     if score == "normalized" and table not in tables.NORMALISABLE:
         score = "return"  # Atari is reported as raw returns (Table 2)
-    result = results.results_table(session, table, view=view, score=score)
+    result = results.results_table(session, table, view=view, score=score, budget=_budget(budget))
     from condt.tables import average_gains
 
     return _page(request, "results.html", result=result, grid=tables.pivot(result), nav=table,
@@ -201,7 +210,9 @@ def results_page(request: Request, table: Literal["gym", "atari", "adroit"],
                  counts=tables.verdict_counts(result.get("verdicts") or []),
                  gains=[g for g in average_gains(result.get("rows") or []) if g["table"] == table]
                  if score == "return" else [],
-                 title=result.get("title") or paper.TABLE_TITLES[table])
+                 title=result.get("title") or paper.TABLE_TITLES[table],
+                 budget=result.get("budget", "auto"), budgets=result.get("budgets") or [],
+                 query=f"view={view}&score={score}&")
 
 
 # -- Fig. 3 and Fig. 4 --------------------------------------------------------------------------

@@ -54,26 +54,32 @@ def _finished_runs(session: Session, sweep_id: int | None = None) -> list[Run]:
 
 
 def run_record(run: Run) -> dict[str, Any]:
-    """A run as `condt.tables` reads it."""
+    """A run as `condt.tables` reads it, with its budget."""
+    cfg = run.run_config
+    pretrain = cfg.train.pretrain_steps or 0
     return {"dataset": run.dataset, "variant": run.variant, "seed": run.seed,
             "eval_history": run.eval_history or [], "normalized_history": run.normalized_history or [],
             "dataset_source": run.dataset_source, "time/total_seconds": run.total_seconds,
-            "pretrain_steps": run.run_config.train.pretrain_steps or 0, "run_id": run.id}
+            "pretrain_steps": pretrain, "run_id": run.id,
+            "budget": {"fidelity": cfg.fidelity, "steps": cfg.train.steps, "pretrain_steps": pretrain,
+                       "eval_episodes": cfg.eval.episodes}}
 
 
 def results_table(session: Session, table: str, view: str = "last", score: str = "return", *,
-                  sweep_id: int | None = None) -> dict[str, Any]:
+                  sweep_id: int | None = None, budget: str = tables.AUTO_BUDGET) -> dict[str, Any]:
     """Table 1 (gym), 2 (atari), 3 (adroit) or 7 (overhead): every cell the paper reports, ours
     (mean, SE over training seeds, Welch p against DT) beside the paper's, and a verdict per claim.
-    Later runs of the same (dataset, variant, seed) replace earlier ones."""
+    Each cell averages runs of one budget (`budget`: "auto", the largest with 2+ seeds, or a key
+    of ``budgets``). Later runs of the same (dataset, variant, seed, budget) replace earlier ones."""
     if table not in paper.TABLE_NAMES:
         raise ValueError(f"unknown table '{table}'; tables: {', '.join(paper.TABLE_NAMES)}")
     records = [run_record(r) for r in _finished_runs(session, sweep_id)]
-    rows = tables.aggregate_table(records, table, view, score)  # type: ignore[arg-type]
+    rows = tables.aggregate_table(records, table, view, score, budget)  # type: ignore[arg-type]
     sources: dict[str, set[str]] = {}
     for row in rows:
         sources.setdefault(row["dataset"], set()).update(row.get("sources") or [])
     return clean({"table": table, "title": paper.TABLE_TITLES[table], "view": view, "score": score,
+                  "budget": budget, "budgets": tables.table_budgets(records, table),
                   "rows": rows, "verdicts": tables.verdicts(rows),
                   "sources": {d: sorted(s) for d, s in sources.items() if s}})
 

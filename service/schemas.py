@@ -184,12 +184,20 @@ class MetricPoint(BaseModel):
     value: float | None
 
 
+class BudgetChoice(BaseModel):
+    key: str = Field(description="fidelity/main steps/eval episodes, or 'unknown'")
+    runs: int
+    label: str
+
+
 class ResultsTable(BaseModel):
     table: str
     title: str
     view: str
     score: str
-    rows: list[dict[str, Any]]
+    budget: str = Field(description="'auto' (each cell: its largest budget with 2+ seeds) or a key")
+    budgets: list[BudgetChoice] = Field(description="the main budgets the table's runs have")
+    rows: list[dict[str, Any]] = Field(description="one per cell, each with its `budget`")
     verdicts: list[dict[str, Any]]
     sources: dict[str, list[str]]
 

@@ -44,6 +44,21 @@ def _build_config(args: argparse.Namespace):
     return cfg.with_overrides(overrides)
 
 
+def budget_line(cfg) -> str:
+    """What a resolved run will do, phase by phase, with the flag that changes each: the paper's
+    presets pre-train 100,000 steps before the main phase, which otherwise looks like a hang."""
+    t, e = cfg.train, cfg.eval
+    phases = []
+    if t.pretrain_steps:
+        phases.append(f"{t.pretrain_steps:,} pre-training steps (--pretrain-steps)")
+    phases.append(f"{t.steps:,} main steps (--steps)")
+    evals = (f"{e.episodes} evaluation episodes every {e.every:,} main steps and at the end "
+             "(--eval-episodes, --eval-every)" if e.episodes and e.every else
+             f"{e.episodes} evaluation episodes at the end (--eval-episodes)" if e.episodes else
+             "no evaluation (--eval-episodes)")
+    return f"{cfg.variant} on {cfg.dataset} ({cfg.fidelity} preset): {', then '.join(phases)}; {evals}"
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
@@ -54,14 +69,17 @@ def cmd_train(args: argparse.Namespace) -> int:
     except (ValueError, ValidationError, FileNotFoundError) as exc:
         print(f"condt train: invalid configuration: {exc}", file=sys.stderr)
         return 2
-    from condt.experiment import run_experiment
+    from condt.experiment import prepare, run
     from condt.tracking import tracking_uri
 
     try:
-        result, run_id = run_experiment(cfg, progress=not args.json, track=not args.no_mlflow)
+        prepared = prepare(cfg, track=not args.no_mlflow)
     except DatasetNotAvailable as exc:
         print(f"condt train: {exc}", file=sys.stderr)
         return 2
+    print(f"condt train: {budget_line(prepared.config)}", file=sys.stderr, flush=True)
+    result = run(prepared, progress=not args.json)
+    run_id = prepared.run_id
     summary = result.summary() | {"mlflow_run_id": run_id, "mlflow_tracking_uri": tracking_uri()}
     if args.json:
         print(json.dumps(summary, indent=2))

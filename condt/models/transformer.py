@@ -85,11 +85,23 @@ class CausalSelfAttention(nn.Module):
         """x (B, T, C) -> (B, T, C), or (B, Tq, C) for the query positions `queries` only
         (keys and values still cover every position)."""
         B, T, C = x.shape
+        q, k, v, mask, is_causal = self.heads(x, attn_mask, queries)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
+                                           dropout_p=self.dropout if self.training else 0.0)
+        y = y.transpose(1, 2).reshape(B, q.shape[2], C)
+        return self.resid_drop(self.c_proj(y))
+
+    def heads(self, x: torch.Tensor, attn_mask: torch.Tensor | None, queries: slice | None = None,
+              linear=F.linear):
+        """(q, k, v, mask, is_causal): the projections split into heads, (B, n_head, T, C/n_head)
+        (q only at `queries`), and the mask SDPA takes. `linear(x, w, b)` makes the projections
+        (the CPU fast path passes its own)."""
+        B, T, C = x.shape
         if queries is not None:
             w_q, w_kv = self.c_attn.weight.split([C, 2 * C])
             b_q, b_kv = self.c_attn.bias.split([C, 2 * C])
-            q = F.linear(x[:, queries], w_q, b_q)
-            k, v = F.linear(x, w_kv, b_kv).split(C, dim=2)
+            q = linear(x[:, queries], w_q, b_q)
+            k, v = linear(x, w_kv, b_kv).split(C, dim=2)
             if attn_mask is not None:
                 mask = attn_mask[..., queries, :]
             else:  # the causal rows of the chosen queries
@@ -97,18 +109,14 @@ class CausalSelfAttention(nn.Module):
                 mask = pos[None, :] <= pos[queries][:, None]
             is_causal = False
         else:
-            q, k, v = self.c_attn(x).split(C, dim=2)
+            q, k, v = linear(x, self.c_attn.weight, self.c_attn.bias).split(C, dim=2)
             mask = attn_mask
             is_causal = attn_mask is None
-        Tq = q.shape[1]
         hd = C // self.n_head
-        q = q.view(B, Tq, self.n_head, hd).transpose(1, 2)
+        q = q.view(B, q.shape[1], self.n_head, hd).transpose(1, 2)
         k = k.view(B, T, self.n_head, hd).transpose(1, 2)
         v = v.view(B, T, self.n_head, hd).transpose(1, 2)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
-                                           dropout_p=self.dropout if self.training else 0.0)
-        y = y.transpose(1, 2).reshape(B, Tq, C)
-        return self.resid_drop(self.c_proj(y))
+        return q, k, v, mask, is_causal
 
 
 class MLP(nn.Module):

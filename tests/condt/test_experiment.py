@@ -108,6 +108,19 @@ def test_cli_train_reads_the_store_and_prints_a_json_summary(stored_hopper):
     summary = json.loads(out.stdout)
     assert summary["variant"] == "dt_prod" and summary["steps"] == 10
     assert summary["eval_return_mean"] is not None
+    # the budget is said before training starts, on stderr (stdout stays one JSON object)
+    assert ("condt train: dt_prod on hopper-medium (paper preset): 10 main steps (--steps); "
+            "1 evaluation episodes every 10,000 main steps and at the end") in out.stderr
+
+
+def test_the_budget_line_names_both_phases_of_the_paper_preset_and_their_flags(hopper_small):
+    from condt.cli import budget_line
+    from condt.experiment import resolve_config
+
+    line = budget_line(resolve_config(RunConfig(variant="condt", dataset="hopper-medium"), hopper_small))
+    assert line.startswith("condt on hopper-medium (paper preset): 100,000 pre-training steps "
+                           "(--pretrain-steps), then 100,000 main steps (--steps); 100 evaluation "
+                           "episodes every 10,000 main steps")
 
 
 def test_cli_missing_dataset_names_the_ways_to_get_it():

@@ -139,3 +139,44 @@ def test_average_gains_mean_of_relative_gains():
     gym = A.average_gains(A.aggregate_table(runs, "gym"))
     assert gym == [{"table": "gym", "variant": "condt", "than": "dt", "paper_pct": 10.0, "ours_pct": 10.0,
                     "datasets_used": 2, "datasets_total": 9}]
+
+
+# -- budgets ------------------------------------------------------------------------------------
+def _b(steps, episodes=10, pretrain=0, fidelity="paper"):
+    return {"fidelity": fidelity, "steps": steps, "pretrain_steps": pretrain, "eval_episodes": episodes}
+
+
+def test_a_cell_never_averages_two_budgets_and_auto_takes_the_largest_with_two_seeds():
+    runs = [run("hopper-medium", "dt", s, [100.0 + s], budget=_b(300)) for s in range(3)]
+    runs += [run("hopper-medium", "dt", s, [900.0 + s], budget=_b(30_000)) for s in range(2)]
+    runs += [run("hopper-medium", "dt", 9, [5000.0], budget=_b(90_000))]  # one seed only
+    cell = next(r for r in A.aggregate_table(runs, "gym") if r["dataset"] == "hopper-medium"
+                and r["variant"] == "dt")
+    assert cell["n"] == 2 and cell["mean"] == 900.5 and cell["budget"]["steps"] == 30_000
+    assert cell["budget"]["fraction"] == pytest.approx(0.3) and cell["budget"]["short"]
+    assert "30,000 steps, 10 eval episodes (30 % of the paper's 100,000 steps)" == cell["budget"]["label"]
+    assert [(o["budget"]["steps"], o["n"]) for o in cell["other_budgets"]] == [(90_000, 1), (300, 3)]
+    picked = next(r for r in A.aggregate_table(runs, "gym", budget="paper/300/10")
+                  if r["dataset"] == "hopper-medium" and r["variant"] == "dt")
+    assert picked["n"] == 3 and picked["mean"] == 101.0
+    assert [b["key"] for b in A.table_budgets(runs, "gym")] == ["paper/90000/10", "paper/30000/10",
+                                                                 "paper/300/10"]
+
+
+def test_cells_of_different_budgets_are_not_compared_and_short_budgets_are_named():
+    runs = [run("hopper-medium", "dt", s, [100.0 + s], budget=_b(300)) for s in range(3)]
+    runs += [run("hopper-medium", "condt", s, [500.0 + s], budget=_b(3000, pretrain=100)) for s in range(3)]
+    rows = A.aggregate_table(runs, "gym")
+    condt = next(r for r in rows if r["dataset"] == "hopper-medium" and r["variant"] == "condt")
+    assert condt["p_vs_dt"] is None and condt["budget"]["pretrain_steps"] == 100
+    v = next(v for v in A.verdicts(rows) if v["dataset"] == "hopper-medium" and v["than"] == "dt"
+             and v["better"] == "condt")
+    assert v["verdict"] == "inconclusive" and not v["same_budget"] and "different budgets" in v["text"]
+    # same main budget (ConDT's pre-training apart): compared, and the verdict says "short budget"
+    runs += [run("hopper-medium", "dt", s, [100.0 + s], budget=_b(3000)) for s in range(3)]
+    rows = A.aggregate_table(runs, "gym")
+    v = next(v for v in A.verdicts(rows) if v["dataset"] == "hopper-medium" and v["than"] == "dt"
+             and v["better"] == "condt")
+    assert v["verdict"] == "reproduced" and v["short_budget"] and "short budget (1.6 % of" in v["text"]
+    assert A.paper_protocol("hopper-medium", "condt") == (200_000, 100)
+    assert A.paper_protocol("hopper-medium", "dt") == (100_000, 100)

@@ -50,6 +50,8 @@ class FakeQueries:
                         "eval_history": [800.0 + 100 * seed + 300 * (variant == "condt"), 900.0 + 50 * seed
                                          + 350 * (variant == "condt")] if done else [],
                         "time/total_seconds": 60.0 * (1.3 if variant == "condt" else 1.0) + seed,
+                        "budget": {"fidelity": "paper", "steps": 500, "pretrain_steps": 0,
+                                   "eval_episodes": 5},
                     }
         self.metrics = {r: {"loss/dt": _history(11, 1.0, 0.2, 0.02, rng),
                             "loss/contrastive": (_history(11, 4.0, 2.5, 0.05, rng)
@@ -85,7 +87,7 @@ class FakeQueries:
                 "progress": sum(r["progress"] for r in runs) / len(runs), "n_runs": len(runs)}
 
     def _run_row(self, r: dict) -> dict:
-        return {k: v for k, v in r.items() if k not in ("eval_history", "time/total_seconds")}
+        return {k: v for k, v in r.items() if k not in ("eval_history", "time/total_seconds", "budget")}
 
     def list_sweeps(self, session):
         return [self._sweep_row(i) for i in sorted({r["sweep_id"] for r in self.runs.values()}, reverse=True)]
@@ -126,9 +128,9 @@ class FakeQueries:
         return self._run_row(self.runs[run_id])
 
     # -- tables and figures ----------------------------------------------------------------
-    def results_table(self, session, table, view="last", score="return"):
+    def results_table(self, session, table, view="last", score="return", budget="auto"):
         records = [r for r in self.runs.values() if r["status"] == "succeeded"]
-        rows = tables.aggregate_table(records, table, view, score)
+        rows = tables.aggregate_table(records, table, view, score, budget)
         from condt import paper
 
         sources: dict[str, list[str]] = {}
@@ -137,7 +139,7 @@ class FakeQueries:
             if r["dataset_source"] not in sources[r["dataset"]]:
                 sources[r["dataset"]].append(r["dataset_source"])
         return {"table": table, "title": paper.TABLE_TITLES[table], "view": view, "score": score,
-                "rows": rows,
+                "rows": rows, "budget": budget, "budgets": tables.table_budgets(records, table),
                 "verdicts": tables.verdicts(rows) if table != "overhead" else [], "sources": sources}
 
     def similarity_curves(self, session, dataset=None):

@@ -112,3 +112,32 @@ def test_run_page_has_config_provenance_and_figures(client):
     assert "train.steps" in html and "generated:ars-seed0" in html
     figs = client.get("/runs/4/figures").json()
     assert set(figs) == {"fig-eval", "fig-loss", "fig-sim-pos", "fig-sim-neg", "fig-tsne"}
+
+
+def test_a_table_with_runs_of_two_budgets_shows_them_apart_each_labelled():
+    fake = FakeQueries()
+    longer = {"fidelity": "paper", "steps": 3000, "pretrain_steps": 0, "eval_episodes": 10}
+    for i, (variant, seed, score) in enumerate([("dt", 0, 2000.0), ("dt", 1, 2100.0), ("condt", 0, 2500.0)]):
+        rid = 100 + i
+        fake.runs[rid] = {**fake.runs[1], "id": rid, "variant": variant, "seed": seed, "budget": longer,
+                          "eval_history": [score]}
+    app = FastAPI()
+    app.include_router(routes.router)
+    app.dependency_overrides[routes.get_session] = lambda: None
+    with pytest.MonkeyPatch.context() as mp, TestClient(app) as c:
+        mp.setattr(routes, "sweeps", fake)
+        mp.setattr(routes, "results", fake)
+        html = c.get("/results/gym").text
+        # auto: DT's cell takes the longer budget (2 seeds), ConDT's the short one (3 seeds vs 1)
+        dt = re.search(r'data-variant="dt">(.*?)</td>', html, re.S).group(1)
+        condt = re.search(r'data-variant="condt">(.*?)</td>', html, re.S).group(1)
+        assert "3,000 steps, 10 eval episodes" in dt and "n = 2" in dt and "also 3 at 500 steps" in dt
+        assert "500 steps, 5 eval episodes" in condt and "n = 3" in condt and "also 1 at 3,000 steps" in condt
+        assert "of the paper&#39;s 100,000 steps" in dt or "of the paper's 100,000 steps" in dt
+        assert "different budgets" in html  # the hopper-medium claim is not tested across budgets
+        # the view control picks one budget for every cell
+        assert 'href="?view=last&amp;score=return&amp;budget=paper/3000/10"' in html
+        one = c.get("/results/gym?budget=paper/3000/10").text
+        condt = re.search(r'data-variant="condt">(.*?)</td>', one, re.S).group(1)
+        assert "n = 1" in condt and "3,000 steps" in condt
+        assert c.get("/results/gym?budget=nonsense").status_code == 200  # falls back to auto

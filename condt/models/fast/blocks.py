@@ -105,26 +105,8 @@ def attention(attn: CausalSelfAttention, x: torch.Tensor, attn_mask: torch.Tenso
     """`CausalSelfAttention.forward` on CPU. `resid_dropout=False` leaves the output's dropout to
     the caller (the fused residual joint)."""
     B, T, C = x.shape
-    if queries is not None:
-        w_q, w_kv = attn.c_attn.weight.split([C, 2 * C])
-        b_q, b_kv = attn.c_attn.bias.split([C, 2 * C])
-        q = linear(x[:, queries], w_q, b_q)
-        k, v = linear(x, w_kv, b_kv).split(C, dim=2)
-        if attn_mask is not None:
-            mask = attn_mask[..., queries, :]
-        else:  # the causal rows of the chosen queries
-            pos = torch.arange(T, device=x.device)
-            mask = pos[None, :] <= pos[queries][:, None]
-        is_causal = False
-    else:
-        q, k, v = linear(x, attn.c_attn.weight, attn.c_attn.bias).split(C, dim=2)
-        mask = attn_mask
-        is_causal = attn_mask is None
-    Tq = q.shape[1]
-    hd = C // attn.n_head
-    q = q.view(B, Tq, attn.n_head, hd).transpose(1, 2)
-    k = k.view(B, T, attn.n_head, hd).transpose(1, 2)
-    v = v.view(B, T, attn.n_head, hd).transpose(1, 2)
+    q, k, v, mask, is_causal = attn.heads(x, attn_mask, queries, linear=linear)
+    Tq = q.shape[2]
     if manual_attention(attn.training, attn.dropout):
         y = attention_with_dropout(q, k, v, mask, attn.dropout)
     else:

@@ -1,12 +1,14 @@
-"""/api/results/{table}: the paper's tables with ours beside them; the figures' data; datasets."""
+"""/api/results/{table}: the paper's tables with ours beside them (JSON, or a CSV / Markdown / LaTeX
+file with `format`); the figures' data; datasets."""
 
 from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query
+from fastapi.responses import Response
 
-from service import results
+from service import exports, results
 from service.api.deps import SessionDep
 from service.schemas import ResultsTable
 
@@ -14,17 +16,32 @@ router = APIRouter(tags=["results"])
 Table = Literal["gym", "atari", "adroit", "overhead"]
 View = Literal["last", "best", "avg_last_3"]
 Score = Literal["return", "normalized"]
+Format = Literal["json", "csv", "md", "tex"]
 DatasetFilter = Annotated[str | None, Query(max_length=64, description="only this dataset")]
+FILES = {exports.MEDIA_TYPES[f]: {"schema": {"type": "string"}} for f in exports.FORMATS}
+EXPORTS = {200: {"description": "The table: JSON, or with `format` a file (Content-Disposition: attachment) "
+                 "of one line per cell and a provenance footer", "content": FILES}}
 
 
-@router.get("/results/{table}", response_model=ResultsTable,
+@router.get("/results/{table}", response_model=ResultsTable, responses=EXPORTS,
             summary="Table 1 (gym), 2 (atari), 3 (adroit) or 7 (overhead): ours vs the paper")
 def paper_table(table: Table, session: SessionDep,
                 view: Annotated[View, Query(description="which evaluation of each seed counts")] = "last",
                 score: Annotated[Score, Query(description="raw return or D4RL-normalised score")] = "return",
                 sweep_id: Annotated[int | None, Query(ge=1, le=2**31 - 1,
-                                                      description="only this sweep's runs")] = None) -> dict:
-    return results.results_table(session, table, view, score, sweep_id=sweep_id)
+                                                      description="only this sweep's runs")] = None,
+                budget: Annotated[str, Query(max_length=64, pattern=r"^(auto|unknown|[a-z]+/\d+/\d+)$",
+                                             description="'auto' or a key of `budgets`")] = "auto",
+                fmt: Annotated[Format, Query(alias="format", description=(
+                    "json (the default), or a file: csv (exact numbers), md or tex (rounded), "
+                    "one line per cell with its budget and a provenance footer"))] = "json",
+                ) -> dict | Response:
+    result = results.results_table(session, table, view, score, sweep_id=sweep_id, budget=budget)
+    if fmt == "json":
+        return result
+    body, media_type, filename = exports.render(result, fmt, exports.export_provenance(sweep_id))
+    return Response(body, media_type=media_type,
+                    headers={"Content-Disposition": f"attachment; filename={filename}"})
 
 
 @router.get("/figures/similarity", response_model=list[dict[str, Any]],
