@@ -166,15 +166,20 @@ def check_md(text: str, result: dict) -> None:
             if head in col:
                 assert_rounded(_readable(cells[col[head]]), want.get(key), f"{what} {key}")
         assert _readable(cells[col["n"]]) == want["n"]
-        budget = want["budget"] or {}
-        for key, head in (("steps", "Main steps"), ("pretrain_steps", "Pre-training steps"),
-                          ("eval_episodes", "Eval episodes")):
-            assert _readable(cells[col[head]]) == budget.get(key), f"{what} {key}"
-        share = _readable(cells[col["Share of the paper's steps"]])
-        assert_rounded(None if share is None else share / 100, budget.get("fraction"), f"{what} fraction")
+        check_budget(cells, col, want, what)
         sources = cells[col["Data sources"]]
         assert (sources.split("; ") if sources != "–" else []) == want["sources"]
     assert verdicts == [v["text"] for v in result["verdicts"]]
+
+
+def check_budget(cells: list[str], col: dict[str, int], want: dict, what: str) -> None:
+    """A rendered row's budget columns (md and tex) against the API row's budget."""
+    budget = want["budget"] or {}
+    for key, head in (("steps", "Main steps"), ("pretrain_steps", "Pre-training steps"),
+                      ("eval_episodes", "Eval episodes")):
+        assert _readable(cells[col[head]]) == budget.get(key), f"{what} {key}"
+    share = _readable(cells[col["Share of the paper's steps"]])
+    assert_rounded(None if share is None else share / 100, budget.get("fraction"), f"{what} fraction")
 
 
 def check_tex(text: str, result: dict) -> None:
@@ -195,12 +200,7 @@ def check_tex(text: str, result: dict) -> None:
             assert_rounded(_tex_pair(cells[col[r"Paper \% over DT"]])[0], want["paper_gain_pct"],
                            f"{what} paper gain")
         assert _readable(cells[col["$n$"]]) == want["n"]
-        budget = want["budget"] or {}
-        for key, head in (("steps", "Main steps"), ("pretrain_steps", "Pre-training steps"),
-                          ("eval_episodes", "Eval episodes")):
-            assert _readable(cells[col[head]]) == budget.get(key), f"{what} {key}"
-        share = _readable(cells[col["Share of the paper's steps"]])
-        assert_rounded(None if share is None else share / 100, budget.get("fraction"), f"{what} fraction")
+        check_budget(cells, col, want, what)
         sources = cells[col["Data sources"]]
         assert ([_unescape_tex(s) for s in sources.split("; ")] if sources != "--" else []) == want["sources"]
 
