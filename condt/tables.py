@@ -23,6 +23,7 @@ floats) and optionally ``normalized_history``, ``time/total_seconds`` (or ``tota
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -162,6 +163,7 @@ def _size(key: str) -> tuple[int, int, int]:
     return (int(steps) + int(pretrain), int(episodes), int(pretrain))
 
 
+@functools.lru_cache(maxsize=None)
 def paper_protocol(dataset: str, variant: str) -> tuple[int, int] | None:
     """(training steps, evaluation episodes) of the paper's protocol for this cell: Tables 5-6
     and App. 3 as the paper preset resolves them (Atari at DQN-replay's 500k transitions)."""

@@ -128,8 +128,9 @@ def _run_config(run: dict[str, Any]) -> RunConfig:
     return RunConfig.model_validate(run.get("config") or {})
 
 
-def _run_figures(run: dict[str, Any], metrics: dict[str, list[dict]], export: dict | None) -> list[dict]:
-    cfg = _run_config(run)
+def _run_figures(run: dict[str, Any], metrics: dict[str, list[dict]], export: dict | None,
+                 cfg: RunConfig | None = None) -> list[dict]:
+    cfg = cfg or _run_config(run)
     curve = figures.run_similarity_curve(run, metrics, cfg.contrastive.loss)
     shade = lambda fig: figures.mark_pretraining(fig, cfg.train.pretrain_steps)  # noqa: E731
     out = [_figure(figures.eval_figure(metrics), "fig-eval", "evaluation return over training steps"),
@@ -154,12 +155,13 @@ def run_page(request: Request, run_id: int, session=Session) -> HTMLResponse:
         return _not_found(request, f"run {run_id}")
     metrics = results.run_metrics(session, run_id)
     export = results.run_embedding_export(session, run_id)
+    cfg = _run_config(run)
     config = run.get("config") or {}
     sections = {"run": {k: v for k, v in config.items() if not isinstance(v, dict)},
                 **{k: v for k, v in config.items() if isinstance(v, dict)}}
     return _page(request, "run.html", run=run, nav="sweeps", export=export,
-                 figures=_run_figures(run, metrics, export), config_sections=sections,
-                 tracking_uri=tracking_uri(), asked_bc=_run_config(run).contrastive.batch_size,
+                 figures=_run_figures(run, metrics, export, cfg), config_sections=sections,
+                 tracking_uri=tracking_uri(), asked_bc=cfg.contrastive.batch_size,
                  config_json=json.dumps(config, indent=2), source=tables.describe_source(
                      run.get("dataset_source") or ""), contrastive=is_contrastive(run["variant"]))
 

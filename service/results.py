@@ -61,8 +61,10 @@ def run_record(run: Run) -> dict[str, Any]:
             "eval_history": run.eval_history or [], "normalized_history": run.normalized_history or [],
             "dataset_source": run.dataset_source, "time/total_seconds": run.total_seconds,
             "pretrain_steps": pretrain, "run_id": run.id,
-            "budget": {"fidelity": cfg.fidelity, "steps": cfg.train.steps, "pretrain_steps": pretrain,
-                       "eval_episodes": cfg.eval.episodes}}
+            # a run stored unresolved (by an older version) has no budget to tell: "unknown"
+            "budget": None if cfg.unresolved() else {
+                "fidelity": cfg.fidelity, "steps": cfg.train.steps, "pretrain_steps": pretrain,
+                "eval_episodes": cfg.eval.episodes}}
 
 
 def results_table(session: Session, table: str, view: str = "last", score: str = "return", *,

@@ -36,7 +36,8 @@ def test_empty_service_still_shows_every_table_of_the_paper(client):
     assert "No run has exported" in client.get("/figures/tsne").text
 
 
-def test_a_submitted_sweep_shows_on_every_page_of_its_own(client):
+def test_a_submitted_sweep_shows_on_every_page_of_its_own(client, stored_hopper):
+    """Its runs are queued because their dataset is there (a missing one fails at submission)."""
     r = client.post("/api/sweeps", json={"name": "pages", "variants": ["dt", "condt"],
                                          "datasets": ["hopper-medium"], "seeds": [0, 1]})
     assert r.status_code == 201, r.text

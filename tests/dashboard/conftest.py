@@ -1,0 +1,1 @@
+from service_testing import stored_hopper  # noqa: F401  (fixtures)
