@@ -120,6 +120,33 @@ class SweepCreated(BaseModel):
     runs: list[RunBrief]
 
 
+class RunEstimate(BaseModel):
+    variant: str
+    dataset: str
+    seed: int
+    total_steps: int
+    seconds: float
+    parts: dict[str, float] = Field(description="seconds by phase: start, pretrain, main, eval, probes")
+
+
+class SweepEstimate(BaseModel):
+    """The answer of a dry run: what the sweep would cost here, nothing stored."""
+
+    runs: int
+    runnable: int = Field(description="runs whose dataset is on this machine")
+    total_steps: int = Field(description="gradient steps of all runs, pre-training included")
+    eval_episodes: int
+    slots: int = Field(description="runs the cluster trains at once")
+    measuring: bool = Field(description="this machine's step rates for some kind of run are being "
+                            "measured (once, under a minute): ask again for the wall time")
+    wall_seconds: float | None = Field(description="the sweep alone on an idle cluster")
+    cpu_hours: float | None
+    queued_ahead: int = Field(description="runs of other sweeps queued or running now")
+    machine: str
+    per_run: list[RunEstimate]
+    problems: list[str]
+
+
 class StatusCounts(BaseModel):
     queued: int = 0
     running: int = 0

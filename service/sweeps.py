@@ -207,7 +207,7 @@ def run_config(payload: SweepCreate, variant: str, dataset: str, seed: int) -> R
     return base.with_overrides(overrides)
 
 
-def _facts(dataset: str) -> DatasetFacts | str:
+def dataset_facts_or_problem(dataset: str) -> DatasetFacts | str:
     """The dataset's facts, or why it cannot be used (not available here, unreadable)."""
     try:
         return dataset_facts(dataset)
@@ -239,7 +239,7 @@ def submit_sweep(session: Session, payload: SweepCreate) -> dict[str, Any]:
     session.add(sweep)
     runs = []
     for dataset in payload.datasets:
-        facts = _facts(dataset)
+        facts = dataset_facts_or_problem(dataset)
         for variant in payload.variants:
             for seed in payload.seeds:
                 cfg = run_config(payload, variant, dataset, seed)
@@ -284,7 +284,7 @@ def retry_run(session: Session, run_id: int) -> dict[str, Any]:
                            "retried" + (" (submit a new sweep to run it again)"
                                         if run.status == "succeeded" else ""))
         if run.resolved_config is None:  # its dataset was missing: perhaps it is here now
-            facts = _facts(run.dataset)
+            facts = dataset_facts_or_problem(run.dataset)
             if isinstance(facts, str):
                 raise Conflict(f"run {run_id} cannot start: {facts}")
             resolve_run(run, RunConfig.model_validate(run.config), facts)

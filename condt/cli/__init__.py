@@ -1,8 +1,9 @@
-"""The `condt` command: train, data, presets, serve, demo.
+"""The `condt` command: train, data, presets, serve, demo, sweep.
 
 Composition root of the command line: it wires the core's entry points to argparse and imports
 the heavy modules lazily so `condt --help` is instant. `condt data ...` lives in `condt.cli.data`,
-`condt demo` (and its HTTP client of the service) in `condt.cli.demo`. This package is the only
+`condt demo` in `condt.cli.demo`, `condt sweep ...` (a client of the REST API, through
+`condt.cli.http`) in `condt.cli.sweep`. This package is the only
 part of `condt` that imports `service`, and only inside the command functions.
 """
 
@@ -163,8 +164,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_command("condt.cli.demo", "cmd_demo"))
 
     from condt.cli.data import add_data_commands
+    from condt.cli.sweep import add_sweep_commands
 
     add_data_commands(sub)
+    add_sweep_commands(sub)
     return parser
 
 

@@ -9,16 +9,14 @@ The service is imported inside `run_demo` only, so the CLI's help does not load 
 
 from __future__ import annotations
 
-import json
 import socket
 import sys
 import threading
 import time
-import urllib.error
-import urllib.request
 from argparse import Namespace
 from typing import Any
 
+from condt.cli.http import ServiceError, request
 from condt.config import VARIANTS
 
 DEMO_NAME = "demo: the five variants on hopper-medium"
@@ -37,13 +35,7 @@ def demo_config(steps: int) -> dict[str, Any]:
 
 def _request(base: str, method: str, path: str, body: dict[str, Any] | None = None,
              token: str | None = None) -> Any:
-    data = None if body is None else json.dumps(body).encode()
-    req = urllib.request.Request(base + path, data=data, method=method,
-                                 headers={"Content-Type": "application/json"})
-    if token:
-        req.add_header("Authorization", f"Bearer {token}")
-    with urllib.request.urlopen(req, timeout=30) as resp:
-        return json.loads(resp.read())
+    return request(base, method, path, body, token)
 
 
 def _wait_until_up(base: str, server, timeout: float = 60.0) -> bool:
@@ -54,7 +46,7 @@ def _wait_until_up(base: str, server, timeout: float = 60.0) -> bool:
         try:
             _request(base, "GET", "/api/health")
             return True
-        except (urllib.error.URLError, ConnectionError, OSError):
+        except ServiceError:
             time.sleep(0.3)
     return False
 
@@ -88,7 +80,7 @@ def _drive(base: str, server, steps: int, seeds: list[int], token: str | None) -
     while not server.should_exit:
         try:
             detail = _request(base, "GET", f"/api/sweeps/{sweep['id']}")
-        except (urllib.error.URLError, OSError):
+        except ServiceError:
             time.sleep(2)
             continue
         counts = detail["counts"]

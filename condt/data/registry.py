@@ -226,10 +226,16 @@ class DatasetFacts:
     num_transitions: int
     max_episode_length: int
     source: str
+    num_episodes: int = 0  # 0: not known
+
+    @property
+    def mean_episode_length(self) -> float:
+        return self.num_transitions / self.num_episodes if self.num_episodes else self.max_episode_length
 
     @classmethod
     def of(cls, ds: OfflineDataset) -> DatasetFacts:
-        return cls(ds.name, ds.num_transitions, int(ds.episode_lengths.max()), ds.source)
+        return cls(ds.name, ds.num_transitions, int(ds.episode_lengths.max()), ds.source,
+                   len(ds.episode_lengths))
 
 
 def dataset_facts(name: str) -> DatasetFacts:
@@ -243,7 +249,7 @@ def dataset_facts(name: str) -> DatasetFacts:
         keep = mix_selection({p: len(x) for (p, _), x in zip(ADROIT_MIX, lengths, strict=True)})
         lengths = [x[keep[p]] for (p, _), x in zip(ADROIT_MIX, lengths, strict=True)]
     every = np.concatenate(lengths)
-    return DatasetFacts(name, int(every.sum()), int(every.max()), source_tag(res))
+    return DatasetFacts(name, int(every.sum()), int(every.max()), source_tag(res), len(every))
 
 
 # -- listing -----------------------------------------------------------------------------------

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Path, Request, Response
+from fastapi import APIRouter, HTTPException, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
 
-from service import sweeps
+from service import estimate, sweeps
 from service.api.deps import SessionDep, TokenDep
-from service.schemas import Problem, SweepCreate, SweepCreated, SweepDetail, SweepRow
+from service.schemas import Problem, SweepCreate, SweepCreated, SweepDetail, SweepEstimate, SweepRow
 
 router = APIRouter(prefix="/sweeps", tags=["sweeps"])
 SweepId = Annotated[int, Path(ge=1, le=2**31 - 1, description="a sweep id")]
@@ -18,9 +19,18 @@ AUTH = {401: {"model": Problem, "description": "a bearer token is required (COND
 
 
 @router.post("", status_code=201, response_model=SweepCreated, dependencies=[TokenDep],
-             responses=AUTH | {400: {"model": Problem, "description": "the body is not valid JSON"}},
-             summary="Submit a grid of variants x datasets x seeds")
-def create_sweep(payload: SweepCreate, session: SessionDep, request: Request) -> dict:
+             responses=AUTH | {400: {"model": Problem, "description": "the body is not valid JSON"},
+                               200: {"model": SweepEstimate, "description": "with dry_run: the "
+                                     "estimate (runs, steps, wall time here); nothing is stored"}},
+             summary="Submit a grid of variants x datasets x seeds (or, with dry_run, price it)")
+def create_sweep(payload: SweepCreate, session: SessionDep, request: Request,
+                 dry_run: Annotated[bool, Query(description="estimate only: runs, total steps and "
+                                                "the wall time on this cluster")] = False):
+    if dry_run:
+        scheduler = request.app.state.scheduler
+        cluster = (scheduler.status() or {}).get("ray") if scheduler is not None else None
+        body = SweepEstimate.model_validate(estimate.estimate_sweep(session, payload, cluster))
+        return JSONResponse(body.model_dump(mode="json"))
     request.app.state.status_cache.clear()
     return sweeps.submit_sweep(session, payload)
 

@@ -1,0 +1,188 @@
+"""`condt sweep submit FILE` and `condt sweep status ID`: a small client of the REST API.
+
+A sweep file is exactly the body of `POST /api/sweeps` (the repo's `sweeps/*.json` are examples).
+`submit` asks the service for a dry run first and prints its estimate (runs, steps, wall time on
+the connected cluster), then submits; with `--wait` it follows the sweep with a progress bar until
+every run has ended. Ctrl-C stops the waiting, never the sweep. Exit codes: 0 submitted (with
+`--wait`: every run succeeded), 1 some run failed or was cancelled, 2 bad input or no service.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from condt.cli.http import DEFAULT_URL, ServiceError, request
+
+TERMINAL = ("succeeded", "failed", "cancelled")
+
+
+def _err(msg: str) -> int:
+    print(f"condt sweep: {msg}", file=sys.stderr)
+    return 2
+
+
+def read_sweep_file(path: str) -> dict[str, Any]:
+    """The payload in `path`; ValueError saying what is wrong with the file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{path}: no such file (the repo's sweep files are in sweeps/)")
+    try:
+        body = json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON: {exc}") from None
+    if not isinstance(body, dict):
+        raise ValueError(f"{path}: a sweep file holds one JSON object (the body of POST /api/sweeps), "
+                         f"not a {type(body).__name__}")
+    return body
+
+
+def _duration(seconds: float | None) -> str:
+    if seconds is None:
+        return "unknown"
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def describe_estimate(est: dict[str, Any]) -> str:
+    """The dry run's answer in a few lines."""
+    lines = [f"{est['runs']} runs ({est['runnable']} can start), {est['total_steps']:,} gradient steps, "
+             f"{est['eval_episodes']:,} evaluation episodes"]
+    if est.get("measuring"):
+        lines.append("wall time: not known yet - the service is measuring this machine's step rates "
+                     "(once per machine, under a minute); ask again shortly")
+    else:
+        lines.append(f"estimated wall time: {_duration(est['wall_seconds'])} on {est['slots']} "
+                     f"parallel slot{'s' if est['slots'] != 1 else ''} "
+                     f"({est['cpu_hours']:.1f} CPU-hours of training and evaluation)")
+    if est.get("queued_ahead"):
+        lines.append(f"{est['queued_ahead']} runs of other sweeps are queued or running ahead of it")
+    for problem in est.get("problems", []):
+        lines.append(f"warning: {problem}")
+    return "\n".join(lines)
+
+
+def _status_line(detail: dict[str, Any]) -> str:
+    counts = ", ".join(f"{n} {k}" for k, n in detail["counts"].items() if n)
+    return f"sweep {detail['id']} {detail['status']} {100 * detail['progress']:.0f}% ({counts})"
+
+
+def wait_for(base: str, sweep_id: int, poll_s: float = 5.0, progress: bool = True) -> dict[str, Any]:
+    """Follow the sweep until every run has ended; a progress bar over its runs on stderr."""
+    from tqdm import tqdm
+
+    detail = request(base, "GET", f"/api/sweeps/{sweep_id}")
+    bar = tqdm(total=detail["n_runs"], desc=f"sweep {sweep_id}", unit="run", disable=not progress,
+               dynamic_ncols=True,
+               bar_format="{l_bar}{bar}| {n:.1f}/{total} runs [{elapsed}<{remaining}]{postfix}")
+    try:
+        while True:
+            bar.n = round(detail["progress"] * detail["n_runs"], 2)
+            bar.set_postfix_str(", ".join(f"{n} {k}" for k, n in detail["counts"].items() if n))
+            bar.refresh()
+            if detail["status"] in TERMINAL:
+                return detail
+            time.sleep(poll_s)
+            try:
+                detail = request(base, "GET", f"/api/sweeps/{sweep_id}")
+            except ServiceError as exc:  # a restarting controller: keep waiting
+                bar.write(f"condt sweep: {exc}; retrying")
+    finally:
+        bar.close()
+
+
+def _outcome(detail: dict[str, Any], base: str) -> int:
+    print(_status_line(detail))
+    for run in detail.get("runs", []):
+        if run["status"] in ("failed", "cancelled"):
+            print(f"  run {run['id']} {run['variant']} {run['dataset']} seed {run['seed']}: "
+                  f"{run['status']}{': ' + run['error'] if run['error'] else ''}")
+    print(f"results: {base}/results/{{gym,atari,adroit}}?sweep_id={detail['id']}")
+    return 0 if detail["status"] == "succeeded" else 1
+
+
+def cmd_submit(args: argparse.Namespace) -> int:
+    try:
+        payload = read_sweep_file(args.file)
+    except ValueError as exc:
+        return _err(str(exc))
+    base, token = args.url, args.token
+    try:
+        est = request(base, "POST", "/api/sweeps?dry_run=true", payload, token)
+        print(describe_estimate(est), flush=True)
+        if args.dry_run:
+            return 0
+        if not args.yes and sys.stdin.isatty():
+            if input("submit it? [y/N] ").strip().lower() not in ("y", "yes"):
+                print("not submitted")
+                return 0
+        created = request(base, "POST", "/api/sweeps", payload, token)
+        print(f"submitted sweep {created['id']} ({created['name']}): {len(created['runs'])} runs\n"
+              f"  {base}/sweeps/{created['id']}", flush=True)
+        if not args.wait:
+            return 0
+        try:
+            detail = wait_for(base, created["id"], progress=not args.quiet)
+        except KeyboardInterrupt:
+            print(f"\nstopped waiting; the sweep goes on (condt sweep status {created['id']})")
+            return 0
+        return _outcome(detail, base)
+    except ServiceError as exc:
+        return _err(str(exc))
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    base = args.url
+    try:
+        detail = request(base, "GET", f"/api/sweeps/{args.id}")
+        if args.wait and detail["status"] not in TERMINAL:
+            detail = wait_for(base, args.id, progress=not args.quiet)
+    except ServiceError as exc:
+        return _err(str(exc))
+    except KeyboardInterrupt:
+        return 0
+    if args.json:
+        print(json.dumps(detail, indent=2))
+        return 0 if detail["status"] == "succeeded" else 1
+    print(f"{detail['name']}  ({detail['fidelity']} presets)")
+    print(f"{'run':>6} {'variant':<14} {'dataset':<26} {'seed':>4} {'status':<10} {'progress':>8}  error")
+    for run in detail["runs"]:
+        print(f"{run['id']:>6} {run['variant']:<14} {run['dataset']:<26} {run['seed']:>4} "
+              f"{run['status']:<10} {100 * run['progress']:>7.0f}%  {(run['error'] or '')[:60]}")
+    return _outcome(detail, base)
+
+
+def add_sweep_commands(subparsers: Any) -> None:
+    """Register ``sweep submit|status`` on the main CLI's subparsers."""
+    sweep = subparsers.add_parser("sweep", help="submit a sweep file to a running service, follow it")
+    sub = sweep.add_subparsers(dest="sweep_command", required=True)
+    url = os.environ.get("CONDT_URL", DEFAULT_URL)
+
+    def common(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--url", default=url, help="the service (default: $CONDT_URL or %(default)s)")
+        p.add_argument("--quiet", action="store_true", help="no progress bar while waiting")
+
+    p = sub.add_parser("submit", help="estimate, then submit a sweep file (the body of POST /api/sweeps)")
+    p.add_argument("file", metavar="FILE", help="e.g. sweeps/table1-hopper-short.json")
+    common(p)
+    p.add_argument("--token", default=os.environ.get("CONDT_API_TOKEN"),
+                   help="the service's CONDT_API_TOKEN (default: that variable)")
+    p.add_argument("--wait", action="store_true", help="follow the sweep until every run has ended")
+    p.add_argument("--yes", action="store_true", help="do not ask before submitting")
+    p.add_argument("--dry-run", action="store_true", help="print the estimate only")
+    p.set_defaults(func=cmd_submit)
+
+    p = sub.add_parser("status", help="a sweep's runs and their state")
+    p.add_argument("id", type=int, metavar="ID")
+    common(p)
+    p.add_argument("--wait", action="store_true", help="follow it until every run has ended")
+    p.add_argument("--json", action="store_true", help="the API's sweep object")
+    p.set_defaults(func=cmd_status)

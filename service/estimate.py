@@ -1,0 +1,263 @@
+"""What a sweep will cost before it is submitted: `POST /api/sweeps?dry_run=true` and the form's
+"Estimate cost".
+
+Every run is resolved as at submission (`service.sweeps`), priced with this machine's measured
+rates (`condt.throughput`: seconds per pre-training step, main step, evaluation step, probe, and
+the load) and laid out on the cluster's parallel slots in submission order, as the scheduler
+starts them. Rates are measured once per kind of run and machine, by a child process that runs the
+real trainer for a few steps, and kept in ``$CONDT_HOME/step_rates.json``; a dry run that needs a
+kind not measured yet starts the measurement and answers ``measuring: true`` with the counts only.
+The estimate is for the sweep alone on an idle cluster; runs already queued say how many wait
+ahead of it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from condt.config import RunConfig
+from condt.data.registry import DatasetFacts
+from condt.experiment import resolve_config
+from condt.paths import condt_home
+from condt.throughput import Rates, predict, rate_key
+from service.core.config import get_settings
+from service.models import ACTIVE_STATUSES, Run
+from service.schemas import SweepCreate
+from service.sweeps import dataset_facts_or_problem, run_config
+from service.transitions import needs
+
+log = logging.getLogger(__name__)
+# a trial's own start on top of the measured load: the Ray actor's process and imports, and its
+# MLflow run (measured 5-10 s per run on this machine kind, docs/reproduction.md)
+ACTOR_START_S = 8.0
+MEASURE_TIMEOUT_S = 600.0
+
+
+def machine() -> str:
+    """The key the rates are kept under: they hold for this host, CPU count and torch build."""
+    import platform
+
+    try:
+        torch = metadata.version("torch")
+    except metadata.PackageNotFoundError:
+        torch = "none"
+    return f"{platform.node()}/{os.cpu_count()}cpu/{platform.machine()}/torch-{torch}"
+
+
+class RateBook:
+    """The measured rates of this machine, on disk, and the one measurement in progress."""
+
+    def __init__(self, path: Path | None = None) -> None:
+        self.path = path or condt_home() / "step_rates.json"
+        self._lock = threading.Lock()
+        self._pending: set[str] = set()
+        self.errors: dict[str, str] = {}
+
+    def _read(self) -> dict[str, Any]:
+        try:
+            return json.loads(self.path.read_text())
+        except (FileNotFoundError, ValueError):
+            return {}
+
+    def get(self, key: str) -> Rates | None:
+        entry = self._read().get(machine(), {}).get(key)
+        try:
+            return None if entry is None else Rates.from_json(entry)
+        except (KeyError, TypeError):
+            return None  # written by an older version: measured again
+
+    def _store(self, key: str, rates: dict[str, Any]) -> None:
+        with self._lock:
+            data = self._read()
+            data.setdefault(machine(), {})[key] = rates
+            tmp = self.path.with_suffix(".tmp")
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
+            tmp.replace(self.path)
+
+    def pending(self, keys: set[str]) -> bool:
+        with self._lock:
+            return bool(keys & self._pending)
+
+    def measure(self, configs: dict[str, tuple[RunConfig, int]]) -> None:
+        """Start measuring the kinds in `configs` ({key: (resolved config, threads)}) that are
+        neither stored nor being measured; returns at once."""
+        with self._lock:
+            todo = {k: v for k, v in configs.items() if k not in self._pending and k not in self.errors}
+            self._pending |= set(todo)
+        if todo:
+            threading.Thread(target=self._measure, args=(todo,), daemon=True,
+                             name="condt-measure-rates").start()
+
+    def _measure(self, todo: dict[str, tuple[RunConfig, int]]) -> None:
+        by_threads: dict[int, list[tuple[str, RunConfig]]] = {}
+        for key, (cfg, threads) in todo.items():
+            by_threads.setdefault(threads, []).append((key, cfg))
+        try:
+            for threads, items in by_threads.items():
+                self._run_child(threads, sorted(items, key=lambda kv: kv[1].dataset))
+        finally:
+            with self._lock:
+                self._pending -= set(todo)
+
+    def _run_child(self, threads: int, items: list[tuple[str, RunConfig]]) -> None:
+        with tempfile.TemporaryDirectory(prefix="condt-rates-") as tmp:
+            files = []
+            for i, (_, cfg) in enumerate(items):
+                path = Path(tmp) / f"{i}.json"
+                path.write_text(cfg.model_dump_json())
+                files.append(str(path))
+            env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+            try:
+                proc = subprocess.run(
+                    [sys.executable, "-m", "condt.throughput", "--threads", str(threads), *files],
+                    capture_output=True, text=True, timeout=MEASURE_TIMEOUT_S, env=env, check=False)
+            except subprocess.TimeoutExpired:
+                for key, _ in items:
+                    self.errors[key] = f"measuring took over {MEASURE_TIMEOUT_S:.0f} s"
+                return
+        seen = set()
+        for line in proc.stdout.splitlines():
+            try:
+                row = json.loads(line)
+            except ValueError:
+                continue
+            seen.add(row.get("key"))
+            if "rates" in row:
+                self._store(row["key"], row["rates"])
+            else:
+                self.errors[row.get("key", "?")] = row.get("error", "unknown error")
+        for key, _ in items:
+            if key not in seen:
+                self.errors[key] = (f"the measurement exited with code {proc.returncode}: "
+                                    f"{proc.stderr.strip()[-300:]}")
+
+
+_book: RateBook | None = None
+
+
+def rate_book() -> RateBook:
+    global _book
+    if _book is None or _book.path != condt_home() / "step_rates.json":
+        _book = RateBook()
+    return _book
+
+
+def assumed_facts(dataset: str) -> DatasetFacts:
+    """A missing dataset's facts as its full-size version would have them (D4RL's and DT's sizes,
+    full-length episodes): enough to price its runs."""
+    from condt.data.catalog import get_spec
+    from condt.data.generators import default_transitions
+
+    spec = get_spec(dataset)
+    n = default_transitions(spec)
+    return DatasetFacts(dataset, n, spec.max_ep_len, "not on this machine", max(n // spec.max_ep_len, 1))
+
+
+@dataclass
+class _Planned:
+    config: RunConfig
+    facts: DatasetFacts
+    threads: int
+    key: str
+    runnable: bool
+
+
+def _slots(cluster: dict[str, Any] | None, threads: int) -> tuple[int, str | None]:
+    """Parallel runs the cluster holds, and a note where it had to be guessed."""
+    cpus = ((cluster or {}).get("resources") or {}).get("CPU")
+    if cpus:
+        return max(int(cpus // max(threads, 1)), 1), None
+    settings = get_settings()
+    if settings.ray_address is None:  # the embedded Ray: all CPUs unless limited
+        cpus = settings.ray_num_cpus or os.cpu_count() or 1
+        return max(int(cpus // max(threads, 1)), 1), None
+    return 1, "the Ray cluster's CPUs are not known yet (it is not connected): assumed 1 slot"
+
+
+def _makespan(durations: list[float], slots: int) -> float:
+    """Runs start in order whenever a slot frees up (the scheduler submits in run order)."""
+    free = [0.0] * slots
+    for d in durations:
+        i = min(range(slots), key=free.__getitem__)
+        free[i] += d
+    return max(free) if durations else 0.0
+
+
+def estimate_sweep(session: Session, payload: SweepCreate,
+                   cluster: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Runs, steps, evaluation episodes and the estimated wall time of `payload` on this cluster
+    (`cluster`: the scheduler's Ray description, with its resources)."""
+    cpus_per_run = get_settings().cpus_per_run
+    planned: list[_Planned] = []
+    problems: list[str] = []
+    n_runs = total_steps = episodes = 0
+    for dataset in payload.datasets:
+        facts = dataset_facts_or_problem(dataset)
+        if isinstance(facts, str):
+            problems.append(f"{dataset} is not on this machine (`condt data info {dataset}` says how to "
+                            "get it): its runs would fail at once; they are priced as if its "
+                            "full-size dataset were here")
+            facts = assumed_facts(dataset)
+        for variant in payload.variants:
+            for seed in payload.seeds:
+                cfg = resolve_config(run_config(payload, variant, dataset, seed), facts)
+                threads = needs(cfg, cpus_per_run)[0]
+                planned.append(_Planned(cfg, facts, threads, rate_key(cfg, threads),
+                                        facts.source != "not on this machine"))
+                n_runs += 1
+                total_steps += cfg.train.total_steps
+                e = cfg.eval
+                evals = (cfg.train.steps // e.every if e.every else 0) + (
+                    0 if e.every and cfg.train.steps % e.every == 0 else 1)
+                episodes += (e.episodes or 0) * evals
+    book = rate_book()
+    rates = {p.key: book.get(p.key) for p in planned}
+    missing = {p.key: (p.config, p.threads) for p in planned if rates[p.key] is None}
+    failed = {k: book.errors[k] for k in missing if k in book.errors}
+    if missing:
+        book.measure(missing)
+    measuring = book.pending(set(missing))
+    for key, error in failed.items():
+        problems.append(f"the step rate of {key.split('|')[0]}/{key.split('|')[1]} could not be "
+                        f"measured: {error}")
+    slots, note = _slots(cluster, max((p.threads for p in planned), default=cpus_per_run))
+    if note:
+        problems.append(note)
+    per_run: list[dict[str, Any]] = []
+    durations: list[float] = []
+    known = not missing
+    for p in planned:
+        r = rates[p.key]
+        if r is None:
+            continue
+        parts = predict(p.config, r, p.facts.num_transitions, p.facts.mean_episode_length)
+        seconds = parts["total"] + ACTOR_START_S
+        durations.append(seconds)
+        per_run.append({"variant": p.config.variant, "dataset": p.config.dataset, "seed": p.config.seed,
+                        "total_steps": p.config.train.total_steps, "seconds": round(seconds, 1),
+                        "parts": {k: round(v, 1) for k, v in parts.items() if k != "total"}})
+    ahead = session.scalar(select(func.count()).select_from(Run).where(Run.status.in_(ACTIVE_STATUSES)))
+    cpu_seconds = sum(d * p.threads for d, p in zip(durations, planned, strict=True)) if known else 0.0
+    return {
+        "runs": n_runs, "runnable": sum(p.runnable for p in planned), "total_steps": total_steps,
+        "eval_episodes": episodes,
+        "slots": slots, "measuring": measuring or (bool(missing) and not failed),
+        "wall_seconds": round(_makespan(durations, slots), 1) if known and planned else None,
+        "cpu_hours": round(cpu_seconds / 3600, 2) if known and planned else None,
+        "queued_ahead": int(ahead or 0), "machine": machine(), "per_run": per_run,
+        "problems": problems,
+    }
