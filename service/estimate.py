@@ -41,8 +41,9 @@ from service.transitions import needs
 
 log = logging.getLogger(__name__)
 # a trial's own start on top of the measured load: the Ray actor's process and imports, and its
-# MLflow run (measured 5-10 s per run on this machine kind, docs/reproduction.md)
-ACTOR_START_S = 8.0
+# MLflow run: 10-14 s per run here (a run's wall time less its trainer's time and load, on the
+# demo's runs; docs/reproduction.md)
+ACTOR_START_S = 12.0
 MEASURE_TIMEOUT_S = 600.0
 
 
@@ -249,7 +250,7 @@ def estimate_sweep(session: Session, payload: SweepCreate,
         durations.append(seconds)
         per_run.append({"variant": p.config.variant, "dataset": p.config.dataset, "seed": p.config.seed,
                         "total_steps": p.config.train.total_steps, "seconds": round(seconds, 1),
-                        "parts": {k: round(v, 1) for k, v in parts.items() if k != "total"}})
+                        "parts": {k: round(v, 3) for k, v in parts.items() if k != "total"}})
     ahead = session.scalar(select(func.count()).select_from(Run).where(Run.status.in_(ACTIVE_STATUSES)))
     cpu_seconds = sum(d * p.threads for d, p in zip(durations, planned, strict=True)) if known else 0.0
     return {

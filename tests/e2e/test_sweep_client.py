@@ -1,0 +1,72 @@
+"""`condt sweep submit FILE --wait` and `condt sweep status ID` against a real `condt serve`, and the
+dry run's estimate against the wall time the same sweep then takes."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[2]
+# the paper's model at a quarter of its width and depth, a few hundred steps: long enough that
+# training and evaluation, not the per-run start, are most of the wall time
+SWEEP = {"name": "client test", "variants": ["dt", "condt"], "datasets": ["hopper-medium"],
+         "seeds": [0, 1],
+         "config": {"model": {"embed_dim": 64, "n_layer": 1},
+                    "train": {"steps": 200, "pretrain_steps": 100, "warmup_steps": 20, "log_every": 50},
+                    "eval": {"episodes": 3, "every": 100, "max_steps": 200}}}
+
+
+def _cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "condt.cli", "sweep", *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)
+
+
+def test_submit_waits_to_the_end_and_the_estimate_is_within_2x_of_the_wall_time(live_service, tmp_path):
+    file = tmp_path / "sweep.json"
+    file.write_text(json.dumps(SWEEP))
+    deadline = time.monotonic() + 180
+    while True:  # the first dry run starts measuring this machine's rates
+        dry = _cli("submit", str(file), "--url", live_service, "--dry-run")
+        assert dry.returncode == 0, dry.stderr
+        if "estimated wall time" in dry.stdout:
+            break
+        assert "measuring" in dry.stdout, dry.stdout
+        assert time.monotonic() < deadline, "the rates were not measured in 180 s"
+        time.sleep(2)
+    assert "4 runs (4 can start), 1,000 gradient steps" in dry.stdout
+    estimate = httpx.post(f"{live_service}/api/sweeps?dry_run=true", json=SWEEP, timeout=30).json()
+    assert httpx.get(f"{live_service}/api/sweeps", timeout=10).json() == []  # dry runs store nothing
+
+    t0 = time.monotonic()
+    done = _cli("submit", str(file), "--url", live_service, "--yes", "--wait", "--quiet", timeout=600)
+    wall = time.monotonic() - t0
+    assert done.returncode == 0, done.stdout + done.stderr
+    sweep_id = int(re.search(r"submitted sweep (\d+)", done.stdout).group(1))
+    assert f"sweep {sweep_id} succeeded 100% (4 succeeded)" in done.stdout
+    ratio = estimate["wall_seconds"] / wall
+    print(f"\nestimate {estimate['wall_seconds']:.0f} s, measured {wall:.0f} s, ratio {ratio:.2f}")
+    assert 0.5 <= ratio <= 2.0, (estimate, wall)
+
+    status = _cli("status", str(sweep_id), "--url", live_service)
+    assert status.returncode == 0 and status.stdout.count("succeeded") >= 4, status.stdout
+    missing = _cli("status", "999", "--url", live_service)
+    assert missing.returncode == 2 and "404" in missing.stderr and "does not exist" in missing.stderr
+
+
+def test_bad_sweep_files_and_payloads_are_errors_that_say_why(live_service, tmp_path):
+    bad_json = tmp_path / "bad.json"
+    bad_json.write_text("{not json")
+    out = _cli("submit", str(bad_json), "--url", live_service)
+    assert out.returncode == 2 and "not valid JSON" in out.stderr
+    bad_variant = tmp_path / "variant.json"
+    bad_variant.write_text(json.dumps({**SWEEP, "variants": ["dt", "nope"]}))
+    out = _cli("submit", str(bad_variant), "--url", live_service, "--yes")
+    assert out.returncode == 2 and "422" in out.stderr and "variants" in out.stderr
+    out = _cli("submit", str(ROOT / "sweeps" / "hopper-smoke.json"), "--url", "http://127.0.0.1:9")
+    assert out.returncode == 2 and "no ConDT Lab service" in out.stderr

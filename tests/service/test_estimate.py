@@ -1,0 +1,70 @@
+"""POST /api/sweeps?dry_run=true: the sweep priced with this machine's measured step rates, and
+nothing stored. The rates are measured by a real child process running the trainer."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from service_testing import TINY, live_client, wait_for
+
+GOOD = {"variants": ["dt", "condt"], "datasets": ["hopper-medium"], "seeds": [0, 1], "config": TINY}
+
+
+@pytest.fixture(scope="module")
+def api(tmp_path_factory, stored_hopper):
+    with live_client(tmp_path_factory.mktemp("estimate") / "service.db", scheduler=False,
+                     CONDT_API_TOKEN="sesame") as client:
+        client.headers["Authorization"] = "Bearer sesame"
+        yield client
+
+
+def _estimate(api, body=GOOD):
+    response = api.post("/api/sweeps?dry_run=true", json=body)
+    assert response.status_code == 200, response.text
+    return response.json()
+
+
+def _measured(api, body=GOOD):
+    return wait_for(lambda: (lambda e: None if e["measuring"] else e)(_estimate(api, body)), 180,
+                    "the step rates to be measured", interval=1.0)
+
+
+def test_a_dry_run_counts_the_grid_measures_once_and_stores_nothing(api, condt_home):
+    first = _estimate(api)
+    assert first["runs"] == first["runnable"] == 4
+    # 60 main steps each, and 20 pre-training steps for the two ConDT runs
+    assert first["total_steps"] == 4 * 60 + 2 * 20
+    assert first["eval_episodes"] == 4 * 2 * 2  # 2 episodes at main steps 30 and 60
+    est = _measured(api)
+    assert est["wall_seconds"] > 0 and est["cpu_hours"] > 0 and est["slots"] >= 1
+    assert [r["variant"] for r in est["per_run"]] == ["dt", "dt", "condt", "condt"]
+    assert all(r["parts"]["main"] > 0 and r["parts"]["start"] > 0 for r in est["per_run"])
+    assert all(r["parts"]["pretrain"] > 0 for r in est["per_run"] if r["variant"] == "condt")
+    # four runs on the slots the cluster has: the wall time is at most the runs end to end
+    assert est["wall_seconds"] <= sum(r["seconds"] for r in est["per_run"]) + 1e-6
+    rates = json.loads((condt_home / "step_rates.json").read_text())
+    (kinds,) = rates.values()
+    assert len(kinds) == 2  # dt and condt; the seeds share them
+    assert api.get("/api/sweeps").json() == []  # nothing was submitted
+    # measured once: a second dry run answers from the stored rates
+    again = _estimate(api)
+    assert not again["measuring"] and again["wall_seconds"] == est["wall_seconds"]
+
+
+def test_a_longer_budget_costs_more_and_a_missing_dataset_is_priced_with_a_warning(api):
+    base = _measured(api)
+    longer = _estimate(api, {**GOOD, "config": {**TINY, "train": {**TINY["train"], "steps": 600}}})
+    assert longer["wall_seconds"] > base["wall_seconds"]
+    est = _measured(api, {**GOOD, "datasets": ["hopper-medium", "walker2d-medium"]})
+    assert est["runs"] == 8 and est["runnable"] == 4
+    assert any("walker2d-medium is not on this machine" in p and "condt data info" in p
+               for p in est["problems"])
+    assert est["wall_seconds"] > base["wall_seconds"]
+
+
+def test_a_dry_run_validates_like_a_submission_and_needs_the_token(api):
+    bad = api.post("/api/sweeps?dry_run=true", json={**GOOD, "variants": ["dt", "nope"]})
+    assert bad.status_code == 422 and "variants" in bad.text
+    anonymous = api.post("/api/sweeps?dry_run=true", json=GOOD, headers={"Authorization": ""})
+    assert anonymous.status_code == 401

@@ -1,0 +1,47 @@
+"""sweeps/*.json: each is a valid body of POST /api/sweeps; the paper-protocol files are exactly
+the paper's grids (its variants, datasets and three seeds, every field from the presets)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from condt import paper
+from condt.config import RunConfig, flatten
+from service.schemas import SweepCreate
+
+SWEEPS = Path(__file__).resolve().parents[2] / "sweeps"
+FILES = sorted(SWEEPS.glob("*.json"))
+PAPER_GRIDS = {"table1-gym.json": "gym", "table2-atari.json": "atari", "table3-adroit.json": "adroit"}
+
+
+def test_the_repo_has_the_three_paper_grids_and_a_short_hopper_block():
+    names = {f.name for f in FILES}
+    assert set(PAPER_GRIDS) | {"table1-hopper-short.json", "hopper-smoke.json"} <= names
+
+
+@pytest.mark.parametrize("path", FILES, ids=lambda p: p.name)
+def test_every_sweep_file_is_a_valid_payload(path):
+    body = json.loads(path.read_text())
+    SweepCreate.model_validate(body)
+    RunConfig().with_overrides(body.get("config", {}))
+
+
+@pytest.mark.parametrize("name,table", PAPER_GRIDS.items())
+def test_the_paper_grids_are_the_papers_tables(name, table):
+    body = json.loads((SWEEPS / name).read_text())
+    assert body["config"] == {} and body["fidelity"] == "paper"
+    assert body["variants"] == list(paper.table_variants(table))
+    assert body["datasets"] == list(paper.table_datasets(table))
+    assert body["seeds"] == list(range(paper.PAPER_SEEDS))
+
+
+def test_the_short_hopper_block_scales_the_warmup_with_its_budget():
+    body = json.loads((SWEEPS / "table1-hopper-short.json").read_text())
+    assert body["datasets"] == ["hopper-medium", "hopper-medium-replay", "hopper-medium-expert"]
+    assert len(body["variants"]) == 5 and len(body["seeds"]) >= 3
+    flat = flatten(body["config"])
+    paper_steps, paper_warmup = 100_000, 10_000  # Table 6 for hopper; the DT warmup
+    assert flat["train.warmup_steps"] == paper_warmup * flat["train.steps"] // paper_steps
