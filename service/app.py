@@ -16,6 +16,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
 import service
+from service import auth
 from service.api.cache import StatusCache
 from service.api.main import api_router
 from service.core.config import get_settings
@@ -82,6 +83,8 @@ def create_app(*, scheduler: bool | None = None, scheduler_process: bool = False
     async def _conflict(_: Request, exc: Conflict) -> JSONResponse:
         return JSONResponse({"detail": str(exc)}, status_code=409)
 
+    app.middleware("http")(auth.protect_reads)
+    app.include_router(auth.router)
     app.include_router(api_router)
     dashboard = _dashboard_router()
     if dashboard is not None:

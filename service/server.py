@@ -36,14 +36,23 @@ def make_server(host: str, port: int, log_level: str = "info") -> tuple[uvicorn.
     return server, fatal
 
 
-def serve(host: str = "127.0.0.1", port: int = 8000, log_level: str = "info") -> int:
+def serve(host: str = "127.0.0.1", port: int = 8000, log_level: str = "info",
+          insecure: bool = False) -> int:
+    """Serve until stopped: 0; the scheduler could not run: 1; refused to start (an exposed
+    address without a token, see `service.auth.exposure_problem`): 2."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from service.auth import exposure_problem, is_loopback
     from service.core.config import get_settings
 
-    if host not in ("127.0.0.1", "localhost", "::1") and not get_settings().api_token:
+    settings = get_settings()
+    problem = exposure_problem(host, settings, insecure)
+    if problem:
+        print(f"condt serve: {problem}", file=sys.stderr)
+        return 2
+    if insecure and not is_loopback(host) and not settings.api_token:
         logging.getLogger("condt.service").warning(
-            "binding %s without CONDT_API_TOKEN: anyone who can reach this port can submit and "
-            "cancel sweeps. Set CONDT_API_TOKEN first.", host)
+            "serving %s with --insecure and no CONDT_API_TOKEN: anyone who can reach this port "
+            "can submit and cancel sweeps", host)
     server, fatal = make_server(host, port, log_level)
     server.run()
     if fatal:

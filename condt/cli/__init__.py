@@ -107,7 +107,7 @@ def cmd_presets(args: argparse.Namespace) -> int:
 def cmd_serve(args: argparse.Namespace) -> int:
     from service.server import serve
 
-    return serve(args.host, args.port)
+    return serve(args.host, args.port, insecure=args.insecure)
 
 
 def _command(module: str, name: str) -> Callable[[argparse.Namespace], int]:
@@ -151,8 +151,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("serve", help="the API, the dashboard and the scheduler in one process "
                        "(an embedded Ray unless RAY_ADDRESS is set)")
     p.add_argument("--host", default="127.0.0.1",
-                   help="bind address (default %(default)s; set CONDT_API_TOKEN before binding others)")
+                   help="bind address (default %(default)s; any other needs CONDT_API_TOKEN or --insecure)")
     p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--insecure", action="store_true",
+                   help="serve a non-loopback address without CONDT_API_TOKEN (an open API)")
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("demo", help="the README's demo: the service and a sweep of the five variants")

@@ -117,9 +117,14 @@ def _port_free(host: str, port: int) -> bool:
 
 
 def run_demo(host: str = "127.0.0.1", port: int = 8000, steps: int = 300, seeds: int = 2) -> int:
+    from service.auth import exposure_problem
     from service.core.config import get_settings
     from service.server import make_server
 
+    problem = exposure_problem(host, get_settings(), offer_insecure=False)
+    if problem:
+        print(f"demo: {problem}", file=sys.stderr)
+        return 2
     if not _port_free(host, port):
         print(f"demo: port {port} on {host} is in use (is `condt serve` already running?); "
               f"stop it or pass --port", file=sys.stderr)

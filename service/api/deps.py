@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import secrets
 from collections.abc import AsyncIterator
 from typing import Annotated
 
@@ -10,6 +9,7 @@ from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
+from service.auth import presented_token, token_matches
 from service.core.config import get_settings
 
 bearer = HTTPBearer(auto_error=False, description="required for mutating requests when the server "
@@ -33,17 +33,20 @@ async def get_session(request: Request) -> AsyncIterator[Session]:
 SessionDep = Annotated[Session, Depends(get_session, scope="function")]
 
 
-def require_token(credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> None:
-    """With CONDT_API_TOKEN set, a mutating request must send `Authorization: Bearer <token>`."""
-    token = get_settings().api_token
-    if not token:
+def require_token(request: Request,
+                  _: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> None:
+    """With CONDT_API_TOKEN set, a mutating request must send `Authorization: Bearer <token>`
+    (or carry the dashboard's cookie from /login, see `service.auth`)."""
+    settings = get_settings()
+    if not settings.api_token:
         return
-    if credentials is None or credentials.scheme.lower() != "bearer":
+    presented = presented_token(request)
+    if presented is None:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED,
                             "this server requires a token for changes: send the header "
                             "'Authorization: Bearer <CONDT_API_TOKEN>'",
                             headers={"WWW-Authenticate": "Bearer"})
-    if not secrets.compare_digest(credentials.credentials.encode(), token.encode()):
+    if not token_matches(presented, settings):
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "wrong bearer token",
                             headers={"WWW-Authenticate": "Bearer"})
 

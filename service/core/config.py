@@ -24,6 +24,8 @@ class Settings(BaseSettings):
     api_token: str | None = Field(
         None, description="when set, every mutating request needs 'Authorization: Bearer <token>'; "
         "set it before binding anything but 127.0.0.1")
+    protect_reads: bool = Field(False, description="every route and page needs the token too "
+                                "(CONDT_API_TOKEN); browsers give it once on /login")
     max_grid_size: int = Field(500, ge=1, description="most runs one sweep may hold")
     max_retries: int = Field(2, ge=0, description="resubmissions of a run whose worker died")
     cpus_per_run: int = Field(1, ge=1, description="Ray CPUs (and torch threads) per run when the "
