@@ -109,6 +109,9 @@ def _print_results(base: str, sweep_id: int) -> None:
 
 def _port_free(host: str, port: int) -> bool:
     with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        # as uvicorn binds: connections of a server stopped a moment ago (TIME_WAIT) do not
+        # hold the port, a listening server does
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, port))
             return True
