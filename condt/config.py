@@ -189,6 +189,15 @@ class RunConfig(_Strict):
             raise ValueError("dataset must be a registry name such as 'hopper-medium'")
         return v.strip()
 
+    def evaluation_steps(self) -> list[int]:
+        """The main-phase steps after which the run evaluates: every `eval.every` and at the end
+        (none without episodes). The trainer's schedule, for curves and cost estimates."""
+        steps, every = self.train.steps or 0, self.eval.every or 0
+        if not self.eval.episodes or steps <= 0:
+            return []
+        out = list(range(every, steps + 1, every)) if every else []
+        return out if out and out[-1] == steps else [*out, steps]
+
     def unresolved(self) -> list[str]:
         """Dotted keys the presets still have to fill (empty once resolved)."""
         return [k for k, v in self.flat().items() if v is None and k not in OPTIONAL_FIELDS]

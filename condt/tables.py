@@ -333,6 +333,36 @@ def aggregate_table(runs: Iterable[RunRecord], table: str, view: View = "last",
     return rows
 
 
+def learning_curves(runs: Iterable[RunRecord], table: str, score: Score = "return",
+                    budget: str = AUTO_BUDGET) -> list[dict[str, Any]]:
+    """``[{dataset, variants: [{variant, budget, steps, mean, se, n}]}]``: each cell's evaluation
+    over main steps (its runs' ``eval_steps``), mean and SE over seeds at each step all of them
+    evaluated, from the same runs as the table's cell (budget chosen as there). Datasets without
+    runs are left out."""
+    if table not in paper.TABLES:
+        raise ValueError(f"learning curves are for the result tables: {', '.join(paper.TABLES)}")
+    groups = _per_seed(runs, lambda r: 0.0 if r.get("eval_steps") else None,
+                       lambda r: _belongs_to(r, table), lambda r: str(r["variant"]))
+    out: dict[str, list[dict[str, Any]]] = {}
+    for dataset, variant in _order(table, groups):
+        cell = groups.get((dataset, variant))
+        chosen = _choose(cell, budget) if cell else None
+        if chosen is None:
+            continue
+        per_step: dict[int, list[float]] = {}
+        seeds = cell[chosen]
+        for _, record in seeds.values():
+            for step, v in zip(record["eval_steps"], _run_history(record, score), strict=False):
+                if v is not None and math.isfinite(float(v)):
+                    per_step.setdefault(int(step), []).append(float(v))
+        steps = sorted(s for s, vs in per_step.items() if len(vs) == len(seeds))
+        stats = [mean_se(per_step[s]) for s in steps]
+        out.setdefault(dataset, []).append({
+            "variant": variant, "budget": describe_budget(chosen, dataset, variant), "steps": steps,
+            "mean": [m for m, _, _ in stats], "se": [e for _, e, _ in stats], "n": len(seeds)})
+    return [{"dataset": d, "variants": v} for d, v in out.items()]
+
+
 def _total_minutes(run: RunRecord) -> float | None:
     seconds = run.get("time/total_seconds", run.get("total_seconds"))
     return None if seconds is None else float(seconds) / 60.0

@@ -167,9 +167,7 @@ def eval_episode_steps(cfg: RunConfig, mean_episode_length: float) -> float:
 def predict(cfg: RunConfig, rates: Rates, transitions: int, mean_episode_length: float) -> dict[str, float]:
     """Seconds a run of `cfg` (resolved) takes on the machine of `rates`, by phase."""
     t, e = cfg.train, cfg.eval
-    evals = 0
-    if e.episodes:
-        evals = (t.steps // e.every if e.every else 0) + (0 if e.every and t.steps % e.every == 0 else 1)
+    evals = len(cfg.evaluation_steps())
     probe_every = e.similarity_every or t.log_every
     if rates.transitions >= 100_000:  # measured on real data: the load scales with its size
         start = rates.load_s * transitions / rates.transitions

@@ -211,6 +211,33 @@ def eval_figure(metrics: Mapping[str, Points], score: str = "return") -> go.Figu
     return fig
 
 
+def learning_curve_figure(entry: Mapping[str, Any], score: str = "return") -> go.Figure:
+    """One dataset's learning curves: each variant's evaluation over main steps, mean ± SE over
+    seeds (`service.results.learning_curves`)."""
+    fig = go.Figure()
+    rank = {v: i for i, v in enumerate(VARIANTS)}
+    for curve in sorted(entry.get("variants") or [], key=lambda c: rank.get(c["variant"], 99)):
+        x, y, se = list(curve["steps"]), list(curve["mean"]), list(curve["se"])
+        colour = VARIANT_COLOURS.get(curve["variant"], PALETTE[-1])
+        name = f"{variant_label(curve['variant'])} (n={curve['n']})"
+        if x and all(e is not None for e in se):
+            upper = [m + e for m, e in zip(y, se, strict=True)]
+            lower = [m - e for m, e in zip(y, se, strict=True)]
+            r, g, b = (int(colour[i:i + 2], 16) for i in (1, 3, 5))
+            fig.add_trace(go.Scatter(x=x + x[::-1], y=upper + lower[::-1], fill="toself", mode="lines",
+                                     fillcolor=f"rgba({r},{g},{b},0.15)", line={"width": 0},
+                                     hoverinfo="skip", showlegend=False, legendgroup=curve["variant"]))
+        fig.add_trace(go.Scatter(x=x, y=y, mode="lines+markers", name=name, legendgroup=curve["variant"],
+                                 line={"color": colour, "width": 2},
+                                 hovertemplate=f"{variant_label(curve['variant'])}<br>main step %{{x}}"
+                                               "<br>%{y:.1f}<extra></extra>"))
+    what = "return" if score == "return" else "normalised score"
+    _layout(fig, f"{entry.get('dataset')}: evaluation {what}, mean ± SE over seeds")
+    fig.update_xaxes(title_text="main-phase step (after any pre-training)")
+    fig.update_yaxes(title_text=what)
+    return fig
+
+
 def run_similarity_curve(run: Mapping[str, Any], metrics: Mapping[str, Points],
                          loss: str | None) -> dict[str, Any]:
     """A run's own similarity/* histories in the shape of `service.results.similarity_curves`

@@ -7,11 +7,13 @@ The form builds the same `SweepCreate` payload as a REST client and POSTs it to
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 from condt import paper
-from condt.config import FIDELITIES, VARIANT_LABELS, VARIANTS
+from condt.config import FIDELITIES, VARIANT_LABELS, VARIANTS, flatten
 from condt.data.catalog import DATASETS, DOMAINS
 
 DOMAIN_LABELS = {"gym": "OpenAI Gym / MuJoCo (Table 1)", "atari": "Atari (Table 2)",
@@ -76,6 +78,31 @@ def presets(groups: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
                                  f"{len(variants)} variants x {paper.PAPER_SEEDS} seeds",
                         "variants": variants, "datasets": [dataset],
                         "seeds": list(range(paper.PAPER_SEEDS)), "fidelity": "paper", "budget": {}})
+    return out
+
+
+def sweep_file_presets(directory: Path | None) -> list[dict[str, Any]]:
+    """The sweep files of `directory` (``*.json``, each a POST /api/sweeps body) as form presets:
+    the budget fields it sets, and its other config keys as override lines. A file that is not
+    a sweep is left out (the CLI and the API say what is wrong with it)."""
+    if directory is None or not Path(directory).is_dir():
+        return []
+    budget_keys = {key for key, _, _ in BUDGET_FIELDS}
+    out = []
+    for path in sorted(Path(directory).glob("*.json")):
+        try:
+            body = json.loads(path.read_text())
+            flat = flatten(body.get("config") or {})
+            preset = {"id": f"file:{path.stem}", "group": f"Sweep files ({Path(directory).name}/)",
+                      "label": f"{path.name}: {body.get('name') or path.stem}",
+                      "name": body.get("name"), "variants": list(body["variants"]),
+                      "datasets": list(body["datasets"]), "seeds": list(body["seeds"]),
+                      "fidelity": body.get("fidelity", "paper"),
+                      "budget": {k: v for k, v in flat.items() if k in budget_keys},
+                      "overrides": [f"{k}={json.dumps(v)}" for k, v in flat.items() if k not in budget_keys]}
+        except (ValueError, KeyError, TypeError, AttributeError):
+            continue
+        out.append(preset)
     return out
 
 

@@ -96,8 +96,10 @@ def sweeps_rows(request: Request, session=Session) -> HTMLResponse:
 
 @router.get("/sweeps/new", response_class=HTMLResponse)
 def new_sweep_page(request: Request, preset: str | None = None) -> HTMLResponse:
+    from service.core.config import get_settings
+
     groups = form.dataset_groups(results.dataset_choices())
-    presets = form.presets(groups)
+    presets = form.presets(groups) + form.sweep_file_presets(get_settings().resolved_sweeps_dir())
     return _page(request, "sweep_new.html", nav="new", variants=form.variant_choices(),
                  groups=groups, presets=presets, presets_json=json.dumps(presets),
                  initial_preset=preset if any(p["id"] == preset for p in presets) else None,
@@ -206,6 +208,10 @@ def results_page(request: Request, table: Literal["gym", "atari", "adroit"],
     result = results.results_table(session, table, view=view, score=score, budget=_budget(budget))
     from condt.tables import average_gains
 
+    curves = [_figure(figures.learning_curve_figure(entry, score), f"fig-curve-{entry['dataset']}",
+                      f"learning curves on {entry['dataset']}")
+              for entry in results.learning_curves(session, table, score, budget=_budget(budget))]
+
     return _page(request, "results.html", result=result, grid=tables.pivot(result), nav=table,
                  table=table, view=view, score=score, normalisable=table in tables.NORMALISABLE,
                  verdicts=tables.verdict_rows(result.get("verdicts") or []),
@@ -214,7 +220,7 @@ def results_page(request: Request, table: Literal["gym", "atari", "adroit"],
                  if score == "return" else [],
                  title=result.get("title") or paper.TABLE_TITLES[table],
                  budget=result.get("budget", "auto"), budgets=result.get("budgets") or [],
-                 query=f"view={view}&score={score}&")
+                 query=f"view={view}&score={score}&", figures=curves)
 
 
 # -- Fig. 3 and Fig. 4 --------------------------------------------------------------------------

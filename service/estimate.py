@@ -221,10 +221,7 @@ def estimate_sweep(session: Session, payload: SweepCreate,
                                         facts.source != "not on this machine"))
                 n_runs += 1
                 total_steps += cfg.train.total_steps
-                e = cfg.eval
-                evals = (cfg.train.steps // e.every if e.every else 0) + (
-                    0 if e.every and cfg.train.steps % e.every == 0 else 1)
-                episodes += (e.episodes or 0) * evals
+                episodes += (cfg.eval.episodes or 0) * len(cfg.evaluation_steps())
     book = rate_book()
     rates = {p.key: book.get(p.key) for p in planned}
     missing = {p.key: (p.config, p.threads) for p in planned if rates[p.key] is None}

@@ -61,6 +61,7 @@ def run_record(run: Run) -> dict[str, Any]:
             "eval_history": run.eval_history or [], "normalized_history": run.normalized_history or [],
             "dataset_source": run.dataset_source, "time/total_seconds": run.total_seconds,
             "pretrain_steps": pretrain, "run_id": run.id,
+            "eval_steps": [] if cfg.unresolved() else cfg.evaluation_steps(),
             # a run stored unresolved (by an older version) has no budget to tell: "unknown"
             "budget": None if cfg.unresolved() else {
                 "fidelity": cfg.fidelity, "steps": cfg.train.steps, "pretrain_steps": pretrain,
@@ -84,6 +85,14 @@ def results_table(session: Session, table: str, view: str = "last", score: str =
                   "budget": budget, "budgets": tables.table_budgets(records, table),
                   "rows": rows, "verdicts": tables.verdicts(rows),
                   "sources": {d: sorted(s) for d, s in sources.items() if s}})
+
+
+def learning_curves(session: Session, table: str, score: str = "return", *,
+                    sweep_id: int | None = None, budget: str = tables.AUTO_BUDGET) -> list[dict[str, Any]]:
+    """Per dataset of the table, each variant's evaluation over main steps as mean +- SE over
+    seeds, from the runs the table's cells average (`condt.tables.learning_curves`)."""
+    records = [run_record(r) for r in _finished_runs(session, sweep_id)]
+    return clean(tables.learning_curves(records, table, score, budget))  # type: ignore[arg-type]
 
 
 def _figure_runs(session: Session, dataset: str | None) -> list[Run]:

@@ -302,8 +302,54 @@
       var v = (preset.budget || {})[i.dataset.configKey];
       i.value = v === undefined || v === null ? "" : v;
     });
-    if (!form.querySelector("#name").value) form.querySelector("#name").value = preset.label.split(":")[0];
+    form.querySelector("#overrides").value = (preset.overrides || []).join("\n");
+    if (preset.name) form.querySelector("#name").value = preset.name;
+    else if (!form.querySelector("#name").value) form.querySelector("#name").value = preset.label.split(":")[0];
     gridSize(form);
+  }
+
+  function duration(s) {
+    if (s === null || s === undefined) return "unknown";
+    if (s < 90) return Math.round(s) + " s";
+    if (s < 5400) return Math.round(s / 60) + " min";
+    return (s / 3600).toFixed(1) + " h";
+  }
+
+  function describeEstimate(e) {
+    var lines = [e.runs + " runs (" + e.runnable + " can start), " + e.total_steps.toLocaleString("en") +
+                 " gradient steps, " + e.eval_episodes.toLocaleString("en") + " evaluation episodes."];
+    if (e.measuring) lines.push("Measuring this machine's step rates (once, a minute or two): estimating again shortly…");
+    else lines.push("Estimated wall time: " + duration(e.wall_seconds) + " on " + e.slots + " parallel slot" +
+                    (e.slots === 1 ? "" : "s") + " (" + e.cpu_hours.toFixed(1) + " CPU-hours).");
+    if (e.queued_ahead) lines.push(e.queued_ahead + " runs of other sweeps are queued or running ahead of it.");
+    (e.problems || []).forEach(function (p) { lines.push("Note: " + p); });
+    return lines;
+  }
+
+  function estimate(form, attempt) {
+    var out = document.getElementById("estimate");
+    var built = buildPayload(form);
+    clearErrors(form);
+    if (built.errors.length) { showErrors(form, built.errors); return; }
+    out.hidden = false;
+    if (!attempt) out.textContent = "Estimating…";
+    apiFetch(form.dataset.api + "?dry_run=true", {
+      method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(built.payload)
+    }).then(function (res) {
+      return res.json().catch(function () { return null; }).then(function (body) {
+        if (!res.ok) {
+          out.hidden = true;
+          var errors = errorsFrom(body, res.status);
+          if (res.status === 401 || res.status === 403) errors = [{ field: null, msg: askForToken(detailText(body, res.status)) }];
+          showErrors(form, errors);
+          return;
+        }
+        out.replaceChildren.apply(out, describeEstimate(body).map(function (t) {
+          var p = document.createElement("p"); p.textContent = t; return p;
+        }));
+        if (body.measuring && (attempt || 0) < 60) setTimeout(function () { estimate(form, (attempt || 0) + 1); }, 3000);
+      });
+    }).catch(function (err) { out.textContent = "Could not reach the API: " + err; });
   }
 
   function initForm(form) {
@@ -319,6 +365,8 @@
     var saved = sessionStorage.getItem("condt-api-token");
     var tokenInput = document.getElementById("api-token");
     if (saved && tokenInput) tokenInput.value = saved;
+    var estimateButton = form.querySelector("#estimate-sweep");
+    if (estimateButton) estimateButton.addEventListener("click", function () { estimate(form, 0); });
     form.addEventListener("change", function () { gridSize(form); });
     form.addEventListener("input", function (ev) { if (ev.target.id === "seeds") gridSize(form); });
     gridSize(form);

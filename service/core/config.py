@@ -8,6 +8,7 @@ which is Ray's own ``RAY_ADDRESS``, and the MLflow store, which the core reads f
 from __future__ import annotations
 
 from functools import lru_cache
+from pathlib import Path
 
 from pydantic import AliasChoices, Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -48,7 +49,15 @@ class Settings(BaseSettings):
                                   "stop by itself before its Ray actor is killed")
     worker_linger_s: float = Field(600.0, ge=0, description="a finished trial actor waits this long "
                                    "for the controller to collect it, then exits")
+    sweeps_dir: Path | None = Field(None, description="the sweep files the form offers "
+                                    "(default: the repo's sweeps/ folder, where it exists)")
     mlflow_ui_url: str | None = Field(None, description="base URL of an MLflow UI for run links")
+
+    def resolved_sweeps_dir(self) -> Path | None:
+        if self.sweeps_dir is not None:
+            return self.sweeps_dir
+        here = Path(__file__).resolve().parents[2] / "sweeps"
+        return here if here.is_dir() else None
 
     def resolved_database_url(self) -> str:
         return self.database_url or f"sqlite:///{condt_home() / 'service.db'}"

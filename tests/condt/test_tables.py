@@ -180,3 +180,26 @@ def test_cells_of_different_budgets_are_not_compared_and_short_budgets_are_named
     assert v["verdict"] == "reproduced" and v["short_budget"] and "short budget (1.6 % of" in v["text"]
     assert A.paper_protocol("hopper-medium", "condt") == (200_000, 100)
     assert A.paper_protocol("hopper-medium", "dt") == (100_000, 100)
+
+
+def test_learning_curves_average_the_cells_runs_at_each_step_they_all_evaluated():
+    runs = [run("hopper-medium", "dt", s, [100.0 + s, 200.0 + 3 * s], budget=_b(300),
+                eval_steps=[150, 300]) for s in range(3)]
+    runs += [run("hopper-medium", "condt", 0, [10.0, 20.0, 30.0], budget=_b(300), eval_steps=[100, 200, 300]),
+             run("hopper-medium", "condt", 1, [12.0, 22.0], budget=_b(300), eval_steps=[100, 200])]
+    runs += [run("hopper-medium", "dt", 0, [9e9], budget=_b(30_000), eval_steps=[30_000])]  # one seed
+    runs += [run("pong", "dt", 0, [1.0], budget=_b(300), eval_steps=[300])]  # not Table 1
+    (entry,) = A.learning_curves(runs, "gym")
+    assert entry["dataset"] == "hopper-medium"
+    dt, condt = entry["variants"]
+    assert dt["variant"] == "dt" and dt["n"] == 3 and dt["steps"] == [150, 300]
+    assert dt["mean"] == pytest.approx([101.0, 203.0])
+    assert dt["se"][1] == pytest.approx(np.std([200, 203, 206], ddof=1) / math.sqrt(3))
+    assert dt["budget"]["steps"] == 300
+    # a step counts only where every seed of the cell evaluated
+    assert condt["steps"] == [100, 200] and condt["mean"] == pytest.approx([11.0, 21.0])
+    normalised = A.learning_curves(runs, "gym", "normalized")[0]["variants"][0]
+    assert normalised["mean"][0] == pytest.approx(np.mean([normalized_score("hopper-medium", 100.0 + s)
+                                                           for s in range(3)]))
+    with pytest.raises(ValueError, match="result tables"):
+        A.learning_curves(runs, "overhead")

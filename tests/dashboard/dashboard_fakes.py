@@ -52,6 +52,7 @@ class FakeQueries:
                         "time/total_seconds": 60.0 * (1.3 if variant == "condt" else 1.0) + seed,
                         "budget": {"fidelity": "paper", "steps": 500, "pretrain_steps": 0,
                                    "eval_episodes": 5},
+                        "eval_steps": [250, 500],
                     }
         self.metrics = {r: {"loss/dt": _history(11, 1.0, 0.2, 0.02, rng),
                             "loss/contrastive": (_history(11, 4.0, 2.5, 0.05, rng)
@@ -141,6 +142,10 @@ class FakeQueries:
         return {"table": table, "title": paper.TABLE_TITLES[table], "view": view, "score": score,
                 "rows": rows, "budget": budget, "budgets": tables.table_budgets(records, table),
                 "verdicts": tables.verdicts(rows) if table != "overhead" else [], "sources": sources}
+
+    def learning_curves(self, session, table, score="return", *, sweep_id=None, budget="auto"):
+        records = [r for r in self.runs.values() if r["status"] == "succeeded"]
+        return tables.learning_curves(records, table, score, budget)
 
     def similarity_curves(self, session, dataset=None):
         out = []

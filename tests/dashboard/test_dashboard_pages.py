@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 
 import pytest
@@ -141,3 +142,22 @@ def test_a_table_with_runs_of_two_budgets_shows_them_apart_each_labelled():
         condt = re.search(r'data-variant="condt">(.*?)</td>', one, re.S).group(1)
         assert "n = 1" in condt and "3,000 steps" in condt
         assert c.get("/results/gym?budget=nonsense").status_code == 200  # falls back to auto
+
+
+def test_results_pages_draw_learning_curves_of_the_cells_runs(client):
+    html = client.get("/results/gym").text
+    assert 'id="learning-curves"' in html and 'id="fig-curve-hopper-medium"' in html
+    assert "hopper-medium: evaluation return" in html
+    assert "No finished runs for this table yet" in client.get("/results/atari").text
+
+
+def test_the_form_offers_the_sweep_files_and_an_estimate_button(client):
+    html = client.get("/sweeps/new").text
+    assert "table1-hopper-short.json" in html and "Sweep files (sweeps/)" in html
+    assert 'id="estimate-sweep"' in html and 'id="estimate"' in html
+    presets = {p["id"]: p for p in json.loads(re.search(
+        r'<script type="application/json" id="presets-data">(.*?)</script>', html, re.S).group(1))}
+    short = presets["file:table1-hopper-short"]
+    assert short["budget"] == {"train.steps": 800, "train.pretrain_steps": 800, "eval.every": 400,
+                               "eval.episodes": 10}
+    assert short["overrides"] == ["train.warmup_steps=80"] and len(short["datasets"]) == 3

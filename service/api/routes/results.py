@@ -44,6 +44,16 @@ def paper_table(table: Table, session: SessionDep,
                     headers={"Content-Disposition": f"attachment; filename={filename}"})
 
 
+@router.get("/figures/learning-curves", response_model=list[dict[str, Any]],
+            summary="Per dataset, each variant's evaluation over main steps: mean and SE over seeds")
+def learning_curves(session: SessionDep, table: Literal["gym", "atari", "adroit"] = "gym",
+                    score: Annotated[Score, Query(description="raw return or normalised")] = "return",
+                    sweep_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
+                    budget: Annotated[str, Query(max_length=64, pattern=r"^(auto|unknown|[a-z]+/\d+/\d+)$",
+                                                 description="as for the tables")] = "auto") -> list[dict]:
+    return results.learning_curves(session, table, score, sweep_id=sweep_id, budget=budget)
+
+
 @router.get("/figures/similarity", response_model=list[dict[str, Any]],
             summary="Fig. 3: positive/negative cosine similarity over training, per run")
 def similarity(session: SessionDep, dataset: DatasetFilter = None) -> list[dict]:
