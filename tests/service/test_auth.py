@@ -57,7 +57,8 @@ def test_protected_reads_need_the_token_on_every_route_but_health(guarded):
     assert guarded.get("/api/sweeps", headers={"Authorization": "Bearer sesame"}).status_code == 200
     assert guarded.get("/api/health").status_code == 200
     page = guarded.get("/results/gym?view=best", follow_redirects=False)
-    assert page.status_code == 303 and page.headers["location"] == "/login?next=%2Fresults%2Fgym%3Fview%3Dbest"
+    assert page.status_code == 303
+    assert page.headers["location"] == "/login?next=%2Fresults%2Fgym%3Fview%3Dbest"
 
 
 def test_the_dashboard_asks_once_and_keeps_the_token_in_a_strict_cookie(guarded):
