@@ -6,6 +6,7 @@ API's reader threads and the scheduler's writes do not block each other.
 
 from __future__ import annotations
 
+import time
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -13,7 +14,7 @@ from pathlib import Path
 
 from sqlalchemy import create_engine, event, inspect, text
 from sqlalchemy.engine import Engine, make_url
-from sqlalchemy.exc import DBAPIError, IntegrityError
+from sqlalchemy.exc import DBAPIError, IntegrityError, ProgrammingError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.models import Base, Meta
@@ -88,7 +89,16 @@ class Database:
     def create_all(self) -> None:
         """Create missing tables and drop columns this version no longer has; safe to repeat
         and to run from several processes at once."""
-        Base.metadata.create_all(self.engine)
+        for attempt in range(5):
+            try:
+                Base.metadata.create_all(self.engine)
+                break
+            except (IntegrityError, ProgrammingError):
+                # PostgreSQL: another process created the same table between the check and the
+                # CREATE (duplicate pg_type / relation); its tables are there on the next look
+                if attempt == 4:
+                    raise
+                time.sleep(0.2 * (attempt + 1))
         drop_obsolete_columns(self.engine)
 
     @contextmanager

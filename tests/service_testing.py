@@ -42,6 +42,64 @@ def stored_hopper(condt_home):
     return save_dataset(ds)
 
 
+def _postgres_bin() -> Path | None:
+    found = sorted(Path("/usr/lib/postgresql").glob("*/bin/postgres"))
+    return found[-1].parent if found else None
+
+
+@pytest.fixture(scope="session")
+def postgres_server():
+    """A real PostgreSQL server (Debian's packages) on 127.0.0.1 and a free port, its own data
+    directory, stopped at the end; skipped, saying why, where the packages are not installed.
+    Yields a function that makes a fresh database and returns its SQLAlchemy URL."""
+    import os
+    import shutil
+    import socket
+    import subprocess
+
+    bin_dir = _postgres_bin()
+    if bin_dir is None:
+        pytest.skip("PostgreSQL is not installed (apt-get install -y postgresql); .ci/run installs it")
+    as_postgres: list[str] = []
+    if os.geteuid() == 0:  # the server refuses to run as root: Debian's postgres user runs it
+        if shutil.which("runuser") is None:
+            pytest.skip("running as root without runuser: cannot start PostgreSQL as its own user")
+        as_postgres = ["runuser", "-u", "postgres", "--"]
+    import tempfile
+
+    # not under pytest's root-only temporary folder: the postgres user must reach it
+    base = Path(tempfile.mkdtemp(prefix="condt-postgres-"))
+    data, sockets = base / "data", base / "sockets"
+    sockets.mkdir()
+    if as_postgres:
+        shutil.chown(base, "postgres")
+        shutil.chown(sockets, "postgres")
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    subprocess.run([*as_postgres, str(bin_dir / "initdb"), "-D", str(data), "-U", "postgres",
+                    "--auth=trust", "-E", "UTF8"], check=True, capture_output=True, timeout=120)
+    log = base / "server.log"
+    subprocess.run([*as_postgres, str(bin_dir / "pg_ctl"), "-D", str(data), "-l", str(log), "-w",
+                    "-t", "60", "-o", f"-c listen_addresses=127.0.0.1 -p {port} -k {sockets} "
+                    "-c fsync=off -c max_connections=200", "start"],
+                   check=True, capture_output=True, timeout=90)
+    made = []
+
+    def new_database(name: str) -> str:
+        subprocess.run([str(bin_dir / "createdb"), "-h", "127.0.0.1", "-p", str(port), "-U",
+                        "postgres", name], check=True, capture_output=True, timeout=30)
+        made.append(name)
+        return f"postgresql+psycopg://postgres@127.0.0.1:{port}/{name}"
+
+    try:
+        yield new_database
+    finally:
+        subprocess.run([*as_postgres, str(bin_dir / "pg_ctl"), "-D", str(data), "-m", "fast", "-w",
+                        "stop"], capture_output=True, timeout=60)
+        shutil.rmtree(base, ignore_errors=True)
+
+
 @pytest.fixture(scope="session")
 def local_ray(condt_home):
     import ray
@@ -70,13 +128,15 @@ def settings_env(**values: str) -> Iterator[None]:
 
 
 @contextmanager
-def live_client(db_path: Path, *, scheduler: bool = True, **env: str):
-    """A TestClient over the real app; with `scheduler`, the scheduler thread runs on Ray."""
+def live_client(db_path: Path | str, *, scheduler: bool = True, **env: str):
+    """A TestClient over the real app (`db_path`: a SQLite file, or any database URL); with
+    `scheduler`, the scheduler thread runs on Ray."""
     from fastapi.testclient import TestClient
 
     from service.app import create_app
 
-    values = {"CONDT_DATABASE_URL": f"sqlite:///{db_path}", "CONDT_POLL_INTERVAL_S": "0.2",
+    url = db_path if isinstance(db_path, str) and "://" in db_path else f"sqlite:///{db_path}"
+    values = {"CONDT_DATABASE_URL": url, "CONDT_POLL_INTERVAL_S": "0.2",
               "CONDT_CANCEL_GRACE_S": "5", "CONDT_WORKER_LINGER_S": "30", **env}
     with settings_env(**values):
         app = create_app(scheduler=scheduler)

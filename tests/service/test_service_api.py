@@ -11,10 +11,12 @@ from service_testing import TINY, live_client
 GOOD = {"variants": ["dt", "condt"], "datasets": ["hopper-medium"], "seeds": [0, 1], "config": TINY}
 
 
-@pytest.fixture(scope="module")
-def api(tmp_path_factory, stored_hopper):
-    with live_client(tmp_path_factory.mktemp("api") / "service.db", scheduler=False,
-                     CONDT_MAX_GRID_SIZE="20") as client:
+@pytest.fixture(scope="module", params=["sqlite", "postgres"])
+def api(request, tmp_path_factory, stored_hopper):
+    """The same API over the default SQLite file and over a real PostgreSQL server."""
+    db = (tmp_path_factory.mktemp("api") / "service.db" if request.param == "sqlite"
+          else request.getfixturevalue("postgres_server")("condt_api"))
+    with live_client(db, scheduler=False, CONDT_MAX_GRID_SIZE="20") as client:
         yield client
 
 
