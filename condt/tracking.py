@@ -7,7 +7,12 @@ the per-episode eval returns and the embedding export. The training loop itself 
 `MLflowRun.wrap` adds the logging to its `TrainHooks`.
 
 Tracking URI: ``MLFLOW_TRACKING_URI``, default ``sqlite:///$CONDT_HOME/mlflow.db`` with artifacts
-under ``$CONDT_HOME/mlartifacts``. Uses `MlflowClient` with explicit run ids (no global active
+under ``$CONDT_HOME/mlartifacts``. An MLflow server that goes away does not stop training: a
+trial keeps its metrics and tags in memory and writes them when the server answers again (it
+tries again after 5 s, doubling up to a minute), and at the end it waits up to
+``CONDT_MLFLOW_WAIT_S`` (default 600 s) for the server before it gives up; creating or
+re-attaching the run at the start waits the same way. Nothing is lost or written
+twice. Uses `MlflowClient` with explicit run ids (no global active
 run), so several trials can log from one process. `client()` is the one way anything in the
 project makes a client (the service's reader included).
 """
@@ -16,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import subprocess
 import tempfile
@@ -25,6 +31,7 @@ from typing import Any
 
 from condt.paths import condt_home
 
+log = logging.getLogger(__name__)
 EXPERIMENT = "condt"
 RUN_KEY_TAG = "condt.run_key"  # a controller's unique key for a trial, shared by all its attempts
 
@@ -42,9 +49,19 @@ def git_sha() -> str:
         return "unknown"
 
 
+def mlflow_wait_s() -> float:
+    return float(os.environ.get("CONDT_MLFLOW_WAIT_S", "600"))
+
+
 def client():
     """An `MlflowClient` for `tracking_uri()` (made under the store lock: see `_store_lock`)."""
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    if tracking_uri().startswith(("http://", "https://")):
+        # fail fast and let the caller decide: MLflow's own retries (7, with growing sleeps)
+        # would stall a training step for minutes while a server is down
+        os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "1")
+        os.environ.setdefault("MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR", "1")
+        os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "20")
     from mlflow.tracking import MlflowClient
 
     with _store_lock():  # the client creates (migrates) the SQLite schema on construction
@@ -99,6 +116,24 @@ def find_run(mlflow, key: str) -> str | None:
     return runs[0].info.run_id if runs else None
 
 
+def _patiently(fn, what: str, wait_s: float | None = None):
+    """`fn()`, tried again (5 s, doubling up to 60 s) until it works or `wait_s` have passed."""
+    deadline = time.monotonic() + (mlflow_wait_s() if wait_s is None else wait_s)
+    delay = 5.0
+    while True:
+        try:
+            return fn()
+        except Exception as exc:
+            if time.monotonic() + delay > deadline:
+                raise RuntimeError(f"MLflow at {tracking_uri()} did not answer for "
+                                   f"{mlflow_wait_s():.0f} s ({what}): {type(exc).__name__}: "
+                                   f"{str(exc)[:300]}") from exc
+            log.warning("MLflow at %s unreachable (%s: %s); trying again in %.0f s", tracking_uri(),
+                        what, type(exc).__name__, delay)
+            time.sleep(delay)
+            delay = min(delay * 2, 60.0)
+
+
 class MLflowRun:
     """One trial's MLflow run. `run_id` re-attaches to an existing run (resume); else `key` finds
     the run an earlier attempt made with that key, so a crash between "run created" and "the
@@ -109,10 +144,21 @@ class MLflowRun:
     def __init__(self, config, dataset_summary: dict[str, Any], experiment: str = EXPERIMENT,
                  run_id: str | None = None, run_name: str | None = None, key: str | None = None,
                  tags: dict[str, str] | None = None) -> None:
-        from mlflow.entities import Param, RunTag
-
         self.client = client()
         self.config = config
+        self._pending_metrics: list[Any] = []
+        self._pending_tags: list[Any] = []
+        self._retry_at = 0.0
+        self._backoff = 5.0
+        self.unreachable_since: float | None = None
+        _patiently(lambda: self._open(config, dataset_summary, experiment, run_id, run_name, key, tags),
+                   "opening the trial's run")
+
+    def _open(self, config, dataset_summary, experiment, run_id, run_name, key, tags) -> None:
+        """Create the run or re-attach to it; safe to repeat after a failure part-way (the key
+        finds a run made by an attempt that failed before its params were written)."""
+        from mlflow.entities import RunTag
+
         if run_id is None and key is not None:
             run_id = find_run(self.client, key)
         if run_id is None:
@@ -126,18 +172,25 @@ class MLflowRun:
                 all_tags[RUN_KEY_TAG] = key
             run = self.client.create_run(exp, tags=all_tags)
             self.run_id = run.info.run_id
-            params = [Param(k, json.dumps(v) if isinstance(v, (list, dict)) else str(v))
-                      for k, v in config.flat().items()]
-            params += [Param(f"data.{k}", str(v)) for k, v in dataset_summary.items()]
-            for i in range(0, len(params), 100):
-                self.client.log_batch(self.run_id, params=params[i:i + 100])
+            self._log_params(config, dataset_summary)
             self.client.log_batch(self.run_id, tags=[RunTag("mlflow.source.type", "LOCAL")])
             self.last_step: dict[str, int] = {}
         else:
             self.run_id = run_id
             with _store_lock():
                 self.client.update_run(run_id, status="RUNNING")
+            if not self.client.get_run(run_id).data.params:
+                self._log_params(config, dataset_summary)
             self.last_step = self._logged_steps()
+
+    def _log_params(self, config, dataset_summary: dict[str, Any]) -> None:
+        from mlflow.entities import Param
+
+        params = [Param(k, json.dumps(v) if isinstance(v, (list, dict)) else str(v))
+                  for k, v in config.flat().items()]
+        params += [Param(f"data.{k}", str(v)) for k, v in dataset_summary.items()]
+        for i in range(0, len(params), 100):
+            self.client.log_batch(self.run_id, params=params[i:i + 100])
 
     def _logged_steps(self) -> dict[str, int]:
         run = self.client.get_run(self.run_id)
@@ -148,24 +201,62 @@ class MLflowRun:
         return out
 
     def log_metrics(self, step: int, metrics: dict[str, float]) -> None:
+        """Queue the points not logged yet and write what is queued (now, or once MLflow is
+        reachable again: see `flush`)."""
         from mlflow.entities import Metric
 
         now = int(time.time() * 1000)
         batch = [Metric(k, float(v), now, step) for k, v in metrics.items()
                  if step > self.last_step.get(k, -1)]
-        if batch:
-            self.client.log_batch(self.run_id, metrics=batch)
-            for m in batch:
-                self.last_step[m.key] = step
+        for m in batch:
+            self.last_step[m.key] = step
+        self._pending_metrics.extend(batch)
+        self.flush()
+
+    def flush(self, force: bool = False) -> bool:
+        """Write the queued points and tags; True when nothing is left queued. While MLflow is
+        unreachable this returns at once (the next try is 5 s later, doubling up to 60 s) unless
+        `force`."""
+        if not self._pending_metrics and not self._pending_tags:
+            return True
+        if not force and time.monotonic() < self._retry_at:
+            return False
+        try:
+            while self._pending_tags:
+                self.client.log_batch(self.run_id, tags=self._pending_tags[:100])
+                del self._pending_tags[:100]
+            while self._pending_metrics:  # MLflow takes up to 1000 metrics per batch
+                self.client.log_batch(self.run_id, metrics=self._pending_metrics[:1000])
+                del self._pending_metrics[:1000]
+        except Exception as exc:
+            if self.unreachable_since is None:
+                self.unreachable_since = time.monotonic()
+                log.warning("MLflow at %s unreachable (%s: %s): training goes on, its metrics are "
+                            "kept until it answers", tracking_uri(), type(exc).__name__, str(exc)[:200])
+            self._retry_at = time.monotonic() + self._backoff
+            self._backoff = min(self._backoff * 2, 60.0)
+            return False
+        if self.unreachable_since is not None:
+            log.warning("MLflow at %s answers again after %.0f s; the kept metrics are written",
+                        tracking_uri(), time.monotonic() - self.unreachable_since)
+        self.unreachable_since, self._backoff, self._retry_at = None, 5.0, 0.0
+        return True
+
+    def _flush_patiently(self) -> None:
+        def write() -> None:
+            if not self.flush(force=True):
+                raise ConnectionError("the kept metrics could not be written yet")
+
+        _patiently(write, "writing the kept metrics")
 
     def log_runtime(self, facts: dict[str, Any]) -> None:
         """`Trainer.runtime` as tags ``runtime.*`` (tags, not params: a resumed attempt on
         another machine may differ, e.g. without a compiler for the CPU kernels)."""
         from mlflow.entities import RunTag
 
-        self.client.log_batch(self.run_id, tags=[RunTag(f"runtime.{k}", str(v).lower() if
-                                                        isinstance(v, bool) else str(v))
-                                                 for k, v in facts.items()])
+        self._pending_tags.extend(RunTag(f"runtime.{k}", str(v).lower() if isinstance(v, bool)
+                                         else str(v)) for k, v in facts.items())
+        self.flush()
 
     def on_eval(self, step: int, result) -> None:
         self.log_metrics(step, result.summary())
@@ -187,11 +278,16 @@ class MLflowRun:
                                    on_eval=chain(self.on_eval, hooks.on_eval))
 
     def finish(self, result) -> None:
-        """Time metrics and artifacts; marks the run FINISHED."""
+        """Time metrics and artifacts; marks the run FINISHED. Waits for an unreachable MLflow
+        (up to ``CONDT_MLFLOW_WAIT_S``) rather than lose what the trial kept."""
         final = result.steps
         self.log_metrics(final, {"time/train_seconds": result.train_seconds,
                                  "time/eval_seconds": result.eval_seconds,
                                  "time/total_seconds": result.total_seconds})
+        self._flush_patiently()
+        _patiently(lambda: self._write_results(result), "writing the results")
+
+    def _write_results(self, result) -> None:
         with tempfile.TemporaryDirectory() as tmp:
             d = Path(tmp)
             (d / "run_config.json").write_text(json.dumps(result.config.model_dump(mode="json"), indent=2))
@@ -205,14 +301,23 @@ class MLflowRun:
         self.client.set_terminated(self.run_id, "FINISHED")
 
     def cancel(self) -> None:
-        """Stopped on request: KILLED in MLflow; a resume re-attaches with `run_id`."""
-        self.client.set_terminated(self.run_id, "KILLED")
+        """Stopped on request: KILLED in MLflow; a resume re-attaches with `run_id`. At once:
+        an unreachable MLflow is not waited for (the kept points are written by the resume)."""
+        self._end("KILLED")
 
     def fail(self, message: str) -> None:
         from mlflow.entities import RunTag
 
-        self.client.log_batch(self.run_id, tags=[RunTag("error", message[:5000])])
-        self.client.set_terminated(self.run_id, "FAILED")
+        self._pending_tags.append(RunTag("error", message[:5000]))
+        self._end("FAILED")
+
+    def _end(self, status: str) -> None:
+        try:
+            self.flush(force=True)
+            self.client.set_terminated(self.run_id, status)
+        except Exception as exc:
+            log.warning("could not mark MLflow run %s %s (%s: %s)", self.run_id, status,
+                        type(exc).__name__, str(exc)[:200])
 
     @property
     def artifact_uri(self) -> str:

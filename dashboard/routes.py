@@ -31,9 +31,11 @@ STATIC_FILES = {"dashboard.css": "text/css", "dashboard.js": "text/javascript"}
 
 
 def _controller_problem(request: Request) -> dict[str, Any]:
-    """Every page says so when runs cannot start (Ray unreachable, the scheduler failed)."""
+    """Every page says so when runs cannot start (Ray unreachable, the scheduler failed), and
+    when MLflow did not answer the page's reads (its curves are then empty)."""
     scheduler = getattr(request.app.state, "scheduler", None)
-    return {"controller_problem": scheduler.problem() if scheduler is not None else None}
+    return {"controller_problem": scheduler.problem() if scheduler is not None else None,
+            "mlflow_problem": results.mlflow_problem()}
 
 
 templates = Jinja2Templates(directory=str(HERE / "templates"), context_processors=[_controller_problem])

@@ -117,15 +117,68 @@ class _HistoryCache:
 _cache = _HistoryCache()
 
 
+class _Reachability:
+    """Whether the last read of MLflow worked: pages show a banner instead of an error while
+    the server is away, and curves come back empty."""
+
+    def __init__(self) -> None:
+        self.problem: str | None = None
+        self.since: float | None = None
+
+    def failed(self, exc: BaseException) -> None:
+        import time
+
+        if self.since is None:
+            self.since = time.time()
+        self.problem = (f"MLflow at {tracking.tracking_uri()} is unreachable "
+                        f"({type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}): "
+                        "curves are unavailable until it answers; runs keep training and their "
+                        "metrics are written when it is back")
+
+    def ok(self) -> None:
+        self.problem, self.since = None, None
+
+
+reachability = _Reachability()
+
+
+def mlflow_problem() -> str | None:
+    """Why MLflow could not be read just now, if it could not."""
+    return reachability.problem
+
+
 def metric_history(run_id: str, name: str, *, final: bool = False) -> list[dict[str, Any]]:
-    """[{step, value}] in step order; `final` (the run has ended) allows caching."""
+    """[{step, value}] in step order (empty while MLflow is unreachable: see `mlflow_problem`);
+    `final` (the run has ended) allows caching."""
     if final and (hit := _cache.get((run_id, name))) is not None:
         return hit
-    points = _history(client(), run_id, name)
+    try:
+        points = _history(client(), run_id, name)
+    except Exception as exc:
+        reachability.failed(exc)
+        return []
+    reachability.ok()
     if final:
         _cache.put((run_id, name), points)
     return points
 
 
 def metric_names(run_id: str) -> list[str]:
-    return sorted(client().get_run(run_id).data.metrics)
+    try:
+        names = sorted(client().get_run(run_id).data.metrics)
+    except Exception as exc:
+        reachability.failed(exc)
+        return []
+    reachability.ok()
+    return names
+
+
+def probe() -> str | None:
+    """Try MLflow now (for /api/health): None if it answers, else the problem."""
+    try:
+        client().search_experiments(max_results=1)
+    except Exception as exc:
+        reachability.failed(exc)
+        return reachability.problem
+    reachability.ok()
+    return None

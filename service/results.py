@@ -20,6 +20,11 @@ from service.models import TERMINAL_STATUSES, Run
 from service.sweeps import require_run
 
 
+def mlflow_problem() -> str | None:
+    """Why the curves are empty just now (MLflow unreachable), if they are."""
+    return mlflow_reader.mlflow_problem()
+
+
 def metric_history(session: Session, run_id: int, name: str) -> list[dict[str, Any]]:
     """[{step, value}] of one metric from MLflow (empty before the run logged it)."""
     run = require_run(session, run_id)

@@ -22,7 +22,7 @@ from sqlalchemy.orm.exc import StaleDataError
 from condt.config import RunConfig, flatten
 from condt.data.registry import DatasetFacts, DatasetNotAvailable, dataset_facts
 from condt.experiment import resolve_config
-from condt.paths import condt_home, runs_dir
+from condt.paths import condt_home
 from service import mlflow_reader
 from service.core.config import get_settings
 from service.db import instance_id
@@ -179,15 +179,17 @@ def require_run(session: Session, run_id: int) -> Run:
 
 def run_file(session: Session, run_id: int, relative: str) -> Path:
     """A file of the run's checkpoint directory. Never anything outside it, nor outside
-    $CONDT_HOME: `..`, absolute paths and symlinks that lead out are NotFound."""
+    $CONDT_HOME or the checkpoint root: `..`, absolute paths and symlinks that lead out are
+    NotFound."""
     run = require_run(session, run_id)
     try:
-        home = condt_home().resolve()
+        roots = [condt_home().resolve(), get_settings().resolved_checkpoint_root().resolve()]
         base = Path(run.checkpoint_dir).resolve()
         target = (base / relative).resolve()
     except (OSError, ValueError, RuntimeError):
         raise NotFound(f"no file '{relative}' in run {run_id}") from None
-    if not (base.is_relative_to(home) and target.is_relative_to(base) and target.is_file()):
+    inside = any(base.is_relative_to(root) for root in roots)
+    if not (inside and target.is_relative_to(base) and target.is_file()):
         raise NotFound(f"no file '{relative}' in run {run_id}")
     return target
 
@@ -250,7 +252,7 @@ def submit_sweep(session: Session, payload: SweepCreate) -> dict[str, Any]:
                 runs.append(run)
     session.flush()
     for run in runs:
-        run.checkpoint_dir = str(runs_dir() / "service" / instance / f"run-{run.id}")
+        run.checkpoint_dir = str(get_settings().resolved_checkpoint_root() / instance / f"run-{run.id}")
     session.commit()
     return {"id": sweep.id, "name": sweep.name,
             "runs": [{"id": r.id, "variant": r.variant, "dataset": r.dataset, "seed": r.seed,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 
 import pytest
+from service_testing import postgres_server  # noqa: F401  (one PostgreSQL server for the session)
 from small_datasets import rollout_dataset
 
 os.environ["HF_HUB_OFFLINE"] = "1"

@@ -33,6 +33,9 @@ class Settings(BaseSettings):
                               "run config leaves train.threads unset")
     checkpoint_every: int = Field(500, ge=1, description="train.checkpoint_every for runs whose "
                                   "config does not set it, so a lost worker resumes from somewhere")
+    checkpoint_root: Path | None = Field(
+        None, description="where runs keep their checkpoints: a path every Ray node sees at the "
+        "same place (a resubmitted run may land on another node); default $CONDT_HOME/runs/service")
     ray_address: str | None = Field(
         None, validation_alias=AliasChoices("RAY_ADDRESS", "CONDT_RAY_ADDRESS"),
         description="an existing Ray cluster ('auto', 'ray://head:10001', 'head:6379'); "
@@ -52,6 +55,11 @@ class Settings(BaseSettings):
     sweeps_dir: Path | None = Field(None, description="the sweep files the form offers "
                                     "(default: the repo's sweeps/ folder, where it exists)")
     mlflow_ui_url: str | None = Field(None, description="base URL of an MLflow UI for run links")
+
+    def resolved_checkpoint_root(self) -> Path:
+        from condt.paths import runs_dir
+
+        return self.checkpoint_root or runs_dir() / "service"
 
     def resolved_sweeps_dir(self) -> Path | None:
         if self.sweeps_dir is not None:

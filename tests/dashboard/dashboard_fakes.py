@@ -143,6 +143,9 @@ class FakeQueries:
                 "rows": rows, "budget": budget, "budgets": tables.table_budgets(records, table),
                 "verdicts": tables.verdicts(rows) if table != "overhead" else [], "sources": sources}
 
+    def mlflow_problem(self):
+        return None
+
     def learning_curves(self, session, table, score="return", *, sweep_id=None, budget="auto"):
         records = [r for r in self.runs.values() if r["status"] == "succeeded"]
         return tables.learning_curves(records, table, score, budget)

@@ -115,6 +115,25 @@ def finished_sweep(browser, live_service, screenshot_dir):
             "seen_progress": seen_progress, "seen_run_progress": seen_run_progress}
 
 
+def test_a_sweep_file_fills_the_form_and_estimate_cost_answers_from_the_api(page, live_service):
+    before = len(httpx.get(f"{live_service}/api/sweeps", timeout=10).json())
+    page.goto(f"{live_service}/sweeps/new")
+    page.select_option("#preset", "file:table1-hopper-short")
+    page.click("#apply-preset")
+    assert "= 45 runs" in page.inner_text("#grid-size")
+    assert page.input_value("#cfg-train-steps") == "800" and page.input_value("#cfg-eval-every") == "400"
+    assert page.input_value("#overrides") == "train.warmup_steps=80"
+    page.click("#estimate-sweep")
+    page.wait_for_function("document.getElementById('estimate').innerText.includes('gradient steps')")
+    text = page.inner_text("#estimate")
+    # only hopper-medium is on the test service's machine: the other two are priced, and said so
+    assert "45 runs (15 can start), 50,400 gradient steps, 900 evaluation episodes" in text
+    assert "hopper-medium-replay is not on this machine" in text
+    assert "Estimated wall time" in text or "Measuring this machine's step rates" in text
+    assert len(httpx.get(f"{live_service}/api/sweeps", timeout=10).json()) == before  # nothing submitted
+    assert not page.errors
+
+
 def test_a_sweep_submitted_through_the_form_appears_and_progresses(page, live_service, finished_sweep):
     assert {"running", "succeeded"} <= finished_sweep["seen_status"]
     # the page followed the sweep live: a bar caught mid-way, then the sweep bar at 1, no reload

@@ -1,4 +1,4 @@
-from service_testing import SUMMARY, local_ray, postgres_server, stored_hopper  # noqa: F401  (fixtures)
+from service_testing import SUMMARY, local_ray, stored_hopper  # noqa: F401  (fixtures)
 
 
 def pytest_terminal_summary(terminalreporter):

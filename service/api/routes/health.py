@@ -10,6 +10,7 @@ from sqlalchemy import text
 import service
 from condt.paths import condt_home
 from condt.tracking import tracking_uri
+from service import mlflow_reader
 from service.scheduler import problem_of
 
 router = APIRouter(tags=["health"])
@@ -26,7 +27,8 @@ def health(request: Request) -> dict[str, Any]:
         database = f"error: {type(exc).__name__}: {exc}"
     scheduler = request.app.state.scheduler
     status = scheduler.status() if scheduler is not None else {"state": "disabled"}  # one read
-    ok = database == "ok" and problem_of(status) is None
+    mlflow = mlflow_reader.probe()
+    ok = database == "ok" and problem_of(status) is None and mlflow is None
     return {"status": "ok" if ok else "degraded", "version": service.__version__,
             "database": database, "condt_home": str(condt_home()), "mlflow_tracking_uri": tracking_uri(),
-            "scheduler": status}
+            "mlflow": "ok" if mlflow is None else mlflow, "scheduler": status}

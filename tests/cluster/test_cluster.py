@@ -1,0 +1,123 @@
+"""The cluster path under faults, on a real multi-node Ray cluster with an MLflow server: nothing
+lost, nothing run twice, no duplicate MLflow run or point.
+
+(1) the controller SIGKILLed mid-sweep and restarted: live trials are re-attached, not rerun;
+(2) the node that hosts a running trial killed (its raylet and workers): the trial is resubmitted
+    to the other node and resumes from its last checkpoint, redoing at most one interval;
+(3) the MLflow server stopped for a while: trials keep training, their metrics are written when it
+    is back, and the dashboard says MLflow is unreachable instead of failing.
+"""
+
+from __future__ import annotations
+
+import time
+
+import httpx
+from cluster_testing import wait_for
+from mlflow.tracking import MlflowClient
+
+# a few tens of seconds of training on one CPU, checkpoints every 100 steps
+TRIAL = {"model": {"embed_dim": 32, "n_layer": 1, "context_length": 5},
+         "train": {"steps": 1500, "pretrain_steps": 0, "warmup_steps": 10, "log_every": 25,
+                   "checkpoint_every": 100, "batch_size": 16},
+         "contrastive": {"batch_size": 8, "num_buckets": 8},
+         "eval": {"episodes": 1, "every": 0, "max_steps": 30, "export_embeddings": False}}
+CHECKPOINT_EVERY = TRIAL["train"]["checkpoint_every"]
+
+
+def _submit(cluster, seeds, name):
+    r = cluster.post("/api/sweeps", {"name": name, "variants": ["dt"], "datasets": ["hopper-medium"],
+                                     "seeds": seeds, "config": TRIAL})
+    assert r.status_code == 201, r.text
+    return r.json()["id"]
+
+
+def _finished(cluster, sweep_id):
+    sweep = cluster.get(f"/api/sweeps/{sweep_id}")
+    return sweep if sweep["status"] in ("succeeded", "failed", "cancelled") else None
+
+
+def _mlflow(cluster) -> MlflowClient:
+    return MlflowClient(tracking_uri=cluster.env["MLFLOW_TRACKING_URI"])
+
+
+def _assert_one_mlflow_run_each_without_duplicate_points(cluster, sweep):
+    client = _mlflow(cluster)
+    exp = client.get_experiment_by_name("condt")
+    runs = client.search_runs([exp.experiment_id], f"tags.`condt.sweep_id` = '{sweep['id']}'",
+                              max_results=100)
+    assert len(runs) == len(sweep["runs"])  # one MLflow run per trial, whatever happened
+    assert {r.info.run_id for r in runs} == {x["mlflow_run_id"] for x in sweep["runs"]}
+    for run in runs:
+        assert run.info.status == "FINISHED"
+        for key in run.data.metrics:
+            steps = [m.step for m in client.get_metric_history(run.info.run_id, key)]
+            assert len(steps) == len(set(steps)), f"{key}: duplicated steps {sorted(steps)}"
+        losses = [m.step for m in client.get_metric_history(run.info.run_id, "loss/dt")]
+        expected = set(range(TRIAL["train"]["log_every"], TRIAL["train"]["steps"] + 1,
+                             TRIAL["train"]["log_every"]))
+        assert expected <= set(losses), f"missing loss points: {sorted(expected - set(losses))[:10]}"
+
+
+def test_the_controller_sigkilled_mid_sweep_reattaches_to_the_live_trials(cluster):
+    sweep_id = _submit(cluster, [0, 1], "controller loss")
+    wait_for(lambda: all(r["status"] == "running" and r["step"] >= 100
+                         for r in cluster.get(f"/api/sweeps/{sweep_id}")["runs"]), 120,
+             "both trials to train")
+    cluster.kill_controller()
+    time.sleep(3)  # the trials keep training on the cluster meanwhile
+    cluster.start_controller()
+    sweep = wait_for(lambda: _finished(cluster, sweep_id), 240, "the sweep to finish")
+    assert sweep["status"] == "succeeded", [(r["status"], r["error"]) for r in sweep["runs"]]
+    for run in sweep["runs"]:
+        detail = cluster.get(f"/api/runs/{run['id']}")
+        assert detail["attempts"] == 1, detail  # re-attached, never resubmitted
+        assert detail["resumed_from_step"] == 0
+    _assert_one_mlflow_run_each_without_duplicate_points(cluster, sweep)
+
+
+def test_losing_the_node_of_a_running_trial_resumes_it_on_the_other_from_its_checkpoint(cluster):
+    sweep_id = _submit(cluster, [2], "node loss")
+    run_id = cluster.get(f"/api/sweeps/{sweep_id}")["runs"][0]["id"]
+    detail = wait_for(lambda: (lambda d: d if d["status"] == "running" and d["step"] >= 3 * CHECKPOINT_EVERY
+                               and d["worker"] and d["worker"].get("node") else None)(
+        cluster.get(f"/api/runs/{run_id}")), 120, "the trial to pass three checkpoints")
+    node_id = detail["worker"]["node"].split("/")[-1]
+    assert node_id in cluster.raylets()
+    step_at_loss = cluster.get(f"/api/runs/{run_id}")["step"]
+    cluster.kill_node(node_id)
+    sweep = wait_for(lambda: _finished(cluster, sweep_id), 300, "the trial to finish elsewhere")
+    assert sweep["status"] == "succeeded", [(r["status"], r["error"]) for r in sweep["runs"]]
+    after = cluster.get(f"/api/runs/{run_id}")
+    assert after["attempts"] == 2 and after["failures"] == 1
+    assert after["worker"]["node"].split("/")[-1] != node_id  # the surviving node
+    resumed = after["resumed_from_step"]
+    redo = step_at_loss - resumed
+    print(f"\nnode loss at step {step_at_loss}: resumed from checkpoint step {resumed} on the other "
+          f"node, {redo} steps redone (checkpoint interval {CHECKPOINT_EVERY})")
+    assert resumed > 0 and resumed % CHECKPOINT_EVERY == 0
+    assert 0 <= redo <= CHECKPOINT_EVERY + TRIAL["train"]["log_every"]  # the step seen lags a poll
+    _assert_one_mlflow_run_each_without_duplicate_points(cluster, sweep)
+    cluster.start_node("c")  # give the cluster its second worker back for the next test
+    wait_for(lambda: cluster.get("/api/health")["scheduler"]["ray"].get("resources", {}).get("CPU", 0) >= 2,
+             60, "the replacement node")
+
+
+def test_an_mlflow_outage_loses_nothing_and_the_dashboard_says_so(cluster):
+    sweep_id = _submit(cluster, [3], "mlflow outage")
+    run_id = cluster.get(f"/api/sweeps/{sweep_id}")["runs"][0]["id"]
+    wait_for(lambda: cluster.get(f"/api/runs/{run_id}")["step"] >= 100, 120, "the trial to train")
+    cluster.stop_mlflow()
+    before = cluster.get(f"/api/runs/{run_id}")["step"]
+    wait_for(lambda: cluster.get(f"/api/runs/{run_id}")["step"] >= before + 200, 120,
+             "training to go on without MLflow")
+    page = httpx.get(f"{cluster.base}/runs/{run_id}", timeout=30)
+    assert page.status_code == 200 and "MLflow is unreachable" in page.text
+    health = cluster.get("/api/health")
+    assert health["status"] == "degraded" and "unreachable" in health["mlflow"]
+    cluster.start_mlflow()
+    sweep = wait_for(lambda: _finished(cluster, sweep_id), 300, "the trial to finish")
+    assert sweep["status"] == "succeeded", [(r["status"], r["error"]) for r in sweep["runs"]]
+    assert cluster.get(f"/api/runs/{run_id}")["attempts"] == 1  # it never stopped
+    _assert_one_mlflow_run_each_without_duplicate_points(cluster, sweep)
+    assert cluster.get("/api/health")["mlflow"] == "ok"
