@@ -87,7 +87,15 @@ def main() -> None:
     for score in ("return", "normalized"):
         md = get(base, f"/api/results/gym?sweep_id={sid}&score={score}&format=md", raw=True)
         (args.out / f"table1-hopper-{score}.md").write_text(md)
-    verdicts = [v for v in table["verdicts"] if v.get("dataset", "").startswith("hopper")]
+    # the paper's claims (ConDT > DT), and ConDT against each ablation, by the same one-sided
+    # Welch test the dashboard uses
+    from condt import paper, tables
+
+    hopper = [r for r in table["rows"] if r["dataset"].startswith("hopper") and r["n"]]
+    claims = [paper.Claim("gym", d, "condt", than) for d in sorted({r["dataset"] for r in hopper})
+              for than in ("dt", "dt_rot", "dt_prod", "condt_wo_prod")]
+    claims += [paper.Claim("gym", d, "dt_prod", "dt") for d in sorted({r["dataset"] for r in hopper})]
+    verdicts = tables.verdicts(hopper, claims=claims)
     summary = {"sweep": sid, "name": sweep["name"], "budget": budget, "timings": timings(sweep),
                "rows": [{k: r[k] for k in ("dataset", "variant", "mean", "se", "n", "p_vs_dt",
                                             "paper_mean", "paper_se")}
@@ -96,6 +104,8 @@ def main() -> None:
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     figures = export_figures(base, budget, args.out)
     print(json.dumps({k: summary[k] for k in ("sweep", "budget", "timings")}, indent=1))
+    for v in verdicts:
+        print(f"- {v['text']}")
     print("figures:", ", ".join(figures))
 
 
