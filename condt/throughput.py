@@ -29,9 +29,6 @@ from condt.config import RunConfig
 EVAL_PROBE_STEPS = 60  # steps per episode of the timed evaluation
 TIMED_STEPS = 12  # timed train steps per phase, after WARMUP_STEPS untimed ones
 WARMUP_STEPS = 3
-# the first kind a process times warms it up longer (allocator, kernels, caches): measured here,
-# a first kind timed with 3 warm-up steps came out 1.4x slower than the same step timed later
-FIRST_WARMUP_STEPS = 25
 # loading 1M transitions and building the trainer on them (hopper-medium here: 3.5 s + 6.4 s), for
 # kinds timed on a stand-in dataset
 LOAD_S_PER_MILLION = 10.0
@@ -117,8 +114,8 @@ def rate_key(cfg: RunConfig, threads: int) -> str:
         f"E={cfg.eval.episodes}"))
 
 
-def _timed(fn, n: int, warmup: int = WARMUP_STEPS) -> float:
-    for _ in range(warmup):
+def _timed(fn, n: int) -> float:
+    for _ in range(WARMUP_STEPS):
         fn()
     t0 = time.perf_counter()
     for _ in range(n):
@@ -126,8 +123,7 @@ def _timed(fn, n: int, warmup: int = WARMUP_STEPS) -> float:
     return (time.perf_counter() - t0) / n
 
 
-def measure(cfg: RunConfig, threads: int = 1, dataset=None, load_seconds: float = 0.0,
-            warmup: int = WARMUP_STEPS) -> Rates:
+def measure(cfg: RunConfig, threads: int = 1, dataset=None, load_seconds: float = 0.0) -> Rates:
     """Time the pieces of a run of `cfg` (resolved) on this machine, with `threads` torch threads;
     `dataset` if it is loaded already (it took `load_seconds`)."""
     import torch
@@ -142,9 +138,9 @@ def measure(cfg: RunConfig, threads: int = 1, dataset=None, load_seconds: float 
     tr = Trainer(probe_cfg, ds)
     load_s = load_seconds + time.perf_counter() - t0
     pretrain = cfg.train.pretrain_steps
-    pre_s = _timed(tr.step, TIMED_STEPS, warmup) if pretrain else 0.0
+    pre_s = _timed(tr.step, TIMED_STEPS) if pretrain else 0.0
     tr.step_count = pretrain  # the main phase from here
-    main_s = _timed(lambda: (tr.step(), setattr(tr, "step_count", pretrain)), TIMED_STEPS, warmup)
+    main_s = _timed(lambda: (tr.step(), setattr(tr, "step_count", pretrain)), TIMED_STEPS)
     eval_s = 0.0
     if cfg.eval.episodes:
         res = tr.evaluate()
@@ -216,8 +212,7 @@ def main(argv: list[str] | None = None) -> int:
                     ds = stand_in_dataset(cfg.dataset)
                 datasets[cfg.dataset] = ds, time.perf_counter() - t0
             ds, load_seconds = datasets[cfg.dataset]
-            rates = measure(cfg, args.threads, ds, load_seconds,
-                            FIRST_WARMUP_STEPS if path == args.configs[0] else WARMUP_STEPS)
+            rates = measure(cfg, args.threads, ds, load_seconds)
             print(json.dumps({"key": key, "rates": rates.to_json()}), flush=True)
         except Exception as exc:  # the service shows it; the other configs are still measured
             print(json.dumps({"key": key, "error": f"{type(exc).__name__}: {exc}"}), flush=True)

@@ -4,13 +4,13 @@
 Every run is resolved as at submission (`service.sweeps`), priced with this machine's measured
 rates (`condt.throughput`: seconds per pre-training step, main step, evaluation step, probe, and
 the load) and laid out on the cluster's parallel slots in submission order, as the scheduler
-starts them. Rates are measured once per kind of run and machine, by child processes that run the
-real trainer for a few steps, as many at once as runs will share this machine (their contention
-for cores and memory bandwidth slowed each run by about 1.5x here, two at once on 2 cores), and
-kept in ``$CONDT_HOME/step_rates.json``; a dry run that needs a kind not measured yet starts the
-measurement and answers ``measuring: true`` with the counts only.
+starts them. Rates are measured once per kind of run and machine, by a child process that runs the
+real trainer for a few steps, and kept in ``$CONDT_HOME/step_rates.json``; a dry run that needs a
+kind not measured yet starts the measurement and answers ``measuring: true`` with the counts only.
 The estimate is for the sweep alone on an idle cluster; runs already queued say how many wait
-ahead of it.
+ahead of it. On this 2-core machine it came out low by a quarter (docs/reproduction.md): the
+trials of a sweep stepped 1.2-1.7x slower than the same steps timed alone or two at a time, the
+difference being the controller, Ray's own processes and the client sharing the cores.
 """
 
 from __future__ import annotations
@@ -66,6 +66,7 @@ class RateBook:
     def __init__(self, path: Path | None = None) -> None:
         self.path = path or condt_home() / "step_rates.json"
         self._lock = threading.Lock()
+        self._one_at_a_time = threading.Lock()
         self._pending: set[str] = set()
         self.errors: dict[str, str] = {}
 
@@ -95,11 +96,9 @@ class RateBook:
         with self._lock:
             return bool(keys & self._pending)
 
-    def measure(self, configs: dict[str, tuple[RunConfig, int, int]]) -> None:
-        """Start measuring the kinds in `configs` ({key: (resolved config, threads, together)})
-        that are neither stored nor being measured; returns at once. `together` measurements
-        run at the same time, as that many runs share a node when the sweep trains: their
-        contention for the cores and memory is part of the rate."""
+    def measure(self, configs: dict[str, tuple[RunConfig, int]]) -> None:
+        """Start measuring the kinds in `configs` ({key: (resolved config, threads)}) that are
+        neither stored nor being measured; returns at once."""
         with self._lock:
             todo = {k: v for k, v in configs.items() if k not in self._pending and k not in self.errors}
             self._pending |= set(todo)
@@ -107,20 +106,20 @@ class RateBook:
             threading.Thread(target=self._measure, args=(todo,), daemon=True,
                              name="condt-measure-rates").start()
 
-    def _measure(self, todo: dict[str, tuple[RunConfig, int, int]]) -> None:
-        groups: dict[tuple[int, int], list[tuple[str, RunConfig]]] = {}
-        for key, (cfg, threads, together) in todo.items():
-            groups.setdefault((threads, together), []).append((key, cfg))
+    def _measure(self, todo: dict[str, tuple[RunConfig, int]]) -> None:
+        by_threads: dict[int, list[tuple[str, RunConfig]]] = {}
+        for key, (cfg, threads) in todo.items():
+            by_threads.setdefault(threads, []).append((key, cfg))
         try:
-            for (threads, together), items in groups.items():
-                self._run_children(threads, together, sorted(items, key=lambda kv: kv[1].dataset))
+            # one measurement at a time: two would slow each other and store wrong rates
+            with self._one_at_a_time:
+                for threads, items in by_threads.items():
+                    self._run_child(threads, sorted(items, key=lambda kv: kv[1].dataset))
         finally:
             with self._lock:
                 self._pending -= set(todo)
 
-    def _run_children(self, threads: int, together: int, items: list[tuple[str, RunConfig]]) -> None:
-        """`together` child processes measure the same configs in the same order at once; each
-        key's rates are their mean."""
+    def _run_child(self, threads: int, items: list[tuple[str, RunConfig]]) -> None:
         with tempfile.TemporaryDirectory(prefix="condt-rates-") as tmp:
             files = []
             for i, (_, cfg) in enumerate(items):
@@ -128,45 +127,29 @@ class RateBook:
                 path.write_text(cfg.model_dump_json())
                 files.append(str(path))
             env = dict(os.environ, OMP_NUM_THREADS=str(threads))
-            procs = [subprocess.Popen([sys.executable, "-m", "condt.throughput", "--threads",
-                                       str(threads), *files], stdout=subprocess.PIPE,
-                                      stderr=subprocess.PIPE, text=True, env=env)
-                     for _ in range(max(together, 1))]
-            outputs = []
-            for proc in procs:
-                try:
-                    outputs.append((proc, *proc.communicate(timeout=MEASURE_TIMEOUT_S)))
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    outputs.append((proc, *proc.communicate()))
-        ours = {rate_key(cfg, threads): key for key, cfg in items}
-        found: dict[str, list[dict[str, Any]]] = {}
-        for _, stdout, _ in outputs:
-            for line in stdout.splitlines():
-                try:
-                    row = json.loads(line)
-                except ValueError:
-                    continue
-                key = ours.get(row.get("key"))
-                if key is None:
-                    continue
-                if "rates" in row:
-                    found.setdefault(key, []).append(row["rates"])
-                else:
-                    self.errors[key] = row.get("error", "unknown error")
+            try:
+                proc = subprocess.run(
+                    [sys.executable, "-m", "condt.throughput", "--threads", str(threads), *files],
+                    capture_output=True, text=True, timeout=MEASURE_TIMEOUT_S, env=env, check=False)
+            except subprocess.TimeoutExpired:
+                for key, _ in items:
+                    self.errors[key] = f"measuring took over {MEASURE_TIMEOUT_S:.0f} s"
+                return
+        seen = set()
+        for line in proc.stdout.splitlines():
+            try:
+                row = json.loads(line)
+            except ValueError:
+                continue
+            seen.add(row.get("key"))
+            if "rates" in row:
+                self._store(row["key"], row["rates"])
+            else:
+                self.errors[row.get("key", "?")] = row.get("error", "unknown error")
         for key, _ in items:
-            rows = found.get(key)
-            if rows and key not in self.errors:
-                mean = dict(rows[0])
-                for field in ("pretrain_step_s", "main_step_s", "eval_step_s", "probe_s", "export_s",
-                              "load_s"):
-                    mean[field] = sum(r[field] for r in rows) / len(rows)
-                mean["together"] = len(rows)
-                self._store(key, mean)
-            elif key not in self.errors:
-                proc, _, stderr = outputs[0]
+            if key not in seen:
                 self.errors[key] = (f"the measurement exited with code {proc.returncode}: "
-                                    f"{stderr.strip()[-300:]}")
+                                    f"{proc.stderr.strip()[-300:]}")
 
 
 _book: RateBook | None = None
@@ -244,19 +227,12 @@ def estimate_sweep(session: Session, payload: SweepCreate,
                 n_runs += 1
                 total_steps += cfg.train.total_steps
                 episodes += (cfg.eval.episodes or 0) * len(cfg.evaluation_steps())
-    slots, note = _slots(cluster, max((p.threads for p in planned), default=cpus_per_run))
-    if note:
-        problems.append(note)
-    # as many runs train at once on this machine as it has room for: measured that way
-    together = max(1, min(slots, len(planned), (os.cpu_count() or 1) // max(cpus_per_run, 1)))
-    for p in planned:
-        p.key = f"{p.key}|together={together}"
     book = rate_book()
     rates = {p.key: book.get(p.key) for p in planned}
-    missing: dict[str, tuple[RunConfig, int, int]] = {}
+    missing: dict[str, tuple[RunConfig, int]] = {}
     for p in sorted(planned, key=lambda p: not p.runnable):  # time a kind on data that is here
         if rates[p.key] is None and p.key not in missing:
-            missing[p.key] = (p.config, p.threads, together)
+            missing[p.key] = (p.config, p.threads)
     failed = {k: book.errors[k] for k in missing if k in book.errors}
     if missing:
         book.measure(missing)
@@ -264,6 +240,9 @@ def estimate_sweep(session: Session, payload: SweepCreate,
     for key, error in failed.items():
         problems.append(f"the step rate of {key.split('|')[0]}/{key.split('|')[1]} could not be "
                         f"measured: {error}")
+    slots, note = _slots(cluster, max((p.threads for p in planned), default=cpus_per_run))
+    if note:
+        problems.append(note)
     per_run: list[dict[str, Any]] = []
     durations: list[float] = []
     known = not missing

@@ -58,7 +58,7 @@ def describe_estimate(est: dict[str, Any]) -> str:
              f"{est['eval_episodes']:,} evaluation episodes"]
     if est.get("measuring"):
         lines.append("wall time: not known yet - the service is measuring this machine's step rates "
-                     "(once per machine, under a minute); ask again shortly")
+                     "(once per machine and kind of run, a minute or two); ask again shortly")
     else:
         lines.append(f"estimated wall time: {_duration(est['wall_seconds'])} on {est['slots']} "
                      f"parallel slot{'s' if est['slots'] != 1 else ''} "
