@@ -23,7 +23,7 @@ from typing import Any
 
 import httpx
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
 
@@ -141,9 +141,15 @@ class Cluster:
                     out[node] = pid
         return out
 
+    def raylet_of(self, node_id: str) -> int | None:
+        """The raylet of a node, by its id or a prefix of it (the service shows 12 characters)."""
+        found = [pid for node, pid in self.raylets().items() if node.startswith(node_id)]
+        return found[0] if len(found) == 1 else None
+
     def kill_node(self, node_id: str) -> None:
         """SIGKILL a node's raylet and everything it started (its workers: the trial's process)."""
-        raylet = self.raylets()[node_id]
+        raylet = self.raylet_of(node_id)
+        assert raylet is not None, f"no raylet of node {node_id} in {self.raylets()}"
         _kill([raylet, *_children(raylet)])
         self.nodes = {n: p for n, p in self.nodes.items()
                       if not any(f"--node_manager_port={p}" in a for a in _cmdline(raylet))}

@@ -11,8 +11,10 @@ lost, nothing run twice, no duplicate MLflow run or point.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import httpx
+import torch
 from cluster_testing import wait_for
 from mlflow.tracking import MlflowClient
 
@@ -83,20 +85,33 @@ def test_losing_the_node_of_a_running_trial_resumes_it_on_the_other_from_its_che
                                and d["worker"] and d["worker"].get("node") else None)(
         cluster.get(f"/api/runs/{run_id}")), 120, "the trial to pass three checkpoints")
     node_id = detail["worker"]["node"].split("/")[-1]
-    assert node_id in cluster.raylets()
-    step_at_loss = cluster.get(f"/api/runs/{run_id}")["step"]
+    assert cluster.raylet_of(node_id) is not None
     cluster.kill_node(node_id)
+    t_loss = time.monotonic()
+    # the step of the last poll before the loss (the scheduler polls every 0.3 s here), and the
+    # last checkpoint the lost attempt wrote, under CONDT_CHECKPOINT_ROOT, where both nodes see it
+    step_at_loss = cluster.get(f"/api/runs/{run_id}")["step"]
+    (checkpoint,) = Path(cluster.env["CONDT_CHECKPOINT_ROOT"]).glob(f"*/run-{run_id}/checkpoint.pt")
+    last_checkpoint = int(torch.load(checkpoint, weights_only=False)["step"])
+    def back_where_it_was(d):  # the new attempt has reported from its node, past the lost step
+        moved = d["worker"] and not d["worker"]["node"].split("/")[-1].startswith(node_id)
+        return d if d["attempts"] == 2 and moved and d["step"] >= step_at_loss else None
+
+    wait_for(lambda: back_where_it_was(cluster.get(f"/api/runs/{run_id}")), 300,
+             "the resubmitted trial to get back to where it was")
+    recovered_s = time.monotonic() - t_loss
     sweep = wait_for(lambda: _finished(cluster, sweep_id), 300, "the trial to finish elsewhere")
     assert sweep["status"] == "succeeded", [(r["status"], r["error"]) for r in sweep["runs"]]
     after = cluster.get(f"/api/runs/{run_id}")
     assert after["attempts"] == 2 and after["failures"] == 1
-    assert after["worker"]["node"].split("/")[-1] != node_id  # the surviving node
+    assert not after["worker"]["node"].split("/")[-1].startswith(node_id)  # the surviving node
     resumed = after["resumed_from_step"]
-    redo = step_at_loss - resumed
-    print(f"\nnode loss at step {step_at_loss}: resumed from checkpoint step {resumed} on the other "
-          f"node, {redo} steps redone (checkpoint interval {CHECKPOINT_EVERY})")
-    assert resumed > 0 and resumed % CHECKPOINT_EVERY == 0
-    assert 0 <= redo <= CHECKPOINT_EVERY + TRIAL["train"]["log_every"]  # the step seen lags a poll
+    print(f"\nnode lost with its trial's newest checkpoint at step {last_checkpoint} (last poll: "
+          f"step {step_at_loss}): resumed from step {resumed} on the other node, which reported "
+          f"{recovered_s:.1f} s after the loss (checkpoint interval {CHECKPOINT_EVERY})")
+    # resumed from the newest checkpoint, so what is redone is less than one interval
+    assert resumed == last_checkpoint and resumed > 0 and resumed % CHECKPOINT_EVERY == 0
+    assert resumed > step_at_loss - CHECKPOINT_EVERY
     _assert_one_mlflow_run_each_without_duplicate_points(cluster, sweep)
     cluster.start_node("c")  # give the cluster its second worker back for the next test
     wait_for(lambda: cluster.get("/api/health")["scheduler"]["ray"].get("resources", {}).get("CPU", 0) >= 2,
