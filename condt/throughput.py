@@ -94,10 +94,15 @@ def stand_in_dataset(name: str, episodes: int = 24, max_steps: int = 200, seed: 
 
 
 def machine_id() -> str:
-    """What the rates are only valid for: host, CPU count and torch build."""
-    import torch
+    """What the rates are only valid for: host, CPU count and torch build (read from the
+    package's metadata, so the service can ask without importing torch)."""
+    from importlib import metadata
 
-    return f"{platform.node()}/{os.cpu_count()}cpu/{platform.machine()}/torch-{torch.__version__}"
+    try:
+        torch = metadata.version("torch")
+    except metadata.PackageNotFoundError:
+        torch = "none"
+    return f"{platform.node()}/{os.cpu_count()}cpu/{platform.machine()}/torch-{torch}"
 
 
 def rate_key(cfg: RunConfig, threads: int) -> str:

@@ -23,7 +23,6 @@ import sys
 import tempfile
 import threading
 from dataclasses import dataclass
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +33,7 @@ from condt.config import RunConfig
 from condt.data.registry import DatasetFacts
 from condt.experiment import resolve_config
 from condt.paths import condt_home
-from condt.throughput import Rates, predict, rate_key
+from condt.throughput import Rates, machine_id, predict, rate_key
 from service.core.config import get_settings
 from service.models import ACTIVE_STATUSES, Run
 from service.schemas import SweepCreate
@@ -47,17 +46,6 @@ log = logging.getLogger(__name__)
 # demo's runs; docs/reproduction.md)
 ACTOR_START_S = 12.0
 MEASURE_TIMEOUT_S = 600.0
-
-
-def machine() -> str:
-    """The key the rates are kept under: they hold for this host, CPU count and torch build."""
-    import platform
-
-    try:
-        torch = metadata.version("torch")
-    except metadata.PackageNotFoundError:
-        torch = "none"
-    return f"{platform.node()}/{os.cpu_count()}cpu/{platform.machine()}/torch-{torch}"
 
 
 class RateBook:
@@ -77,7 +65,7 @@ class RateBook:
             return {}
 
     def get(self, key: str) -> Rates | None:
-        entry = self._read().get(machine(), {}).get(key)
+        entry = self._read().get(machine_id(), {}).get(key)
         try:
             return None if entry is None else Rates.from_json(entry)
         except (KeyError, TypeError):
@@ -86,7 +74,7 @@ class RateBook:
     def _store(self, key: str, rates: dict[str, Any]) -> None:
         with self._lock:
             data = self._read()
-            data.setdefault(machine(), {})[key] = rates
+            data.setdefault(machine_id(), {})[key] = rates
             tmp = self.path.with_suffix(".tmp")
             self.path.parent.mkdir(parents=True, exist_ok=True)
             tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
@@ -213,7 +201,8 @@ def estimate_sweep(session: Session, payload: SweepCreate,
     n_runs = total_steps = episodes = 0
     for dataset in payload.datasets:
         facts = dataset_facts_or_problem(dataset)
-        if isinstance(facts, str):
+        runnable = not isinstance(facts, str)
+        if not runnable:
             problems.append(f"{dataset} is not on this machine (`condt data info {dataset}` says how to "
                             "get it): its runs would fail at once; they are priced as if its "
                             "full-size dataset were here")
@@ -222,8 +211,7 @@ def estimate_sweep(session: Session, payload: SweepCreate,
             for seed in payload.seeds:
                 cfg = resolve_config(run_config(payload, variant, dataset, seed), facts)
                 threads = needs(cfg, cpus_per_run)[0]
-                planned.append(_Planned(cfg, facts, threads, rate_key(cfg, threads),
-                                        facts.source != "not on this machine"))
+                planned.append(_Planned(cfg, facts, threads, rate_key(cfg, threads), runnable))
                 n_runs += 1
                 total_steps += cfg.train.total_steps
                 episodes += (cfg.eval.episodes or 0) * len(cfg.evaluation_steps())
@@ -264,6 +252,6 @@ def estimate_sweep(session: Session, payload: SweepCreate,
         "slots": slots, "measuring": measuring or (bool(missing) and not failed),
         "wall_seconds": round(_makespan(durations, slots), 1) if known and planned else None,
         "cpu_hours": round(cpu_seconds / 3600, 2) if known and planned else None,
-        "queued_ahead": int(ahead or 0), "machine": machine(), "per_run": per_run,
+        "queued_ahead": int(ahead or 0), "machine": machine_id(), "per_run": per_run,
         "problems": problems,
     }

@@ -173,8 +173,18 @@ def metric_names(run_id: str) -> list[str]:
     return names
 
 
+PROBE_EVERY_S = 5.0  # /api/health is polled (load balancers, clients): one real try per 5 s
+_last_probe = [0.0]
+
+
 def probe() -> str | None:
-    """Try MLflow now (for /api/health): None if it answers, else the problem."""
+    """Whether MLflow answers (for /api/health): None if it does, else the problem. Tries it at
+    most every PROBE_EVERY_S; in between, the outcome of the last read or try stands."""
+    import time
+
+    if time.monotonic() - _last_probe[0] < PROBE_EVERY_S:
+        return reachability.problem
+    _last_probe[0] = time.monotonic()
     try:
         client().search_experiments(max_results=1)
     except Exception as exc:

@@ -33,18 +33,13 @@ def demo_config(steps: int) -> dict[str, Any]:
     }
 
 
-def _request(base: str, method: str, path: str, body: dict[str, Any] | None = None,
-             token: str | None = None) -> Any:
-    return request(base, method, path, body, token)
-
-
 def _wait_until_up(base: str, server, timeout: float = 60.0) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if server.should_exit:
             return False
         try:
-            _request(base, "GET", "/api/health")
+            request(base, "GET", "/api/health")
             return True
         except ServiceError:
             time.sleep(0.3)
@@ -52,7 +47,7 @@ def _wait_until_up(base: str, server, timeout: float = 60.0) -> bool:
 
 
 def _find_demo_sweep(base: str, seeds: list[int]) -> dict[str, Any] | None:
-    for sweep in _request(base, "GET", "/api/sweeps"):
+    for sweep in request(base, "GET", "/api/sweeps"):
         if (sweep["name"] == DEMO_NAME and sweep["seeds"] == seeds and sweep["status"] in
                 ("queued", "running", "succeeded")):
             return sweep
@@ -66,7 +61,7 @@ def _drive(base: str, server, steps: int, seeds: list[int], token: str | None) -
         return
     sweep = _find_demo_sweep(base, seeds)
     if sweep is None:
-        sweep = _request(base, "POST", "/api/sweeps", {
+        sweep = request(base, "POST", "/api/sweeps", {
             "name": DEMO_NAME, "variants": list(VARIANTS), "datasets": [DATASET], "seeds": seeds,
             "config": demo_config(steps)}, token)
         print(f"demo: submitted sweep {sweep['id']}: {len(sweep['runs'])} runs "
@@ -79,7 +74,7 @@ def _drive(base: str, server, steps: int, seeds: list[int], token: str | None) -
     last = None
     while not server.should_exit:
         try:
-            detail = _request(base, "GET", f"/api/sweeps/{sweep['id']}")
+            detail = request(base, "GET", f"/api/sweeps/{sweep['id']}")
         except ServiceError:
             time.sleep(2)
             continue
@@ -96,7 +91,7 @@ def _drive(base: str, server, steps: int, seeds: list[int], token: str | None) -
 
 
 def _print_results(base: str, sweep_id: int) -> None:
-    table = _request(base, "GET", f"/api/results/gym?sweep_id={sweep_id}")
+    table = request(base, "GET", f"/api/results/gym?sweep_id={sweep_id}")
     print(f"\ndemo: {table['title']} - {DATASET}, ours (generated data) vs the paper")
     for row in table["rows"]:
         if row["dataset"] != DATASET:
