@@ -258,8 +258,82 @@ def mark_pretraining(fig: go.Figure, pretrain_steps: int | None) -> go.Figure:
     return fig
 
 
+def search_figure(results: Mapping[str, Any]) -> go.Figure:
+    """A search's parallel coordinates: a vertical axis per search key and one for the metric, one
+    line per configuration across them, coloured by the metric (best: yellow). Each axis runs
+    from its smallest to its largest value (log10 for a key that spans decades; a categorical one
+    by its choices). Drawn as SVG lines (plotly's Parcoords needs WebGL, which many headless and
+    remote browsers lack). A configuration with no finished run shows its early-stopped runs'."""
+    from plotly.colors import sample_colorscale
+
+    configs = [c for c in results.get("configurations") or [] if _config_value(c) is not None]
+    metric = results.get("metric", "metric")
+    axes = list(results.get("axes") or [])
+    fig = go.Figure()
+    if configs:
+        columns = [_dimension(key, [c["params"].get(key) for c in configs]) for key in axes]
+        values = [float(_config_value(c)) for c in configs]
+        columns.append(_dimension(metric, values))
+        lo, hi = min(values), max(values)
+        best_high = results.get("mode", "max") != "min"
+        shade = [((v - lo) / (hi - lo) if hi > lo else 1.0) for v in values]
+        colours = sample_colorscale("Viridis", [x if best_high else 1 - x for x in shade])
+        xs = list(range(len(columns)))
+        for i, c in enumerate(configs):
+            params = "<br>".join(f"{k} = {_plain(c['params'].get(k))}" for k in axes)
+            se = f" ± {c['se']:.4g}" if c.get("se") is not None else ""
+            shown = f"{values[i]:.4g}{se}" + ("" if c.get("mean") is not None else " (early-stopped)")
+            fig.add_trace(go.Scatter(
+                x=xs, y=[col["y"][i] for col in columns], mode="lines+markers",
+                line={"color": colours[i], "width": 2.5 if c.get("rank") == 1 else 1.5},
+                marker={"size": 6, "color": colours[i]}, name=f"#{c['index']}", showlegend=False,
+                hovertemplate=(f"configuration #{c['index']}<br>{params}<br>{metric} = {shown}"
+                               "<extra></extra>")))
+        fig.add_trace(go.Scatter(  # the colour bar alone
+            x=[None], y=[None], mode="markers", showlegend=False, hoverinfo="skip",
+            marker={"colorscale": "Viridis", "reversescale": not best_high, "cmin": lo, "cmax": hi,
+                    "color": [lo], "showscale": True,
+                    "colorbar": {"title": {"text": metric}, "thickness": 12}}))
+        for x, col in zip(xs, columns, strict=True):
+            fig.add_vline(x=x, line_color="#888", line_width=1)
+            fig.add_annotation(x=x, y=1.0, text=col["top"], showarrow=False, yshift=10, font={"size": 11})
+            fig.add_annotation(x=x, y=0.0, text=col["bottom"], showarrow=False, yshift=-10, font={"size": 11})
+        fig.update_xaxes(tickvals=xs, ticktext=[col["label"] for col in columns], range=[-0.3, len(xs) - 0.7],
+                         showgrid=False, zeroline=False)
+        fig.update_yaxes(range=[-0.12, 1.12], showticklabels=False, showgrid=False, zeroline=False)
+    _layout(fig, f"Search axes vs {metric}", height=380)
+    return fig.update_layout(margin={"l": 40, "r": 24, "t": 56, "b": 48})
+
+
+def _config_value(c: Mapping[str, Any]) -> float | None:
+    if c.get("mean") is not None:
+        return float(c["mean"])
+    stopped = [v for cell in c.get("cells") or [] for v in cell.get("stopped_values") or []]
+    return sum(stopped) / len(stopped) if stopped else None
+
+
+def _plain(value: Any) -> str:
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
+
+
+def _dimension(key: str, values: list[Any]) -> dict[str, Any]:
+    """One axis: each configuration's position on it (0..1) and the labels of its ends."""
+    numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+    if numeric:
+        log = all(v > 0 for v in values) and max(values) / min(values) >= 20  # spans decades
+        pos = [math.log10(v) for v in values] if log else [float(v) for v in values]
+        lo, hi = min(pos), max(pos)
+        y = [((p - lo) / (hi - lo) if hi > lo else 0.5) for p in pos]
+        return {"label": f"{key} (log)" if log else key, "y": y,
+                "top": _plain(max(values)), "bottom": _plain(min(values)) if hi > lo else ""}
+    choices = sorted({str(v) for v in values})
+    step = 1.0 / max(1, len(choices) - 1)
+    y = [choices.index(str(v)) * step if len(choices) > 1 else 0.5 for v in values]
+    return {"label": key, "y": y, "top": choices[-1], "bottom": choices[0] if len(choices) > 1 else ""}
+
+
 def has_points(fig: go.Figure) -> bool:
-    return any(len(t.x or ()) for t in fig.data)
+    return any(len([x for x in t.x or () if x is not None]) for t in fig.data)
 
 
 # -- embedding in pages -----------------------------------------------------------------------

@@ -99,7 +99,8 @@ def sweep_file_presets(directory: Path | None) -> list[dict[str, Any]]:
                       "datasets": list(body["datasets"]), "seeds": list(body["seeds"]),
                       "fidelity": body.get("fidelity", "paper"),
                       "budget": {k: v for k, v in flat.items() if k in budget_keys},
-                      "overrides": [f"{k}={json.dumps(v)}" for k, v in flat.items() if k not in budget_keys]}
+                      "overrides": [f"{k}={json.dumps(v)}" for k, v in flat.items() if k not in budget_keys],
+                      "search": body.get("search")}
         except (ValueError, KeyError, TypeError, AttributeError):
             continue
         out.append(preset)

@@ -22,7 +22,7 @@ from condt.config import VARIANT_LABELS, RunConfig, is_contrastive
 from condt.data.catalog import DATASETS
 from condt.tracking import tracking_uri
 from dashboard import figures, form, tables
-from service import results, sweeps
+from service import results, search_runs, sweeps
 from service.api.deps import get_session
 
 HERE = Path(__file__).resolve().parent
@@ -116,7 +116,27 @@ def sweep_page(request: Request, sweep_id: int, session=Session) -> HTMLResponse
         return _not_found(request, f"sweep {sweep_id}")
     result_tables = sorted({DATASETS[d].domain for d in sweep.get("datasets") or [] if d in DATASETS},
                            key=paper.RESULT_TABLES.index)
-    return _page(request, "sweep.html", sweep=sweep, nav="sweeps", result_tables=result_tables)
+    return _page(request, "sweep.html", sweep=sweep, nav="sweeps", result_tables=result_tables,
+                 **_search_context(session, sweep))
+
+
+def _search_context(session, sweep: dict[str, Any]) -> dict[str, Any]:
+    """A search sweep's ranked configurations and parallel-coordinates plot (none for a grid)."""
+    found = search_runs.search_results(session, sweep["id"]) if sweep.get("search") else None
+    if found is None:
+        return {"search": None}
+    fig = _figure(figures.search_figure(found), "search-plot", "parallel coordinates of the search",
+                  "No configuration has a result yet: the plot fills in as runs finish.")
+    return {"search": found, "search_figure": fig, "best_seeds": search_runs.BEST_SEEDS}
+
+
+@router.get("/sweeps/{sweep_id}/search", response_class=HTMLResponse)
+def sweep_search(request: Request, sweep_id: int, session=Session) -> HTMLResponse:
+    """The live search section of a sweep page, re-fetched when `/api/sweeps/{id}/search` changes."""
+    sweep = sweeps.get_sweep(session, sweep_id)
+    if sweep is None:
+        return _not_found(request, f"sweep {sweep_id}")
+    return _page(request, "_search.html", sweep=sweep, **_search_context(session, sweep))
 
 
 @router.get("/sweeps/{sweep_id}/live", response_class=HTMLResponse)

@@ -79,6 +79,34 @@ def drop_obsolete_columns(engine: Engine) -> None:
                         raise
 
 
+def add_missing_columns(engine: Engine) -> None:
+    """Columns this version added to tables an earlier version made (`create_all` makes only
+    missing tables). Every added column is nullable, so `ALTER TABLE ... ADD COLUMN` suffices."""
+    inspector = inspect(engine)
+    tables = set(inspector.get_table_names())
+    for table in Base.metadata.sorted_tables:
+        if table.name not in tables:
+            continue
+        present = {c["name"] for c in inspector.get_columns(table.name)}
+        for column in table.columns:
+            if column.name in present:
+                continue
+            assert column.nullable, f"{table.name}.{column.name}: a new column must be nullable"
+            ddl = column.type.compile(dialect=engine.dialect)
+            try:
+                with engine.begin() as conn:
+                    conn.execute(text(f'ALTER TABLE {table.name} ADD COLUMN "{column.name}" {ddl}'))
+            except DBAPIError:  # added meanwhile by another process
+                if column.name not in {c["name"] for c in inspect(engine).get_columns(table.name)}:
+                    raise
+        for index in table.indexes:
+            try:
+                index.create(engine, checkfirst=True)
+            except DBAPIError:  # made meanwhile by another process
+                if index.name not in {i["name"] for i in inspect(engine).get_indexes(table.name)}:
+                    raise
+
+
 class Database:
     def __init__(self, url: str) -> None:
         self.url = url
@@ -100,6 +128,7 @@ class Database:
                     raise
                 time.sleep(0.2 * (attempt + 1))
         drop_obsolete_columns(self.engine)
+        add_missing_columns(self.engine)
 
     @contextmanager
     def session(self) -> Iterator[Session]:

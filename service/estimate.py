@@ -191,6 +191,24 @@ def _makespan(durations: list[float], slots: int) -> float:
     return max(free) if durations else 0.0
 
 
+def _priced_configurations(payload: SweepCreate, problems: list[str]) -> list[dict[str, Any] | None]:
+    """The configurations a search will run (grid, random: exactly those; Optuna: as many random
+    samples of the same space, since it picks as results come in)."""
+    if payload.search is None:
+        return [None]
+    from service.search import expand
+
+    search = payload.search.model_dump()
+    if search["algorithm"] == "optuna":
+        problems.append("Optuna chooses its configurations as results come in: they are priced as "
+                        "random samples of the same space")
+        search["algorithm"] = "random"
+    if search.get("early_stop"):
+        problems.append("early stopping ends some runs sooner: the estimate runs every run to the end "
+                        "(an upper bound)")
+    return expand(search)
+
+
 def estimate_sweep(session: Session, payload: SweepCreate,
                    cluster: dict[str, Any] | None = None) -> dict[str, Any]:
     """Runs, steps, evaluation episodes and the estimated wall time of `payload` on this cluster
@@ -199,6 +217,7 @@ def estimate_sweep(session: Session, payload: SweepCreate,
     planned: list[_Planned] = []
     problems: list[str] = []
     n_runs = total_steps = episodes = 0
+    configurations = _priced_configurations(payload, problems)
     for dataset in payload.datasets:
         facts = dataset_facts_or_problem(dataset)
         runnable = not isinstance(facts, str)
@@ -207,14 +226,15 @@ def estimate_sweep(session: Session, payload: SweepCreate,
                             "get it): its runs would fail at once; they are priced as if its "
                             "full-size dataset were here")
             facts = assumed_facts(dataset)
-        for variant in payload.variants:
-            for seed in payload.seeds:
-                cfg = resolve_config(run_config(payload, variant, dataset, seed), facts)
-                threads = needs(cfg, cpus_per_run)[0]
-                planned.append(_Planned(cfg, facts, threads, rate_key(cfg, threads), runnable))
-                n_runs += 1
-                total_steps += cfg.train.total_steps
-                episodes += (cfg.eval.episodes or 0) * len(cfg.evaluation_steps())
+        for params in configurations:
+            for variant in payload.variants:
+                for seed in payload.seeds:
+                    cfg = resolve_config(run_config(payload, variant, dataset, seed, params), facts)
+                    threads = needs(cfg, cpus_per_run)[0]
+                    planned.append(_Planned(cfg, facts, threads, rate_key(cfg, threads), runnable))
+                    n_runs += 1
+                    total_steps += cfg.train.total_steps
+                    episodes += (cfg.eval.episodes or 0) * len(cfg.evaluation_steps())
     book = rate_book()
     rates = {p.key: book.get(p.key) for p in planned}
     missing: dict[str, tuple[RunConfig, int]] = {}

@@ -87,6 +87,11 @@ def mark_killed(run_id: str) -> None:
         c.set_terminated(run_id, "KILLED")
 
 
+def tag_stopped(run_id: str, reason: str) -> None:
+    """An early-stopped run: why, on its MLflow run (whose status the worker set to KILLED)."""
+    client().set_tag(run_id, "condt.stopped_early", reason[:5000])
+
+
 def experiment_id(run_id: str) -> str:
     return client().get_run(run_id).info.experiment_id
 

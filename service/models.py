@@ -11,14 +11,15 @@ from __future__ import annotations
 from datetime import datetime, timezone
 from typing import Any
 
-from sqlalchemy import JSON, DateTime, Float, ForeignKey, Integer, String, Text
+from sqlalchemy import JSON, DateTime, Float, ForeignKey, Integer, LargeBinary, String, Text
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from condt.config import RunConfig
 
-RUN_STATUSES: tuple[str, ...] = ("queued", "running", "succeeded", "failed", "cancelled")
+# `stopped`: ended early by a search's early-stopping rule (ASHA); never a failure
+RUN_STATUSES: tuple[str, ...] = ("queued", "running", "succeeded", "failed", "cancelled", "stopped")
 ACTIVE_STATUSES: frozenset[str] = frozenset({"queued", "running"})
-TERMINAL_STATUSES: frozenset[str] = frozenset({"succeeded", "failed", "cancelled"})
+TERMINAL_STATUSES: frozenset[str] = frozenset({"succeeded", "failed", "cancelled", "stopped"})
 
 
 def utcnow() -> datetime:
@@ -28,6 +29,8 @@ def utcnow() -> datetime:
 def run_progress(status: str, step: int, total_steps: int | None) -> float:
     """0..1: a succeeded run is done; otherwise its step over its total."""
     if status == "succeeded":
+        return 1.0
+    if status == "stopped":  # done: it ran as far as it was meant to
         return 1.0
     if not total_steps:
         return 0.0
@@ -57,6 +60,12 @@ class Sweep(Base):
     seeds: Mapped[list[Any]] = mapped_column(JSON)
     config: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)  # the overrides as submitted
     cancelled_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
+    # a hyperparameter search (`service.search`): its spec as submitted, and the pickled state of
+    # its Tune objects (the Optuna searcher, the ASHA schedulers), saved in the same transaction
+    # as the runs they decided about, so a controller restart resumes them
+    search: Mapped[dict[str, Any] | None] = mapped_column(JSON(none_as_null=True), nullable=True)
+    searcher_state: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True, deferred=True)
+    stopper_state: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True, deferred=True)
 
     runs: Mapped[list[Run]] = relationship(back_populates="sweep", order_by="Run.id",
                                            cascade="all, delete-orphan")
@@ -89,6 +98,11 @@ class Run(Base):
     attempts: Mapped[int] = mapped_column(Integer, default=0)  # submissions to Ray
     failures: Mapped[int] = mapped_column(Integer, default=0)  # worker deaths (counted for retries)
     resumed_from_step: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    # a search's runs: which configuration (0, 1, ... in the order the searcher made them) and
+    # its values of the search axes (dotted keys); why and where early stopping ended it
+    config_index: Mapped[int | None] = mapped_column(Integer, nullable=True, index=True)
+    params: Mapped[dict[str, Any] | None] = mapped_column(JSON(none_as_null=True), nullable=True)
+    stop_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
     worker: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)  # pid, node
 
     # results, reported by the trial when it succeeds

@@ -50,7 +50,9 @@ def run_embedding_export(session: Session, run_id: int) -> dict[str, Any] | None
 
 # -- paper tables and figures --------------------------------------------------------------------
 def _finished_runs(session: Session, sweep_id: int | None = None) -> list[Run]:
-    query = select(Run).where(Run.status == "succeeded").options(
+    """The runs the paper tables average: finished ones (not early-stopped), and none of a
+    search's (their configurations differ within a cell: the search's own page ranks them)."""
+    query = select(Run).where(Run.status == "succeeded", Run.config_index.is_(None)).options(
         undefer(Run.eval_history), undefer(Run.normalized_history), undefer(Run.config),
         undefer(Run.resolved_config))
     if sweep_id is not None:

@@ -45,7 +45,8 @@ from condt.tracking import find_run, tracking_uri
 from service import mlflow_reader
 from service.core.config import Settings
 from service.db import Database
-from service.models import ACTIVE_STATUSES, TERMINAL_STATUSES, Run, utcnow
+from service.models import ACTIVE_STATUSES, TERMINAL_STATUSES, Run, Sweep, utcnow
+from service.search_runs import advance, early_stop, needs_advance, search_finished
 from service.transitions import (
     copy_progress,
     needs,
@@ -100,6 +101,11 @@ class Scheduler:
         self._resources: dict[str, float] = {}
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        # searches: the metric step each run was last judged at (ASHA), the run statuses each
+        # Optuna search was last advanced on, and the searches with nothing more to do
+        self._judged: dict[int, int] = {}
+        self._search_seen: dict[int, tuple] = {}
+        self._searches_done: set[int] = set()
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -221,6 +227,7 @@ class Scheduler:
                 if self._stop.is_set():
                     break
                 self._step_run(run_id)
+            self._advance_searches()
             self.last_tick = time.time()
         except Exception as exc:  # the database is unreachable, Ray is down...: try again
             self.last_error = f"{type(exc).__name__}: {exc}"
@@ -279,6 +286,47 @@ class Scheduler:
         tracked.started = True
         return self._apply(run, state, tracked)
 
+    def _advance_searches(self) -> None:
+        """Optuna searches whose runs changed: tell the searcher what ended, make new configurations
+        (their runs are submitted by the next tick)."""
+        with self.db.session() as s:
+            ids = s.scalars(select(Sweep.id).where(Sweep.search.is_not(None))).all()
+        for sweep_id in ids:
+            if sweep_id in self._searches_done or self._stop.is_set():
+                continue
+            with self.db.session() as s:
+                sweep = s.get(Sweep, sweep_id)
+                if sweep is None or not needs_advance(sweep):
+                    self._searches_done.add(sweep_id)
+                    continue
+                seen = tuple((r.id, r.status) for r in sweep.runs)
+                if self._search_seen.get(sweep_id) == seen:
+                    continue
+                try:
+                    new = advance(s, sweep)
+                    s.commit()
+                except Exception as exc:
+                    s.rollback()
+                    self.last_error = f"search of sweep {sweep_id}: {type(exc).__name__}: {exc}"
+                    log.exception("sweep %s: the search could not advance", sweep_id)
+                    continue
+                if new:
+                    log.info("sweep %s: the searcher made %d runs (configuration %s)", sweep_id,
+                             len(new), new[0].config_index)
+                self._search_seen[sweep_id] = tuple((r.id, r.status) for r in sweep.runs)
+                if search_finished(sweep):
+                    self._searches_done.add(sweep_id)
+
+    def _judge(self, run: Run, state: TrialState) -> str | None:
+        """ASHA's verdict on a search run's newest result, once per new metric step."""
+        if run.config_index is None or not state.metric_steps:
+            return None
+        newest = max(state.metric_steps.values())
+        if self._judged.get(run.id) == newest:
+            return None
+        self._judged[run.id] = newest
+        return early_stop(run, state.metrics, state.metric_steps)
+
     # -- transitions -------------------------------------------------------------------------------
     def _submit(self, s: Session, run: Run) -> None:
         cfg = run.run_config
@@ -313,6 +361,10 @@ class Scheduler:
         if on_report(run, state, self._worker(run, state, tracked)) == "done":
             log.info("run %s: %s", run.id, run.status)
             return [lambda: self._forget(run.id, kill=True)]
+        reason = self._judge(run, state)
+        if reason is not None:  # the next tick stops its actor (a checkpoint, then the end)
+            set_changed(run, status="stopped", stop_reason=reason, finished_at=utcnow())
+            log.info("run %s: %s", run.id, reason)
         return []
 
     def _work_gone(self, run: Run, reason: str, *, failure: bool) -> After:
@@ -358,10 +410,18 @@ class Scheduler:
         if state is not None and state.done:
             if run.status == "cancelled":
                 copy_progress(run, state, self._worker(run, state, tracked))
+            if run.status == "stopped" and run.mlflow_run_id and run.stop_reason:
+                after.append(lambda rid=run.mlflow_run_id, why=run.stop_reason: self._tag_stopped(rid, why))
             return after + [lambda: self._forget(run.id, kill=True)]
         if tracked.killed_at is not None and now - tracked.killed_at > KILL_CONFIRM_S:
             return after + [lambda: self._forget(run.id, kill=False)]
         return after
+
+    def _tag_stopped(self, mlflow_run_id: str, reason: str) -> None:
+        try:
+            mlflow_reader.tag_stopped(mlflow_run_id, reason)
+        except Exception as exc:  # MLflow away: the reason is in the database all the same
+            log.warning("could not tag MLflow run %s as stopped early: %s", mlflow_run_id, exc)
 
     def _forget(self, run_id: int, *, kill: bool) -> None:
         tracked = self.tracked.pop(run_id, None)

@@ -52,6 +52,136 @@ def validate_overrides(config: dict[str, Any]) -> RunConfig:
         raise ValueError(str(exc) if isinstance(exc, ValueError) else f"invalid config: {exc}") from None
 
 
+METRIC_PREFIXES = ("eval/", "loss/", "similarity/")
+
+
+def _axis_problem(key: str, axis: Any) -> str | None:
+    """What is wrong with one search axis, if anything (checked without importing Tune)."""
+    from service.search import AXIS_KINDS
+
+    kinds = ", ".join(AXIS_KINDS)
+    if not isinstance(axis, dict) or len(axis) != 1:
+        return f"search.space['{key}'] must be one of {{kind: values}} with kind one of: {kinds}"
+    ((kind, args),) = axis.items()
+    if kind not in AXIS_KINDS:
+        return f"search.space['{key}']: unknown kind '{kind}'; use one of: {kinds}"
+    if not isinstance(args, list) or not args:
+        return f"search.space['{key}']: {kind} takes a non-empty list, e.g. {{\"{kind}\": [...]}}"
+    if kind in ("grid", "choice"):
+        return _no_duplicate_problem(key, args)
+    bounds = {"uniform": 2, "loguniform": 2, "randint": 2, "lograndint": 2, "quniform": 3,
+              "qloguniform": 3, "qrandint": 3, "qlograndint": 3, "randn": 2, "qrandn": 3}[kind]
+    if len(args) != bounds or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in args):
+        shape = "[mean, sd]" if kind.endswith("randn") else "[low, high]"
+        return f"search.space['{key}']: {kind} takes {shape}{', q' if bounds == 3 else ''} as numbers"
+    if kind.endswith("randn"):
+        return None if args[1] > 0 else f"search.space['{key}']: {kind}'s sd must be > 0"
+    low, high = args[0], args[1]
+    if not low < high:
+        return f"search.space['{key}']: {kind} needs low < high, got {low} and {high}"
+    if "log" in kind and low <= 0:
+        return f"search.space['{key}']: {kind} needs low > 0, got {low}"
+    if kind.endswith("randint") and not all(float(a).is_integer() for a in args[:2]):
+        return f"search.space['{key}']: {kind} takes integer bounds"
+    if bounds == 3 and not args[2] > 0:
+        return f"search.space['{key}']: {kind}'s q must be > 0"
+    return None
+
+
+def _no_duplicate_problem(key: str, values: list[Any]) -> str | None:
+    try:
+        _no_duplicates(values)
+    except ValueError as exc:
+        return f"search.space['{key}']: {exc}"
+    return None
+
+
+def _axis_samples(axis: dict[str, list[Any]]) -> list[Any]:
+    """Values to validate an axis with against RunConfig: every listed value, or its bounds."""
+    ((kind, args),) = axis.items()
+    if kind in ("grid", "choice"):
+        return list(args)
+    if kind.endswith("randn"):
+        return [args[0]]
+    low, high = args[0], args[1]
+    return [int(low), int(high) - (0 if kind.startswith("q") else 1)] \
+        if kind.endswith("randint") else [low, high]
+
+
+class AshaOptions(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    grace_period: int | None = Field(None, ge=1, description="main steps before a run can be stopped; "
+                                     "default: its first evaluation (eval/ metrics) or log step")
+    reduction_factor: float = Field(2.0, gt=1, description="ASHA's eta: rungs at grace x eta^k; "
+                                    "the best 1/eta of the runs at a rung go on")
+
+
+class SearchSpec(BaseModel):
+    """A hyperparameter search: Ray Tune's search space, searcher and early stopping
+    (`service.search`). Each configuration runs for every variant x dataset x seed."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    space: dict[str, dict[str, Any]] = Field(
+        description="dotted RunConfig key -> one axis: {'grid': [..]}, {'choice': [..]}, "
+        "{'uniform': [low, high]}, {'loguniform': [low, high]}, {'randint': [low, high]}, "
+        "{'quniform': [low, high, q]}, ... (Ray Tune's names)", json_schema_extra={"minProperties": 1})
+    algorithm: Literal["random", "grid", "optuna"] = Field(
+        "random", description="grid: every grid point; random: grid axes crossed, the others sampled, "
+        "num_samples times (Tune's BasicVariantGenerator); optuna: Tune's OptunaSearch (TPE)")
+    num_samples: int = Field(1, ge=1, le=1000, description="random: repeats of the grid, each freshly "
+                             "sampled; optuna: configurations in all; grid: 1")
+    metric: str = Field("eval/normalized_mean", description="what a run reports and the search ranks: "
+                        "an eval/, loss/ or similarity/ metric; a run's result is its latest value")
+    mode: Literal["max", "min"] = "max"
+    early_stop: Literal["asha"] | None = Field(None, description="'asha': Tune's ASHA stops runs "
+                                               "that trail at a rung (status 'stopped')")
+    asha: AshaOptions = Field(default_factory=AshaOptions)
+    max_concurrent: int | None = Field(None, ge=1, description="optuna: configurations in flight at "
+                                       "once (default 2); others: all at once, Ray's CPUs bound it")
+    seed: int = Field(0, ge=0, description="the searcher's random seed (same seed, same configurations)")
+
+    @field_validator("space")
+    @classmethod
+    def _valid_axes(cls, space: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+        if not space:
+            raise ValueError("give at least one axis, e.g. {\"train.lr\": {\"loguniform\": [1e-5, 1e-3]}}")
+        problems = [p for key, axis in space.items() if (p := _axis_problem(key, axis))]
+        if problems:
+            raise ValueError("; ".join(problems))
+        return space
+
+    @field_validator("metric")
+    @classmethod
+    def _known_metric(cls, metric: str) -> str:
+        if not metric.startswith(METRIC_PREFIXES) or metric in METRIC_PREFIXES:
+            raise ValueError(f"'{metric}' is not a metric runs report: use one that starts with "
+                             f"{', '.join(METRIC_PREFIXES)} (e.g. eval/normalized_mean, loss/dt)")
+        return metric
+
+    @model_validator(mode="after")
+    def _fits_algorithm(self) -> SearchSpec:
+        kinds = {key: next(iter(axis)) for key, axis in self.space.items()}
+        if self.algorithm == "grid":
+            sampled = [k for k, kind in kinds.items() if kind != "grid"]
+            if sampled:
+                raise ValueError(f"algorithm 'grid' takes grid axes only; {', '.join(sampled)} "
+                                 "are sampled: use algorithm 'random'")
+            if self.num_samples != 1:
+                raise ValueError("algorithm 'grid' runs each grid point once (num_samples 1); "
+                                 "repeat with seeds instead")
+        if self.algorithm == "optuna":
+            grid = [k for k, kind in kinds.items() if kind == "grid"]
+            if grid:
+                raise ValueError(f"optuna does not search grids ({', '.join(grid)}): use "
+                                 "{'choice': [...]}, or algorithm 'random'")
+        elif self.max_concurrent is not None:
+            raise ValueError("max_concurrent is for algorithm 'optuna' (grid and random configurations "
+                             "are all queued at once)")
+        return self
+
+
 class SweepCreate(BaseModel):
     """A grid: every variant x dataset x seed is one run with the same config overrides."""
 
@@ -75,6 +205,8 @@ class SweepCreate(BaseModel):
         default_factory=dict, description="RunConfig overrides, nested ({'train': {'steps': 100}}) "
         "or dotted ({'train.steps': 100}); unknown keys are rejected")
     fidelity: FidelityName = Field("paper", description="preset family: paper or reference")
+    search: SearchSpec | None = Field(None, description="a hyperparameter search over config keys "
+                                      "(Ray Tune); every configuration runs the whole grid")
 
     @field_validator("variants", "datasets", "seeds")
     @classmethod
@@ -94,13 +226,49 @@ class SweepCreate(BaseModel):
         return value
 
     @model_validator(mode="after")
+    def _search_fits_config(self) -> SweepCreate:
+        if self.search is None:
+            return self
+        from condt.config import flatten
+
+        fixed = flatten(self.config)
+        problems = []
+        for key, axis in self.search.space.items():
+            if key.split(".")[0] in GRID_KEYS:
+                problems.append(f"search.space['{key}']: search over {key.split('.')[0]} with the "
+                                "sweep's top-level lists instead")
+                continue
+            if key in fixed:
+                problems.append(f"search.space['{key}']: also set in config; remove it from one of them")
+                continue
+            for value in _axis_samples(axis):
+                try:
+                    validate_overrides({**self.config, key: value})
+                except ValueError as exc:
+                    problems.append(f"search.space['{key}'] = {value!r}: {exc}")
+                    break
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
+    def configurations(self) -> int:
+        """Configurations the sweep runs (1 without a search)."""
+        if self.search is None:
+            return 1
+        from service.search import planned_configurations
+
+        return planned_configurations(self.search.model_dump())
+
+    @model_validator(mode="after")
     def _grid_within_limit(self) -> SweepCreate:
         limit = get_settings().max_grid_size
-        size = len(self.variants) * len(self.datasets) * len(self.seeds)
+        configs = self.configurations()
+        size = len(self.variants) * len(self.datasets) * len(self.seeds) * configs
         if size > limit:
+            searched = f" x {configs} configurations" if self.search is not None else ""
             raise ValueError(
                 f"the grid has {size} runs ({_count(self.variants, 'variant')} x "
-                f"{_count(self.datasets, 'dataset')} x {_count(self.seeds, 'seed')}); "
+                f"{_count(self.datasets, 'dataset')} x {_count(self.seeds, 'seed')}{searched}); "
                 f"at most {limit} are allowed "
                 "(CONDT_MAX_GRID_SIZE): split it into several sweeps")
         return self
@@ -153,6 +321,7 @@ class StatusCounts(BaseModel):
     succeeded: int = 0
     failed: int = 0
     cancelled: int = 0
+    stopped: int = 0
 
 
 class SweepRow(BaseModel):
@@ -167,6 +336,9 @@ class SweepRow(BaseModel):
     counts: StatusCounts
     progress: float
     n_runs: int
+    search: dict[str, Any] | None = Field(None, description="the search block as submitted")
+    planned_runs: int = Field(description="runs in all once every configuration is made (an Optuna "
+                              "search adds configurations as earlier ones finish)")
 
 
 class RunRow(BaseModel):
@@ -187,6 +359,9 @@ class RunRow(BaseModel):
     created_at: str
     started_at: str | None
     finished_at: str | None
+    config_index: int | None = Field(None, description="a search's configuration (0, 1, ...)")
+    params: dict[str, Any] | None = Field(None, description="the configuration's search-axis values")
+    stop_reason: str | None = Field(None, description="why early stopping ended the run")
 
 
 class SweepDetail(SweepRow):
@@ -204,6 +379,45 @@ class RunDetail(RunRow):
     worker: dict[str, Any] | None
     error_detail: str | None
     checkpoint_files: list[str]
+
+
+class CellResult(BaseModel):
+    variant: str
+    dataset: str
+    mean: float | None = Field(description="mean over the seeds that finished")
+    se: float | None = Field(description="standard error of that mean (2+ seeds)")
+    n: int = Field(description="finished runs (early-stopped and failed ones are not counted)")
+    values: list[float]
+    stopped: int
+    stopped_values: list[float] = Field(description="the values early-stopped runs had when stopped")
+    stopped_at: list[int] = Field(description="main steps early-stopped runs were stopped at")
+    failed: int
+    active: int
+    run_ids: list[int]
+
+
+class ConfigurationResult(BaseModel):
+    index: int
+    params: dict[str, Any]
+    cells: list[CellResult]
+    mean: float | None = Field(description="mean over every finished run of the configuration")
+    se: float | None
+    n: int
+    rank: int | None = Field(description="1 = best by mean (mode-aware); None until a run finishes")
+
+
+class SearchResults(BaseModel):
+    sweep_id: int
+    metric: str
+    mode: str
+    algorithm: str
+    early_stop: str | None
+    axes: list[str]
+    planned_configurations: int
+    active: bool = Field(description="runs are queued or running, or configurations are still to come")
+    configurations: list[ConfigurationResult] = Field(description="ranked: best first")
+    best: dict[str, Any] | None = Field(description="a POST /api/sweeps body that runs the best "
+                                        "configuration, fixed, with more seeds (`seeds` query)")
 
 
 class MetricPoint(BaseModel):

@@ -57,7 +57,8 @@ def _iso(dt: datetime | None) -> str | None:
 # what a run row shows: selected as plain columns for lists (no ORM objects to build)
 RUN_ROW_COLUMNS = (Run.id, Run.sweep_id, Run.variant, Run.dataset, Run.seed, Run.status, Run.step,
                    Run.total_steps, Run.latest_metrics, Run.mlflow_run_id, Run.error, Run.attempts,
-                   Run.dataset_source, Run.created_at, Run.started_at, Run.finished_at)
+                   Run.dataset_source, Run.created_at, Run.started_at, Run.finished_at,
+                   Run.config_index, Run.params, Run.stop_reason)
 
 
 def run_row(run: Any) -> dict[str, Any]:
@@ -70,20 +71,35 @@ def run_row(run: Any) -> dict[str, Any]:
         "mlflow_run_id": run.mlflow_run_id, "error": run.error, "attempts": run.attempts,
         "dataset_source": run.dataset_source, "created_at": _iso(run.created_at),
         "started_at": _iso(run.started_at), "finished_at": _iso(run.finished_at),
+        "config_index": run.config_index, "params": clean(run.params) if run.params else None,
+        "stop_reason": run.stop_reason,
     }
 
 
-def sweep_status(statuses: list[str], cancelled: bool) -> str:
-    """queued until a run starts; running while any run is active; then succeeded if every run
-    did, cancelled if the sweep was cancelled, else failed."""
-    if not statuses:
+def sweep_status(statuses: list[str], cancelled: bool, pending: int = 0) -> str:
+    """queued until a run starts; running while any run is active or a search has runs still to
+    make (`pending`); then succeeded if every run did (or was stopped early by the search),
+    cancelled if the sweep was cancelled, else failed."""
+    pending = 0 if cancelled else pending
+    if not statuses and not pending:
         return "succeeded"
     active = [s for s in statuses if s in ACTIVE_STATUSES]
-    if active:
-        return "queued" if len(active) == len(statuses) and "running" not in active else "running"
-    if all(s == "succeeded" for s in statuses):
+    if active or pending:
+        started = "running" in active or len(active) < len(statuses)
+        return "running" if started else "queued"
+    if all(s in ("succeeded", "stopped") for s in statuses):
         return "succeeded"
     return "cancelled" if cancelled else "failed"
+
+
+def planned_runs(sweep: Sweep, made: int) -> int:
+    """Runs the sweep has in all once its search has made every configuration."""
+    if not sweep.search or sweep.search.get("algorithm") != "optuna" or sweep.cancelled_at is not None:
+        return made
+    from service.search import planned_configurations
+
+    per_config = len(sweep.variants) * len(sweep.datasets) * len(sweep.seeds)
+    return max(made, planned_configurations(sweep.search) * per_config)
 
 
 def _sweep_row(sweep: Sweep, runs: list[tuple[str, float]]) -> dict[str, Any]:
@@ -91,12 +107,13 @@ def _sweep_row(sweep: Sweep, runs: list[tuple[str, float]]) -> dict[str, Any]:
     for status, _ in runs:
         counts[status] += 1
     done = sum(1.0 if status in TERMINAL_STATUSES else p for status, p in runs)
+    planned = planned_runs(sweep, len(runs))
     return {
         "id": sweep.id, "name": sweep.name, "created_at": _iso(sweep.created_at),
-        "status": sweep_status([s for s, _ in runs], sweep.cancelled_at is not None),
+        "status": sweep_status([s for s, _ in runs], sweep.cancelled_at is not None, planned - len(runs)),
         "fidelity": sweep.fidelity, "variants": list(sweep.variants), "datasets": list(sweep.datasets),
-        "seeds": list(sweep.seeds), "counts": counts, "progress": done / len(runs) if runs else 1.0,
-        "n_runs": len(runs),
+        "seeds": list(sweep.seeds), "counts": counts, "progress": done / planned if planned else 1.0,
+        "n_runs": len(runs), "search": sweep.search, "planned_runs": planned,
     }
 
 
@@ -199,14 +216,28 @@ def _default_name(payload: SweepCreate) -> str:
     return f"{', '.join(payload.variants)} on {', '.join(payload.datasets)} x {seeds}"[:200]
 
 
-def run_config(payload: SweepCreate, variant: str, dataset: str, seed: int) -> RunConfig:
-    """One grid point's RunConfig: the sweep's overrides, plus a checkpoint interval when the
-    overrides leave it unset, so that a run whose worker dies resumes from somewhere."""
-    overrides = dict(payload.config)
-    if "train.checkpoint_every" not in flatten(overrides):
+def run_config(payload: SweepCreate | Sweep, variant: str, dataset: str, seed: int,
+               params: dict[str, Any] | None = None) -> RunConfig:
+    """One grid point's RunConfig: the sweep's overrides and a search configuration's values,
+    plus a checkpoint interval when they leave it unset, so that a run whose worker dies resumes
+    from somewhere."""
+    overrides = {**flatten(payload.config or {}), **(params or {})}
+    if "train.checkpoint_every" not in overrides:
         overrides["train.checkpoint_every"] = get_settings().checkpoint_every
     base = RunConfig(variant=variant, dataset=dataset, seed=seed, fidelity=payload.fidelity)
     return base.with_overrides(overrides)
+
+
+def search_configurations(payload: SweepCreate) -> list[dict[str, Any] | None]:
+    """The configurations known at submission: one (no search), every one of a grid or random
+    search (Tune's generator), none yet for Optuna (the scheduler asks it as runs finish)."""
+    if payload.search is None:
+        return [None]
+    if payload.search.algorithm == "optuna":
+        return []
+    from service.search import expand
+
+    return expand(payload.search.model_dump())
 
 
 def dataset_facts_or_problem(dataset: str) -> DatasetFacts | str:
@@ -231,28 +262,51 @@ def resolve_run(run: Run, config: RunConfig, facts: DatasetFacts | str) -> None:
     run.dataset_source = facts.source
 
 
-def submit_sweep(session: Session, payload: SweepCreate) -> dict[str, Any]:
-    """Store the sweep and its runs, each with its resolved config (`queued`), or `failed` with
-    the reason where its dataset is not available; the body of POST /api/sweeps' 201."""
+def add_runs(session: Session, sweep: Sweep, index: int | None, params: dict[str, Any] | None,
+             facts: dict[str, DatasetFacts | str] | None = None) -> list[Run]:
+    """Add one configuration's runs (every dataset x variant x seed) to `sweep`, resolved, with
+    their checkpoint directories; flushed, not committed."""
     instance = instance_id(session)
-    sweep = Sweep(name=payload.name or _default_name(payload), fidelity=payload.fidelity,
-                  variants=list(payload.variants), datasets=list(payload.datasets),
-                  seeds=list(payload.seeds), config=payload.config)
-    session.add(sweep)
+    facts = facts if facts is not None else {}
     runs = []
-    for dataset in payload.datasets:
-        facts = dataset_facts_or_problem(dataset)
-        for variant in payload.variants:
-            for seed in payload.seeds:
-                cfg = run_config(payload, variant, dataset, seed)
+    for dataset in sweep.datasets:
+        if dataset not in facts:
+            facts[dataset] = dataset_facts_or_problem(dataset)
+        for variant in sweep.variants:
+            for seed in sweep.seeds:
+                cfg = run_config(sweep, variant, dataset, seed, params)
                 run = Run(variant=variant, dataset=dataset, seed=seed, status="queued",
-                          config=cfg.model_dump(mode="json"), checkpoint_dir="", latest_metrics={})
-                resolve_run(run, cfg, facts)
+                          config=cfg.model_dump(mode="json"), checkpoint_dir="", latest_metrics={},
+                          config_index=index, params=params)
+                resolve_run(run, cfg, facts[dataset])
                 sweep.runs.append(run)
                 runs.append(run)
     session.flush()
     for run in runs:
         run.checkpoint_dir = str(get_settings().resolved_checkpoint_root() / instance / f"run-{run.id}")
+    return runs
+
+
+def submit_sweep(session: Session, payload: SweepCreate) -> dict[str, Any]:
+    """Store the sweep and its runs, each with its resolved config (`queued`), or `failed` with
+    the reason where its dataset is not available; the body of POST /api/sweeps' 201. A grid or
+    random search stores every configuration's runs now; an Optuna search its first
+    configurations (`service.search_runs.advance`)."""
+    configurations = search_configurations(payload)
+    instance_id(session)  # made (and committed) before anything is added
+    search = payload.search.model_dump() if payload.search is not None else None
+    sweep = Sweep(name=payload.name or _default_name(payload), fidelity=payload.fidelity,
+                  variants=list(payload.variants), datasets=list(payload.datasets),
+                  seeds=list(payload.seeds), config=payload.config, search=search)
+    session.add(sweep)
+    facts: dict[str, DatasetFacts | str] = {}
+    runs = []
+    for index, params in enumerate(configurations):
+        runs += add_runs(session, sweep, None if search is None else index, params, facts)
+    if search is not None and search["algorithm"] == "optuna":
+        from service.search_runs import advance
+
+        runs += advance(session, sweep)
     session.commit()
     return {"id": sweep.id, "name": sweep.name,
             "runs": [{"id": r.id, "variant": r.variant, "dataset": r.dataset, "seed": r.seed,
@@ -281,16 +335,16 @@ def retry_run(session: Session, run_id: int) -> dict[str, Any]:
     same MLflow run."""
     def retry() -> None:
         run = require_run(session, run_id)
-        if run.status not in ("failed", "cancelled"):
-            raise Conflict(f"run {run_id} is {run.status}; only failed or cancelled runs can be "
-                           "retried" + (" (submit a new sweep to run it again)"
-                                        if run.status == "succeeded" else ""))
+        if run.status not in ("failed", "cancelled", "stopped"):
+            raise Conflict(f"run {run_id} is {run.status}; only failed, cancelled or stopped runs "
+                           "can be retried" + (" (submit a new sweep to run it again)"
+                                               if run.status == "succeeded" else ""))
         if run.resolved_config is None:  # its dataset was missing: perhaps it is here now
             facts = dataset_facts_or_problem(run.dataset)
             if isinstance(facts, str):
                 raise Conflict(f"run {run_id} cannot start: {facts}")
             resolve_run(run, RunConfig.model_validate(run.config), facts)
-        run.status, run.error, run.error_detail = "queued", None, None
+        run.status, run.error, run.error_detail, run.stop_reason = "queued", None, None, None
         run.failures, run.actor_name, run.finished_at = 0, None, None
 
     _with_retries(session, retry)

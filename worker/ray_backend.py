@@ -38,6 +38,24 @@ class EmbeddedRayFailed(RuntimeError):
     """The embedded local Ray could not start: retrying will not help, the cause must be fixed."""
 
 
+# Ray waits a fixed 30 s for a new node's raylet to register with its GCS (ray/_private/node.py)
+# and then raises; on a loaded machine (2 cores and a test suite beside it) that wait can run out
+# while everything is fine but slow, so the embedded start is tried again rather than given up
+EMBEDDED_START_TRIES = 3
+
+
+def is_start_timeout(exc: BaseException) -> bool:
+    """Ray's "timed out during startup": the node was slow to register, not broken."""
+    return "timed out during startup" in str(exc)
+
+
+def _shutdown_quietly(ray) -> None:
+    try:
+        ray.shutdown()
+    except Exception:  # noqa: BLE001 - a half-started Ray: clearing what there is
+        log.debug("ray.shutdown after a failed start", exc_info=True)
+
+
 class TrialActor:
     """The Ray actor's class (wrapped with `ray.remote` at submission): a `TrialRunner` plus the
     node it runs on, and an exit `linger_s` seconds after the trial ends."""
@@ -98,17 +116,29 @@ class RayBackend:
             # loopback only, with Ray's own auth default (token auth since Ray 2.59: ray.init()
             # writes ~/.ray/auth_token, and the processes it starts read it), so nothing depends
             # on when `ray` was imported or which RAY_AUTH_MODE the environment had then
-            try:
-                ray.init(num_cpus=self.num_cpus, include_dashboard=False,
-                         _node_ip_address="127.0.0.1", namespace=self.namespace, log_to_driver=False)
-            except Exception as exc:
-                tmp = os.environ.get("RAY_TMPDIR") or "/tmp"
-                raise EmbeddedRayFailed(
-                    f"the embedded Ray did not start ({type(exc).__name__}: {_first_line(exc)}). "
-                    f"Ray keeps its sockets and logs under RAY_TMPDIR ({tmp}): it must be a "
-                    "writable directory with free space; its session logs there say more. Or set "
-                    "RAY_ADDRESS to a running Ray cluster.") from exc
+            for attempt in range(1, EMBEDDED_START_TRIES + 1):
+                try:
+                    ray.init(num_cpus=self.num_cpus, include_dashboard=False,
+                             _node_ip_address="127.0.0.1", namespace=self.namespace, log_to_driver=False)
+                    break
+                except Exception as exc:
+                    if attempt < EMBEDDED_START_TRIES and is_start_timeout(exc):
+                        log.warning("the embedded Ray's node did not register within Ray's 30 s "
+                                    "(attempt %d of %d; the machine is busy): starting it again",
+                                    attempt, EMBEDDED_START_TRIES)
+                        _shutdown_quietly(ray)
+                        continue
+                    self._start_failed(exc)
         self._owns_ray = True
+
+    @staticmethod
+    def _start_failed(exc: Exception) -> None:
+        tmp = os.environ.get("RAY_TMPDIR") or "/tmp"
+        raise EmbeddedRayFailed(
+            f"the embedded Ray did not start ({type(exc).__name__}: {_first_line(exc)}). "
+            f"Ray keeps its sockets and logs under RAY_TMPDIR ({tmp}): it must be a "
+            "writable directory with free space; its session logs there say more. Or set "
+            "RAY_ADDRESS to a running Ray cluster.") from exc
 
     def shutdown(self) -> None:
         import ray

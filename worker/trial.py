@@ -73,6 +73,7 @@ class TrialState:
     step: int = 0
     total_steps: int | None = None
     metrics: dict[str, float] = field(default_factory=dict)  # latest value of each, this attempt
+    metric_steps: dict[str, int] = field(default_factory=dict)  # the step each latest value is of
     mlflow_run_id: str | None = None
     dataset_source: str | None = None
     resumed_from_step: int | None = None  # step this attempt started from (0: a fresh start)
@@ -107,7 +108,8 @@ class TrialRunner:
     # -- the controller's verbs ------------------------------------------------------------------
     def poll(self) -> TrialState:
         with self._lock:
-            return dataclasses.replace(self._state, metrics=dict(self._state.metrics))
+            return dataclasses.replace(self._state, metrics=dict(self._state.metrics),
+                                       metric_steps=dict(self._state.metric_steps))
 
     def cancel(self) -> None:
         """Ask the trial to stop at its next check (it checkpoints first)."""
@@ -126,6 +128,7 @@ class TrialRunner:
     def _on_metrics(self, step: int, metrics: dict[str, float]) -> None:
         with self._lock:
             self._state.metrics.update(metrics)
+            self._state.metric_steps.update(dict.fromkeys(metrics, step))
 
     def _on_eval(self, step: int, result) -> None:
         self._on_metrics(step, result.summary())

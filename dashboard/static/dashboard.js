@@ -81,13 +81,37 @@
     }).catch(function (err) { showActionError("Request failed: " + err); button.disabled = false; });
   });
 
+  // "Run the best configuration with N seeds": the search's `best` body, submitted as a new sweep.
+  document.addEventListener("submit", function (ev) {
+    var form = ev.target.closest("#best-form");
+    if (!form) return;
+    ev.preventDefault();
+    var button = form.querySelector("button");
+    var seeds = form.querySelector("#best-seeds").value;
+    button.disabled = true;
+    apiFetch(form.dataset.search + "?seeds=" + encodeURIComponent(seeds)).then(function (res) {
+      return res.json().then(function (body) {
+        if (!res.ok || !body.best) throw new Error(detailText(body, res.status));
+        return apiFetch("/api/sweeps", { method: "POST", headers: { "Content-Type": "application/json" },
+                                         body: JSON.stringify(body.best) });
+      });
+    }).then(function (res) {
+      return res.json().catch(function () { return null; }).then(function (body) {
+        if (res.status === 201) { window.location.href = "/sweeps/" + body.id; return; }
+        var msg = detailText(body, res.status);
+        showActionError(res.status === 401 || res.status === 403 ? askForToken(msg) : msg);
+        button.disabled = false;
+      });
+    }).catch(function (err) { showActionError("Could not submit the best configuration: " + err.message); button.disabled = false; });
+  });
+
   // -- live regions: poll the API's JSON; re-render the server's fragment when it changed -----
   var pollers = [];
 
   function isActive(data) {
     if (!data) return true;
     if (Array.isArray(data)) return data.some(function (s) { return ACTIVE[s.status]; });
-    if (ACTIVE[data.status]) return true;
+    if (ACTIVE[data.status] || data.active === true) return true;
     return (data.runs || []).some(function (r) { return ACTIVE[r.status]; });
   }
 
@@ -115,7 +139,7 @@
         var next = isActive(data) ? 1500 : 10000;
         if (!changed) { busy = false; schedule(next); return; }
         return fetch(container.dataset.fragment, { credentials: "same-origin" }).then(function (r) { return r.text(); })
-          .then(function (html) { replacePreservingFocus(container, html); busy = false; schedule(next); });
+          .then(function (html) { replacePreservingFocus(container, html); renderFigures(container); busy = false; schedule(next); });
       }).catch(function () { busy = false; schedule(5000); });
     }
     tick();
@@ -166,9 +190,10 @@
   function pollNow() { pollers.forEach(function (p) { p.now(); }); }
 
   // -- the sweep form -------------------------------------------------------------------------
-  var FIELDS = ["name", "variants", "datasets", "seeds", "fidelity", "config", "overrides"];
+  var FIELDS = ["name", "variants", "datasets", "seeds", "fidelity", "config", "overrides", "search"];
   var FIELD_LABELS = { name: "Name", variants: "Variants", datasets: "Datasets", seeds: "Seeds",
-                       fidelity: "Fidelity preset", config: "Training budget", overrides: "More overrides" };
+                       fidelity: "Fidelity preset", config: "Training budget", overrides: "More overrides",
+                       search: "Hyperparameter search" };
 
   function parseValue(raw) {
     var s = raw.trim();
@@ -214,6 +239,12 @@
       setDotted(config, line.slice(0, at).trim(), parseValue(line.slice(at + 1)));
     });
     if (Object.keys(config).length) payload.config = config;
+    var search = form.querySelector("#search");
+    if (search && search.value.trim()) {
+      try { payload.search = JSON.parse(search.value); } catch (e) {
+        errors.push({ field: "search", msg: "not valid JSON (" + e.message + "); e.g. {\"space\": {\"train.lr\": {\"grid\": [1e-4, 3e-4]}}}" });
+      }
+    }
     return { payload: payload, errors: errors };
   }
 
@@ -303,6 +334,8 @@
       i.value = v === undefined || v === null ? "" : v;
     });
     form.querySelector("#overrides").value = (preset.overrides || []).join("\n");
+    var search = form.querySelector("#search");
+    if (search) search.value = preset.search ? JSON.stringify(preset.search, null, 1) : "";
     if (preset.name) form.querySelector("#name").value = preset.name;
     else if (!form.querySelector("#name").value) form.querySelector("#name").value = preset.label.split(":")[0];
     gridSize(form);
@@ -407,7 +440,7 @@
       tokenInput.value = sessionStorage.getItem("condt-api-token") || "";
       tokenInput.addEventListener("change", function () { sessionStorage.setItem("condt-api-token", tokenInput.value.trim()); });
     }
-    document.querySelectorAll("#live[data-poll][data-fragment]").forEach(function (el) { pollers.push(livePoller(el)); });
+    document.querySelectorAll("#live[data-poll][data-fragment], #search-live[data-poll][data-fragment]").forEach(function (el) { pollers.push(livePoller(el)); });
     document.querySelectorAll("#run-live[data-poll]").forEach(runPoller);
     var form = document.getElementById("sweep-form");
     if (form) initForm(form);

@@ -266,3 +266,55 @@ def test_cancel_and_retry_buttons_act_through_the_api_and_the_page_follows(page,
     httpx.post(f"{live_service}/api/sweeps/{created['id']}/cancel", timeout=30)  # leave nothing running
     page.wait_for_selector(f'{row}[data-status="cancelled"]', timeout=60_000)
     assert not page.errors
+
+
+SEARCH = {"space": {"train.lr": {"loguniform": [1e-4, 3e-3]}}, "algorithm": "random", "num_samples": 4,
+          "metric": "eval/normalized_mean", "mode": "max", "early_stop": "asha", "seed": 2}
+
+
+def test_a_search_sweep_shows_its_ranked_configurations_and_plot_and_submits_the_best(page, live_service):
+    """The acceptance search: random, 4 samples, ASHA, 2 seeds, tiny budget, on `condt serve`."""
+    r = httpx.post(f"{live_service}/api/sweeps", timeout=60, json={
+        "name": "e2e search", "variants": ["dt"], "datasets": ["hopper-medium"], "seeds": [0, 1],
+        "config": TINY, "search": SEARCH})
+    assert r.status_code == 201, r.text
+    sweep_id = r.json()["id"]
+    assert len(r.json()["runs"]) == 8
+    page.goto(f"{live_service}/sweeps/{sweep_id}")
+    assert "random, 4 samples, ASHA early stopping" in page.inner_text("dl.facts")
+    deadline = time.monotonic() + 2 * SWEEP_TIMEOUT_S
+    while httpx.get(f"{live_service}/api/sweeps/{sweep_id}").json()["status"] in ("queued", "running"):
+        assert time.monotonic() < deadline, "the search did not finish"
+        time.sleep(1)
+    sweep = httpx.get(f"{live_service}/api/sweeps/{sweep_id}").json()
+    assert sweep["status"] == "succeeded", [(x["status"], x["error"]) for x in sweep["runs"]]
+    results = httpx.get(f"{live_service}/api/sweeps/{sweep_id}/search").json()
+    ranked = [c for c in results["configurations"] if c["rank"]]
+    assert ranked, results
+
+    # the live section re-renders itself when the search changes; a reload shows the final state
+    page.reload()
+    rows = page.locator("#search-table tbody tr")
+    assert rows.count() == 4
+    first = rows.nth(0).inner_text()
+    from dashboard.tables import fmt
+
+    assert first.startswith("1") and fmt(ranked[0]["mean"]) in first
+    if ranked[0]["se"] is not None:
+        assert f"± {fmt(ranked[0]['se'])}" in first
+    page.wait_for_selector("#search-plot svg.main-svg .scatterlayer .trace", timeout=20_000)
+    lines = page.eval_on_selector("#search-plot", "gd => gd.data.filter(t => t.x[0] !== null).length")
+    assert lines == sum(1 for c in results["configurations"]
+                        if c["mean"] is not None or c["cells"][0]["stopped_values"])
+    plot = page.inner_text("#search-plot")
+    assert "train.lr (log)" in plot and "eval/normalized_mean" in plot
+
+    page.fill("#best-seeds", "3")
+    with page.expect_navigation():
+        page.click("#run-best")
+    assert re.search(r"/sweeps/(\d+)$", page.url)
+    best = httpx.get(page.url.replace("/sweeps/", "/api/sweeps/")).json()
+    assert best["seeds"] == [0, 1, 2] and best["search"] is None
+    assert best["config"]["train.lr"] == ranked[0]["params"]["train.lr"]
+    httpx.post(f"{page.url.replace('/sweeps/', '/api/sweeps/')}/cancel", timeout=30)
+    assert not page.errors

@@ -21,6 +21,9 @@ import pytest
 from service_testing import TINY, assert_no_duplicate_points, mlflow_client, sweep_mlflow_runs, wait_for
 
 STEPS = 200
+# a controller is ready when its embedded Ray has started: seconds here, but a minute or more on a
+# loaded machine (Ray waits 30 s for its node, and the backend tries up to 3 times)
+READY_S = 240
 CONFIG = {**TINY, "train": {**TINY["train"], "steps": STEPS, "checkpoint_every": 20},
           "eval": {"episodes": 1, "every": 0, "max_steps": 30}}
 
@@ -87,7 +90,7 @@ def test_a_sigkilled_controller_restarts_and_finishes_every_run_exactly_once(con
     log = tmp_path / "controller.log"
     first = Controller(controller_env, log)
     try:
-        wait_for(first.ready, 90, "the first controller")
+        wait_for(first.ready, READY_S, "the first controller")
         r = httpx.post(f"{first.url}/api/sweeps", json={
             "variants": ["dt", "condt"], "datasets": ["hopper-medium"], "seeds": [0, 1], "config": CONFIG})
         assert r.status_code == 201, r.text
@@ -104,7 +107,7 @@ def test_a_sigkilled_controller_restarts_and_finishes_every_run_exactly_once(con
 
     second = Controller(controller_env, log)
     try:
-        wait_for(second.ready, 90, "the restarted controller")
+        wait_for(second.ready, READY_S, "the restarted controller")
 
         def finished():
             sweep = httpx.get(f"{second.url}/api/sweeps/{sweep_id}").json()
@@ -134,3 +137,64 @@ def test_a_sigkilled_controller_restarts_and_finishes_every_run_exactly_once(con
         steps = [m.step for m in client.get_metric_history(run.info.run_id, "loss/dt")]
         assert steps == list(range(pre + 10, pre + STEPS + 1, 10))  # every point, each once
         assert_no_duplicate_points(run.info.run_id)
+
+
+def test_a_sigkilled_controller_resumes_an_optuna_search_without_making_a_configuration_twice(
+        controller_env, tmp_path):
+    """One configuration at a time (max_concurrent 1): the kill lands while the searcher's second
+    configuration trains, after it learnt the first one's result."""
+    log = tmp_path / "controller.log"
+    search = {"space": {"train.lr": {"loguniform": [1e-4, 3e-3]}}, "algorithm": "optuna",
+              "num_samples": 3, "max_concurrent": 1, "metric": "loss/dt", "mode": "min", "seed": 3}
+    first = Controller(controller_env, log)
+    try:
+        wait_for(first.ready, READY_S, "the first controller")
+        r = httpx.post(f"{first.url}/api/sweeps", json={
+            "variants": ["dt"], "datasets": ["hopper-medium"], "seeds": [0], "config": CONFIG,
+            "search": search})
+        assert r.status_code == 201, r.text
+        assert len(r.json()["runs"]) == 1  # the searcher's first configuration only
+        sweep_id = r.json()["id"]
+
+        def second_configuration_training():
+            runs = httpx.get(f"{first.url}/api/sweeps/{sweep_id}").json()["runs"]
+            return any(x["config_index"] == 1 and x["step"] >= 40 for x in runs) and runs
+
+        before = wait_for(second_configuration_training, 150, "the second configuration 40 steps in")
+    finally:
+        first.sigkill()
+    assert [x["config_index"] for x in before] == [0, 1]
+
+    second = Controller(controller_env, log)
+    try:
+        wait_for(second.ready, READY_S, "the restarted controller")
+
+        def finished():
+            sweep = httpx.get(f"{second.url}/api/sweeps/{sweep_id}").json()
+            return sweep["status"] in ("succeeded", "failed", "cancelled") and sweep
+
+        sweep = wait_for(finished, 200, "the search to finish after the restart")
+        results = httpx.get(f"{second.url}/api/sweeps/{sweep_id}/search").json()
+    finally:
+        second.stop()
+
+    assert sweep["status"] == "succeeded", [(x["status"], x["error"]) for x in sweep["runs"]]
+    runs = sweep["runs"]
+    assert sorted(x["config_index"] for x in runs) == [0, 1, 2]  # each configuration made once
+    assert len({x["params"]["train.lr"] for x in runs}) == 3
+    assert next(x for x in runs if x["config_index"] == 1)["attempts"] >= 2  # resumed, not remade
+    assert [c["rank"] for c in results["configurations"]] == [1, 2, 3]
+
+    from service.db import Database
+    from service.models import Sweep
+    from service.search import Suggester
+
+    db = Database(controller_env["CONDT_DATABASE_URL"])
+    with db.session() as s:
+        row = s.get(Sweep, sweep_id)
+        suggester = Suggester(row.search, row.searcher_state)
+    study = suggester.searcher._ot_study
+    assert [t.state.name for t in study.trials] == ["COMPLETE"] * 3  # the study saw all three, once
+    losses = {round(x["latest_metrics"]["loss/dt"], 9) for x in runs}
+    assert {round(t.value, 9) for t in study.trials} == losses
+    assert len(sweep_mlflow_runs(sweep_id, instance_filter=db.instance_id)) == 3

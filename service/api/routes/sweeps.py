@@ -8,9 +8,17 @@ from fastapi import APIRouter, HTTPException, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
-from service import estimate, sweeps
+from service import estimate, search_runs, sweeps
 from service.api.deps import SessionDep, TokenDep
-from service.schemas import Problem, SweepCreate, SweepCreated, SweepDetail, SweepEstimate, SweepRow
+from service.schemas import (
+    Problem,
+    SearchResults,
+    SweepCreate,
+    SweepCreated,
+    SweepDetail,
+    SweepEstimate,
+    SweepRow,
+)
 
 router = APIRouter(prefix="/sweeps", tags=["sweeps"])
 SweepId = Annotated[int, Path(ge=1, le=2**31 - 1, description="a sweep id")]
@@ -60,6 +68,20 @@ def _render_sweep(session, sweep_id: int) -> bytes:
     if sweep is None:
         raise HTTPException(404, f"sweep {sweep_id} does not exist")
     return SweepDetail.model_validate(sweep).model_dump_json().encode()
+
+
+@router.get("/{sweep_id}/search", response_model=SearchResults,
+            responses={404: {"model": Problem, "description": "no such sweep, or it is not a search"}},
+            summary="A search's configurations ranked by mean +- SE over seeds, and the best as a new sweep")
+def search_results(sweep_id: SweepId, session: SessionDep,
+                   seeds: Annotated[int, Query(ge=1, le=100, description="seeds of the `best` sweep")]
+                   = search_runs.BEST_SEEDS) -> dict:
+    body = search_runs.search_results(session, sweep_id, seeds)
+    if body is None:
+        if sweeps.get_sweep(session, sweep_id) is None:
+            raise HTTPException(404, f"sweep {sweep_id} does not exist")
+        raise HTTPException(404, f"sweep {sweep_id} is not a search (it has no 'search' block)")
+    return body
 
 
 @router.post("/{sweep_id}/cancel", response_model=SweepDetail, dependencies=[TokenDep],

@@ -1,0 +1,172 @@
+"""A search sweep's runs in the database: the Tune objects of `service.search` applied to rows.
+
+* `advance`: an Optuna search is told of its finished configurations and asked for new ones,
+  whose runs are added in the same transaction as the searcher's saved state (a restart either
+  sees both or neither, so no configuration is made twice);
+* `early_stop`: ASHA is given a running run's latest result and may stop it (status `stopped`,
+  with the reason and step); its saved state changes in the run's own transaction;
+* `search_results`: the configurations ranked by the mean +- SE of their runs' metric over seeds,
+  and the body of a sweep that runs the best one with more seeds.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from condt.config import flatten
+from service.jsonsafe import clean
+from service.models import ACTIVE_STATUSES, TERMINAL_STATUSES, Run, Sweep
+from service.search import (
+    DEFAULT_MAX_CONCURRENT,
+    EarlyStopper,
+    Suggester,
+    configuration_result,
+    grace_period,
+    mean_se,
+    planned_configurations,
+    run_value,
+)
+
+BEST_SEEDS = 5  # "run the best with more seeds": the paper reports 3 seeds; 5 narrows the SE
+
+
+def needs_advance(sweep: Sweep) -> bool:
+    return bool(sweep.search) and sweep.search.get("algorithm") == "optuna"
+
+
+def advance(session: Session, sweep: Sweep) -> list[Run]:
+    """Report the Optuna search's ended configurations and add the runs of new ones (at most
+    `max_concurrent` configurations in flight, `num_samples` in all); nothing is committed."""
+    if not needs_advance(sweep):
+        return []
+    search = sweep.search
+    suggester = Suggester(search, sweep.searcher_state)
+    by_config: dict[int, list[Run]] = defaultdict(list)
+    for run in sweep.runs:
+        if run.config_index is not None:
+            by_config[run.config_index].append(run)
+    changed = False
+    for index, runs in sorted(by_config.items()):
+        if index not in suggester.completed and all(r.status in TERMINAL_STATUSES for r in runs):
+            suggester.complete(index, configuration_result(search["metric"], runs))
+            changed = True
+    made = max(by_config, default=-1) + 1
+    new: list[Run] = []
+    limit = search.get("max_concurrent") or DEFAULT_MAX_CONCURRENT
+    if sweep.cancelled_at is None:
+        from service.sweeps import add_runs
+
+        while made < planned_configurations(search) and made - len(suggester.completed) < limit:
+            params = suggester.suggest(made)
+            if params is None:  # the searcher has nothing more to try
+                break
+            new += add_runs(session, sweep, made, params)
+            made += 1
+            changed = True
+    if changed:
+        sweep.searcher_state = suggester.dump()
+    return new
+
+
+def search_finished(sweep: Sweep) -> bool:
+    """Every configuration made and every run ended (or the sweep was cancelled)."""
+    if any(r.status in ACTIVE_STATUSES for r in sweep.runs):
+        return False
+    if sweep.cancelled_at is not None or not needs_advance(sweep):
+        return True
+    made = len({r.config_index for r in sweep.runs if r.config_index is not None})
+    return made >= planned_configurations(sweep.search)
+
+
+def early_stop(run: Run, metrics: dict[str, float], metric_steps: dict[str, int]) -> str | None:
+    """Give ASHA the run's latest value of the search metric; the reason if it stops the run."""
+    sweep = run.sweep
+    search = sweep.search
+    if not search or search.get("early_stop") != "asha" or run.config_index is None:
+        return None
+    metric = search["metric"]
+    value, step = metrics.get(metric), metric_steps.get(metric)
+    if value is None or step is None:
+        return None
+    cfg = run.run_config
+    main_step = step - (cfg.train.pretrain_steps or 0)
+    stopper = EarlyStopper(search, sweep.stopper_state)
+    reason = stopper.consider(str(run.id), f"{run.variant}|{run.dataset}", main_step, float(value),
+                              max_t=int(cfg.train.steps or 0),
+                              grace_period=grace_period(search, cfg.evaluation_steps(), cfg.train.log_every))
+    if stopper.changed:
+        sweep.stopper_state = stopper.dump()
+    return reason
+
+
+# -- results ----------------------------------------------------------------------------------------
+def _cell(variant: str, dataset: str, metric: str, runs: list[Run]) -> dict[str, Any]:
+    finished = [r for r in runs if r.status == "succeeded"]
+    stopped = [r for r in runs if r.status == "stopped"]
+    values = [v for r in finished if (v := run_value(metric, r.latest_metrics)) is not None]
+    mean, se = mean_se(values)
+    return {"variant": variant, "dataset": dataset, "mean": mean, "se": se, "n": len(values),
+            "values": values,
+            "stopped": len(stopped),
+            "stopped_values": [v for r in stopped if (v := run_value(metric, r.latest_metrics)) is not None],
+            "stopped_at": [_stopped_step(r) for r in stopped],
+            "failed": sum(r.status in ("failed", "cancelled") for r in runs),
+            "active": sum(r.status in ACTIVE_STATUSES for r in runs),
+            "run_ids": [r.id for r in runs]}
+
+
+def _stopped_step(run: Run) -> int:
+    pretrain = run.run_config.train.pretrain_steps or 0
+    return max(0, run.step - pretrain)
+
+
+def search_results(session: Session, sweep_id: int, seeds: int = BEST_SEEDS) -> dict[str, Any] | None:
+    """The search's configurations, best first (mode-aware; a configuration with no finished run
+    last), each with its cells (variant x dataset: mean +- SE over seeds), and `best`: the body of a
+    sweep that runs the best configuration as fixed config with `seeds` seeds."""
+    sweep = session.get(Sweep, sweep_id)
+    if sweep is None or not sweep.search:
+        return None
+    search = sweep.search
+    metric, mode = search["metric"], search.get("mode", "max")
+    runs = session.scalars(select(Run).where(Run.sweep_id == sweep_id, Run.config_index.is_not(None))
+                           .order_by(Run.config_index, Run.id)).all()
+    by_config: dict[int, list[Run]] = defaultdict(list)
+    for run in runs:
+        by_config[run.config_index].append(run)
+    configurations = []
+    for index, config_runs in by_config.items():
+        cells: dict[tuple[str, str], list[Run]] = defaultdict(list)
+        for run in config_runs:
+            cells[(run.variant, run.dataset)].append(run)
+        cell_rows = [_cell(v, d, metric, rs) for (v, d), rs in cells.items()]
+        values = [x for c in cell_rows for x in c["values"]]
+        mean, se = mean_se(values)
+        configurations.append({"index": index, "params": config_runs[0].params or {}, "cells": cell_rows,
+                               "mean": mean, "se": se, "n": len(values), "rank": None})
+    sign = -1.0 if mode == "max" else 1.0
+    configurations.sort(key=lambda c: (c["mean"] is None, sign * (c["mean"] or 0.0), c["index"]))
+    for rank, c in enumerate((c for c in configurations if c["mean"] is not None), start=1):
+        c["rank"] = rank
+    best = None
+    if configurations and configurations[0]["mean"] is not None:
+        top = configurations[0]
+        params = ", ".join(f"{k}={_short(v)}" for k, v in top["params"].items())
+        best = {"name": f"best of sweep #{sweep.id} ({params}) x {seeds} seeds"[:200],
+                "variants": list(sweep.variants), "datasets": list(sweep.datasets),
+                "seeds": list(range(seeds)), "fidelity": sweep.fidelity,
+                "config": {**flatten(sweep.config or {}), **top["params"]}}
+    return clean({"sweep_id": sweep.id, "metric": metric, "mode": mode,
+                  "algorithm": search.get("algorithm", "random"), "early_stop": search.get("early_stop"),
+                  "axes": list(search["space"]), "planned_configurations": planned_configurations(search),
+                  "active": any(r.status in ACTIVE_STATUSES for r in runs) or (
+                      sweep.cancelled_at is None and len(by_config) < planned_configurations(search)),
+                  "configurations": configurations, "best": best})
+
+
+def _short(value: Any) -> str:
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
