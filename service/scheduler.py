@@ -56,7 +56,7 @@ from service.transitions import (
     succeed,
     worker_gone,
 )
-from worker.ray_backend import EmbeddedRayFailed, RayBackend, TrialHandle, WorkerLost
+from worker.ray_backend import EmbeddedRayFailed, EmbeddedRayTimeout, RayBackend, TrialHandle, WorkerLost
 from worker.trial import TrialSpec, TrialState
 
 log = logging.getLogger("condt.service.scheduler")
@@ -154,6 +154,10 @@ class Scheduler:
             except EmbeddedRayFailed as exc:  # retrying would fail the same way: say why, stop
                 self._fail(str(exc))
                 return
+            except EmbeddedRayTimeout as exc:  # a busy machine: it will start when it can
+                self.state, self.last_error = "error", f"{exc}; trying again every 5 s"
+                log.error(self.last_error)
+                self._stop.wait(5.0)
             except Exception as exc:  # a cluster that may come back
                 self.state = "error"
                 self.last_error = (f"cannot reach the Ray cluster at {self.backend.address} "

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import threading
 from dataclasses import dataclass
 from typing import Any
@@ -38,10 +39,16 @@ class EmbeddedRayFailed(RuntimeError):
     """The embedded local Ray could not start: retrying will not help, the cause must be fixed."""
 
 
+class EmbeddedRayTimeout(RuntimeError):
+    """The embedded Ray's node was too slow to register (a busy machine): worth trying again."""
+
+
 # Ray waits a fixed 30 s for a new node's raylet to register with its GCS (ray/_private/node.py)
 # and then raises; on a loaded machine (2 cores and a test suite beside it) that wait can run out
-# while everything is fine but slow, so the embedded start is tried again rather than given up
-EMBEDDED_START_TRIES = 3
+# while everything is fine but slow. The half-started node's processes are killed (Ray leaves
+# them running under the driver) and the start is tried again; after EMBEDDED_START_TRIES the
+# scheduler keeps retrying every 5 s, saying so, rather than giving up.
+EMBEDDED_START_TRIES = 2
 
 
 def is_start_timeout(exc: BaseException) -> bool:
@@ -54,6 +61,42 @@ def _shutdown_quietly(ray) -> None:
         ray.shutdown()
     except Exception:  # noqa: BLE001 - a half-started Ray: clearing what there is
         log.debug("ray.shutdown after a failed start", exc_info=True)
+
+
+def descendants() -> set[int]:
+    """The pids of this process's descendants (from /proc; empty where there is none)."""
+    children: dict[int, list[int]] = {}
+    try:
+        entries = [e for e in os.listdir("/proc") if e.isdigit()]
+    except OSError:
+        return set()
+    for entry in entries:
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+        children.setdefault(ppid, []).append(int(entry))
+    out: set[int] = set()
+    todo = [os.getpid()]
+    while todo:
+        for child in children.get(todo.pop(), ()):
+            if child not in out:
+                out.add(child)
+                todo.append(child)
+    return out
+
+
+def _kill_new_descendants(before: set[int]) -> int:
+    """SIGKILL the processes a failed start left (descendants that were not there before it)."""
+    killed = 0
+    for pid in descendants() - before:
+        try:
+            os.kill(pid, signal.SIGKILL)
+            killed += 1
+        except OSError:
+            pass
+    return killed
 
 
 class TrialActor:
@@ -116,19 +159,24 @@ class RayBackend:
             # loopback only, with Ray's own auth default (token auth since Ray 2.59: ray.init()
             # writes ~/.ray/auth_token, and the processes it starts read it), so nothing depends
             # on when `ray` was imported or which RAY_AUTH_MODE the environment had then
+            before = descendants()
             for attempt in range(1, EMBEDDED_START_TRIES + 1):
                 try:
                     ray.init(num_cpus=self.num_cpus, include_dashboard=False,
                              _node_ip_address="127.0.0.1", namespace=self.namespace, log_to_driver=False)
                     break
                 except Exception as exc:
-                    if attempt < EMBEDDED_START_TRIES and is_start_timeout(exc):
-                        log.warning("the embedded Ray's node did not register within Ray's 30 s "
-                                    "(attempt %d of %d; the machine is busy): starting it again",
-                                    attempt, EMBEDDED_START_TRIES)
-                        _shutdown_quietly(ray)
-                        continue
-                    self._start_failed(exc)
+                    if not is_start_timeout(exc):
+                        self._start_failed(exc)
+                    _shutdown_quietly(ray)
+                    killed = _kill_new_descendants(before)
+                    log.warning("the embedded Ray's node did not register within Ray's 30 s (attempt "
+                                "%d of %d; the machine is busy): %d processes of the half-started "
+                                "node stopped", attempt, EMBEDDED_START_TRIES, killed)
+                    if attempt == EMBEDDED_START_TRIES:
+                        raise EmbeddedRayTimeout(
+                            f"the embedded Ray did not start within Ray's 30 s, {attempt} times: "
+                            "this machine is too busy for it just now") from exc
         self._owns_ray = True
 
     @staticmethod

@@ -4,7 +4,8 @@ A sweep file is exactly the body of `POST /api/sweeps` (the repo's `sweeps/*.jso
 `submit` asks the service for a dry run first and prints its estimate (runs, steps, wall time on
 the connected cluster), then submits; with `--wait` it follows the sweep with a progress bar until
 every run has ended. Ctrl-C stops the waiting, never the sweep. Exit codes: 0 submitted (with
-`--wait`: every run succeeded), 1 some run failed or was cancelled, 2 bad input or no service.
+`--wait`: every run succeeded, or was stopped early by its search), 1 some run failed or was
+cancelled, 2 bad input or no service.
 """
 
 from __future__ import annotations
@@ -75,17 +76,22 @@ def _status_line(detail: dict[str, Any]) -> str:
     return f"sweep {detail['id']} {detail['status']} {100 * detail['progress']:.0f}% ({counts})"
 
 
+def _planned(detail: dict[str, Any]) -> int:
+    return int(detail.get("planned_runs") or detail["n_runs"])
+
+
 def wait_for(base: str, sweep_id: int, poll_s: float = 5.0, progress: bool = True) -> dict[str, Any]:
     """Follow the sweep until every run has ended; a progress bar over its runs on stderr."""
     from tqdm import tqdm
 
     detail = request(base, "GET", f"/api/sweeps/{sweep_id}")
-    bar = tqdm(total=detail["n_runs"], desc=f"sweep {sweep_id}", unit="run", disable=not progress,
+    bar = tqdm(total=_planned(detail), desc=f"sweep {sweep_id}", unit="run", disable=not progress,
                dynamic_ncols=True,
                bar_format="{l_bar}{bar}| {n:.1f}/{total} runs [{elapsed}<{remaining}]{postfix}")
     try:
         while True:
-            bar.n = round(detail["progress"] * detail["n_runs"], 2)
+            bar.total = _planned(detail)  # an Optuna search adds runs as it goes
+            bar.n = round(detail["progress"] * bar.total, 2)
             bar.set_postfix_str(", ".join(f"{n} {k}" for k, n in detail["counts"].items() if n))
             bar.refresh()
             if detail["status"] in TERMINAL:
@@ -105,7 +111,11 @@ def _outcome(detail: dict[str, Any], base: str) -> int:
         if run["status"] in ("failed", "cancelled"):
             print(f"  run {run['id']} {run['variant']} {run['dataset']} seed {run['seed']}: "
                   f"{run['status']}{': ' + run['error'] if run['error'] else ''}")
-    print(f"results: {base}/results/{{gym,atari,adroit}}?sweep_id={detail['id']}")
+    if detail.get("search"):
+        print(f"search results: {base}/sweeps/{detail['id']} (ranked configurations), "
+              f"{base}/api/sweeps/{detail['id']}/search")
+    else:
+        print(f"results: {base}/results/{{gym,atari,adroit}}?sweep_id={detail['id']}")
     return 0 if detail["status"] == "succeeded" else 1
 
 

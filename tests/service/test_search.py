@@ -165,7 +165,7 @@ def test_a_2x2_grid_with_2_seeds_runs_8_runs_and_ranks_its_configurations(live, 
     assert r.status_code == 201, r.text
     sweep_id = r.json()["id"]
     assert len(r.json()["runs"]) == 8
-    sweep = wait_for(lambda: _finished(live, sweep_id), 300, "the grid search to finish")
+    sweep = wait_for(lambda: _finished(live, sweep_id), 600, "the grid search to finish")
     assert sweep["status"] == "succeeded", [(x["status"], x["error"]) for x in sweep["runs"]]
     assert sweep["n_runs"] == sweep["planned_runs"] == 8 and sweep["search"]["algorithm"] == "grid"
     pairs = {(x["config_index"], x["seed"]) for x in sweep["runs"]}
@@ -190,7 +190,7 @@ def test_a_2x2_grid_with_2_seeds_runs_8_runs_and_ranks_its_configurations(live, 
 
 
 def test_asha_stops_the_run_that_cannot_learn_early_and_it_is_not_a_failure(live, asha_sweep):
-    sweep = wait_for(lambda: _finished(live, asha_sweep), 300, "the ASHA search to finish")
+    sweep = wait_for(lambda: _finished(live, asha_sweep), 600, "the ASHA search to finish")
     assert sweep["status"] == "succeeded", [(x["status"], x["error"]) for x in sweep["runs"]]
     bad = next(x for x in sweep["runs"] if x["params"]["train.lr"] == 1e-9)
     assert bad["status"] == "stopped", bad
@@ -210,7 +210,7 @@ def test_a_random_search_with_3_samples_runs_3_configurations(live):
     r = live.post("/api/sweeps", json={**GRID, "seeds": [0], "search": {
         "space": {"train.lr": {"loguniform": [1e-4, 3e-3]}}, "num_samples": 3, "seed": 1}})
     assert r.status_code == 201, r.text
-    sweep = wait_for(lambda: _finished(live, r.json()["id"]), 200, "the random search to finish")
+    sweep = wait_for(lambda: _finished(live, r.json()["id"]), 400, "the random search to finish")
     assert sweep["status"] == "succeeded"
     lrs = {x["params"]["train.lr"] for x in sweep["runs"]}
     assert len(sweep["runs"]) == 3 and len(lrs) == 3 and all(1e-4 <= lr <= 3e-3 for lr in lrs)

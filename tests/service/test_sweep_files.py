@@ -45,3 +45,13 @@ def test_the_short_hopper_block_scales_the_warmup_with_its_budget():
     flat = flatten(body["config"])
     paper_steps, paper_warmup = 100_000, 10_000  # Table 6 for hopper; the DT warmup
     assert flat["train.warmup_steps"] == paper_warmup * flat["train.steps"] // paper_steps
+
+
+def test_the_search_file_makes_six_configurations_of_beta_and_tau():
+    from service.search import expand
+
+    payload = SweepCreate.model_validate(json.loads((SWEEPS / "hopper-search.json").read_text()))
+    configs = expand(payload.search.model_dump())
+    assert len(configs) == payload.configurations() == 6
+    assert sorted({c["train.beta"] for c in configs}) == [0.1, 0.5, 1.0]
+    assert all(0.02 <= c["contrastive.temperature"] <= 1.0 for c in configs)

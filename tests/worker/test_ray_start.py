@@ -4,6 +4,7 @@ then raises "timed out during startup"; the backend recognises that error and st
 from __future__ import annotations
 
 import inspect
+import time
 
 from worker.ray_backend import EMBEDDED_START_TRIES, is_start_timeout
 
@@ -19,3 +20,28 @@ def test_the_timeout_the_backend_retries_is_the_one_this_ray_raises():
     assert is_start_timeout(Exception(text)), text
     assert not is_start_timeout(PermissionError("[Errno 13] Permission denied: '/tmp/ray'"))
     assert EMBEDDED_START_TRIES >= 2
+
+
+def test_what_a_failed_start_left_running_is_killed_and_nothing_older():
+    """A half-started node leaves its GCS and raylet running under the driver: the backend kills
+    the descendants that appeared during the attempt, and only those."""
+    import subprocess
+    import sys
+
+    from worker.ray_backend import _kill_new_descendants, descendants
+
+    older = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        before = descendants()
+        assert older.pid in before
+        newer = subprocess.Popen(["bash", "-c", "sleep 60 & wait"])  # a child with a child
+        deadline = time.monotonic() + 10
+        while len(descendants() - before) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert {newer.pid} < descendants() - before
+        assert _kill_new_descendants(before) == 2
+        assert newer.wait(10) == -9
+        assert older.poll() is None  # there before the attempt: left alone
+    finally:
+        older.kill()
+        older.wait()
