@@ -127,7 +127,8 @@ def _search_context(session, sweep: dict[str, Any]) -> dict[str, Any]:
         return {"search": None}
     fig = _figure(figures.search_figure(found), "search-plot", "parallel coordinates of the search",
                   "No configuration has a result yet: the plot fills in as runs finish.")
-    return {"search": found, "search_figure": fig, "best_seeds": search_runs.BEST_SEEDS}
+    # `figures` makes base.html load plotly.min.js
+    return {"search": found, "search_figure": fig, "figures": [fig], "best_seeds": search_runs.BEST_SEEDS}
 
 
 @router.get("/sweeps/{sweep_id}/search", response_class=HTMLResponse)

@@ -16,7 +16,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
 import service
-from service import auth
+from service import auth, search
 from service.api.cache import StatusCache
 from service.api.main import api_router
 from service.core.config import get_settings
@@ -59,6 +59,7 @@ def create_app(*, scheduler: bool | None = None, scheduler_process: bool = False
             app.state.scheduler = Scheduler(db, settings, on_fatal=on_fatal)
         if app.state.scheduler is not None:
             app.state.scheduler.start()
+        search.warm_up()  # Ray Tune's imports (seconds) before the first search is submitted
         try:
             yield
         finally:

@@ -103,6 +103,7 @@ class Run(Base):
     config_index: Mapped[int | None] = mapped_column(Integer, nullable=True, index=True)
     params: Mapped[dict[str, Any] | None] = mapped_column(JSON(none_as_null=True), nullable=True)
     stop_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
+    stop_step: Mapped[int | None] = mapped_column(Integer, nullable=True)  # main step of the decision
     worker: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)  # pid, node
 
     # results, reported by the trial when it succeeds

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, object_session
 from sqlalchemy.orm.exc import StaleDataError
 
 from condt.paths import condt_home
@@ -46,7 +46,7 @@ from service import mlflow_reader
 from service.core.config import Settings
 from service.db import Database
 from service.models import ACTIVE_STATUSES, TERMINAL_STATUSES, Run, Sweep, utcnow
-from service.search_runs import advance, early_stop, needs_advance, search_finished
+from service.search_runs import Stop, advance, early_stop, needs_advance, search_finished, stop_configuration
 from service.transitions import (
     copy_progress,
     needs,
@@ -258,6 +258,7 @@ class Scheduler:
                 s.commit()
             except StaleDataError:  # the API changed this run meanwhile: look again next tick
                 s.rollback()
+                self._judged.pop(run_id, None)  # an early-stopping decision was rolled back too
                 return
             except Exception as exc:
                 s.rollback()
@@ -321,7 +322,7 @@ class Scheduler:
                 if search_finished(sweep):
                     self._searches_done.add(sweep_id)
 
-    def _judge(self, run: Run, state: TrialState) -> str | None:
+    def _judge(self, run: Run, state: TrialState) -> Stop | None:
         """ASHA's verdict on a search run's newest result, once per new metric step."""
         if run.config_index is None or not state.metric_steps:
             return None
@@ -365,10 +366,10 @@ class Scheduler:
         if on_report(run, state, self._worker(run, state, tracked)) == "done":
             log.info("run %s: %s", run.id, run.status)
             return [lambda: self._forget(run.id, kill=True)]
-        reason = self._judge(run, state)
-        if reason is not None:  # the next tick stops its actor (a checkpoint, then the end)
-            set_changed(run, status="stopped", stop_reason=reason, finished_at=utcnow())
-            log.info("run %s: %s", run.id, reason)
+        stop = self._judge(run, state)
+        if stop is not None:  # the next tick stops their actors (a checkpoint, then the end)
+            stopped = stop_configuration(object_session(run), run, stop)
+            log.info("runs %s: %s", ", ".join(str(r.id) for r in stopped), stop.reason)
         return []
 
     def _work_gone(self, run: Run, reason: str, *, failure: bool) -> After:

@@ -89,10 +89,14 @@ def _axis_problem(key: str, axis: Any) -> str | None:
 
 
 def _no_duplicate_problem(key: str, values: list[Any]) -> str | None:
+    import json
+
     try:
-        _no_duplicates(values)
+        _no_duplicates([json.dumps(v, sort_keys=True) for v in values])
     except ValueError as exc:
         return f"search.space['{key}']: {exc}"
+    except TypeError:
+        return f"search.space['{key}']: values must be JSON numbers, strings, booleans or lists"
     return None
 
 
@@ -171,11 +175,21 @@ class SearchSpec(BaseModel):
             if self.num_samples != 1:
                 raise ValueError("algorithm 'grid' runs each grid point once (num_samples 1); "
                                  "repeat with seeds instead")
+        keys = sorted(self.space)
+        nested = [(a, b) for a, b in zip(keys, keys[1:], strict=False) if b.startswith(a + ".")]
+        if nested:
+            a, b = nested[0]
+            raise ValueError(f"search.space has both '{a}' and '{b}', which is inside it: keep one")
         if self.algorithm == "optuna":
             grid = [k for k, kind in kinds.items() if kind == "grid"]
             if grid:
                 raise ValueError(f"optuna does not search grids ({', '.join(grid)}): use "
                                  "{'choice': [...]}, or algorithm 'random'")
+            for key, axis in self.space.items():
+                values = axis.get("choice") or []
+                if any(isinstance(v, (list, dict)) for v in values):
+                    raise ValueError(f"search.space['{key}']: optuna chooses among numbers, strings "
+                                     "and booleans only; use algorithm 'random' for lists")
         elif self.max_concurrent is not None:
             raise ValueError("max_concurrent is for algorithm 'optuna' (grid and random configurations "
                              "are all queued at once)")
@@ -362,6 +376,7 @@ class RunRow(BaseModel):
     config_index: int | None = Field(None, description="a search's configuration (0, 1, ...)")
     params: dict[str, Any] | None = Field(None, description="the configuration's search-axis values")
     stop_reason: str | None = Field(None, description="why early stopping ended the run")
+    stop_step: int | None = Field(None, description="the main step early stopping judged it at")
 
 
 class SweepDetail(SweepRow):
@@ -403,7 +418,8 @@ class ConfigurationResult(BaseModel):
     mean: float | None = Field(description="mean over every finished run of the configuration")
     se: float | None
     n: int
-    rank: int | None = Field(description="1 = best by mean (mode-aware); None until a run finishes")
+    rank: int | None = Field(description="1 = best by mean (mode-aware), among the configurations "
+                             "whose runs all finished; None while none has, or if any was stopped early")
 
 
 class SearchResults(BaseModel):

@@ -20,24 +20,61 @@ per-run cancel and retry, one MLflow run per trial); docs/cluster.md says why an
 The objects are saved with Tune's own `save`/`restore` into the sweep's row, in the transaction
 that records what they decided.
 
-Importing this module does not import Ray Tune (seconds): the functions do.
+Importing this module does not import Ray Tune (seconds): the functions do, and `warm_up`
+imports it in a background thread when the API starts, so that the first search submitted does
+not wait for it.
 """
 
 from __future__ import annotations
 
+import importlib
+import logging
 import math
 import pickle
 import statistics
 import tempfile
+import threading
 from collections.abc import Iterable
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
+log = logging.getLogger(__name__)
 SAMPLED_KINDS = ("choice", "uniform", "quniform", "loguniform", "qloguniform", "randint", "qrandint",
                  "lograndint", "qlograndint", "randn", "qrandn")
 AXIS_KINDS = ("grid", *SAMPLED_KINDS)
 DEFAULT_MAX_CONCURRENT = 2  # Optuna: configurations in flight at once (each is seeds x cells runs)
+
+
+TUNE_MODULES = ("ray.tune", "ray.tune.schedulers", "ray.tune.search", "ray.tune.search.optuna", "optuna")
+_import_lock = threading.Lock()
+_imported = False
+
+
+def import_tune() -> None:
+    """Import Ray Tune's modules once, in one thread at a time: two threads importing its
+    packages at once meet a partly initialised module (its imports are circular)."""
+    global _imported
+    if _imported:
+        return
+    with _import_lock:
+        if not _imported:
+            for name in TUNE_MODULES:
+                importlib.import_module(name)
+            _imported = True
+
+
+def warm_up() -> threading.Thread:
+    """`import_tune` in a daemon thread (a request that needs Tune meanwhile waits for it)."""
+    def load() -> None:
+        try:
+            import_tune()
+        except Exception:  # noqa: BLE001 - the first search says what is missing, if anything
+            log.warning("Ray Tune could not be imported", exc_info=True)
+
+    thread = threading.Thread(target=load, name="condt-tune-import", daemon=True)
+    thread.start()
+    return thread
 
 
 # -- the space -------------------------------------------------------------------------------------
@@ -48,6 +85,7 @@ def axis_kind(axis: dict[str, Any]) -> tuple[str, list[Any]]:
 
 def tune_domain(kind: str, args: list[Any]):
     """One axis as a Tune domain (or grid)."""
+    import_tune()
     from ray import tune
 
     if kind == "grid":
@@ -87,6 +125,7 @@ def expand(search: dict[str, Any]) -> list[dict[str, Any]]:
     """Grid / random search: every configuration, in Tune's order, from Tune's
     `BasicVariantGenerator` seeded with the search's seed (the same payload gives the same
     configurations, so a dry run prices what will run)."""
+    import_tune()
     from ray.tune.search import BasicVariantGenerator
 
     keys = list(search["space"])
@@ -131,6 +170,7 @@ class Suggester:
     """Optuna through Tune's `OptunaSearch`: configuration `i` is Tune trial id ``str(i)``."""
 
     def __init__(self, search: dict[str, Any], state: bytes | None) -> None:
+        import_tune()
         import optuna
         from optuna.samplers import TPESampler
         from ray.tune.search.optuna import OptunaSearch
@@ -175,6 +215,7 @@ class EarlyStopper:
         self.changed = False
 
     def _scheduler(self, group: str, max_t: int, grace_period: int):
+        import_tune()
         from ray.tune.schedulers import ASHAScheduler
 
         if group not in self._live:
@@ -191,6 +232,7 @@ class EarlyStopper:
     def consider(self, trial_id: str, group: str, main_step: int, value: float, *, max_t: int,
                  grace_period: int) -> str | None:
         """Tell ASHA the run's latest result; the reason to stop it, if ASHA says STOP."""
+        import_tune()
         from ray.tune.schedulers import TrialScheduler
 
         if main_step <= 0 or main_step >= max_t or not math.isfinite(value):

@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 from collections import defaultdict
+from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import select
@@ -19,7 +20,7 @@ from sqlalchemy.orm import Session
 
 from condt.config import flatten
 from service.jsonsafe import clean
-from service.models import ACTIVE_STATUSES, TERMINAL_STATUSES, Run, Sweep
+from service.models import ACTIVE_STATUSES, TERMINAL_STATUSES, Run, Sweep, utcnow
 from service.search import (
     DEFAULT_MAX_CONCURRENT,
     EarlyStopper,
@@ -82,8 +83,14 @@ def search_finished(sweep: Sweep) -> bool:
     return made >= planned_configurations(sweep.search)
 
 
-def early_stop(run: Run, metrics: dict[str, float], metric_steps: dict[str, int]) -> str | None:
-    """Give ASHA the run's latest value of the search metric; the reason if it stops the run."""
+@dataclass(frozen=True)
+class Stop:
+    reason: str
+    main_step: int
+
+
+def early_stop(run: Run, metrics: dict[str, float], metric_steps: dict[str, int]) -> Stop | None:
+    """Give ASHA the run's latest value of the search metric; why and where, if it stops the run."""
     sweep = run.sweep
     search = sweep.search
     if not search or search.get("early_stop") != "asha" or run.config_index is None:
@@ -100,7 +107,24 @@ def early_stop(run: Run, metrics: dict[str, float], metric_steps: dict[str, int]
                               grace_period=grace_period(search, cfg.evaluation_steps(), cfg.train.log_every))
     if stopper.changed:
         sweep.stopper_state = stopper.dump()
-    return reason
+    return None if reason is None else Stop(reason, main_step)
+
+
+def stop_configuration(session: Session, run: Run, stop: Stop) -> list[Run]:
+    """ASHA stopped `run`: stop it and the other active seeds of its configuration on the same
+    variant x dataset (a configuration is judged as a whole: ranking it by the seeds that happened
+    to survive would favour it). The runs stopped; nothing is committed."""
+    now = utcnow()
+    run.status, run.stop_reason, run.stop_step, run.finished_at = "stopped", stop.reason, stop.main_step, now
+    siblings = session.scalars(select(Run).where(
+        Run.sweep_id == run.sweep_id, Run.config_index == run.config_index, Run.variant == run.variant,
+        Run.dataset == run.dataset, Run.id != run.id, Run.status.in_(ACTIVE_STATUSES))).all()
+    for other in siblings:
+        pretrain = other.run_config.train.pretrain_steps or 0
+        other.status, other.finished_at = "stopped", now
+        other.stop_step = max(0, other.step - pretrain)
+        other.stop_reason = f"stopped with run #{run.id}, a seed of the same configuration: {stop.reason}"
+    return [run, *siblings]
 
 
 # -- results ----------------------------------------------------------------------------------------
@@ -113,7 +137,7 @@ def _cell(variant: str, dataset: str, metric: str, runs: list[Run]) -> dict[str,
             "values": values,
             "stopped": len(stopped),
             "stopped_values": [v for r in stopped if (v := run_value(metric, r.latest_metrics)) is not None],
-            "stopped_at": [_stopped_step(r) for r in stopped],
+            "stopped_at": [r.stop_step if r.stop_step is not None else _stopped_step(r) for r in stopped],
             "failed": sum(r.status in ("failed", "cancelled") for r in runs),
             "active": sum(r.status in ACTIVE_STATUSES for r in runs),
             "run_ids": [r.id for r in runs]}
@@ -148,12 +172,22 @@ def search_results(session: Session, sweep_id: int, seeds: int = BEST_SEEDS) -> 
         mean, se = mean_se(values)
         configurations.append({"index": index, "params": config_runs[0].params or {}, "cells": cell_rows,
                                "mean": mean, "se": se, "n": len(values), "rank": None})
+    # ranked: configurations whose runs all finished (none stopped early), by their mean; after
+    # them the early-stopped ones, by the values they had when stopped
     sign = -1.0 if mode == "max" else 1.0
-    configurations.sort(key=lambda c: (c["mean"] is None, sign * (c["mean"] or 0.0), c["index"]))
-    for rank, c in enumerate((c for c in configurations if c["mean"] is not None), start=1):
+    for c in configurations:
+        c["complete"] = c["mean"] is not None and not any(cell["stopped"] for cell in c["cells"])
+        stopped = [v for cell in c["cells"] for v in cell["stopped_values"]]
+        at_stop = sum(stopped) / len(stopped) if stopped else None
+        c["_value"] = c["mean"] if c["mean"] is not None else at_stop
+    configurations.sort(key=lambda c: (not c["complete"], c["_value"] is None,
+                                       sign * (c["_value"] or 0.0), c["index"]))
+    for rank, c in enumerate((c for c in configurations if c["complete"]), start=1):
         c["rank"] = rank
+    for c in configurations:
+        del c["complete"], c["_value"]
     best = None
-    if configurations and configurations[0]["mean"] is not None:
+    if configurations and configurations[0]["rank"] == 1:
         top = configurations[0]
         params = ", ".join(f"{k}={_short(v)}" for k, v in top["params"].items())
         best = {"name": f"best of sweep #{sweep.id} ({params}) x {seeds} seeds"[:200],

@@ -58,7 +58,7 @@ def _iso(dt: datetime | None) -> str | None:
 RUN_ROW_COLUMNS = (Run.id, Run.sweep_id, Run.variant, Run.dataset, Run.seed, Run.status, Run.step,
                    Run.total_steps, Run.latest_metrics, Run.mlflow_run_id, Run.error, Run.attempts,
                    Run.dataset_source, Run.created_at, Run.started_at, Run.finished_at,
-                   Run.config_index, Run.params, Run.stop_reason)
+                   Run.config_index, Run.params, Run.stop_reason, Run.stop_step)
 
 
 def run_row(run: Any) -> dict[str, Any]:
@@ -72,7 +72,7 @@ def run_row(run: Any) -> dict[str, Any]:
         "dataset_source": run.dataset_source, "created_at": _iso(run.created_at),
         "started_at": _iso(run.started_at), "finished_at": _iso(run.finished_at),
         "config_index": run.config_index, "params": clean(run.params) if run.params else None,
-        "stop_reason": run.stop_reason,
+        "stop_reason": run.stop_reason, "stop_step": run.stop_step,
     }
 
 
@@ -345,6 +345,7 @@ def retry_run(session: Session, run_id: int) -> dict[str, Any]:
                 raise Conflict(f"run {run_id} cannot start: {facts}")
             resolve_run(run, RunConfig.model_validate(run.config), facts)
         run.status, run.error, run.error_detail, run.stop_reason = "queued", None, None, None
+        run.stop_step = None
         run.failures, run.actor_name, run.finished_at = 0, None, None
 
     _with_retries(session, retry)

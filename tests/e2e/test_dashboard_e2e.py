@@ -282,39 +282,48 @@ def test_a_search_sweep_shows_its_ranked_configurations_and_plot_and_submits_the
     assert len(r.json()["runs"]) == 8
     page.goto(f"{live_service}/sweeps/{sweep_id}")
     assert "random, 4 samples, ASHA early stopping" in page.inner_text("dl.facts")
-    deadline = time.monotonic() + 2 * SWEEP_TIMEOUT_S
-    while httpx.get(f"{live_service}/api/sweeps/{sweep_id}").json()["status"] in ("queued", "running"):
+    deadline = time.monotonic() + 4 * SWEEP_TIMEOUT_S  # 8 runs, two at a time
+    url = f"{live_service}/api/sweeps/{sweep_id}"
+    while httpx.get(url, timeout=30).json()["status"] in ("queued", "running"):
         assert time.monotonic() < deadline, "the search did not finish"
         time.sleep(1)
-    sweep = httpx.get(f"{live_service}/api/sweeps/{sweep_id}").json()
+    sweep = httpx.get(f"{live_service}/api/sweeps/{sweep_id}", timeout=30).json()
     assert sweep["status"] == "succeeded", [(x["status"], x["error"]) for x in sweep["runs"]]
-    results = httpx.get(f"{live_service}/api/sweeps/{sweep_id}/search").json()
-    ranked = [c for c in results["configurations"] if c["rank"]]
-    assert ranked, results
+    results = httpx.get(f"{live_service}/api/sweeps/{sweep_id}/search", timeout=30).json()
+    configs = results["configurations"]
+    # ranked: the configurations none of whose seeds ASHA stopped, best first; then the stopped
+    complete = [c for c in configs if not any(cell["stopped"] for cell in c["cells"])]
+    unranked = [None] * (len(configs) - len(complete))
+    assert [c["rank"] for c in configs] == [*range(1, len(complete) + 1), *unranked]
+    assert sweep["counts"]["stopped"] == sum(cell["stopped"] for c in configs for cell in c["cells"])
 
     # the live section re-renders itself when the search changes; a reload shows the final state
     page.reload()
     rows = page.locator("#search-table tbody tr")
     assert rows.count() == 4
-    first = rows.nth(0).inner_text()
     from dashboard.tables import fmt
 
-    assert first.startswith("1") and fmt(ranked[0]["mean"]) in first
-    if ranked[0]["se"] is not None:
-        assert f"± {fmt(ranked[0]['se'])}" in first
+    for i, c in enumerate(configs):
+        text = rows.nth(i).inner_text()
+        assert text.startswith(str(c["rank"]) if c["rank"] else "–") and f"#{c['index']}" in text
+        if c["mean"] is not None:
+            assert fmt(c["mean"]) in text
     page.wait_for_selector("#search-plot svg.main-svg .scatterlayer .trace", timeout=20_000)
     lines = page.eval_on_selector("#search-plot", "gd => gd.data.filter(t => t.x[0] !== null).length")
-    assert lines == sum(1 for c in results["configurations"]
-                        if c["mean"] is not None or c["cells"][0]["stopped_values"])
+    assert lines == sum(1 for c in configs if c["mean"] is not None or c["cells"][0]["stopped_values"])
     plot = page.inner_text("#search-plot")
-    assert "train.lr (log)" in plot and "eval/normalized_mean" in plot
+    assert "train.lr" in plot and "eval/normalized_mean" in plot
 
+    if not complete:  # ASHA stopped a seed of every configuration: nothing to submit as the best
+        assert page.locator("#best-form").count() == 0 and results["best"] is None
+        assert not page.errors
+        return
     page.fill("#best-seeds", "3")
     with page.expect_navigation():
         page.click("#run-best")
     assert re.search(r"/sweeps/(\d+)$", page.url)
-    best = httpx.get(page.url.replace("/sweeps/", "/api/sweeps/")).json()
+    best = httpx.get(page.url.replace("/sweeps/", "/api/sweeps/"), timeout=30).json()
     assert best["seeds"] == [0, 1, 2] and best["search"] is None
-    assert best["config"]["train.lr"] == ranked[0]["params"]["train.lr"]
+    assert best["config"]["train.lr"] == configs[0]["params"]["train.lr"]
     httpx.post(f"{page.url.replace('/sweeps/', '/api/sweeps/')}/cancel", timeout=30)
     assert not page.errors

@@ -42,6 +42,10 @@ def api(tmp_path_factory, stored_hopper):
     ({"space": {"seed": {"grid": [1, 2]}}}, ["seed", "top-level"]),
     ({"space": {"train.steps": {"grid": [10, 20]}}}, ["train.steps", "also set in config"]),
     ({"space": {"train.lr": {"grid": [1e-3, 1e-3]}}}, ["train.lr", "duplicates"]),
+    ({"space": {"train.betas": {"grid": [[0.9, 0.95], [0.9, 0.95]]}}}, ["train.betas", "duplicates"]),
+    ({"space": {"train": {"grid": [1, 2]}, "train.lr": {"grid": [1e-4, 1e-3]}}}, ["'train'", "'train.lr'"]),
+    ({"space": {"train.betas": {"choice": [[0.9, 0.95], [0.9, 0.99]]}}, "algorithm": "optuna"},
+     ["train.betas", "optuna chooses among"]),
     ({"space": {"train.lr": {"loguniform": [1e-5, 1e-3]}}, "algorithm": "grid"},
      ["grid axes only", "random"]),
     ({"space": {"train.lr": {"grid": [1e-5, 1e-3]}}, "algorithm": "optuna"}, ["optuna", "choice"]),
@@ -196,12 +200,13 @@ def test_asha_stops_the_run_that_cannot_learn_early_and_it_is_not_a_failure(live
     assert bad["status"] == "stopped", bad
     assert "ASHA" in bad["stop_reason"] and "loss/dt" in bad["stop_reason"]
     assert bad["step"] < bad["total_steps"] and sweep["counts"]["stopped"] >= 1
+    assert 40 <= bad["stop_step"] < 200 and f"at main step {bad['stop_step']}:" in bad["stop_reason"]
     assert sweep["counts"]["failed"] == 0
     assert any(x["status"] == "succeeded" for x in sweep["runs"])
     results = live.get(f"/api/sweeps/{asha_sweep}/search").json()
     last = results["configurations"][-1]
     assert last["params"]["train.lr"] == 1e-9 and last["rank"] is None
-    assert last["cells"][0]["stopped"] == 1 and last["cells"][0]["stopped_at"][0] < 200
+    assert last["cells"][0]["stopped"] == 1 and last["cells"][0]["stopped_at"] == [bad["stop_step"]]
     (mlflow_run,) = [m for m in sweep_mlflow_runs(asha_sweep) if m.info.run_id == bad["mlflow_run_id"]]
     assert mlflow_run.info.status == "KILLED" and "ASHA" in mlflow_run.data.tags["condt.stopped_early"]
 

@@ -20,10 +20,17 @@ import httpx
 import pytest
 from service_testing import TINY, assert_no_duplicate_points, mlflow_client, sweep_mlflow_runs, wait_for
 
-STEPS = 200
+# long enough that the trials are still training when the kill lands: the test sees step 40 and
+# kills a request later, and on a loaded machine that request may take seconds
+STEPS = 400
 # a controller is ready when its embedded Ray has started: seconds here, but a minute or more on a
 # loaded machine (Ray waits 30 s for its node, and the backend tries up to 3 times)
 READY_S = 240
+HTTP_S = 30  # a request to a controller on a loaded machine may take seconds
+# upper bounds, not expectations: a trial's actor starts in ~10 s here, but in over a minute with
+# two other Ray clusters and a test suite on the same 2 cores
+START_S = 240
+FINISH_S = 400
 CONFIG = {**TINY, "train": {**TINY["train"], "steps": STEPS, "checkpoint_every": 20},
           "eval": {"episodes": 1, "every": 0, "max_steps": 30}}
 
@@ -91,16 +98,16 @@ def test_a_sigkilled_controller_restarts_and_finishes_every_run_exactly_once(con
     first = Controller(controller_env, log)
     try:
         wait_for(first.ready, READY_S, "the first controller")
-        r = httpx.post(f"{first.url}/api/sweeps", json={
+        r = httpx.post(f"{first.url}/api/sweeps", timeout=HTTP_S, json={
             "variants": ["dt", "condt"], "datasets": ["hopper-medium"], "seeds": [0, 1], "config": CONFIG})
         assert r.status_code == 201, r.text
         sweep_id = r.json()["id"]
 
         def mid_sweep():
-            runs = httpx.get(f"{first.url}/api/sweeps/{sweep_id}").json()["runs"]
+            runs = httpx.get(f"{first.url}/api/sweeps/{sweep_id}", timeout=HTTP_S).json()["runs"]
             return any(run["step"] >= 40 for run in runs) and runs
 
-        before = wait_for(mid_sweep, 90, "a run 40 steps in")
+        before = wait_for(mid_sweep, START_S, "a run 40 steps in")
     finally:
         first.sigkill()
     assert any(run["status"] == "running" for run in before)
@@ -110,11 +117,12 @@ def test_a_sigkilled_controller_restarts_and_finishes_every_run_exactly_once(con
         wait_for(second.ready, READY_S, "the restarted controller")
 
         def finished():
-            sweep = httpx.get(f"{second.url}/api/sweeps/{sweep_id}").json()
+            sweep = httpx.get(f"{second.url}/api/sweeps/{sweep_id}", timeout=HTTP_S).json()
             return sweep["status"] in ("succeeded", "failed", "cancelled") and sweep
 
-        sweep = wait_for(finished, 150, "the sweep to finish after the restart")
-        runs = [httpx.get(f"{second.url}/api/runs/{run['id']}").json() for run in sweep["runs"]]
+        sweep = wait_for(finished, FINISH_S, "the sweep to finish after the restart")
+        runs = [httpx.get(f"{second.url}/api/runs/{run['id']}", timeout=HTTP_S).json()
+                for run in sweep["runs"]]
     finally:
         second.stop()
 
@@ -149,7 +157,7 @@ def test_a_sigkilled_controller_resumes_an_optuna_search_without_making_a_config
     first = Controller(controller_env, log)
     try:
         wait_for(first.ready, READY_S, "the first controller")
-        r = httpx.post(f"{first.url}/api/sweeps", json={
+        r = httpx.post(f"{first.url}/api/sweeps", timeout=HTTP_S, json={
             "variants": ["dt"], "datasets": ["hopper-medium"], "seeds": [0], "config": CONFIG,
             "search": search})
         assert r.status_code == 201, r.text
@@ -157,10 +165,10 @@ def test_a_sigkilled_controller_resumes_an_optuna_search_without_making_a_config
         sweep_id = r.json()["id"]
 
         def second_configuration_training():
-            runs = httpx.get(f"{first.url}/api/sweeps/{sweep_id}").json()["runs"]
+            runs = httpx.get(f"{first.url}/api/sweeps/{sweep_id}", timeout=HTTP_S).json()["runs"]
             return any(x["config_index"] == 1 and x["step"] >= 40 for x in runs) and runs
 
-        before = wait_for(second_configuration_training, 150, "the second configuration 40 steps in")
+        before = wait_for(second_configuration_training, 2 * START_S, "the second configuration 40 steps in")
     finally:
         first.sigkill()
     assert [x["config_index"] for x in before] == [0, 1]
@@ -170,11 +178,11 @@ def test_a_sigkilled_controller_resumes_an_optuna_search_without_making_a_config
         wait_for(second.ready, READY_S, "the restarted controller")
 
         def finished():
-            sweep = httpx.get(f"{second.url}/api/sweeps/{sweep_id}").json()
+            sweep = httpx.get(f"{second.url}/api/sweeps/{sweep_id}", timeout=HTTP_S).json()
             return sweep["status"] in ("succeeded", "failed", "cancelled") and sweep
 
-        sweep = wait_for(finished, 200, "the search to finish after the restart")
-        results = httpx.get(f"{second.url}/api/sweeps/{sweep_id}/search").json()
+        sweep = wait_for(finished, FINISH_S, "the search to finish after the restart")
+        results = httpx.get(f"{second.url}/api/sweeps/{sweep_id}/search", timeout=HTTP_S).json()
     finally:
         second.stop()
 
