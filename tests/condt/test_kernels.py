@@ -273,3 +273,32 @@ def test_a_failed_build_warns_once_and_training_falls_back(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert "did not build" in out.stdout and "Install g++" in out.stdout
+
+
+def test_a_build_lock_left_by_a_killed_build_is_removed_and_a_live_one_is_waited_for(tmp_path):
+    """torch's builder waits forever on its `lock` file: a killed build's lock would hang every
+    later trial at its start; an empty .so (an interrupted link) would never be rebuilt."""
+    import os
+    import threading
+    import time
+    import warnings
+
+    from condt.models.fast.kernels import clear_stale_build
+
+    lock, so = tmp_path / "lock", tmp_path / "k.so"
+    lock.touch()
+    so.touch()
+    old = time.time() - 1000
+    os.utime(lock, (old, old))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        clear_stale_build(tmp_path, "k", stale_after_s=300)
+    assert not lock.exists() and not so.exists()
+    assert any("stale build lock" in str(w.message) for w in caught)
+
+    lock.touch()  # a build in progress: waited for, then left to torch
+    so.write_bytes(b"\x7fELF")
+    threading.Timer(1.5, lock.unlink).start()
+    t0 = time.monotonic()
+    clear_stale_build(tmp_path, "k", stale_after_s=300)
+    assert 1.0 < time.monotonic() - t0 < 10 and so.exists()

@@ -4,8 +4,9 @@
 ninja, about 10 s; `make setup` does it ahead, via `main()`) and caches it in torch's extension
 directory (``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``). It is compiled for
 the CPU it runs on (``-march=native``), so the build's name carries a fingerprint of the CPU's
-feature flags (a home directory shared by different machines gets one build per kind of CPU)
-and a hash of the source (two checkouts of different versions never load each other's build).
+feature flags (a home directory shared by different machines gets one build per kind of CPU),
+a hash of the source (two checkouts of different versions never load each other's build) and
+one of the environment (two virtual environments never rebuild each other's).
 If the build fails (no compiler, another platform), a warning says why once and every caller
 keeps its plain PyTorch path; ``CONDT_CPU_KERNELS=0`` turns the kernels off outright.
 
@@ -46,12 +47,48 @@ def _cpu_fingerprint() -> str:
     return hashlib.sha1(key.encode()).hexdigest()[:8]
 
 
+def _environment_fingerprint() -> str:
+    """6 hex digits of the interpreter and torch: two virtual environments (two checkouts) write
+    different build files for the same source, and sharing one build directory would make each
+    rebuild the other's build whenever they alternate."""
+    return hashlib.sha1(f"{sys.prefix}|{torch.__version__}|{torch.__file__}".encode()).hexdigest()[:6]
+
+
 # -O3 and -march=native: gcc vectorizes the plain loops for this CPU; reassociating float sums
 # lets it vectorize the reductions too (their order is fixed at compile time, so runs repeat)
 _CFLAGS = ["-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fassociative-math",
            "-fno-signed-zeros", "-fno-trapping-math"]
 if platform.machine().lower() in ("x86_64", "amd64"):
     _CFLAGS.append("-mprefer-vector-width=512")  # full AVX-512 registers where there are some
+
+
+# A build takes ~10 s (a minute on a loaded machine). torch's builder holds a `lock` file in the
+# build directory and every other process waits, forever, for it to go: a build that was killed
+# leaves it behind (and perhaps an empty .so), and every later trial would hang in its start.
+STALE_LOCK_S = 300.0
+
+
+def clear_stale_build(build_dir: Path, name: str, stale_after_s: float = STALE_LOCK_S) -> None:
+    """Wait for another process's build to finish; remove its lock once it is older than any
+    build takes (that process is gone), and an empty .so such a build left."""
+    import time
+
+    lock = build_dir / "lock"
+    while lock.exists():
+        try:
+            age = time.time() - lock.stat().st_mtime
+        except FileNotFoundError:  # the build finished meanwhile
+            break
+        if age > stale_after_s:
+            warnings.warn(f"condt: removing a stale build lock of the CPU kernels ({lock}, "
+                          f"{age:.0f} s old: the build that made it was killed)", RuntimeWarning,
+                          stacklevel=2)
+            lock.unlink(missing_ok=True)
+            break
+        time.sleep(1.0)
+    so = build_dir / f"{name}.so"
+    if so.exists() and so.stat().st_size == 0 and not lock.exists():
+        so.unlink(missing_ok=True)  # an interrupted link: build it again
 
 
 @functools.lru_cache(maxsize=1)
@@ -64,9 +101,12 @@ def _load() -> bool:
         if shutil.which("ninja") is None:  # the pip ninja sits beside this interpreter
             os.environ["PATH"] = os.pathsep.join([str(Path(sys.executable).parent),
                                                   os.environ.get("PATH", "")])
-        name = f"condt_cpu_{_cpu_fingerprint()}_{hashlib.sha1(_SOURCE.read_bytes()).hexdigest()[:8]}"
+        name = (f"condt_cpu_{_cpu_fingerprint()}_{hashlib.sha1(_SOURCE.read_bytes()).hexdigest()[:8]}"
+                f"_{_environment_fingerprint()}")
         try:
-            built = (Path(cpp_extension._get_build_directory(name, False)) / f"{name}.so").exists()
+            build_dir = Path(cpp_extension._get_build_directory(name, False))
+            clear_stale_build(build_dir, name)
+            built = (build_dir / f"{name}.so").exists()
         except Exception:  # noqa: BLE001 - a private helper; only the message depends on it
             built = True
         if not built:
