@@ -84,6 +84,23 @@ class Controller:
         self.kill_group()
 
 
+def _restart_and_finish(env: dict[str, str], log: Path, sweep_id: int, read):
+    """A second controller on the same database: wait until the sweep has ended, and return it
+    with `read(url, sweep)` (what the test needs from the API before the controller stops)."""
+    second = Controller(env, log)
+    try:
+        wait_for(second.ready, READY_S, "the restarted controller")
+
+        def finished():
+            sweep = httpx.get(f"{second.url}/api/sweeps/{sweep_id}", timeout=HTTP_S).json()
+            return sweep["status"] in ("succeeded", "failed", "cancelled") and sweep
+
+        sweep = wait_for(finished, FINISH_S, "the sweep to finish after the restart")
+        return sweep, read(second.url, sweep)
+    finally:
+        second.stop()
+
+
 @pytest.fixture
 def controller_env(stored_hopper, condt_home, tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "CONDT_API_TOKEN")}
@@ -112,19 +129,8 @@ def test_a_sigkilled_controller_restarts_and_finishes_every_run_exactly_once(con
         first.sigkill()
     assert any(run["status"] == "running" for run in before)
 
-    second = Controller(controller_env, log)
-    try:
-        wait_for(second.ready, READY_S, "the restarted controller")
-
-        def finished():
-            sweep = httpx.get(f"{second.url}/api/sweeps/{sweep_id}", timeout=HTTP_S).json()
-            return sweep["status"] in ("succeeded", "failed", "cancelled") and sweep
-
-        sweep = wait_for(finished, FINISH_S, "the sweep to finish after the restart")
-        runs = [httpx.get(f"{second.url}/api/runs/{run['id']}", timeout=HTTP_S).json()
-                for run in sweep["runs"]]
-    finally:
-        second.stop()
+    sweep, runs = _restart_and_finish(controller_env, log, sweep_id, lambda url, sweep: [
+        httpx.get(f"{url}/api/runs/{run['id']}", timeout=HTTP_S).json() for run in sweep["runs"]])
 
     assert sweep["status"] == "succeeded", [(x["status"], x["error"]) for x in runs]
     resumed = [x for x in runs if x["attempts"] >= 2 and (x["resumed_from_step"] or 0) > 0]
@@ -173,18 +179,8 @@ def test_a_sigkilled_controller_resumes_an_optuna_search_without_making_a_config
         first.sigkill()
     assert [x["config_index"] for x in before] == [0, 1]
 
-    second = Controller(controller_env, log)
-    try:
-        wait_for(second.ready, READY_S, "the restarted controller")
-
-        def finished():
-            sweep = httpx.get(f"{second.url}/api/sweeps/{sweep_id}", timeout=HTTP_S).json()
-            return sweep["status"] in ("succeeded", "failed", "cancelled") and sweep
-
-        sweep = wait_for(finished, FINISH_S, "the search to finish after the restart")
-        results = httpx.get(f"{second.url}/api/sweeps/{sweep_id}/search", timeout=HTTP_S).json()
-    finally:
-        second.stop()
+    sweep, results = _restart_and_finish(controller_env, log, sweep_id, lambda url, _: httpx.get(
+        f"{url}/api/sweeps/{sweep_id}/search", timeout=HTTP_S).json())
 
     assert sweep["status"] == "succeeded", [(x["status"], x["error"]) for x in sweep["runs"]]
     runs = sweep["runs"]

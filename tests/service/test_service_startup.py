@@ -114,3 +114,32 @@ def test_a_cluster_that_does_not_answer_is_reported_while_the_scheduler_still_wa
         backend.released.set()
         sched.stop(10)
         db.dispose()
+
+
+def test_create_all_adds_this_versions_columns_to_a_database_an_older_version_made(tmp_path):
+    """`create_all` makes missing tables only: the search columns are added to existing ones."""
+    from sqlalchemy import inspect, text
+
+    from service.db import Database
+    from service.sweeps import list_sweeps
+
+    url = f"sqlite:///{tmp_path / 'older.db'}"
+    old = Database(url)
+    old.create_all()
+    added = {"runs": ["config_index", "params", "stop_reason", "stop_step"],
+             "sweeps": ["search", "searcher_state", "stopper_state"]}
+    with old.engine.begin() as conn:  # the tables as the previous version made them
+        conn.execute(text("DROP INDEX ix_runs_config_index"))
+        for table, columns in added.items():
+            for column in columns:
+                conn.execute(text(f'ALTER TABLE {table} DROP COLUMN "{column}"'))
+    old.dispose()
+
+    db = Database(url)
+    db.create_all()
+    db.create_all()  # and again: nothing left to add
+    for table, columns in added.items():
+        assert set(columns) <= {c["name"] for c in inspect(db.engine).get_columns(table)}
+    assert "ix_runs_config_index" in {i["name"] for i in inspect(db.engine).get_indexes("runs")}
+    with db.session() as s:
+        assert list_sweeps(s) == []
