@@ -166,7 +166,9 @@ def mlflow_client():
 
 def sweep_mlflow_runs(sweep_id: int, instance_filter: str | None = None) -> list:
     """The MLflow runs the service made for one sweep (tag condt.sweep_id; optionally only those of
-    one controller instance, via the condt.run_key prefix)."""
+    one controller instance, via the condt.run_key prefix). Sweep ids restart at 1 in every
+    service database while the session's MLflow store is shared: pass the instance whenever
+    another module may have made sweeps."""
     client = mlflow_client()
     exp = client.get_experiment_by_name("condt")
     runs = client.search_runs([exp.experiment_id], f"tags.`condt.sweep_id` = '{sweep_id}'",

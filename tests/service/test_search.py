@@ -209,7 +209,8 @@ def test_asha_stops_the_run_that_cannot_learn_early_and_it_is_not_a_failure(live
     assert last["cells"][0]["stopped"] == 1 and last["cells"][0]["stopped_at"] == [bad["stop_step"]]
 
     def mlflow_says_stopped():  # the trial ends its MLflow run as it stops, a moment after the row
-        (m,) = [m for m in sweep_mlflow_runs(asha_sweep) if m.info.run_id == bad["mlflow_run_id"]]
+        (m,) = [m for m in sweep_mlflow_runs(asha_sweep, instance_filter=live.app.state.db.instance_id)
+                if m.info.run_id == bad["mlflow_run_id"]]
         return m.info.status == "KILLED" and "ASHA" in m.data.tags.get("condt.stopped_early", "") and m
 
     wait_for(mlflow_says_stopped, 120, "the stopped run's MLflow run to end KILLED with the reason")

@@ -60,7 +60,7 @@ def test_a_sweep_over_http_runs_to_completion_with_finished_mlflow_runs_and_resu
     assert sweep["status"] == "succeeded", [(x["status"], x["error"]) for x in sweep["runs"]]
     assert sweep["counts"]["succeeded"] == 4 and sweep["progress"] == 1.0
 
-    runs = sweep_mlflow_runs(sweep_id)
+    runs = sweep_mlflow_runs(sweep_id, instance_filter=live.app.state.db.instance_id)
     assert len(runs) == 4 and {r.info.status for r in runs} == {"FINISHED"}
     for run in runs:
         expected = NAMED_METRICS + (["loss/contrastive"] if run.data.tags["variant"] == "condt" else [])
@@ -154,7 +154,7 @@ def test_a_killed_worker_is_resubmitted_and_resumes_from_its_checkpoint(live):
     assert done["attempts"] == 2 and done["failures"] == 1
     assert done["resumed_from_step"] >= 20 and done["resumed_from_step"] % 20 == 0  # a checkpoint
     assert done["worker"]["pid"] != run["worker"]["pid"]
-    assert len(sweep_mlflow_runs(r.json()["id"])) == 1
+    assert len(sweep_mlflow_runs(r.json()["id"], instance_filter=live.app.state.db.instance_id)) == 1
     assert_no_duplicate_points(done["mlflow_run_id"])
 
 
