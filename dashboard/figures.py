@@ -266,13 +266,13 @@ def search_figure(results: Mapping[str, Any]) -> go.Figure:
     remote browsers lack). A configuration with no finished run shows its early-stopped runs'."""
     from plotly.colors import sample_colorscale
 
-    configs = [c for c in results.get("configurations") or [] if _config_value(c) is not None]
+    configs = [c for c in results.get("configurations") or [] if c.get("value") is not None]
     metric = results.get("metric", "metric")
     axes = list(results.get("axes") or [])
     fig = go.Figure()
     if configs:
         columns = [_dimension(key, [c["params"].get(key) for c in configs]) for key in axes]
-        values = [float(_config_value(c)) for c in configs]
+        values = [float(c["value"]) for c in configs]
         columns.append(_dimension(metric, values))
         lo, hi = min(values), max(values)
         best_high = results.get("mode", "max") != "min"
@@ -303,13 +303,6 @@ def search_figure(results: Mapping[str, Any]) -> go.Figure:
         fig.update_yaxes(range=[-0.12, 1.12], showticklabels=False, showgrid=False, zeroline=False)
     _layout(fig, f"Search axes vs {metric}", height=380)
     return fig.update_layout(margin={"l": 40, "r": 24, "t": 56, "b": 48})
-
-
-def _config_value(c: Mapping[str, Any]) -> float | None:
-    if c.get("mean") is not None:
-        return float(c["mean"])
-    stopped = [v for cell in c.get("cells") or [] for v in cell.get("stopped_values") or []]
-    return sum(stopped) / len(stopped) if stopped else None
 
 
 def _plain(value: Any) -> str:

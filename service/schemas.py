@@ -418,6 +418,8 @@ class ConfigurationResult(BaseModel):
     mean: float | None = Field(description="mean over every finished run of the configuration")
     se: float | None
     n: int
+    value: float | None = Field(description="what it is ordered and plotted by: the mean, else the "
+                                "mean of its early-stopped runs' values at the stop")
     rank: int | None = Field(description="1 = best by mean (mode-aware), among the configurations "
                              "whose runs all finished; None while none has, or if any was stopped early")
 

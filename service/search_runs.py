@@ -137,15 +137,10 @@ def _cell(variant: str, dataset: str, metric: str, runs: list[Run]) -> dict[str,
             "values": values,
             "stopped": len(stopped),
             "stopped_values": [v for r in stopped if (v := run_value(metric, r.latest_metrics)) is not None],
-            "stopped_at": [r.stop_step if r.stop_step is not None else _stopped_step(r) for r in stopped],
+            "stopped_at": [r.stop_step for r in stopped],
             "failed": sum(r.status in ("failed", "cancelled") for r in runs),
             "active": sum(r.status in ACTIVE_STATUSES for r in runs),
             "run_ids": [r.id for r in runs]}
-
-
-def _stopped_step(run: Run) -> int:
-    pretrain = run.run_config.train.pretrain_steps or 0
-    return max(0, run.step - pretrain)
 
 
 def search_results(session: Session, sweep_id: int, seeds: int = BEST_SEEDS) -> dict[str, Any] | None:
@@ -178,14 +173,13 @@ def search_results(session: Session, sweep_id: int, seeds: int = BEST_SEEDS) -> 
     for c in configurations:
         c["complete"] = c["mean"] is not None and not any(cell["stopped"] for cell in c["cells"])
         stopped = [v for cell in c["cells"] for v in cell["stopped_values"]]
-        at_stop = sum(stopped) / len(stopped) if stopped else None
-        c["_value"] = c["mean"] if c["mean"] is not None else at_stop
-    configurations.sort(key=lambda c: (not c["complete"], c["_value"] is None,
-                                       sign * (c["_value"] or 0.0), c["index"]))
+        c["value"] = c["mean"] if c["mean"] is not None else (mean_se(stopped)[0] if stopped else None)
+    configurations.sort(key=lambda c: (not c["complete"], c["value"] is None,
+                                       sign * (c["value"] or 0.0), c["index"]))
     for rank, c in enumerate((c for c in configurations if c["complete"]), start=1):
         c["rank"] = rank
     for c in configurations:
-        del c["complete"], c["_value"]
+        del c["complete"]
     best = None
     if configurations and configurations[0]["rank"] == 1:
         top = configurations[0]

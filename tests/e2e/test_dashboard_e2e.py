@@ -310,7 +310,8 @@ def test_a_search_sweep_shows_its_ranked_configurations_and_plot_and_submits_the
             assert fmt(c["mean"]) in text
     page.wait_for_selector("#search-plot svg.main-svg .scatterlayer .trace", timeout=20_000)
     lines = page.eval_on_selector("#search-plot", "gd => gd.data.filter(t => t.x[0] !== null).length")
-    assert lines == sum(1 for c in configs if c["mean"] is not None or c["cells"][0]["stopped_values"])
+    assert lines == sum(1 for c in configs if c["value"] is not None)
+    assert all(c["value"] == c["mean"] for c in configs if c["mean"] is not None)
     plot = page.inner_text("#search-plot")
     assert "train.lr" in plot and "eval/normalized_mean" in plot
 
