@@ -104,6 +104,11 @@ class TrainConfig(_Strict):
         description="reference reproduces the code's LambdaLR behaviour with pre-training "
         "(pre-training at pretrain_lr/warmup, embeddings warm up to pretrain_lr; docs/fidelity.md item 8)",
     )
+    pretrain_warmup_steps: int | None = Field(
+        None, ge=1, description="lr_schedule='reference' only: the LambdaLR warmup whose first "
+        "factor scales pre-training (pre-training runs at pretrain_lr / this). The reference "
+        "preset keeps the code's 10,000 whatever warmup_steps a short budget scales to (the code's "
+        "pre-training lr is a constant ~6e-7, docs/fidelity.md item 8); None: warmup_steps")
     beta: float | None = Field(None, ge=0, description="weight of L_SimRCRL in parallel mode (Eq. 5)")
     beta_after_pretrain: float | None = Field(
         None, ge=0, description="beta in the main phase after pre-training (paper 0; reference code = beta)"
@@ -169,6 +174,10 @@ class EvalConfig(_Strict):
     similarity_probe_size: int = Field(32, ge=2, description="probe samples per bucket")
     similarity_probe_buckets: int = Field(10, ge=2)
     export_embeddings: bool = True
+    state_probe_size: int = Field(
+        2000, ge=0, description="dataset steps of the state-information probe (probe/*), 3:1 "
+        "fit/held-out, measured at initialisation, after pre-training and at every evaluation; "
+        "image states use at most 1000; 0 turns it off (docs/fidelity.md, the probes)")
 
 
 class RunConfig(_Strict):
@@ -216,7 +225,7 @@ class RunConfig(_Strict):
 
 
 # fields that stay None in a resolved config: None is a setting there ("leave as is", "the env's own")
-OPTIONAL_FIELDS: frozenset[str] = frozenset({"train.threads", "eval.max_steps"})
+OPTIONAL_FIELDS: frozenset[str] = frozenset({"train.threads", "eval.max_steps", "train.pretrain_warmup_steps"})
 
 
 def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:

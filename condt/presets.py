@@ -288,6 +288,8 @@ PRESETS: dict[tuple[Any, Any, Any], dict[str, Value]] = {
         "model.rotation_keeps_return_token": False,
         "train.lr_schedule": "reference",  # the code's LambdaLR quirk (item 8)
         "train.pretrain_lr": 0.00603217,  # the code's hard-coded tuned value (item 8)
+        # ... which its LambdaLR divides by its 10,000-step warmup: ~6e-7, at any budget (item 8)
+        "train.pretrain_warmup_steps": 10_000,
         "train.min_trajectory_length": 4,  # drops trajectories of <= 3 steps (item 17)
         "train.state_norm_eps": 1.1e-5,  # item 25
         "contrastive.batch_size": hyper("contrastive_batch_size"),

@@ -36,7 +36,7 @@ from condt.data.trajectories import OfflineDataset
 from condt.evaluate import EvalResult, PolicyInputs, evaluate
 from condt.losses import dt_loss, ntxent, rcrl, sim_rcrl
 from condt.models import DecisionTransformer
-from condt.probes import RunProbes
+from condt.probes import RunProbes, StateProbe, pooled_frames
 
 log = logging.getLogger("condt.train")
 
@@ -87,7 +87,8 @@ def learning_rates(tc: TrainConfig, step: int) -> tuple[float, float]:
     paper: pre-training at Pre-Train lr, then linear warmup (+ optional cosine) to Main lr with
     the embedding layers slowed by `embedding_lr_scale` when they were pre-trained.
     reference: the code's LambdaLR reality (docs/fidelity.md item 8) - pre-training runs at pretrain_lr x
-    factor(0) = pretrain_lr / warmup; afterwards the embedding group warms up to pretrain_lr (its
+    factor(0) = pretrain_lr / W0 (W0 = pretrain_warmup_steps, the code's 10,000 in the reference
+    preset, else warmup_steps); afterwards the embedding group warms up to pretrain_lr (its
     manual reset to lr lasts one step).
     """
     P, W = tc.pretrain_steps, tc.warmup_steps
@@ -96,7 +97,9 @@ def learning_rates(tc: TrainConfig, step: int) -> tuple[float, float]:
         return min((j + 1) / W, 1.0) if W else 1.0
 
     if step < P:
-        return (tc.pretrain_lr * warm(0) if tc.lr_schedule == "reference" else tc.pretrain_lr), 0.0
+        if tc.lr_schedule == "reference":
+            return tc.pretrain_lr / (tc.pretrain_warmup_steps or W or 1), 0.0
+        return tc.pretrain_lr, 0.0
     j = step - P
     f = warm(j)
     if tc.lr_decay == "cosine" and tc.steps > W:
@@ -127,7 +130,7 @@ class Trainer:
         if cfg.train.threads:
             torch.set_num_threads(cfg.train.threads)
         torch.manual_seed(cfg.seed)
-        seeds = np.random.SeedSequence(cfg.seed).spawn(4)
+        seeds = np.random.SeedSequence(cfg.seed).spawn(5)
         m, t, c = cfg.model, cfg.train, cfg.contrastive
         self.contrastive = is_contrastive(cfg.variant)
 
@@ -182,6 +185,11 @@ class Trainer:
             lambda n: dataset_buckets(dataset, n, "equal_width", "data")[1], self.latents,
             num_buckets=cfg.eval.similarity_probe_buckets, per_bucket=cfg.eval.similarity_probe_size,
             probe_seed=seeds[2], export_seed=seeds[3], tsne_seed=cfg.seed)
+        # the state-information probe: how much of s (and a) the GPT's input tokens still carry
+        size = cfg.eval.state_probe_size if dataset.frame_stack == 1 else min(cfg.eval.state_probe_size, 1000)
+        self.state_probe = StateProbe(
+            self._probe_targets, self.step_tokens, dataset.num_transitions, size, seeds[4],
+            num_actions=dataset.act_dim if dataset.discrete else None) if size >= 8 else None
 
     def _runtime_facts(self) -> dict[str, Any]:
         """What this run really does where the config cannot say: whether the fused CPU kernels
@@ -287,6 +295,48 @@ class Trainer:
     def similarity(self) -> dict[str, float]:
         return self.probes.similarity()
 
+    @torch.no_grad()
+    def step_tokens(self, idx: np.ndarray, chunk: int = 1024) -> dict[str, torch.Tensor]:
+        """Dataset steps `idx` as one-step windows through the input layers: each step's state
+        and action token as the GPT sees them (positions added, embed_ln applied), (N, h) each."""
+        was = self.model.training
+        self.model.eval()
+        k, parts = self.model.state_token_index, {"state": [], "action": []}
+        m = self.cfg.model
+        for lo in range(0, len(idx), chunk):
+            i = idx[lo: lo + chunk]
+            acts = torch.from_numpy(self.ds.actions[i])
+            ts = torch.from_numpy(np.minimum(self.ds.timesteps[i], m.max_ep_len - 1))
+            buckets = (torch.from_numpy(np.asarray(self.bucket_ids[i], dtype=np.int64))[:, None]
+                       .to(self.device) if self.model.uses_rotation else None)
+            x = self.model.input_tokens(
+                self.states(i)[:, None].to(self.device),
+                (acts.long() if self.ds.discrete else acts.float())[:, None].to(self.device),
+                torch.from_numpy(self.ds.returns_to_go[i] / np.float32(self.cfg.train.rtg_scale))[:, None]
+                .to(self.device), ts[:, None].to(self.device), buckets=buckets)
+            parts["state"].append(x[:, k].float().cpu())
+            parts["action"].append(x[:, k + 1].float().cpu())
+        self.model.train(was)
+        return {name: torch.cat(p) for name, p in parts.items()}
+
+    def _probe_targets(self, idx: np.ndarray) -> dict[str, np.ndarray]:
+        """What the state probe decodes: the normalised state (image states: pooled frames), the
+        scaled return-to-go and the action."""
+        s = self.states(idx).numpy()
+        return {"state": pooled_frames(s) if s.dtype == np.uint8 else s.reshape(len(idx), -1),
+                "return": self.ds.returns_to_go[idx] / np.float32(self.cfg.train.rtg_scale),
+                "action": np.asarray(self.ds.actions[idx])}
+
+    def state_information(self) -> dict[str, float]:
+        """The ``probe/*`` metrics now (empty when the probe is off); its seconds count as
+        evaluation time."""
+        if self.state_probe is None:
+            return {}
+        t0 = time.perf_counter()
+        out = self.state_probe.measure()
+        self.eval_seconds += time.perf_counter() - t0
+        return out
+
     def embedding_export(self) -> dict[str, Any]:
         return {"variant": self.cfg.variant, **self.probes.export()}
 
@@ -372,7 +422,7 @@ class Trainer:
             hooks.on_start(dict(self.runtime))
         try:
             if self.step_count == 0 and hooks.on_metrics:
-                hooks.on_metrics(0, self.similarity())
+                hooks.on_metrics(0, {**self.similarity(), **self.state_information()})
             while self.step_count < self.total_steps:
                 t0 = time.perf_counter()
                 out = self.step()
@@ -380,11 +430,21 @@ class Trainer:
                     self._accum[k] = self._accum.get(k, 0.0) + v
                     self._accum_n[k] = self._accum_n.get(k, 0) + 1
                 step = self.step_count
+                main_step = step - t.pretrain_steps
+                due = main_step > 0 and ((eval_every and main_step % eval_every == 0)
+                                         or step == self.total_steps)
+                # the state probe: at each evaluation and at the end of pre-training; its seconds
+                # are evaluation time (state_information counts them), not training time
+                t_probe = time.perf_counter()
+                probe = (self.state_information() if due or (t.pretrain_steps and main_step == 0)
+                         else {})
+                t0 += time.perf_counter() - t_probe
                 if step % t.log_every == 0 or step == self.total_steps:
                     metrics = self._flush_metrics()
                     metrics["lr"] = self.optimizer.param_groups[1]["lr"]
                     if step % sim_every == 0 or step == self.total_steps:
                         metrics.update(self.similarity())
+                    metrics.update(probe)
                     last_metrics.update(metrics)
                     if bar is not None:
                         bar.set_postfix({k.split("/")[-1]: f"{v:.3g}" for k, v in metrics.items()
@@ -395,9 +455,10 @@ class Trainer:
                         hooks.on_metrics(step, metrics)
                 else:
                     self.train_seconds += time.perf_counter() - t0
-                main_step = step - t.pretrain_steps
-                due = main_step > 0 and ((eval_every and main_step % eval_every == 0)
-                                         or step == self.total_steps)
+                    if probe:
+                        last_metrics.update(probe)
+                        if hooks.on_metrics:
+                            hooks.on_metrics(step, probe)
                 if due and e.episodes > 0:
                     t1 = time.perf_counter()
                     res = self.evaluate()

@@ -167,6 +167,24 @@ class DecisionTransformer(nn.Module):
         The prediction at step t never sees a_t (causal), so at inference a_t may be a placeholder.
         Pass mask=None when nothing is padded: attention then uses SDPA's causal fast path.
         """
+        x = self.input_tokens(states, actions, returns_to_go, timesteps, mask, buckets)
+        B, K, n = x.shape[0], states.shape[1], self.tokens_per_step
+        token_mask = None if mask is None else mask.unsqueeze(-1).expand(B, K, n).reshape(B, K * n)
+        # no state token attends to the last action token (causal): drop it (exact)
+        x = x[:, :-1]
+        token_mask = None if token_mask is None else token_mask[:, :-1]
+        if last_only:
+            return self.predict_action(self.transformer(x, token_mask, last_only=True))
+        # only the state tokens' outputs predict actions: the last layer computes just those
+        out = self.transformer(x, token_mask, outputs=slice(self._state_index, None, n))
+        return self.predict_action(out)
+
+    def input_tokens(self, states: torch.Tensor, actions: torch.Tensor, returns_to_go: torch.Tensor,
+                     timesteps: torch.Tensor, mask: torch.Tensor | None = None,
+                     buckets: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, K·n, h): the tokens the GPT sees, in the order (g,) s, a per step, after the
+        positions and (layout ``dt``) embed_ln. Step t's state token is at
+        ``t * tokens_per_step + state_token_index``. Inputs as in `forward`."""
         B, K = self._check_inputs(states, actions, returns_to_go, timesteps, mask, buckets)
         if returns_to_go.dim() == 3:
             returns_to_go = returns_to_go.squeeze(-1)
@@ -183,18 +201,13 @@ class DecisionTransformer(nn.Module):
         x = torch.stack(tokens, dim=2)
         if self.layout == "dt":
             x = x + self.embed_timestep(timesteps).unsqueeze(2)
-            x = self.embed_ln(x.reshape(B, K * n, self.hidden))
-        else:
-            x = x.reshape(B, K * n, self.hidden) + self._mingpt_positions(timesteps, mask, n)
-        token_mask = None if mask is None else mask.unsqueeze(-1).expand(B, K, n).reshape(B, K * n)
-        # no state token attends to the last action token (causal): drop it (exact)
-        x = x[:, :-1]
-        token_mask = None if token_mask is None else token_mask[:, :-1]
-        if last_only:
-            return self.predict_action(self.transformer(x, token_mask, last_only=True))
-        # only the state tokens' outputs predict actions: the last layer computes just those
-        out = self.transformer(x, token_mask, outputs=slice(self._state_index, None, n))
-        return self.predict_action(out)
+            return self.embed_ln(x.reshape(B, K * n, self.hidden))
+        return x.reshape(B, K * n, self.hidden) + self._mingpt_positions(timesteps, mask, n)
+
+    @property
+    def state_token_index(self) -> int:
+        """Where a step's state token sits among its `tokens_per_step` (its action token follows)."""
+        return self._state_index
 
     def _mingpt_positions(self, timesteps: torch.Tensor, mask: torch.Tensor | None,
                           n: int) -> torch.Tensor:

@@ -112,6 +112,13 @@ def test_learning_rate_schedules_paper_and_reference():
     assert learning_rates(ref, 100_000)[0] == pytest.approx(1e-4)  # the manual reset, one step
     assert learning_rates(ref, 100_000 + 50_000)[0] == pytest.approx(0.00603217)  # then up to 6e-3
     assert ref.beta_after_pretrain == pytest.approx(0.1) and paper.beta_after_pretrain == 0.0
+    # a short budget scales warmup_steps; the code's pre-training lr stays its ~6e-7
+    short = resolve(RunConfig(variant="condt", dataset="hopper-medium", fidelity="reference")
+                    .with_overrides({"train.warmup_steps": 300, "train.pretrain_steps": 3000})).train
+    assert learning_rates(short, 5)[0] == pytest.approx(0.00603217 / 10_000)
+    assert learning_rates(short, 3000 + 299)[1] == pytest.approx(1e-4)  # main warmup: 300 steps
+    unset = short.model_copy(update={"pretrain_warmup_steps": None})
+    assert learning_rates(unset, 5)[0] == pytest.approx(0.00603217 / 300)
 
 
 def test_pretraining_updates_only_the_embedding_layers(hopper_small):
@@ -157,3 +164,38 @@ def test_the_trainer_takes_only_a_resolved_config_and_says_how_to_get_one(hopper
     resolved = resolve_config(tiny("dt", 10), hopper_small)
     assert resolved.unresolved() == [] and resolved.train.total_steps == 10
     assert resolve_config(resolved, hopper_small) == resolved  # nothing left to fill
+
+
+def test_the_state_probe_is_logged_at_init_after_pretraining_and_at_every_evaluation(hopper_small):
+    cfg = tiny("condt", 20, **{"train.pretrain_steps": 10, "eval.episodes": 1, "eval.every": 10,
+                               "eval.max_steps": 20, "eval.state_probe_size": 400})
+    rec = Recorder()
+    trainer = Trainer(resolve_config(cfg, hopper_small), hopper_small)
+    trainer.run(TrainHooks(on_metrics=rec))
+    steps = [s for s, _ in rec.series("probe/state_r2")]
+    assert steps == [0, 10, 20, 30]  # init, end of pre-training, both evaluations
+    assert {"probe/return_r2", "probe/action_r2"} <= {k for _, m in rec.rows for k in m}
+    first = rec.series("probe/state_r2")[0][1]
+    assert 0.2 < first <= 1.0  # a random linear embedding keeps the state linearly readable
+
+
+def test_the_state_probe_reads_the_state_token_and_sees_a_state_erased(hopper_small):
+    cfg = resolve_config(tiny("dt", 10, **{"eval.state_probe_size": 600}), hopper_small)
+    trainer = Trainer(cfg, hopper_small)
+    before = trainer.state_information()
+    assert before["probe/state_r2"] > 0.3 and before["probe/action_r2"] > 0.3
+    with torch.no_grad():  # the state embedding keeps only its bias: no state left in the token
+        trainer.model.embed_state.weight.zero_()
+    after = trainer.state_information()
+    # (below 0: the timestep embedding left in the token does not generalise across steps)
+    assert after["probe/state_r2"] < 0.05
+    assert after["probe/action_r2"] == pytest.approx(before["probe/action_r2"], abs=1e-9)
+    # the tokens are the GPT's input: equal to what forward feeds the transformer
+    idx = np.arange(5)
+    tok = trainer.step_tokens(idx)
+    ds = hopper_small
+    x = trainer.model.input_tokens(
+        trainer.states(idx)[:, None], torch.from_numpy(ds.actions[idx]).float()[:, None],
+        torch.from_numpy(ds.returns_to_go[idx] / np.float32(cfg.train.rtg_scale))[:, None],
+        torch.from_numpy(ds.timesteps[idx])[:, None])
+    assert torch.allclose(tok["state"], x[:, trainer.model.state_token_index].float())
