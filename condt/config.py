@@ -225,7 +225,8 @@ class RunConfig(_Strict):
 
 
 # fields that stay None in a resolved config: None is a setting there ("leave as is", "the env's own")
-OPTIONAL_FIELDS: frozenset[str] = frozenset({"train.threads", "eval.max_steps", "train.pretrain_warmup_steps"})
+OPTIONAL_FIELDS: frozenset[str] = frozenset({"train.threads", "eval.max_steps",
+                                             "train.pretrain_warmup_steps"})
 
 
 def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
