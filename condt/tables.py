@@ -227,10 +227,26 @@ def _per_seed(runs: Iterable[RunRecord], value: Callable[[RunRecord], float | No
     return out
 
 
-def _choose(cell: Cell, selector: str) -> str | None:
+PRESETS_SHOWN = ("auto", "paper", "reference")
+
+
+def fidelity_of(key: str) -> str | None:
+    """The preset (fidelity) part of a budget key."""
+    return None if key == "unknown" else key.split("/", 1)[0]
+
+
+def _prefer_paper(key: str) -> tuple[int, int, int, int]:
+    """Largest first; between equal sizes the paper preset first."""
+    return (*_size(key), int(fidelity_of(key) == "paper"))
+
+
+def _choose(cell: Cell, selector: str, preset: str = "auto") -> str | None:
     """The budget a cell shows: with `selector` "auto" the largest with 2+ seeds (else the
-    largest); else the largest whose main budget is `selector`."""
-    keys = sorted(cell, key=_size, reverse=True)
+    largest; the paper preset before the reference one at equal sizes); else the largest whose
+    main budget is `selector`. `preset` "paper" or "reference" keeps only that preset's runs."""
+    keys = sorted(cell, key=_prefer_paper, reverse=True)
+    if preset != "auto":
+        keys = [k for k in keys if fidelity_of(k) == preset]
     if selector != AUTO_BUDGET:
         keys = [k for k in keys if main_budget(k) == selector]
         return keys[0] if keys else None
@@ -264,8 +280,9 @@ def _main_size(key: str) -> tuple[int, int]:
 
 
 def _row(table: str, dataset: str, variant: str, cell: Cell, selector: str,
-         paper_mean: float | None, paper_se: float | None, in_paper: bool) -> Row:
-    chosen = _choose(cell, selector)
+         paper_mean: float | None, paper_se: float | None, in_paper: bool,
+         preset: str = "auto") -> Row:
+    chosen = _choose(cell, selector, preset)
     ordered = sorted(cell.get(chosen, {}).items()) if chosen is not None else []
     values = [v for _, (v, _) in ordered]
     mean, se, n = mean_se(values)
@@ -276,7 +293,34 @@ def _row(table: str, dataset: str, variant: str, cell: Cell, selector: str,
             "paper_mean": paper_mean, "paper_se": paper_se, "p_vs_dt": None, "in_paper": in_paper,
             "seeds": [s for s, _ in ordered], "values": values, "sources": sources,
             "budget": describe_budget(chosen, dataset, variant) if chosen else None,
-            "other_budgets": others}
+            "other_budgets": others, "fidelity": fidelity_of(chosen) if chosen else None,
+            "state_information": state_information([r for _, (_, r) in ordered])}
+
+
+def state_information(runs: Sequence[RunRecord]) -> dict[str, Any] | None:
+    """A cell's state-information probe (``state_r2_history`` of its runs): the mean over seeds of
+    the held-out state R² at initialisation, after pre-training and last, how many seeds lost
+    most of it (`condt.probes.LOST_SHARE`), and in words where most of the seeds did."""
+    from condt.probes import state_information_summary
+
+    per_run = [state_information_summary(r.get("state_r2_history") or [], int(r.get("pretrain_steps") or 0))
+               for r in runs]
+    per_run = [s for s in per_run if s["initial"] is not None]
+    if not per_run:
+        return None
+
+    def avg(key: str) -> float | None:
+        return mean_se([s[key] for s in per_run])[0]
+
+    lost = [s for s in per_run if s["lost"]]
+    where = "pre-training" if sum(s["lost"] == "pretrain" for s in lost) * 2 >= len(lost) else "training"
+    out = {"initial": avg("initial"), "after_pretrain": avg("after_pretrain"), "last": avg("last"),
+           "n": len(per_run), "lost": len(lost), "message": None}
+    if len(lost) * 2 > len(per_run):
+        after = out["after_pretrain"] if where == "pre-training" else out["last"]
+        out["message"] = (f"state information lost in {where} ({len(lost)} of {len(per_run)} seeds; "
+                          f"state R² {out['initial']:.2f} → {after:.2f})")
+    return out
 
 
 def comparable(a: Row | None, b: Row | None) -> bool:
@@ -296,7 +340,8 @@ def _order(table: str, cells: Iterable[tuple[str, str]]) -> list[tuple[str, str]
 
 
 def aggregate_table(runs: Iterable[RunRecord], table: str, view: View = "last",
-                    score: Score = "return", budget: str = AUTO_BUDGET) -> list[Row]:
+                    score: Score = "return", budget: str = AUTO_BUDGET,
+                    preset: str = "auto") -> list[Row]:
     """Rows ``{dataset, variant, mean, se, n, paper_mean, paper_se, p_vs_dt, ...}`` for a table.
 
     Every cell the paper reports is a row even without runs (``mean`` None, ``n`` 0), in the
@@ -307,7 +352,9 @@ def aggregate_table(runs: Iterable[RunRecord], table: str, view: View = "last",
     ours and for the paper's numbers. Extra keys: ``table``, ``in_paper``, ``seeds``, ``values``,
     ``sources`` (the runs' ``dataset_source`` tags: numbers from different data do not compare),
     ``budget`` (`describe_budget` of the runs the cell averages, chosen by `budget`: "auto" or a
-    `main_budget` key) and ``other_budgets`` (the cell's other budgets with their seed counts).
+    `main_budget` key) and ``other_budgets`` (the cell's other budgets with their seed counts),
+    ``fidelity`` (the preset of those runs: `preset` "paper" or "reference" keeps one, "auto"
+    takes the chosen budget's) and ``state_information`` (`state_information` of those runs).
     ``p_vs_dt`` is None between cells of different main budgets.
     ``table="overhead"`` gives `overhead_table` (Table 7).
     """
@@ -324,7 +371,7 @@ def aggregate_table(runs: Iterable[RunRecord], table: str, view: View = "last",
         p_mean, p_se = _paper_numbers(table, dataset, variant, score)
         in_paper = paper.paper_cell(table, dataset, variant) is not None
         rows.append(_row(table, dataset, variant, groups.get((dataset, variant), {}), budget,
-                         p_mean, p_se, in_paper))
+                         p_mean, p_se, in_paper, preset))
     dt_rows = {r["dataset"]: r for r in rows if r["variant"] == "dt"}
     for r in rows:
         dt = dt_rows.get(r["dataset"])
@@ -334,7 +381,7 @@ def aggregate_table(runs: Iterable[RunRecord], table: str, view: View = "last",
 
 
 def learning_curves(runs: Iterable[RunRecord], table: str, score: Score = "return",
-                    budget: str = AUTO_BUDGET) -> list[dict[str, Any]]:
+                    budget: str = AUTO_BUDGET, preset: str = "auto") -> list[dict[str, Any]]:
     """``[{dataset, variants: [{variant, budget, steps, mean, se, n}]}]``: each cell's evaluation
     over main steps (its runs' ``eval_steps``), mean and SE over seeds at each step all of them
     evaluated, from the same runs as the table's cell (budget chosen as there). Datasets without
@@ -346,7 +393,7 @@ def learning_curves(runs: Iterable[RunRecord], table: str, score: Score = "retur
     out: dict[str, list[dict[str, Any]]] = {}
     for dataset, variant in _order(table, groups):
         cell = groups.get((dataset, variant))
-        chosen = _choose(cell, budget) if cell else None
+        chosen = _choose(cell, budget, preset) if cell else None
         if chosen is None:
             continue
         per_step: dict[int, list[float]] = {}
@@ -514,3 +561,78 @@ def average_gains(rows: Sequence[Row]) -> list[dict[str, Any]]:
                     "paper_pct": claim.gain_pct, "ours_pct": float(np.mean(gains)) if gains else None,
                     "datasets_used": len(gains), "datasets_total": len(paper.table_datasets(claim.table))})
     return out
+
+
+def preset_comparisons(runs: Iterable[RunRecord], table: str, view: View = "last",
+                       score: Score = "return", alpha: float = 0.05) -> list[dict[str, Any]]:
+    """The paper's recipe beside the authors' code's: for every cell with runs of both presets
+    at the same main steps, pre-training steps and evaluation episodes (the largest such budget),
+    ``{dataset, variant, steps, pretrain_steps, eval_episodes, paper: {mean, se, n},
+    reference: {...}, diff (paper - reference), diff_se, p_value (two-sided Welch), verdict}``;
+    the verdict says which preset is higher where p < `alpha`, else "no difference detected"."""
+    if table not in paper.TABLES:
+        return []
+    groups = _per_seed(runs, lambda r: select_eval(_run_history(r, score), view),
+                       lambda r: _belongs_to(r, table), lambda r: str(r["variant"]))
+    out = []
+    for dataset, variant in _order(table, groups):
+        cell = groups.get((dataset, variant), {})
+        by_size: dict[str, dict[str, str]] = {}
+        for key in cell:
+            if key != "unknown":
+                by_size.setdefault(key.split("/", 1)[1], {})[fidelity_of(key)] = key
+        both = [k for k, v in by_size.items() if {"paper", "reference"} <= set(v)]
+        if not both:
+            continue
+        size = max(both, key=lambda k: tuple(int(x) for x in k.split("/")))
+        sides = {}
+        for fidelity in ("paper", "reference"):
+            values = [v for _, (v, _) in sorted(cell[by_size[size][fidelity]].items())]
+            mean, se, n = mean_se(values)
+            sides[fidelity] = {"mean": mean, "se": se, "n": n, "values": values}
+        diff = sides["paper"]["mean"] - sides["reference"]["mean"]
+        ses = [sides[f]["se"] for f in sides]
+        diff_se = math.sqrt(sum(e * e for e in ses)) if all(e is not None for e in ses) else None
+        p = welch_t_test(sides["paper"]["values"], sides["reference"]["values"])
+        if p is None:
+            verdict = "inconclusive (fewer than two seeds a side)"
+        elif p < alpha:
+            verdict = f"{'paper' if diff > 0 else 'reference'} preset higher"
+        else:
+            verdict = "no difference detected"
+        steps, pretrain, episodes = (int(x) for x in size.split("/"))
+        out.append({"table": table, "dataset": dataset, "variant": variant, "steps": steps,
+                    "pretrain_steps": pretrain, "eval_episodes": episodes, **sides, "diff": diff,
+                    "diff_se": diff_se, "p_value": p, "verdict": verdict})
+    return out
+
+
+def probe_curves(runs: Iterable[RunRecord], table: str, budget: str = AUTO_BUDGET,
+                 preset: str = "auto") -> list[dict[str, Any]]:
+    """``[{dataset, variants: [{variant, fidelity, steps, mean, se, n}]}]``: each cell's
+    state-information probe (``state_r2_history``: [(step, R²)], steps counted from the start,
+    pre-training included) as mean ± SE over seeds at the steps every seed measured, from the
+    same runs as the table's cell."""
+    if table not in paper.TABLES:
+        return []
+    groups = _per_seed(runs, lambda r: 0.0 if r.get("state_r2_history") else None,
+                       lambda r: _belongs_to(r, table), lambda r: str(r["variant"]))
+    out: dict[str, list[dict[str, Any]]] = {}
+    for dataset, variant in _order(table, groups):
+        cell = groups.get((dataset, variant))
+        chosen = _choose(cell, budget, preset) if cell else None
+        if chosen is None:
+            continue
+        seeds = cell[chosen]
+        per_step: dict[int, list[float]] = {}
+        for _, record in seeds.values():
+            for step, v in record["state_r2_history"]:
+                if v is not None and math.isfinite(float(v)):
+                    per_step.setdefault(int(step), []).append(float(v))
+        steps = sorted(s for s, vs in per_step.items() if len(vs) == len(seeds))
+        stats_ = [mean_se(per_step[s]) for s in steps]
+        out.setdefault(dataset, []).append({
+            "variant": variant, "fidelity": fidelity_of(chosen), "steps": steps,
+            "mean": [m for m, _, _ in stats_], "se": [e for _, e, _ in stats_], "n": len(seeds),
+            "pretrain_steps": max(int(r.get("pretrain_steps") or 0) for _, r in seeds.values())})
+    return [{"dataset": d, "variants": v} for d, v in out.items()]

@@ -12,6 +12,10 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
+# pandas is imported here, when the app is made, not lazily by plotly in a request thread while
+# the service's Ray Tune warm-up thread imports it too: the page then met a half-made module
+# ("partially initialized module 'pandas' has no attribute 'Series'") and failed with a 500
+import pandas  # noqa: F401
 import plotly.graph_objects as go
 import plotly.io as pio
 
@@ -246,6 +250,50 @@ def run_similarity_curve(run: Mapping[str, Any], metrics: Mapping[str, Points],
             "seed": run["seed"], "loss": loss,
             "positive": list(metrics.get("similarity/positive") or []),
             "negative": list(metrics.get("similarity/negative") or [])}
+
+
+PROBE_SERIES = {"probe/state_r2": "state (from the state token), R²",
+                "probe/action_r2": "action (from the action token), R²",
+                "probe/action_acc": "action (from the action token), accuracy",
+                "probe/return_r2": "return-to-go (from the state token), R²"}
+
+
+def probe_figure(metrics: Mapping[str, Points]) -> go.Figure:
+    """The state-information probe of a run: held-out R² of a linear read-out of the state (and
+    action, return) from the tokens the GPT sees, over training steps."""
+    fig = go.Figure()
+    for i, (key, name) in enumerate(PROBE_SERIES.items()):
+        x, y = _xy(metrics.get(key))
+        if x:
+            fig.add_trace(go.Scatter(x=x, y=y, mode="lines+markers", name=name,
+                                     line={"color": PALETTE[i % len(PALETTE)], "width": 2,
+                                           "dash": "solid" if key == "probe/state_r2" else "dot"},
+                                     hovertemplate="step %{x}<br>%{y:.3f}<extra>" + key + "</extra>"))
+    _layout(fig, "What the tokens still carry (held-out linear probe)")
+    fig.update_xaxes(title_text="training step")
+    fig.update_yaxes(title_text="R² (accuracy for discrete actions)", range=[-0.1, 1.05])
+    return fig
+
+
+def probe_curves_figure(entry: Mapping[str, Any]) -> go.Figure:
+    """One dataset's state-information probe per variant (and preset): mean ± SE over seeds of
+    the held-out state R² (`service.results.probe_curves`)."""
+    fig = go.Figure()
+    rank = {v: i for i, v in enumerate(VARIANTS)}
+    for curve in sorted(entry.get("variants") or [], key=lambda c: rank.get(c["variant"], 99)):
+        x, y, se = list(curve["steps"]), list(curve["mean"]), list(curve["se"])
+        colour = VARIANT_COLOURS.get(curve["variant"], PALETTE[-1])
+        preset = "" if curve.get("fidelity") in (None, "paper") else f", {curve['fidelity']} preset"
+        name = f"{variant_label(curve['variant'])}{preset} (n={curve['n']})"
+        err = {"type": "data", "array": [e or 0.0 for e in se], "visible": True}
+        fig.add_trace(go.Scatter(x=x, y=y, mode="lines+markers", name=name, error_y=err,
+                                 line={"color": colour, "width": 2,
+                                       "dash": "dash" if preset else "solid"},
+                                 hovertemplate=name + "<br>step %{x}<br>R² %{y:.3f}<extra></extra>"))
+    _layout(fig, f"{entry.get('dataset')}: state information in the state tokens, mean ± SE over seeds")
+    fig.update_xaxes(title_text="training step (pre-training first)")
+    fig.update_yaxes(title_text="held-out state R²", range=[-0.1, 1.05])
+    return fig
 
 
 def mark_pretraining(fig: go.Figure, pretrain_steps: int | None) -> go.Figure:

@@ -170,7 +170,18 @@ def _run_figures(run: dict[str, Any], metrics: dict[str, list[dict]], export: di
     out.append(_figure(figures.tsne_figure(e), "fig-tsne", "t-SNE of state-action embeddings",
                        "No embedding export yet: a run writes it when it finishes "
                        "(eval.export_embeddings)."))
+    out.append(_figure(shade(figures.probe_figure(metrics)), "fig-probe",
+                       "state-information probe over steps",
+                       "No probe points yet: a run measures them at its start, after pre-training "
+                       "and at every evaluation."))
     return out
+
+
+def _state_information(metrics: dict[str, list[dict]], cfg: RunConfig) -> dict[str, Any]:
+    from condt.probes import state_information_summary
+
+    history = [(p["step"], p["value"]) for p in metrics.get("probe/state_r2") or []]
+    return state_information_summary(history, cfg.train.pretrain_steps or 0)
 
 
 @router.get("/runs/{run_id}", response_class=HTMLResponse)
@@ -186,6 +197,8 @@ def run_page(request: Request, run_id: int, session=Session) -> HTMLResponse:
                 **{k: v for k, v in config.items() if isinstance(v, dict)}}
     return _page(request, "run.html", run=run, nav="sweeps", export=export,
                  figures=_run_figures(run, metrics, export, cfg), config_sections=sections,
+                 state_info=_state_information(metrics, cfg), eval_cfg=cfg.eval,
+                 rtg_scale=cfg.train.rtg_scale,
                  tracking_uri=tracking_uri(), asked_bc=cfg.contrastive.batch_size,
                  config_json=json.dumps(config, indent=2), source=tables.describe_source(
                      run.get("dataset_source") or ""), contrastive=is_contrastive(run["variant"]))
@@ -222,18 +235,32 @@ def overhead_page(request: Request, budget: str = "auto", session=Session) -> HT
                  budgets=result.get("budgets") or [], query="")
 
 
+PresetView = Literal["auto", "paper", "reference", "both", "difference"]
+PRESET_LABELS = {"auto": "per cell", "paper": "paper", "reference": "reference (the authors' code)",
+                 "both": "both", "difference": "difference"}
+
+
 @router.get("/results/{table}", response_class=HTMLResponse)
 def results_page(request: Request, table: Literal["gym", "atari", "adroit"],
                  view: View = "last", score: Score = "return", budget: str = "auto",
-                 session=Session) -> HTMLResponse:
+                 preset: PresetView = "auto", session=Session) -> HTMLResponse:
     if score == "normalized" and table not in tables.NORMALISABLE:
         score = "return"  # Atari is reported as raw returns (Table 2)
-    result = results.results_table(session, table, view=view, score=score, budget=_budget(budget))
+    # "both" shows the paper preset's table with the comparison below; "difference" the comparison
+    shown = {"both": "paper", "difference": "paper"}.get(preset, preset)
+    result = results.results_table(session, table, view=view, score=score, budget=_budget(budget),
+                                   preset=shown)
     from condt.tables import average_gains
 
     curves = [_figure(figures.learning_curve_figure(entry, score), f"fig-curve-{entry['dataset']}",
                       f"learning curves on {entry['dataset']}")
-              for entry in results.learning_curves(session, table, score, budget=_budget(budget))]
+              for entry in results.learning_curves(session, table, score, budget=_budget(budget),
+                                                   preset=shown)]
+    probes = []
+    for name in (("paper", "reference") if preset in ("both", "difference") else (shown,)):
+        probes += [_figure(figures.probe_curves_figure(entry), f"fig-probe-{name}-{entry['dataset']}",
+                           f"state-information probe on {entry['dataset']} ({name} preset)")
+                   for entry in results.probe_curves(session, table, budget=_budget(budget), preset=name)]
 
     return _page(request, "results.html", result=result, grid=tables.pivot(result), nav=table,
                  table=table, view=view, score=score, normalisable=table in tables.NORMALISABLE,
@@ -243,7 +270,10 @@ def results_page(request: Request, table: Literal["gym", "atari", "adroit"],
                  if score == "return" else [],
                  title=result.get("title") or paper.TABLE_TITLES[table],
                  budget=result.get("budget", "auto"), budgets=result.get("budgets") or [],
-                 query=f"view={view}&score={score}&", figures=curves)
+                 query=f"view={view}&score={score}&" + (f"preset={preset}&" if preset != "auto" else ""),
+                 figures=curves,
+                 probe_figures=probes, preset=preset, preset_labels=PRESET_LABELS,
+                 comparisons=result.get("preset_comparisons") or [])
 
 
 # -- Fig. 3 and Fig. 4 --------------------------------------------------------------------------

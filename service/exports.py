@@ -41,6 +41,11 @@ def _budget(field: str) -> Callable[[Row], Any]:
     return lambda row: (row.get("budget") or {}).get(field)
 
 
+def _state(field: str) -> Callable[[Row], Any]:
+    """The cell's state-information probe (mean over seeds of the held-out state R²)."""
+    return lambda row: (row.get("state_information") or {}).get(field)
+
+
 def _get(key: str) -> Callable[[Row], Any]:
     return lambda row: row.get(key)
 
@@ -57,6 +62,9 @@ _TAIL = [("steps", _budget("steps"), "Main steps"),
          ("eval_episodes", _budget("eval_episodes"), "Eval episodes"),
          ("fraction", _budget("fraction"), "Share of the paper's steps"),
          ("fidelity", _budget("fidelity"), "Fidelity"),
+         ("state_r2_initial", _state("initial"), "State R² at init"),
+         ("state_r2_after_pretrain", _state("after_pretrain"), "State R² after pre-training"),
+         ("state_r2_last", _state("last"), "State R² last"),
          ("sources", lambda row: "; ".join(row.get("sources") or []), "Data sources")]
 
 
@@ -139,12 +147,21 @@ def footer_lines(result: Mapping[str, Any], prov: Mapping[str, Any]) -> list[str
     lines = [f"ConDT Lab export: {result.get('title') or result.get('table')}",
              f"selection: view = {view} ({VIEW_TEXT.get(view, view)}); "
              f"score = {score} ({SCORE_TEXT.get(score, score)}); budget = {_budget_text(result)}; "
+             f"preset = {result.get('preset') or 'auto'}; "
              f"runs = {f'sweep {sweep} only' if sweep is not None else 'all finished runs'}"]
     budgets = result.get("budgets") or []
     if budgets:
         lines.append("budgets in these runs: " + "; ".join(
             f"{b.get('key')} = {b.get('label')} ({b.get('runs')} run{'' if b.get('runs') == 1 else 's'})"
             for b in budgets))
+    for c in result.get("preset_comparisons") or []:
+        pairs = (("paper", c["paper"]["mean"]), ("ref", c["reference"]["mean"]), ("diff", c["diff"]),
+                 ("se", c["diff_se"]), ("p", c["p_value"]))
+        r = {k: rounded(v) or "–" for k, v in pairs}
+        name = VARIANT_NAMES.get(c["variant"], c["variant"])
+        lines.append(f"paper vs reference preset, {c['dataset']} {name}: "
+                     f"{r['paper']} vs {r['ref']}, difference {r['diff']} ± {r['se']}, Welch p = {r['p']}: "
+                     f"{c['verdict']}")
     lines.append(f"commit: {prov.get('commit') or 'unknown'}")
     sources = result.get("sources") or {}
     if sources:

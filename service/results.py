@@ -75,31 +75,55 @@ def run_record(run: Run) -> dict[str, Any]:
                 "eval_episodes": cfg.eval.episodes}}
 
 
+def _records(session: Session, sweep_id: int | None) -> list[dict[str, Any]]:
+    """The finished runs as table records, each with its state-information probe history
+    (``probe/state_r2`` from MLflow, cached once a run has ended)."""
+    out = []
+    for run in _finished_runs(session, sweep_id):
+        record = run_record(run)
+        if run.mlflow_run_id:
+            record["state_r2_history"] = [
+                (p["step"], p["value"]) for p in
+                mlflow_reader.metric_history(run.mlflow_run_id, "probe/state_r2", final=True)]
+        out.append(record)
+    return out
+
+
 def results_table(session: Session, table: str, view: str = "last", score: str = "return", *,
-                  sweep_id: int | None = None, budget: str = tables.AUTO_BUDGET) -> dict[str, Any]:
+                  sweep_id: int | None = None, budget: str = tables.AUTO_BUDGET,
+                  preset: str = "auto") -> dict[str, Any]:
     """Table 1 (gym), 2 (atari), 3 (adroit) or 7 (overhead): every cell the paper reports, ours
     (mean, SE over training seeds, Welch p against DT) beside the paper's, and a verdict per claim.
     Each cell averages runs of one budget (`budget`: "auto", the largest with 2+ seeds, or a key
     of ``budgets``). Later runs of the same (dataset, variant, seed, budget) replace earlier ones."""
     if table not in paper.TABLE_NAMES:
         raise ValueError(f"unknown table '{table}'; tables: {', '.join(paper.TABLE_NAMES)}")
-    records = [run_record(r) for r in _finished_runs(session, sweep_id)]
-    rows = tables.aggregate_table(records, table, view, score, budget)  # type: ignore[arg-type]
+    records = _records(session, sweep_id)
+    rows = tables.aggregate_table(records, table, view, score, budget, preset)  # type: ignore[arg-type]
     sources: dict[str, set[str]] = {}
     for row in rows:
         sources.setdefault(row["dataset"], set()).update(row.get("sources") or [])
     return clean({"table": table, "title": paper.TABLE_TITLES[table], "view": view, "score": score,
                   "budget": budget, "budgets": tables.table_budgets(records, table),
-                  "rows": rows, "verdicts": tables.verdicts(rows),
+                  "preset": preset, "rows": rows, "verdicts": tables.verdicts(rows),
+                  "preset_comparisons": [] if table == "overhead" else
+                  tables.preset_comparisons(records, table, view, score),  # type: ignore[arg-type]
                   "sources": {d: sorted(s) for d, s in sources.items() if s}})
 
 
 def learning_curves(session: Session, table: str, score: str = "return", *,
-                    sweep_id: int | None = None, budget: str = tables.AUTO_BUDGET) -> list[dict[str, Any]]:
+                    sweep_id: int | None = None, budget: str = tables.AUTO_BUDGET,
+                    preset: str = "auto") -> list[dict[str, Any]]:
     """Per dataset of the table, each variant's evaluation over main steps as mean +- SE over
     seeds, from the runs the table's cells average (`condt.tables.learning_curves`)."""
     records = [run_record(r) for r in _finished_runs(session, sweep_id)]
-    return clean(tables.learning_curves(records, table, score, budget))  # type: ignore[arg-type]
+    return clean(tables.learning_curves(records, table, score, budget, preset))  # type: ignore[arg-type]
+
+
+def probe_curves(session: Session, table: str, *, sweep_id: int | None = None,
+                 budget: str = tables.AUTO_BUDGET, preset: str = "auto") -> list[dict[str, Any]]:
+    """Per dataset, each variant's state-information probe over steps, mean +- SE over seeds."""
+    return clean(tables.probe_curves(_records(session, sweep_id), table, budget, preset))
 
 
 def _figure_runs(session: Session, dataset: str | None) -> list[Run]:

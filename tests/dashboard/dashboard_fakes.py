@@ -61,7 +61,9 @@ class FakeQueries:
                             "eval/return_std": [{"step": p["step"], "value": 50.0}
                                                 for p in _history(3, 0, 0, 0, rng)],
                             "similarity/positive": _history(11, 0.3, 0.9, 0.01, rng),
-                            "similarity/negative": _history(11, 0.3, 0.1, 0.01, rng)} for r in self.runs}
+                            "similarity/negative": _history(11, 0.3, 0.1, 0.01, rng),
+                            "probe/state_r2": _history(3, 0.62, 0.2 if self.runs[r]["variant"] == "condt"
+                                                       else 0.7, 0.01, rng)} for r in self.runs}
         self.exports = {}
         for r, run in self.runs.items():
             if run["status"] != "succeeded":
@@ -129,9 +131,9 @@ class FakeQueries:
         return self._run_row(self.runs[run_id])
 
     # -- tables and figures ----------------------------------------------------------------
-    def results_table(self, session, table, view="last", score="return", budget="auto"):
+    def results_table(self, session, table, view="last", score="return", budget="auto", preset="auto"):
         records = [r for r in self.runs.values() if r["status"] == "succeeded"]
-        rows = tables.aggregate_table(records, table, view, score, budget)
+        rows = tables.aggregate_table(records, table, view, score, budget, preset)
         from condt import paper
 
         sources: dict[str, list[str]] = {}
@@ -141,14 +143,23 @@ class FakeQueries:
                 sources[r["dataset"]].append(r["dataset_source"])
         return {"table": table, "title": paper.TABLE_TITLES[table], "view": view, "score": score,
                 "rows": rows, "budget": budget, "budgets": tables.table_budgets(records, table),
-                "verdicts": tables.verdicts(rows) if table != "overhead" else [], "sources": sources}
+                "verdicts": tables.verdicts(rows) if table != "overhead" else [], "sources": sources,
+                "preset": preset, "preset_comparisons": [] if table == "overhead" else
+                tables.preset_comparisons(records, table, view, score)}
 
     def mlflow_problem(self):
         return None
 
-    def learning_curves(self, session, table, score="return", *, sweep_id=None, budget="auto"):
+    def learning_curves(self, session, table, score="return", *, sweep_id=None, budget="auto",
+                        preset="auto"):
         records = [r for r in self.runs.values() if r["status"] == "succeeded"]
-        return tables.learning_curves(records, table, score, budget)
+        return tables.learning_curves(records, table, score, budget, preset)
+
+    def probe_curves(self, session, table, *, sweep_id=None, budget="auto", preset="auto"):
+        records = [{**r, "state_r2_history": [(p["step"], p["value"]) for p in
+                                              self.metrics.get(r["id"], {}).get("probe/state_r2", [])]}
+                   for r in self.runs.values() if r["status"] == "succeeded"]
+        return tables.probe_curves(records, table, budget, preset)
 
     def similarity_curves(self, session, dataset=None):
         out = []

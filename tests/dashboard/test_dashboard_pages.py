@@ -108,11 +108,16 @@ def test_missing_sweep_and_run_are_404_pages(client):
 
 def test_run_page_has_config_provenance_and_figures(client):
     html = client.get("/runs/4").text
-    for fig in ("fig-eval", "fig-loss", "fig-sim-pos", "fig-sim-neg", "fig-tsne"):
+    for fig in ("fig-eval", "fig-loss", "fig-sim-pos", "fig-sim-neg", "fig-tsne", "fig-probe"):
         assert f'id="{fig}"' in html
     assert "train.steps" in html and "generated:ars-seed0" in html
+    # the fake ConDT run's probe falls from 0.62 to about 0.2: flagged in words
+    assert 'id="state-lost"' in html and "state information lost in training" in html
+    assert 'id="state-lost"' not in client.get("/runs/1").text  # DT keeps it
+    assert 'id="run-target"' in html
     figs = client.get("/runs/4/figures").json()
-    assert set(figs) == {"fig-eval", "fig-loss", "fig-sim-pos", "fig-sim-neg", "fig-tsne"}
+    assert set(figs) == {"fig-eval", "fig-loss", "fig-sim-pos", "fig-sim-neg", "fig-tsne", "fig-probe"}
+    assert len(figs["fig-probe"]["data"]) == 1
 
 
 def test_a_table_with_runs_of_two_budgets_shows_them_apart_each_labelled():

@@ -80,6 +80,14 @@ def test_a_sweep_over_http_runs_to_completion_with_finished_mlflow_runs_and_resu
     assert [p["step"] for p in history] == [50, 80]
     assert set(live.get(f"/api/runs/{row['id']}/metrics").json()) >= set(NAMED_METRICS)
     assert len(live.get(f"/api/runs/{row['id']}/embeddings").json()["x"]) > 0
+    # the state-information probe: at initialisation, after the 20 pre-training steps, at each
+    # evaluation; served by the API and drawn on the run page
+    probe = live.get(f"/api/runs/{row['id']}/metrics/probe/state_r2").json()
+    assert [p["step"] for p in probe] == [0, 20, 50, 80] and all(-1 < p["value"] <= 1 for p in probe)
+    assert {"probe/action_r2", "probe/return_r2"} <= set(live.get(f"/api/runs/{row['id']}/metrics").json())
+    page = live.get(f"/runs/{row['id']}").text
+    assert 'id="fig-probe"' in page and "State information in the tokens" in page
+    assert live.get(f"/runs/{row['id']}/figures").json()["fig-probe"]["data"]
     ckpt = live.get(f"/api/runs/{row['id']}/files/checkpoint.pt")
     assert ckpt.status_code == 200 and len(ckpt.content) > 1000
 
@@ -90,6 +98,9 @@ def test_a_sweep_over_http_runs_to_completion_with_finished_mlflow_runs_and_resu
         assert cell["n"] == 2 and cell["mean"] is not None and cell["se"] is not None
         assert cell["paper_mean"] is not None
     assert cells[("hopper-medium", "condt")]["p_vs_dt"] is not None
+    info = cells[("hopper-medium", "condt")]["state_information"]
+    assert info["n"] == 2 and info["initial"] is not None and info["after_pretrain"] is not None
+    assert cells[("hopper-medium", "condt")]["fidelity"] == "paper"
     verdict = next(v for v in table["verdicts"] if v["dataset"] == "hopper-medium")
     assert verdict["verdict"] in ("reproduced", "not reproduced", "inconclusive")
     assert table["sources"]["hopper-medium"] == ["generated:test-rollouts"]

@@ -17,6 +17,9 @@ Table = Literal["gym", "atari", "adroit", "overhead"]
 View = Literal["last", "best", "avg_last_3"]
 Score = Literal["return", "normalized"]
 Format = Literal["json", "csv", "md", "tex"]
+Preset = Annotated[Literal["auto", "paper", "reference"], Query(description=(
+    "whose runs a cell shows: 'auto' (the chosen budget's preset, the paper's at equal budgets), "
+    "'paper' or 'reference' (the authors' code); `preset_comparisons` has both where a cell has both"))]
 DatasetFilter = Annotated[str | None, Query(max_length=64, description="only this dataset")]
 FILES = {exports.MEDIA_TYPES[f]: {"schema": {"type": "string"}} for f in exports.FORMATS}
 EXPORTS = {200: {"description": "The table: JSON, or with `format` a file (Content-Disposition: attachment) "
@@ -35,8 +38,10 @@ def paper_table(table: Table, session: SessionDep,
                 fmt: Annotated[Format, Query(alias="format", description=(
                     "json (the default), or a file: csv (exact numbers), md or tex (rounded), "
                     "one line per cell with its budget and a provenance footer"))] = "json",
+                preset: Preset = "auto",
                 ) -> dict | Response:
-    result = results.results_table(session, table, view, score, sweep_id=sweep_id, budget=budget)
+    result = results.results_table(session, table, view, score, sweep_id=sweep_id, budget=budget,
+                                   preset=preset)
     if fmt == "json":
         return result
     body, media_type, filename = exports.render(result, fmt, exports.export_provenance(sweep_id))
@@ -50,8 +55,21 @@ def learning_curves(session: SessionDep, table: Literal["gym", "atari", "adroit"
                     score: Annotated[Score, Query(description="raw return or normalised")] = "return",
                     sweep_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
                     budget: Annotated[str, Query(max_length=64, pattern=r"^(auto|unknown|[a-z]+/\d+/\d+)$",
-                                                 description="as for the tables")] = "auto") -> list[dict]:
-    return results.learning_curves(session, table, score, sweep_id=sweep_id, budget=budget)
+                                                 description="as for the tables")] = "auto",
+                    preset: Preset = "auto") -> list[dict]:
+    return results.learning_curves(session, table, score, sweep_id=sweep_id, budget=budget,
+                                   preset=preset)
+
+
+@router.get("/figures/probe-curves", response_model=list[dict[str, Any]],
+            summary="Per dataset, each variant's state-information probe (held-out state R² from "
+                    "the GPT's state tokens) over training steps: mean and SE over seeds")
+def probe_curves(session: SessionDep, table: Literal["gym", "atari", "adroit"] = "gym",
+                 sweep_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
+                 budget: Annotated[str, Query(max_length=64, pattern=r"^(auto|unknown|[a-z]+/\d+/\d+)$",
+                                              description="as for the tables")] = "auto",
+                 preset: Preset = "auto") -> list[dict]:
+    return results.probe_curves(session, table, sweep_id=sweep_id, budget=budget, preset=preset)
 
 
 @router.get("/figures/similarity", response_model=list[dict[str, Any]],

@@ -1,0 +1,119 @@
+"""The paper's recipe beside the authors' code in the results: a database whose hopper-medium
+ConDT cell holds runs of both presets (put straight into a real app's SQLite database) gives both
+in the API, their difference with a Welch test, a preset control on the page, and the exports say
+which preset each cell shows. The state-information summary of a cell comes from its runs'
+probe histories (`condt.tables.state_information`)."""
+
+from __future__ import annotations
+
+import csv
+import io
+
+import numpy as np
+import pytest
+from scipy import stats
+from service_testing import TINY, live_client
+
+from condt import tables
+from condt.config import RunConfig, flatten
+
+VALUES = {("condt", "paper"): [60.0, 110.0, 85.0], ("condt", "reference"): [1150.0, 1210.0, 1260.0],
+          ("dt", "paper"): [1400.0, 1450.0, 1380.0]}
+
+
+def _config(variant: str, seed: int, fidelity: str) -> dict:
+    from condt.data.registry import DatasetFacts
+    from condt.experiment import resolve_config
+
+    cfg = RunConfig(dataset="hopper-medium", variant=variant, seed=seed, fidelity=fidelity)
+    cfg = cfg.with_overrides(flatten(TINY))
+    facts = DatasetFacts("hopper-medium", 4000, 200, "generated:test-rollouts")
+    return resolve_config(cfg, facts).model_dump(mode="json")
+
+
+@pytest.fixture(scope="module")
+def api(tmp_path_factory):
+    from service.models import Run, Sweep, utcnow
+
+    with live_client(tmp_path_factory.mktemp("presets") / "service.db", scheduler=False) as client:
+        with client.app.state.db.sessions() as session:
+            for fidelity in ("paper", "reference"):
+                sweep = Sweep(name=fidelity, fidelity=fidelity, variants=["dt", "condt"],
+                              datasets=["hopper-medium"], seeds=[0, 1, 2], config={})
+                session.add(sweep)
+                session.flush()
+                for (variant, f), values in VALUES.items():
+                    if f != fidelity:
+                        continue
+                    for seed, value in enumerate(values):
+                        cfg = _config(variant, seed, fidelity)
+                        session.add(Run(
+                            sweep_id=sweep.id, variant=variant, dataset="hopper-medium", seed=seed,
+                            status="succeeded", config=cfg, resolved_config=cfg, total_steps=80,
+                            step=80, checkpoint_dir=f"/nonexistent/{fidelity}-{variant}-{seed}",
+                            eval_history=[value / 2, value], dataset_source="generated:test-rollouts",
+                            total_seconds=30.0, finished_at=utcnow()))
+            session.commit()
+        yield client
+
+
+def test_the_api_returns_both_presets_of_a_cell_with_their_difference(api):
+    data = api.get("/api/results/gym").json()
+    (c,) = data["preset_comparisons"]
+    assert (c["dataset"], c["variant"], c["steps"], c["pretrain_steps"]) == ("hopper-medium", "condt", 60, 20)
+    paper, ref = VALUES[("condt", "paper")], VALUES[("condt", "reference")]
+    assert c["paper"]["n"] == c["reference"]["n"] == 3
+    assert c["paper"]["mean"] == pytest.approx(np.mean(paper))
+    assert c["reference"]["mean"] == pytest.approx(np.mean(ref))
+    assert c["diff"] == pytest.approx(np.mean(paper) - np.mean(ref))
+    se = np.hypot(np.std(paper, ddof=1) / np.sqrt(3), np.std(ref, ddof=1) / np.sqrt(3))
+    assert c["diff_se"] == pytest.approx(se)
+    assert c["p_value"] == pytest.approx(stats.ttest_ind(paper, ref, equal_var=False).pvalue)
+    assert c["verdict"] == "reference preset higher"
+    # auto shows the paper's preset where both have the same budget; the control picks either
+    cells = {r["variant"]: r for r in data["rows"] if r["dataset"] == "hopper-medium"}
+    assert cells["condt"]["fidelity"] == "paper" and cells["condt"]["p_vs_dt"] is not None
+    ref_rows = api.get("/api/results/gym?preset=reference").json()["rows"]
+    ref_cell = next(r for r in ref_rows if (r["dataset"], r["variant"]) == ("hopper-medium", "condt"))
+    assert ref_cell["fidelity"] == "reference" and ref_cell["mean"] == pytest.approx(np.mean(ref))
+    dt_ref = next(r for r in ref_rows if (r["dataset"], r["variant"]) == ("hopper-medium", "dt"))
+    assert dt_ref["n"] == 0  # no DT run of the reference preset
+    assert api.get("/api/results/gym?preset=nonsense").status_code == 422
+
+
+def test_the_page_shows_the_difference_and_the_exports_carry_the_preset(api):
+    page = api.get("/results/gym?preset=difference").text
+    assert 'id="preset-table"' in page and 'id="preset-control"' in page
+    diff = np.mean(VALUES[("condt", "paper")]) - np.mean(VALUES[("condt", "reference")])
+    assert f"{diff:.0f}" in page and "reference preset higher" in page
+    assert 'id="results-table"' not in page  # the difference view shows the comparison only
+    both = api.get("/results/gym?preset=both").text
+    assert 'id="results-table"' in both and 'id="preset-table"' in both
+    text = api.get("/api/results/gym?format=csv&preset=reference").text
+    lines = [ln for ln in text.splitlines() if ln and not ln.startswith("#")]
+    rows = list(csv.DictReader(io.StringIO("\n".join(lines))))
+    cell = next(r for r in rows if (r["dataset"], r["variant"]) == ("hopper-medium", "condt"))
+    assert cell["fidelity"] == "reference"
+    assert "preset = reference" in text and "paper vs reference preset, hopper-medium ConDT" in text
+
+
+def test_a_cell_says_when_most_seeds_lost_their_state_information():
+    def record(seed, history, pretrain=3000):
+        return {"dataset": "hopper-medium", "variant": "condt", "seed": seed, "eval_history": [50.0],
+                "pretrain_steps": pretrain, "state_r2_history": history,
+                "budget": {"fidelity": "paper", "steps": 3000, "pretrain_steps": pretrain,
+                           "eval_episodes": 10}}
+
+    runs = [record(0, [(0, 0.62), (3000, 0.2), (6000, 0.25)]),
+            record(1, [(0, 0.60), (3000, 0.25), (6000, 0.3)]),
+            record(2, [(0, 0.61), (3000, 0.55), (6000, 0.6)])]
+    (row,) = [r for r in tables.aggregate_table(runs, "gym") if r["variant"] == "condt" and r["n"]]
+    info = row["state_information"]
+    assert info["n"] == 3 and info["lost"] == 2
+    assert info["initial"] == pytest.approx(0.61) and info["after_pretrain"] == pytest.approx(1.0 / 3)
+    assert info["message"].startswith("state information lost in pre-training (2 of 3 seeds")
+    kept = tables.aggregate_table(runs[2:], "gym")
+    assert next(r for r in kept if r["n"])["state_information"]["message"] is None
+    curves = tables.probe_curves(runs, "gym")
+    (curve,) = curves[0]["variants"]
+    assert curve["steps"] == [0, 3000, 6000] and curve["mean"][0] == pytest.approx(0.61)
