@@ -227,9 +227,10 @@ def estimate_sweep(session: Session, payload: SweepCreate,
                             "full-size dataset were here")
             facts = assumed_facts(dataset)
         for params in configurations:
-            for variant in payload.variants:
+            for fidelity, variant in ((f, v) for f in payload.fidelities() for v in payload.variants):
                 for seed in payload.seeds:
-                    cfg = resolve_config(run_config(payload, variant, dataset, seed, params), facts)
+                    cfg = resolve_config(run_config(payload, variant, dataset, seed, params, fidelity),
+                                         facts)
                     threads = needs(cfg, cpus_per_run)[0]
                     planned.append(_Planned(cfg, facts, threads, rate_key(cfg, threads), runnable))
                     n_runs += 1

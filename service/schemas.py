@@ -218,7 +218,9 @@ class SweepCreate(BaseModel):
     config: dict[str, Any] = Field(
         default_factory=dict, description="RunConfig overrides, nested ({'train': {'steps': 100}}) "
         "or dotted ({'train.steps': 100}); unknown keys are rejected")
-    fidelity: FidelityName = Field("paper", description="preset family: paper or reference")
+    fidelity: FidelityName | list[FidelityName] = Field(
+        "paper", description="preset family: paper or reference, or both as a list "
+        "(['paper', 'reference']: every run under each preset, the paper's recipe beside the code's)")
     search: SearchSpec | None = Field(None, description="a hyperparameter search over config keys "
                                       "(Ray Tune); every configuration runs the whole grid")
 
@@ -232,6 +234,20 @@ class SweepCreate(BaseModel):
                        "seeds": "give at least one training seed, e.g. [0, 1, 2]"}
             raise ValueError(choices[info.field_name])
         return _no_duplicates(values)
+
+    @field_validator("fidelity")
+    @classmethod
+    def _presets(cls, value: str | list[str]) -> str | list[str]:
+        if isinstance(value, list):
+            if not value:
+                raise ValueError("give a preset, 'paper' or 'reference', or a list of both")
+            _no_duplicates(value)
+            return value[0] if len(value) == 1 else value
+        return value
+
+    def fidelities(self) -> list[str]:
+        """The presets every grid point runs under, in order."""
+        return list(self.fidelity) if isinstance(self.fidelity, list) else [self.fidelity]
 
     @field_validator("config")
     @classmethod
@@ -277,12 +293,14 @@ class SweepCreate(BaseModel):
     def _grid_within_limit(self) -> SweepCreate:
         limit = get_settings().max_grid_size
         configs = self.configurations()
-        size = len(self.variants) * len(self.datasets) * len(self.seeds) * configs
+        presets = len(self.fidelities())
+        size = len(self.variants) * len(self.datasets) * len(self.seeds) * configs * presets
         if size > limit:
             searched = f" x {configs} configurations" if self.search is not None else ""
+            both = f" x {presets} presets" if presets > 1 else ""
             raise ValueError(
                 f"the grid has {size} runs ({_count(self.variants, 'variant')} x "
-                f"{_count(self.datasets, 'dataset')} x {_count(self.seeds, 'seed')}{searched}); "
+                f"{_count(self.datasets, 'dataset')} x {_count(self.seeds, 'seed')}{searched}{both}); "
                 f"at most {limit} are allowed "
                 "(CONDT_MAX_GRID_SIZE): split it into several sweeps")
         return self

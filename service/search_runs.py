@@ -184,9 +184,10 @@ def search_results(session: Session, sweep_id: int, seeds: int = BEST_SEEDS) -> 
     if configurations and configurations[0]["rank"] == 1:
         top = configurations[0]
         params = ", ".join(f"{k}={_short(v)}" for k, v in top["params"].items())
+        presets = (sweep.fidelity or "paper").split("+")  # one preset, or several joined by '+'
         best = {"name": f"best of sweep #{sweep.id} ({params}) x {seeds} seeds"[:200],
                 "variants": list(sweep.variants), "datasets": list(sweep.datasets),
-                "seeds": list(range(seeds)), "fidelity": sweep.fidelity,
+                "seeds": list(range(seeds)), "fidelity": presets if len(presets) > 1 else presets[0],
                 "config": {**flatten(sweep.config or {}), **top["params"]}}
     return clean({"sweep_id": sweep.id, "metric": metric, "mode": mode,
                   "algorithm": search.get("algorithm", "random"), "early_stop": search.get("early_stop"),

@@ -92,13 +92,21 @@ def sweep_status(statuses: list[str], cancelled: bool, pending: int = 0) -> str:
     return "cancelled" if cancelled else "failed"
 
 
+def fidelities(sweep: SweepCreate | Sweep) -> list[str]:
+    """The presets a sweep's grid runs under: a submission's `fidelities()`, a stored sweep's
+    column (one preset, or several joined by '+')."""
+    if isinstance(sweep, SweepCreate):
+        return sweep.fidelities()
+    return (sweep.fidelity or "paper").split("+")
+
+
 def planned_runs(sweep: Sweep, made: int) -> int:
     """Runs the sweep has in all once its search has made every configuration."""
     if not sweep.search or sweep.search.get("algorithm") != "optuna" or sweep.cancelled_at is not None:
         return made
     from service.search import planned_configurations
 
-    per_config = len(sweep.variants) * len(sweep.datasets) * len(sweep.seeds)
+    per_config = len(sweep.variants) * len(sweep.datasets) * len(sweep.seeds) * len(fidelities(sweep))
     return max(made, planned_configurations(sweep.search) * per_config)
 
 
@@ -217,14 +225,15 @@ def _default_name(payload: SweepCreate) -> str:
 
 
 def run_config(payload: SweepCreate | Sweep, variant: str, dataset: str, seed: int,
-               params: dict[str, Any] | None = None) -> RunConfig:
+               params: dict[str, Any] | None = None, fidelity: str | None = None) -> RunConfig:
     """One grid point's RunConfig: the sweep's overrides and a search configuration's values,
     plus a checkpoint interval when they leave it unset, so that a run whose worker dies resumes
-    from somewhere."""
+    from somewhere. `fidelity`: one of the sweep's presets (default: its first)."""
     overrides = {**flatten(payload.config or {}), **(params or {})}
     if "train.checkpoint_every" not in overrides:
         overrides["train.checkpoint_every"] = get_settings().checkpoint_every
-    base = RunConfig(variant=variant, dataset=dataset, seed=seed, fidelity=payload.fidelity)
+    base = RunConfig(variant=variant, dataset=dataset, seed=seed,
+                     fidelity=fidelity or fidelities(payload)[0])
     return base.with_overrides(overrides)
 
 
@@ -272,9 +281,9 @@ def add_runs(session: Session, sweep: Sweep, index: int | None, params: dict[str
     for dataset in sweep.datasets:
         if dataset not in facts:
             facts[dataset] = dataset_facts_or_problem(dataset)
-        for variant in sweep.variants:
+        for fidelity, variant in ((f, v) for f in fidelities(sweep) for v in sweep.variants):
             for seed in sweep.seeds:
-                cfg = run_config(sweep, variant, dataset, seed, params)
+                cfg = run_config(sweep, variant, dataset, seed, params, fidelity)
                 run = Run(variant=variant, dataset=dataset, seed=seed, status="queued",
                           config=cfg.model_dump(mode="json"), checkpoint_dir="", latest_metrics={},
                           config_index=index, params=params)
@@ -295,7 +304,7 @@ def submit_sweep(session: Session, payload: SweepCreate) -> dict[str, Any]:
     configurations = search_configurations(payload)
     instance_id(session)  # made (and committed) before anything is added
     search = payload.search.model_dump() if payload.search is not None else None
-    sweep = Sweep(name=payload.name or _default_name(payload), fidelity=payload.fidelity,
+    sweep = Sweep(name=payload.name or _default_name(payload), fidelity="+".join(payload.fidelities()),
                   variants=list(payload.variants), datasets=list(payload.datasets),
                   seeds=list(payload.seeds), config=payload.config, search=search)
     session.add(sweep)

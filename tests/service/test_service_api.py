@@ -49,6 +49,22 @@ def test_a_valid_sweep_is_201_with_one_queued_run_per_grid_point(api):
     assert any(s["id"] == body["id"] for s in api.get("/api/sweeps").json())
 
 
+def test_a_sweep_of_both_presets_runs_every_grid_point_under_each(api):
+    r = api.post("/api/sweeps", json={**GOOD, "fidelity": ["paper", "reference"]})
+    assert r.status_code == 201
+    runs = [api.get(f"/api/runs/{x['id']}").json() for x in r.json()["runs"]]
+    assert [(x["config"]["fidelity"], x["variant"], x["seed"]) for x in runs] == [
+        (f, v, s) for f in ("paper", "reference") for v in ("dt", "condt") for s in (0, 1)]
+    ref_condt = next(x for x in runs if x["config"]["fidelity"] == "reference" and x["variant"] == "condt")
+    assert ref_condt["config"]["contrastive"]["loss"] == "ntxent"  # the code's, resolved at submission
+    sweep = api.get(f"/api/sweeps/{r.json()['id']}").json()
+    assert sweep["fidelity"] == "paper+reference" and sweep["n_runs"] == 8
+    assert api.post("/api/sweeps?dry_run=true", json={**GOOD, "fidelity": ["paper", "reference"]}
+                    ).json()["runs"] == 8
+    for bad in ([], ["paper", "paper"], ["paper", "code"]):
+        assert api.post("/api/sweeps", json={**GOOD, "fidelity": bad}).status_code == 422
+
+
 def test_a_run_whose_dataset_is_missing_fails_at_submission_and_retry_says_why(api):
     body = api.post("/api/sweeps", json={**GOOD, "variants": ["dt"], "seeds": [0],
                                          "datasets": ["hopper-medium", "walker2d-medium-expert"]}).json()

@@ -55,3 +55,25 @@ def test_the_search_file_makes_six_configurations_of_beta_and_tau():
     assert len(configs) == payload.configurations() == 6
     assert sorted({c["train.beta"] for c in configs}) == [0.1, 0.5, 1.0]
     assert all(0.02 <= c["contrastive.temperature"] <= 1.0 for c in configs)
+
+
+@pytest.mark.parametrize("name", ["table1-hopper-3pct.json", "table1-hopper-3pct-reference.json",
+                                  "table1-hopper-presets.json"])
+def test_the_3pct_blocks_scale_the_warmup_and_keep_the_codes_pretraining_lr(name):
+    from condt.data.registry import DatasetFacts
+    from condt.experiment import resolve_config
+    from condt.train import learning_rates
+    from service.sweeps import run_config
+
+    payload = SweepCreate.model_validate(json.loads((SWEEPS / name).read_text()))
+    flat = flatten(payload.config)
+    assert flat["train.steps"] >= 3000 and flat["train.pretrain_steps"] >= 3000
+    assert flat["train.warmup_steps"] == 10_000 * flat["train.steps"] // 100_000
+    facts = DatasetFacts("hopper-medium", 1_000_000, 1000, "generated:x")
+    for fidelity in payload.fidelities():
+        cfg = resolve_config(run_config(payload, "condt", "hopper-medium", 0, None, fidelity), facts)
+        emb_lr = learning_rates(cfg.train, 0)[0]
+        # the paper pre-trains at Table 6's 6e-3; the code's LambdaLR at 6e-3 / 10,000 at any budget
+        assert emb_lr == pytest.approx(6e-3 if fidelity == "paper" else 0.00603217 / 10_000)
+    if name == "table1-hopper-presets.json":
+        assert payload.fidelities() == ["paper", "reference"] and len(payload.variants) == 5
