@@ -176,6 +176,23 @@ class RunProbes:
 
 # -- how much of the state the tokens carry ---------------------------------------------------
 
+def _ridge_fit(x_fit: torch.Tensor, y_fit: torch.Tensor, alpha: float
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(weights, feature means, target means) of a ridge regression on centred data; the penalty
+    is `alpha` times the mean eigenvalue of the feature Gram matrix (scale-free). In torch, float64:
+    numpy's OpenBLAS took 50x as long for the same 128 x 128 solve on a busy 2-core machine."""
+    mx, my = x_fit.mean(0), y_fit.mean(0)
+    xf = x_fit - mx
+    gram = xf.T @ xf
+    lam = alpha * max(float(torch.trace(gram)) / max(gram.shape[0], 1), 1e-12)
+    eye = torch.eye(gram.shape[0], dtype=gram.dtype)
+    return torch.linalg.solve(gram + lam * eye, xf.T @ (y_fit - my)), mx, my
+
+
+def _f64(a: Any) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(a, dtype=np.float64))
+
+
 def ridge_r2(x_fit: np.ndarray, y_fit: np.ndarray, x_test: np.ndarray, y_test: np.ndarray,
              alpha: float = 1e-3) -> float:
     """Held-out R² of a ridge regression from features x to targets y (both (N, d)).
@@ -186,33 +203,25 @@ def ridge_r2(x_fit: np.ndarray, y_fit: np.ndarray, x_test: np.ndarray, y_test: n
     over the columns that vary in the held-out half; ``nan`` when none does. A constant or random
     feature set scores about 0, a perfect linear code 1; it can go below 0.
     """
-    x_fit, x_test = np.asarray(x_fit, np.float64), np.asarray(x_test, np.float64)
-    y_fit, y_test = np.asarray(y_fit, np.float64), np.asarray(y_test, np.float64)
-    mx, my = x_fit.mean(0), y_fit.mean(0)
-    xf, yf = x_fit - mx, y_fit - my
-    gram = xf.T @ xf
-    lam = alpha * max(float(np.trace(gram)) / max(gram.shape[0], 1), 1e-12)
-    w = np.linalg.solve(gram + lam * np.eye(gram.shape[0]), xf.T @ yf)
-    pred = (x_test - mx) @ w + my
+    y_fit, y_test = _f64(y_fit), _f64(y_test)
+    if y_fit.ndim == 1:
+        y_fit, y_test = y_fit[:, None], y_test[:, None]
+    w, mx, my = _ridge_fit(_f64(x_fit), y_fit, alpha)
+    pred = (_f64(x_test) - mx) @ w + my
     sst = ((y_test - y_test.mean(0)) ** 2).sum(0)
-    keep = sst > 1e-12 * max(1.0, float(sst.max(initial=0.0)))
-    if not keep.any():
+    keep = sst > 1e-12 * max(1.0, float(sst.max()))
+    if not bool(keep.any()):
         return float("nan")
     sse = ((y_test - pred) ** 2).sum(0)
-    return float(np.mean(1.0 - sse[keep] / sst[keep]))
+    return float((1.0 - sse[keep] / sst[keep]).mean())
 
 
 def probe_accuracy(x_fit: np.ndarray, labels_fit: np.ndarray, x_test: np.ndarray,
                    labels_test: np.ndarray, num_classes: int, alpha: float = 1e-3) -> float:
     """Held-out accuracy of a ridge classifier (one-hot targets, argmax): discrete actions."""
-    eye = np.eye(num_classes)
-    x_fit, x_test = np.asarray(x_fit, np.float64), np.asarray(x_test, np.float64)
-    mx = x_fit.mean(0)
-    xf, yf = x_fit - mx, eye[np.asarray(labels_fit)]
-    gram = xf.T @ xf
-    lam = alpha * max(float(np.trace(gram)) / max(gram.shape[0], 1), 1e-12)
-    w = np.linalg.solve(gram + lam * np.eye(gram.shape[0]), xf.T @ (yf - yf.mean(0)))
-    pred = ((x_test - mx) @ w).argmax(1)
+    onehot = torch.eye(num_classes, dtype=torch.float64)[torch.as_tensor(np.asarray(labels_fit))]
+    w, mx, my = _ridge_fit(_f64(x_fit), onehot, alpha)
+    pred = ((_f64(x_test) - mx) @ w + my).argmax(1).numpy()
     return float((pred == np.asarray(labels_test)).mean())
 
 
@@ -266,7 +275,7 @@ class StateProbe:
     def measure(self) -> dict[str, float]:
         if len(self.test) < 2:
             return {}
-        tok = {k: v.detach().to("cpu", torch.float64).numpy() for k, v in self._tokens(self.idx).items()}
+        tok = {k: v.detach().to("cpu", torch.float64) for k, v in self._tokens(self.idx).items()}
         t = self._targets
         out = {"probe/state_r2": self._r2(tok["state"], t["state"]),
                "probe/return_r2": self._r2(tok["state"], t["return"][:, None])}
