@@ -290,7 +290,8 @@ def probe_curves_figure(entry: Mapping[str, Any]) -> go.Figure:
                                  line={"color": colour, "width": 2,
                                        "dash": "dash" if preset else "solid"},
                                  hovertemplate=name + "<br>step %{x}<br>R² %{y:.3f}<extra></extra>"))
-    _layout(fig, f"{entry.get('dataset')}: state information in the state tokens, mean ± SE over seeds")
+    _layout(fig, f"{entry.get('dataset')}: state information in the state tokens, mean ± SE over seeds",
+            showlegend=True)
     fig.update_xaxes(title_text="training step (pre-training first)")
     fig.update_yaxes(title_text="held-out state R²", range=[-0.1, 1.05])
     return fig
