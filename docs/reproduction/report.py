@@ -49,7 +49,8 @@ def timings(sweep: dict) -> dict:
     return {"submitted": sweep["created_at"],
             "first_start": min(started).isoformat() if started else None,
             "last_end": max(ended).isoformat() if ended else None,
-            "wall_seconds": round((max(ended) - _t(sweep["created_at"])).total_seconds(), 1) if ended else None,
+            "wall_seconds": (round((max(ended) - _t(sweep["created_at"])).total_seconds(), 1)
+                             if ended else None),
             "run_seconds_median": round(statistics.median(per_run), 1) if per_run else None,
             "run_seconds_sum": round(sum(per_run), 1), "runs": len(runs), "statuses": sweep["counts"]}
 
