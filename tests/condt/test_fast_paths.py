@@ -13,6 +13,7 @@ import torch.nn.functional as F
 
 from condt.config import RunConfig
 from condt.experiment import resolve_config
+from condt.models.fast import capability
 from condt.models.fast.attention import attention_with_dropout
 from condt.models.fast.dropout import drop_threshold, dropout, effective_p, keep_mask
 from condt.models.fast.linear import fused_available, linear
@@ -164,6 +165,161 @@ def test_fused_linear_matches_f_linear_forward_and_backward(relu, autocast):
     tol = 1e-2 if autocast else 1e-5
     for fused_t, ref_t in zip(*results, strict=True):
         assert torch.allclose(fused_t, ref_t, atol=tol, rtol=tol)
+
+
+def _missing_bf16_linear() -> str:
+    cap = capability.probe()
+    return (f"this CPU ({cap.model}, {cap.isa}) has no oneDNN bf16 linear (needs AVX-512 on x86: "
+            f"{cap.why_not.get('bfloat16', '')}); bf16 runs the plain path, tested above")
+
+
+@pytest.mark.skipif(not capability.probe().fused_linear["bfloat16"], reason=_missing_bf16_linear())
+def test_bf16_runs_the_fused_onednn_linear_where_the_cpu_has_it():
+    x = torch.randn(4, 16, dtype=torch.bfloat16, requires_grad=True)
+    w = torch.randn(8, 16, requires_grad=True)
+    y = linear(x, w, torch.zeros(8), relu=True)
+    assert type(y.grad_fn).__name__ == "_FusedLinearBackward"
+    assert capability.probe().facts("bf16")["linear_kernel"] == "onednn_fused"
+
+
+def test_the_capability_of_an_avx2_only_cpu_is_the_plain_bf16_path(monkeypatch):
+    """The ISA class and bf16 support from an AVX2-only CPU's flags (an AMD EPYC 7763), and
+    from this CPU's under oneDNN's cap."""
+    flags = frozenset("fpu sse2 avx avx2 fma bmi2 sha_ni".split())
+    assert capability._isa_class("x86_64", flags) == "avx2"
+    assert capability._isa_class("x86_64", flags | {"avx512f", "avx512_bf16"}) == "avx512_bf16"
+    assert capability._isa_class("x86_64", flags | {"avx512f", "avx512_bf16", "amx_bf16"}) == "avx512_amx"
+    assert capability._isa_class("aarch64", frozenset({"asimd", "bf16"})) == "aarch64"
+    assert capability._capped("avx512_amx", "AVX2") == "avx2"
+    assert capability._capped("avx512_amx", "avx512_core_bf16") == "avx512_bf16"
+    assert capability._capped("avx2", "AVX512_CORE_AMX") == "avx2"
+    monkeypatch.setattr(capability, "_cpuinfo", lambda: ("AMD EPYC 7763 64-Core Processor", flags))
+    monkeypatch.setattr(capability.platform, "machine", lambda: "x86_64")
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
+    capability.reset()
+    try:
+        cap = capability.probe()
+        assert (cap.model, cap.isa, cap.bf16_native, cap.isa_flags) == (
+            "AMD EPYC 7763 64-Core Processor", "avx2", False, ["avx2"])
+        assert "AMD EPYC 7763" in cap.describe() and "native bf16 no" in cap.describe()
+        assert capability.probe() is cap  # probed once
+    finally:
+        capability.reset()
+
+
+def test_the_override_forces_the_plain_bf16_path_with_one_line_on_stderr(monkeypatch, capfd):
+    has_it = capability.probe().fused_linear["bfloat16"]  # without the override
+    monkeypatch.setenv(capability.ENV_BF16_LINEAR, "0")
+    capability.reset()
+    try:
+        torch.manual_seed(12)
+        x = torch.randn(6, 16, requires_grad=True)
+        w, b = torch.randn(8, 16, requires_grad=True), torch.randn(8, requires_grad=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            ys = [linear(x, w, b, relu=True) for _ in range(3)]
+            ref = F.relu(F.linear(x, w, b))
+        assert type(ys[0].grad_fn).__name__ != "_FusedLinearBackward"
+        assert ys[0].dtype == torch.bfloat16 and torch.equal(ys[0], ref)
+        # the bf16 stream of the fast path (autocast off, fp32 parameters)
+        y = linear(x.detach().bfloat16(), w, b)
+        assert torch.equal(y, F.linear(x.detach().bfloat16(), w.bfloat16(), b.bfloat16()))
+        y.float().sum().backward()
+        assert w.grad.dtype == torch.float32 and b.grad.dtype == torch.float32
+        err = capfd.readouterr().err
+        assert err.count("bf16 runs the plain F.linear path") == 1, err
+        # the reason: the override, or (a CPU without the kernel) the CPU
+        assert (f"{capability.ENV_BF16_LINEAR}=0 is set" if has_it else "has no oneDNN bf16 linear") in err
+        assert capability.probe().facts("bf16")["linear_kernel"] == "plain"
+        assert capability.probe().facts("fp32")["linear_kernel"] == (
+            "onednn_fused" if fused_available(x) else "plain")
+    finally:
+        monkeypatch.undo()
+        capability.reset()
+
+
+FALLBACK_SCRIPT = r"""
+import importlib.util, json, sys
+import numpy as np, torch, torch.nn.functional as F
+spec = importlib.util.spec_from_file_location("small_datasets", sys.argv[1])
+small = importlib.util.module_from_spec(spec); spec.loader.exec_module(small)
+from condt.config import RunConfig
+from condt.experiment import resolve_config
+from condt.models.fast import capability
+from condt.models.fast.linear import linear
+from condt.models.transformer import GPT, GPTConfig
+from condt.train import Trainer
+
+out = {"fused": capability.probe().fused_linear, "isa": capability.probe().isa}
+torch.manual_seed(0)
+x = torch.randn(3, 9, 32, requires_grad=True)
+w, b = torch.randn(24, 32, requires_grad=True), torch.randn(24, requires_grad=True)
+with torch.autocast("cpu", dtype=torch.bfloat16):
+    y = linear(x, w, b, relu=True)
+    out["linear_node"] = type(y.grad_fn).__name__
+    out["linear_equal"] = bool(torch.equal(y, F.relu(F.linear(x, w, b))))
+# the GPT through the fast path (bf16 stream) and the plain PyTorch GPT, both under autocast
+kw = dict(n_embd=32, n_layer=2, n_head=2, dropout=0.0)
+fast = GPT(GPTConfig(**kw)).train()
+plain = GPT(GPTConfig(**kw, fast=False)).train()
+plain.load_state_dict(fast.state_dict())
+g = torch.randn(3, 9, 32)  # LayerNorm's output: the gradient of a random projection
+res = []
+for model in (fast, plain):
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        o = model(x)
+    res.append([o.detach().float(), *torch.autograd.grad((o.float() * g).sum(), [x, *model.parameters()])])
+out["gpt_rel_err"] = max(float((a - c).norm() / c.norm()) for a, c in zip(*res))
+ds = small.rollout_dataset(episodes=12, max_steps=150)
+losses = {}
+for precision in ("bf16", "fp32"):
+    cfg = RunConfig(variant="dt", dataset="hopper-medium", seed=0).with_overrides({
+        "model.embed_dim": 32, "model.n_layer": 2, "model.context_length": 10,
+        "train.batch_size": 16, "train.steps": 20, "train.warmup_steps": 5, "train.lr": 1e-3,
+        "train.pretrain_steps": 0, "train.precision": precision, "eval.episodes": 0,
+        "eval.export_embeddings": False})
+    tr = Trainer(resolve_config(cfg, ds), ds)
+    losses[precision] = [float(tr.step()["loss/dt"]) for _ in range(20)]
+    out[f"runtime_{precision}"] = tr.runtime
+out["losses"] = losses
+print("RESULT " + json.dumps(out))
+"""
+
+
+def test_without_the_bf16_linear_the_plain_path_runs_and_matches_f_linear(tmp_path):
+    """A CPU without oneDNN's bf16 linear, made of this one: ``ONEDNN_MAX_CPU_ISA=AVX2`` on x86
+    (oneDNN then behaves as on an AVX2-only CPU and has no bf16 inner product), the override
+    elsewhere. The probe picks the plain path, says so once, and bf16 forward and backward of
+    the GPT and a 20-step bf16 train step run on it."""
+    import json
+    import os
+    import platform
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = dict(os.environ)
+    x86 = platform.machine().lower() in ("x86_64", "amd64")
+    if x86:
+        env["ONEDNN_MAX_CPU_ISA"] = "AVX2"
+    else:
+        env[capability.ENV_BF16_LINEAR] = "0"
+    small = Path(__file__).resolve().parents[1] / "small_datasets.py"
+    r = subprocess.run([sys.executable, "-c", FALLBACK_SCRIPT, str(small)], env=env, cwd=tmp_path,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout.split("RESULT ", 1)[1])
+    assert out["fused"]["bfloat16"] is False and out["fused"]["float32"] is True
+    assert r.stderr.count("bf16 runs the plain F.linear path") == 1, r.stderr[-2000:]
+    if x86:
+        assert out["isa"] == "avx2" and "has no oneDNN bf16 linear" in r.stderr
+    assert out["linear_node"] != "_FusedLinearBackward" and out["linear_equal"]
+    assert out["gpt_rel_err"] < 0.1, out["gpt_rel_err"]  # the bf16 stream against autocast's fp32 one
+    assert out["runtime_bf16"]["linear_kernel"] == "plain"
+    assert out["runtime_fp32"]["linear_kernel"] == "onednn_fused"
+    assert out["runtime_bf16"]["bf16_native"] is False or not x86
+    bf16, fp32 = (np.asarray(out["losses"][p]) for p in ("bf16", "fp32"))
+    assert np.all(np.isfinite(bf16)) and bf16[-5:].mean() < bf16[:5].mean()
+    assert np.abs(bf16 - fp32).max() < 0.01 * fp32.max(), (bf16, fp32)  # same seeds, same data
 
 
 # -- the decision transformer -----------------------------------------------------------------------

@@ -14,6 +14,12 @@ parameters in another dtype than the input (fp32 under autocast or the bf16 stre
 inside the autograd function, and their gradients leave it in the parameters' dtype. Anywhere
 the kernel is unavailable (another device, a torch without oneDNN) this is exactly `F.linear`
 (+ `F.relu`).
+
+Which dtypes the kernel runs in is decided once per CPU by `condt.models.fast.capability`: oneDNN
+has no bf16 inner product on an AVX2-only x86 CPU (it raises "could not create a primitive
+descriptor"), so there bf16 takes the plain path, `F.linear` on bf16 operands (the parameters
+cast to the input's dtype, as autocast casts them) + `F.relu`, and one line on stderr says so.
+``CONDT_FAST_BF16_LINEAR=0`` forces that path on any CPU.
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from condt.models.fast import kernels
+from condt.models.fast import capability, kernels
 
 _POINTWISE = (getattr(torch.ops.mkldnn, "_linear_pointwise", None) if torch.backends.mkldnn.is_available()
               else None)
@@ -79,10 +85,13 @@ def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None,
         # the kernel runs in x's dtype: the parameters are cast to it inside (a low-precision
         # stream with fp32 parameters, or autocast's cast)
         ok = x.dtype in (torch.float32, torch.bfloat16, torch.float16) and w.is_floating_point()
-        if ok and autocast:
-            with torch.autocast("cpu", enabled=False):
-                return _FusedLinear.apply(x.contiguous(), w.contiguous(), b, relu)
-        if ok:
+        if ok and capability.fused_linear(x.dtype):  # a cached look-up: probed once per CPU
+            if autocast:
+                with torch.autocast("cpu", enabled=False):
+                    return _FusedLinear.apply(x.contiguous(), w.contiguous(), b, relu)
             return _FusedLinear.apply(x.contiguous(), w.contiguous(), b, relu)
+        if ok and w.dtype != x.dtype:  # the plain path of this CPU: a low-precision stream
+            w = w.to(x.dtype)  # (autocast off) with fp32 parameters, cast as autocast would
+            b = None if b is None else b.to(x.dtype)
     y = F.linear(x, w, b)
     return F.relu(y) if relu else y

@@ -1,0 +1,204 @@
+"""What this CPU runs of the fast path: probed once per process, at first use, and cached.
+
+`probe()` reads the CPU's model name and feature flags (``/proc/cpuinfo``; `platform` elsewhere)
+and runs the fused oneDNN linear (`torch.ops.mkldnn._linear_pointwise`) once on a tiny tensor
+per dtype, inside try/except: oneDNN has no bf16 inner product below AVX-512 on x86 (an AVX2-only
+CPU such as an AMD EPYC before Zen 4 raises "could not create a primitive descriptor for the
+inner product forward propagation primitive"). The hot loop then only looks the answer up
+(`fused_linear(dtype)`); it never catches that error.
+
+Which CPU runs which kernel (docs/performance.md, "Which CPU runs which kernel"):
+
+    CPU (cpu_isa)                    fp32 linear      bf16 linear       C++ kernels
+    x86 AVX-512 + AMX (avx512_amx)   oneDNN fused     oneDNN fused      -march=native, 512-bit
+    x86 AVX-512 (avx512[_bf16])      oneDNN fused     oneDNN fused      -march=native, 512-bit
+    x86 AVX2 only (avx2)             oneDNN fused     plain F.linear    -march=native
+    aarch64                          as probed        as probed         -mcpu=native
+
+Where the bf16 fused linear does not run, bf16 takes the plain path (`F.linear` on bf16
+operands, then ReLU: what autocast's own linear computes) and one line on stderr, once per
+process, says so. Everything else of the fast path (attention, the residual joints, the C++
+kernels) runs on every CPU in both dtypes.
+
+`cpu_isa` is the widest class of the CPU's flags that oneDNN may use: ``ONEDNN_MAX_CPU_ISA``
+(oneDNN's own cap, e.g. ``AVX2``) lowers it, and then also ``bf16_native``; that variable makes
+this machine behave, for oneDNN, like the smaller CPU.
+
+Overrides (tests, or to compare the paths): ``CONDT_FAST_BF16_LINEAR=0`` forces the plain bf16
+path on any CPU; ``CONDT_FAST_BF16_LINEAR=1`` leaves it to the probe (the default). Both are read
+at the first probe; `reset()` forgets the cached probe (and the notice), so a test that changes
+the variable in-process calls it.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import platform
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+ENV_BF16_LINEAR = "CONDT_FAST_BF16_LINEAR"
+
+# x86 ISA classes, narrowest first; `cpu_isa` is one of these, or "aarch64" / the machine name
+_X86_CLASSES = ("x86_64", "avx2", "avx512", "avx512_bf16", "avx512_amx")
+# oneDNN's ONEDNN_MAX_CPU_ISA values -> the widest class they allow (prefix match, longest first)
+_ONEDNN_CAPS = (("AVX512_CORE_AMX", "avx512_amx"), ("AVX10_1_512_AMX", "avx512_amx"),
+                ("AVX512_CORE_FP16", "avx512_bf16"), ("AVX10_1_512", "avx512_bf16"),
+                ("AVX512_CORE_BF16", "avx512_bf16"), ("AVX512_CORE", "avx512"), ("AVX2", "avx2"),
+                ("AVX", "x86_64"), ("SSE41", "x86_64"), ("DEFAULT", "avx512_amx"), ("ALL", "avx512_amx"))
+_FLAGS_SHOWN = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile", "bf16", "sve", "asimd")
+
+
+@dataclass(frozen=True)
+class CpuCapability:
+    """One CPU as the fast path sees it (`probe()`)."""
+
+    model: str                      # "Intel(R) Xeon(R) Platinum 8480+", "AMD EPYC 7763 ..."
+    machine: str                    # platform.machine(): "x86_64", "aarch64"
+    flags: frozenset[str] = field(repr=False)  # the feature flags (cpuinfo "flags" / "Features")
+    isa: str                        # "avx512_amx" | "avx512_bf16" | "avx512" | "avx2" | "aarch64" ...
+    bf16_native: bool               # bf16 instructions oneDNN may use (AVX512_BF16, AMX, Arm BF16)
+    onednn_cap: str | None          # ONEDNN_MAX_CPU_ISA where set
+    fused_linear: dict[str, bool] = field(default_factory=dict)  # "float32"/"bfloat16"/"float16"
+    why_not: dict[str, str] = field(default_factory=dict)        # dtype -> why it does not run
+
+    @property
+    def isa_flags(self) -> list[str]:
+        return [f for f in _FLAGS_SHOWN if f in self.flags]
+
+    def describe(self) -> str:
+        """One line for benchmark headers and logs."""
+        cap = f" (oneDNN capped at {self.onednn_cap})" if self.onednn_cap else ""
+        linear = ", ".join(f"{d} {'fused' if ok else 'plain'}" for d, ok in self.fused_linear.items())
+        return (f"CPU {self.model}; ISA {self.isa}{cap}; flags {' '.join(self.isa_flags) or '-'}; "
+                f"native bf16 {'yes' if self.bf16_native else 'no'}, AMX "
+                f"{'yes' if 'amx_bf16' in self.flags and self.isa == 'avx512_amx' else 'no'}; "
+                f"oneDNN linear: {linear or 'unavailable'}")
+
+    def facts(self, precision: str, fast: bool = True) -> dict[str, object]:
+        """`Trainer.runtime`'s CPU facts for a run in `precision` ("fp32" | "bf16"), with the
+        fast path on (`GPTConfig.fast`) or off (then every linear is the plain one)."""
+        dtype = "bfloat16" if precision == "bf16" else "float32"
+        out: dict[str, object] = {
+            "linear_kernel": "onednn_fused" if fast and self.fused_linear.get(dtype) else "plain",
+            "cpu": self.model, "cpu_isa": self.isa, "bf16_native": self.bf16_native}
+        if self.onednn_cap:
+            out["onednn_max_cpu_isa"] = self.onednn_cap
+        return out
+
+
+def _cpuinfo() -> tuple[str, frozenset[str]]:
+    model, flags = "", frozenset()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if not model and key in ("model name", "Model", "cpu model", "Processor"):
+                model = value.strip()
+            elif not flags and key in ("flags", "Features"):
+                flags = frozenset(value.split())
+    except OSError:
+        pass
+    return model or platform.processor() or platform.machine() or "unknown CPU", flags
+
+
+def _isa_class(machine: str, flags: frozenset[str]) -> str:
+    if machine in ("x86_64", "amd64", "i386", "i686"):
+        if "avx512f" in flags:
+            if "amx_bf16" in flags:
+                return "avx512_amx"
+            return "avx512_bf16" if "avx512_bf16" in flags else "avx512"
+        return "avx2" if "avx2" in flags else "x86_64"
+    if machine in ("aarch64", "arm64"):
+        return "aarch64"
+    return machine or "unknown"
+
+
+def _capped(isa: str, cap: str | None) -> str:
+    if not cap or isa not in _X86_CLASSES:
+        return isa
+    allowed = next((c for prefix, c in _ONEDNN_CAPS if cap.upper().startswith(prefix)), None)
+    if allowed is None:
+        return isa
+    return _X86_CLASSES[min(_X86_CLASSES.index(isa), _X86_CLASSES.index(allowed))]
+
+
+def _try_linear(dtype: torch.dtype) -> str | None:
+    """None where the fused oneDNN linear runs in `dtype` (forward, bias + ReLU), else why not."""
+    if not torch.backends.mkldnn.is_available():
+        return "this torch has no oneDNN"
+    op = getattr(torch.ops.mkldnn, "_linear_pointwise", None)
+    if op is None:
+        return "this torch has no mkldnn._linear_pointwise"
+    x = torch.randn(3, 8).to(dtype)
+    w = torch.randn(4, 8).to(dtype)
+    b = torch.randn(4).to(dtype)
+    try:
+        y = op(x, w, b, "relu", [], "")
+    except RuntimeError as e:
+        return f"oneDNN: {str(e).strip().splitlines()[0][:120]}"
+    ref = torch.relu(x.float() @ w.float().t() + b.float())
+    if not torch.allclose(y.float(), ref, atol=0.1, rtol=0.05):
+        return "oneDNN's result differs from F.linear's"
+    return None
+
+
+@functools.lru_cache(maxsize=1)
+def probe() -> CpuCapability:
+    """This CPU's capability (runs once; `reset()` forgets it)."""
+    model, flags = _cpuinfo()
+    machine = platform.machine().lower()
+    cap = os.environ.get("ONEDNN_MAX_CPU_ISA") or os.environ.get("DNNL_MAX_CPU_ISA") or None
+    hw = _isa_class(machine, flags)
+    isa = _capped(hw, cap)
+    if isa in _X86_CLASSES:
+        native = isa in ("avx512_bf16", "avx512_amx")
+    else:
+        native = "bf16" in flags
+    fused: dict[str, bool] = {}
+    why: dict[str, str] = {}
+    for dtype in (torch.float32, torch.bfloat16, torch.float16):
+        name = str(dtype).removeprefix("torch.")
+        reason = _try_linear(dtype)
+        if dtype == torch.bfloat16 and reason is None and os.environ.get(ENV_BF16_LINEAR, "1") == "0":
+            reason = f"{ENV_BF16_LINEAR}=0"
+        fused[name] = reason is None
+        if reason is not None:
+            why[name] = reason
+    return CpuCapability(model, machine, flags, isa, native, cap, fused, why)
+
+
+@functools.lru_cache(maxsize=None)
+def fused_linear(dtype: torch.dtype) -> bool:
+    """Whether `condt.models.fast.linear` runs oneDNN's fused kernel in `dtype` on this CPU.
+    The first no for a low-precision dtype prints one line on stderr (once per process)."""
+    cap = probe()
+    name = str(dtype).removeprefix("torch.")
+    ok = cap.fused_linear.get(name, False)
+    short = {"bfloat16": "bf16", "float16": "fp16"}.get(name)
+    if not ok and short is not None:
+        capped = f", oneDNN capped at {cap.onednn_cap}" if cap.onednn_cap else ""
+        what = (f"{ENV_BF16_LINEAR}=0 is set" if cap.why_not.get(name, "").startswith(ENV_BF16_LINEAR)
+                else f"this CPU ({cap.model}, {cap.isa.upper()}{capped}) has no oneDNN {short} linear")
+        slow = "" if cap.bf16_native else " (no native bf16 here: expect it slower than fp32)"
+        print(f"condt: {what}: {short} runs the plain F.linear path{slow}", file=sys.stderr, flush=True)
+    return ok
+
+
+def reset() -> None:
+    """Forget the probe and the notice (a test that changes the environment in-process)."""
+    probe.cache_clear()
+    fused_linear.cache_clear()
+
+
+def main() -> int:
+    print(probe().describe())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
