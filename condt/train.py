@@ -185,13 +185,20 @@ class Trainer:
 
     def _runtime_facts(self) -> dict[str, Any]:
         """What this run really does where the config cannot say: whether the fused CPU kernels
-        run (the same seed draws other dropout masks without them) and the contrastive batch
+        run (the same seed draws other dropout masks without them); on CPU, which linear kernel
+        its precision runs on this CPU and the CPU itself (`condt.models.fast.capability`:
+        linear_kernel, cpu, cpu_isa, bf16_native); and the contrastive batch
         size B_C the data allows (a return-bucket batch holds at most one class per eligible
         bucket: Pong's ~43 distinct returns give fewer than Table 5's 64)."""
         from condt.models import fast
 
         facts: dict[str, Any] = {"cpu_kernels": bool(
             self.cfg.model.dropout > 0 and fast.uses_cpu_kernels(self.model.transformer, self.device))}
+        if self.device.type == "cpu":  # which linear this precision runs, on which CPU
+            from condt.models.fast import capability
+
+            facts.update(capability.probe().facts(self.cfg.train.precision,
+                                                  self.model.transformer.cfg.fast))
         if self.con_sampler is not None:
             asked, got = self.cfg.contrastive.batch_size, self.con_sampler.B
             facts["contrastive_batch_size"] = got

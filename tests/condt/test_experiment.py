@@ -58,6 +58,13 @@ def test_a_trial_is_one_finished_mlflow_run_with_the_named_metrics(stored_hopper
 
     assert tags["runtime.cpu_kernels"] == str(kernels.available()).lower()
     assert tags["runtime.contrastive_batch_size"] == "8"
+    # and which linear kernel its precision ran on which CPU (`condt.models.fast.capability`)
+    from condt.models.fast import capability
+
+    cap = capability.probe()
+    assert tags["runtime.linear_kernel"] == ("onednn_fused" if cap.fused_linear["float32"] else "plain")
+    assert (tags["runtime.cpu"], tags["runtime.cpu_isa"]) == (cap.model, cap.isa)
+    assert tags["runtime.bf16_native"] == str(cap.bf16_native).lower()
     for key in NAMED_METRICS:
         assert key in run.data.metrics, key
     evals = _client().get_metric_history(run_id, "eval/return_mean")
