@@ -302,3 +302,30 @@ def test_a_build_lock_left_by_a_killed_build_is_removed_and_a_live_one_is_waited
     t0 = time.monotonic()
     clear_stale_build(tmp_path, "k", stale_after_s=300)
     assert 1.0 < time.monotonic() - t0 < 10 and so.exists()
+
+
+# -- compiler flags --------------------------------------------------------------------------------
+def test_the_kernels_compile_for_the_cpu_they_run_on():
+    avx2 = frozenset({"sse2", "avx", "avx2", "fma"})
+    x86_512 = kernels.cflags("x86_64", avx2 | {"avx512f", "avx512bw"})
+    assert "-march=native" in x86_512 and "-mprefer-vector-width=512" in x86_512
+    x86_256 = kernels.cflags("x86_64", avx2)  # an AVX2-only CPU: no 512-bit preference
+    assert "-march=native" in x86_256 and not any("vector-width" in f for f in x86_256)
+    arm = kernels.cflags("aarch64", frozenset({"asimd", "bf16"}))
+    assert "-mcpu=native" in arm and not any(f.startswith(("-march", "-mprefer")) for f in arm)
+    other = kernels.cflags("riscv64", frozenset())
+    assert "-O3" in other and not any(f.startswith(("-march", "-mcpu", "-mprefer")) for f in other)
+
+
+@needs_kernels
+def test_a_compiler_that_refuses_the_native_flags_gets_a_generic_build(monkeypatch):
+    tried = []
+
+    def build(_ext, flags):
+        tried.append(flags)
+        if flags != kernels._COMMON:
+            raise RuntimeError("error: unknown value 'native' for -mcpu")
+
+    monkeypatch.setattr(kernels, "_build", build)
+    assert kernels._load.__wrapped__() is True  # the kernels of this process stay loaded
+    assert tried == [kernels._CFLAGS, kernels._COMMON]

@@ -3,10 +3,12 @@
 `available()` compiles the C++ file once per machine with torch's JIT extension builder (g++ and
 ninja, about 10 s; `make setup` does it ahead, via `main()`) and caches it in torch's extension
 directory (``TORCH_EXTENSIONS_DIR``, default ``~/.cache/torch_extensions``). It is compiled for
-the CPU it runs on (``-march=native``), so the build's name carries a fingerprint of the CPU's
-feature flags (a home directory shared by different machines gets one build per kind of CPU),
-a hash of the source (two checkouts of different versions never load each other's build) and
-one of the environment (two virtual environments never rebuild each other's).
+the CPU it runs on (`cflags`: x86 ``-march=native``, with ``-mprefer-vector-width=512`` only
+where the CPU has AVX-512; aarch64 ``-mcpu=native``; a generic ``-O3`` build where the compiler
+refuses those), so the build's name carries a fingerprint of the CPU's feature flags (a home
+directory shared by different machines gets one build per kind of CPU), a hash of the source
+and the flags (two checkouts of different versions never load each other's build) and one of
+the environment (two virtual environments never rebuild each other's).
 If the build fails (no compiler, another platform), a warning says why once and every caller
 keeps its plain PyTorch path; ``CONDT_CPU_KERNELS=0`` turns the kernels off outright.
 
@@ -54,12 +56,33 @@ def _environment_fingerprint() -> str:
     return hashlib.sha1(f"{sys.prefix}|{torch.__version__}|{torch.__file__}".encode()).hexdigest()[:6]
 
 
-# -O3 and -march=native: gcc vectorizes the plain loops for this CPU; reassociating float sums
-# lets it vectorize the reductions too (their order is fixed at compile time, so runs repeat)
-_CFLAGS = ["-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fassociative-math",
-           "-fno-signed-zeros", "-fno-trapping-math"]
-if platform.machine().lower() in ("x86_64", "amd64"):
-    _CFLAGS.append("-mprefer-vector-width=512")  # full AVX-512 registers where there are some
+# -O3 and the CPU's own instruction set: gcc vectorizes the plain loops for this CPU;
+# reassociating float sums lets it vectorize the reductions too (their order is fixed at compile
+# time, so runs repeat)
+_COMMON = ["-O3", "-fopenmp", "-fno-math-errno", "-fassociative-math", "-fno-signed-zeros",
+           "-fno-trapping-math"]
+
+
+def cflags(machine: str, flags: frozenset[str] | set[str]) -> list[str]:
+    """The compiler flags for this CPU (`machine` as platform.machine(), `flags` its cpuinfo
+    flags): x86 -march=native, plus 512-bit vectors only where the CPU has AVX-512 (on an
+    AVX2-only CPU gcc's default 256 bits are the widest); aarch64 -mcpu=native (gcc there does
+    not always take -march=native); anything else a generic -O3 build."""
+    machine = machine.lower()
+    if machine in ("x86_64", "amd64", "i386", "i686"):
+        return [*_COMMON, "-march=native", *(["-mprefer-vector-width=512"] if "avx512f" in flags else [])]
+    if machine in ("aarch64", "arm64"):
+        return [*_COMMON, "-mcpu=native"]
+    return list(_COMMON)
+
+
+def _cpu_flags() -> frozenset[str]:
+    from condt.models.fast.capability import _cpuinfo
+
+    return _cpuinfo()[1]
+
+
+_CFLAGS = cflags(platform.machine(), _cpu_flags())
 
 
 # A build takes ~10 s (a minute on a loaded machine). torch's builder holds a `lock` file in the
@@ -101,19 +124,15 @@ def _load() -> bool:
         if shutil.which("ninja") is None:  # the pip ninja sits beside this interpreter
             os.environ["PATH"] = os.pathsep.join([str(Path(sys.executable).parent),
                                                   os.environ.get("PATH", "")])
-        name = (f"condt_cpu_{_cpu_fingerprint()}_{hashlib.sha1(_SOURCE.read_bytes()).hexdigest()[:8]}"
-                f"_{_environment_fingerprint()}")
-        try:
-            build_dir = Path(cpp_extension._get_build_directory(name, False))
-            clear_stale_build(build_dir, name)
-            built = (build_dir / f"{name}.so").exists()
-        except Exception:  # noqa: BLE001 - a private helper; only the message depends on it
-            built = True
-        if not built:
-            print("condt: compiling the fused CPU kernels (once per machine and version, about 10 s)",
-                  file=sys.stderr, flush=True)
-        cpp_extension.load(name, sources=[str(_SOURCE)], is_python_module=False, verbose=False,
-                           extra_cflags=_CFLAGS, extra_ldflags=["-fopenmp"])
+        # the native build, then (where the compiler refuses this CPU's flag) a generic one
+        builds = [_CFLAGS] + ([list(_COMMON)] if _CFLAGS != _COMMON else [])
+        for i, flags in enumerate(builds):
+            try:
+                _build(cpp_extension, flags)
+                break
+            except Exception:  # noqa: BLE001 - the last one's error is the one reported
+                if i == len(builds) - 1:
+                    raise
         return hasattr(torch.ops.condt_cpu, "dropout")
     except Exception as e:  # noqa: BLE001 - any build failure means: use the PyTorch path
         warnings.warn(f"condt: the fused CPU kernels did not build ({type(e).__name__}: "
@@ -121,6 +140,24 @@ def _load() -> bool:
                       "uses the plain PyTorch path (slower, same maths). Install g++ to get them, "
                       "or set CONDT_CPU_KERNELS=0 to silence this.", RuntimeWarning, stacklevel=3)
         return False
+
+
+def _build(cpp_extension, flags: list[str]) -> None:
+    """Build (or load the cached build of) the kernels with `flags`; the name carries the CPU,
+    the source, the flags and the environment."""
+    src = hashlib.sha1(_SOURCE.read_bytes() + " ".join(flags).encode()).hexdigest()[:8]
+    name = f"condt_cpu_{_cpu_fingerprint()}_{src}_{_environment_fingerprint()}"
+    try:
+        build_dir = Path(cpp_extension._get_build_directory(name, False))
+        clear_stale_build(build_dir, name)
+        built = (build_dir / f"{name}.so").exists()
+    except Exception:  # noqa: BLE001 - a private helper; only the message depends on it
+        built = True
+    if not built:
+        print("condt: compiling the fused CPU kernels (once per machine and version, about 10 s)",
+              file=sys.stderr, flush=True)
+    cpp_extension.load(name, sources=[str(_SOURCE)], is_python_module=False, verbose=False,
+                       extra_cflags=flags, extra_ldflags=["-fopenmp"])
 
 
 def available() -> bool:
