@@ -20,6 +20,8 @@ import tempfile
 import threading
 import time
 
+from common import cpu_header
+
 MB = 1024**2
 
 
@@ -34,6 +36,7 @@ def main() -> int:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--transitions", type=int, default=3000, help="size of the generated set")
     args = parser.parse_args()
+    print(cpu_header(), file=sys.stderr, flush=True)  # which CPU gave the numbers
 
     with tempfile.TemporaryDirectory(prefix="condt-atari-eval-") as home:
         os.environ["CONDT_HOME"] = home

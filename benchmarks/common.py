@@ -1,4 +1,6 @@
-"""What the scripts in benchmarks/ share: the tests' small real dataset and interleaved timing.
+"""What the scripts in benchmarks/ share: the tests' small real dataset, interleaved timing, and
+the CPU header every script prints (`cpu_header`: model, ISA flags, bf16/AMX support, which
+linear kernel each dtype runs; `condt.models.fast.capability`).
 
 `rollout_dataset` lives in tests/small_datasets.py (the tests make their datasets with it); a
 benchmark imports it from here:
@@ -36,6 +38,32 @@ def _small_datasets() -> ModuleType:
 
 
 rollout_dataset = _small_datasets().rollout_dataset
+
+
+def cpu_info() -> dict[str, Any]:
+    """This CPU as the fast path sees it, for a benchmark's JSON."""
+    from condt.models.fast import capability
+
+    cap = capability.probe()
+    return {"model": cap.model, "isa": cap.isa, "flags": cap.isa_flags, "bf16_native": cap.bf16_native,
+            "amx": cap.isa == "avx512_amx", "fused_linear": dict(cap.fused_linear),
+            "onednn_max_cpu_isa": cap.onednn_cap}
+
+
+def cpu_header() -> str:
+    """One line for a benchmark's header: which CPU gave its numbers."""
+    from condt.models.fast import capability
+
+    return capability.probe().describe()
+
+
+def bf16_supported() -> bool:
+    """Whether this CPU runs bf16 figures: oneDNN's fused bf16 linear and native bf16
+    instructions (elsewhere bf16 trains on the plain path, slower than fp32: no speed figure)."""
+    from condt.models.fast import capability
+
+    cap = capability.probe()
+    return cap.fused_linear.get("bfloat16", False) and cap.bf16_native
 
 
 def interleaved(fns: dict[str, Callable[[], Any]], reps: int, inner: int,

@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from common import cpu_header
 
 GB = 1024**3
 
@@ -97,6 +98,7 @@ def main() -> None:
     if args.phase:
         print(json.dumps(phase(args.phase, args.replay, args.transitions)))
         return
+    print(cpu_header(), file=sys.stderr, flush=True)  # which CPU gave the numbers
     with tempfile.TemporaryDirectory() as tmp:
         env = {**os.environ, "CONDT_HOME": str(Path(tmp) / "home")}
         env.pop("MINARI_DATASETS_PATH", None)

@@ -12,7 +12,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
+
+from common import cpu_header
 
 
 def main() -> None:
@@ -21,6 +24,7 @@ def main() -> None:
     parser.add_argument("--ars-steps", type=int, default=None, help="default: the hopper default")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    print(cpu_header(), file=sys.stderr, flush=True)  # which CPU gave the numbers
     from condt.data.generators import generate
 
     budget = {} if args.ars_steps is None else {"ars_steps": args.ars_steps}

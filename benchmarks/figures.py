@@ -3,7 +3,10 @@
     .venv/bin/python benchmarks/figures.py train-step|overhead|eval|sweep|all [--json] [--reps N]
 
 Every figure is the median of `--reps` repetitions, with min and max; `ratio` is a speed-up
-(higher is better). The train-step peer needs the `bench` extra (transformers).
+(higher is better). The train-step peer needs the `bench` extra (transformers). The header names
+the CPU (model, ISA flags, bf16/AMX support: `common.cpu_header`); a figure this CPU cannot run
+(bf16 without oneDNN's fused bf16 linear or native bf16 instructions, e.g. an AVX2-only CPU)
+says "not supported on this CPU" and the other figures run.
 
 Peers:
 * train-step: `transformers.DecisionTransformerModel` (the original DT architecture as a pip
@@ -28,7 +31,7 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
-from common import interleaved, rollout_dataset
+from common import bf16_supported, cpu_header, cpu_info, interleaved, rollout_dataset
 
 from condt.config import RunConfig
 
@@ -44,16 +47,23 @@ class Figure:
     ours_range: tuple[float, float] = (0.0, 0.0)
     peer_range: tuple[float, float] = (0.0, 0.0)
     note: str = ""
+    supported: bool = True  # False: this CPU cannot run it (no numbers; it neither passes nor fails)
+
+    @classmethod
+    def unsupported(cls, name: str, unit: str, target: float, why: str) -> Figure:
+        return cls(name, unit, 0.0, 0.0, 0.0, target, note=f"not supported on this CPU: {why}",
+                   supported=False)
 
     @property
     def passed(self) -> bool:
-        return self.ratio >= self.target
+        return self.supported and self.ratio >= self.target
 
     def row(self) -> dict[str, Any]:
         return {"name": self.name, "unit": self.unit, "ours": round(self.ours, 4),
                 "peer": round(self.peer, 4), "ratio": round(self.ratio, 3), "target": self.target,
                 "pass": self.passed, "ours_min_max": [round(x, 4) for x in self.ours_range],
-                "peer_min_max": [round(x, 4) for x in self.peer_range], "note": self.note}
+                "peer_min_max": [round(x, 4) for x in self.peer_range], "note": self.note,
+                "supported": self.supported}
 
 
 def _med(xs: list[float]) -> tuple[float, tuple[float, float]]:
@@ -190,22 +200,26 @@ def bench_train_step(reps: int = 9, inner: int = 5) -> list[Figure]:
     ds = bench_dataset()
     peer = ReferencePipeline(ds)
     fixed = peer.get_batch()
-    ours = {p: make_trainer(gym_config("dt", **{"train.precision": p}), ds) for p in ("fp32", "bf16")}
+    precisions = ("fp32", "bf16") if bf16_supported() else ("fp32",)
+    ours = {p: make_trainer(gym_config("dt", **{"train.precision": p}), ds) for p in precisions}
     model_only = make_trainer(gym_config("dt"), ds)
     b = model_only.dt_sampler.sample()
     model_only.dt_sampler.sample = lambda b=b: b  # model-only: the same batch every step
     res = interleaved({"peer": peer.step, "peer_model": lambda: peer.model_step(fixed),
-                        "fp32": ours["fp32"].step, "bf16": ours["bf16"].step,
-                        "model_fp32": model_only.step}, reps, inner)
+                        **{p: tr.step for p, tr in ours.items()}, "model_fp32": model_only.step},
+                       reps, inner)
     flops = _train_step_flops(ours["fp32"])
     peer_flops = _peer_step_flops(peer, fixed)
     p_full, p_rng = _med(res["peer"])
     p_model, p_model_rng = _med(res["peer_model"])
     peak32 = matmul_peak(torch.float32)
-    peak16 = matmul_peak(torch.bfloat16)
+    peak16 = matmul_peak(torch.bfloat16) if "bf16" in ours else 0.0
     figs = []
     for key, label, target in (("fp32", "train step, DT, fp32 (pipeline)", 1.5),
                                ("bf16", "train step, DT, bf16 autocast (pipeline)", 3.0)):
+        if key not in ours:
+            figs.append(Figure.unsupported(label, "ms/step", target, _no_bf16()))
+            continue
         t, rng = _med(res[key])
         peak = peak32 if key == "fp32" else peak16
         figs.append(Figure(label, "ms/step", t * 1e3, p_full * 1e3, p_full / t, target,
@@ -220,6 +234,13 @@ def bench_train_step(reps: int = 9, inner: int = 5) -> list[Figure]:
                        p_model * 1e3, p_model / t, 1.0, tuple(x * 1e3 for x in rng),
                        tuple(x * 1e3 for x in p_model_rng), "no target: context for the pipeline rows"))
     return figs
+
+
+def _no_bf16() -> str:
+    info = cpu_info()
+    return (f"{info['model']} ({info['isa']}) has "
+            + ("no native bf16" if info["fused_linear"].get("bfloat16") else "no oneDNN bf16 linear")
+            + ": bf16 trains there on the plain path, slower than fp32")
 
 
 def _peer_step_flops(peer: ReferencePipeline, batch) -> float:
@@ -403,6 +424,10 @@ def format_table(figs: list[Figure]) -> str:
     lines = [f"{'figure':<72}{'ours':>10}{'peer':>10}{'ratio':>8}{'target':>8}  pass",
              "-" * 112]
     for f in figs:
+        if not f.supported:
+            lines.append(f"{f.name:<72}{'not supported on this CPU':>36}  -")
+            lines.append(f"    {f.note}")
+            continue
         lines.append(f"{f.name:<72}{f.ours:>10.2f}{f.peer:>10.2f}{f.ratio:>8.2f}{f.target:>8.2f}  "
                      f"{'yes' if f.passed else 'NO'}")
         lines.append(f"    {f.unit}; ours min/max {f.ours_range[0]:.2f}/{f.ours_range[1]:.2f}, "
@@ -418,10 +443,12 @@ def report(which: str, as_json: bool = False, reps: int | None = None) -> int:
     figs = run(which, reps=reps)
     if as_json:
         print(json.dumps({"threads": torch.get_num_threads(), "torch": torch.__version__,
-                          "cpu_kernels": on, "figures": [f.row() for f in figs]}, indent=2))
+                          "cpu_kernels": on, "cpu": cpu_info(), "figures": [f.row() for f in figs]},
+                         indent=2))
     else:
         print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, fused CPU kernels "
               f"{'on' if on else 'off (PyTorch path)'}")
+        print(cpu_header())
         print(format_table(figs))
     return 0
 

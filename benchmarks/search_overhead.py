@@ -27,6 +27,8 @@ import sys
 import time
 from pathlib import Path
 
+from common import cpu_header
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 TICK_S = 1.0
@@ -47,6 +49,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    print(cpu_header(), file=sys.stderr, flush=True)  # which CPU gave the numbers
 
     from service.search import EarlyStopper, Suggester, expand
 

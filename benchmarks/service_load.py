@@ -38,6 +38,8 @@ import time
 import urllib.request
 from pathlib import Path
 
+from common import cpu_header
+
 CONFIG = {"model": {"embed_dim": 32, "n_layer": 1, "context_length": 5},
           "train": {"steps": 3000, "log_every": 10, "batch_size": 16},
           "contrastive": {"batch_size": 8, "num_buckets": 8},
@@ -183,6 +185,7 @@ def main() -> int:
     parser.add_argument("--scheduler", choices=["process", "thread", "both"], default="both",
                         help="with --busy: where the scheduler runs (both: ours, then the peer)")
     args = parser.parse_args()
+    print(cpu_header(), file=sys.stderr, flush=True)  # which CPU gave the numbers
 
     modes = (["process", "thread"] if args.scheduler == "both" else [args.scheduler]) if args.busy else ["-"]
     results = []

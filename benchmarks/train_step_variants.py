@@ -14,7 +14,7 @@ import json
 import statistics
 
 import torch
-from common import interleaved, rollout_dataset
+from common import bf16_supported, cpu_header, cpu_info, interleaved, rollout_dataset
 
 from condt.config import VARIANT_LABELS, VARIANTS, RunConfig
 from condt.experiment import resolve_config
@@ -29,6 +29,10 @@ def main() -> None:
     ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    if args.precision == "bf16" and not bf16_supported():
+        print(f"{cpu_header()}\nbf16: not supported on this CPU (no oneDNN bf16 linear or no native "
+              "bf16: bf16 trains on the plain path, slower than fp32)")
+        return
     ds = rollout_dataset(episodes=60, max_steps=300)
     trainers = {}
     for variant in VARIANTS:
@@ -43,10 +47,11 @@ def main() -> None:
              "params": sum(p.numel() for p in trainers[v].model.parameters())} for v in VARIANTS]
     base = rows[0]["median_ms"]
     if args.json:
-        print(json.dumps({"threads": torch.get_num_threads(), "rows": rows}, indent=2))
+        print(json.dumps({"threads": torch.get_num_threads(), "cpu": cpu_info(), "rows": rows}, indent=2))
         return
     print(f"train step, gym config (K 20, h 128, 3 layers, B 64, B_C 64), {args.fidelity} fidelity, "
           f"{args.precision}, torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(cpu_header())
     print(f"{'variant':<16}{'median ms':>10}{'min':>8}{'max':>8}{'vs DT':>8}{'params':>10}")
     for r in rows:
         print(f"{r['label']:<16}{r['median_ms']:>10.1f}{r['min_ms']:>8.1f}{r['max_ms']:>8.1f}"

@@ -54,3 +54,23 @@ def test_bad_arguments_are_refused_with_a_message(argv, message, capsys):
 
 def test_the_benchmarks_use_the_tests_dataset_not_a_copy():
     assert common.rollout_dataset is small_datasets.rollout_dataset
+
+
+def test_the_header_names_the_cpu_and_a_figure_it_cannot_run_says_so(monkeypatch, capsys):
+    """A CPU without bf16 (no fused oneDNN bf16 linear or no native bf16): the bf16 train-step
+    figure says "not supported on this CPU", neither passes nor fails, and the others run."""
+    from condt.models.fast import capability
+
+    assert capability.probe().model in common.cpu_header()
+    monkeypatch.setattr(figures, "bf16_supported", lambda: False)
+    monkeypatch.setattr(figures, "bench_dataset", lambda: small_datasets.rollout_dataset(
+        episodes=8, max_steps=100))
+    figs = figures.bench_train_step(reps=1, inner=1)
+    by_name = {f.name: f for f in figs}
+    bf16 = by_name["train step, DT, bf16 autocast (pipeline)"]
+    assert not bf16.supported and not bf16.passed and bf16.row()["supported"] is False
+    assert "not supported on this CPU" in bf16.note
+    fp32 = by_name["train step, DT, fp32 (pipeline)"]
+    assert fp32.supported and fp32.ours > 0 and fp32.peer > 0
+    table = figures.format_table(figs)
+    assert table.count("not supported on this CPU") == 2  # the row and its note
