@@ -12,6 +12,7 @@ draws and, under bf16 autocast, in the residual stream's dtype (bf16 here, fp32 
     linear.py       oneDNN linear with bias (+ ReLU) in the GEMM's write-out
     dropout.py      the cheap dropout mask (four 16-bit chunks per random int64)
     kernels.py      builds and loads cpu_kernels.cpp (fused C++ kernels), with a PyTorch fallback
+    capability.py   what this CPU runs (probed once): the fused linear per dtype, the ISA, bf16
 
 Measurements: docs/performance.md. ``CONDT_CPU_KERNELS=0`` turns the C++ kernels off (the rest
 of the fast path stays on).
