@@ -169,8 +169,8 @@ def test_fused_linear_matches_f_linear_forward_and_backward(relu, autocast):
 
 def _missing_bf16_linear() -> str:
     cap = capability.probe()
-    return (f"this CPU ({cap.model}, {cap.isa}) has no oneDNN bf16 linear (needs AVX-512 on x86: "
-            f"{cap.why_not.get('bfloat16', '')}); bf16 runs the plain path, tested above")
+    return (f"this CPU ({cap.model}, {cap.isa}) has no oneDNN bf16 linear (on x86 it needs "
+            f"AVX-512; {cap.why_not.get('bfloat16', '')}): bf16 runs the plain path, tested above")
 
 
 @pytest.mark.skipif(not capability.probe().fused_linear["bfloat16"], reason=_missing_bf16_linear())

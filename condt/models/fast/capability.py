@@ -140,7 +140,7 @@ def _try_linear(dtype: torch.dtype) -> str | None:
     try:
         y = op(x, w, b, "relu", [], "")
     except RuntimeError as e:
-        return f"oneDNN: {str(e).strip().splitlines()[0][:120]}"
+        return f"oneDNN: {str(e).strip().splitlines()[0].split('. ')[0][:120]}"
     ref = torch.relu(x.float() @ w.float().t() + b.float())
     if not torch.allclose(y.float(), ref, atol=0.1, rtol=0.05):
         return "oneDNN's result differs from F.linear's"
