@@ -1,4 +1,4 @@
-# The README's two commands live here: `make demo` and `make test`.
+# The README's commands live here: `make demo`, `make test` (the fast tier) and `make test-all`.
 SHELL := /bin/bash
 PYTHON ?= python3
 VENV ?= .venv
@@ -19,7 +19,7 @@ export MLFLOW_DISABLE_TELEMETRY := true
 export RAY_USAGE_STATS_ENABLED := 0
 export UV_NO_PROGRESS := 1
 
-.PHONY: setup demo test test-latest bench lock lint clean
+.PHONY: setup demo test test-all test-latest bench lock lint clean
 
 # uv installs the lock (no resolution, every hash checked); pip, which reads this machine's pip
 # configuration, installs torch and uv itself.
@@ -43,8 +43,13 @@ setup: $(VENV)/.installed
 demo: setup
 	$(VENV)/bin/condt demo
 
+# The fast tier: every test not marked slow (no controller process, no Ray cluster of its own, no
+# PostgreSQL, no browser; see the markers in pyproject.toml). `test-all` runs every test.
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -m "not slow" --durations=15
+
+test-all: setup
+	$(PY) -m pytest -q --durations=15
 
 # ruff's rules and settings are in pyproject.toml ([tool.ruff]); `ruff check --fix` applies the safe
 # fixes. No `ruff format --check`: the code is not in ruff's format (it would rewrite most files).
