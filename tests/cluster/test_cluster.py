@@ -14,9 +14,13 @@ import time
 from pathlib import Path
 
 import httpx
+import pytest
 import torch
 from cluster_testing import wait_for
 from mlflow.tracking import MlflowClient
+
+pytestmark = pytest.mark.slow(
+    reason="starts a Ray cluster of three nodes, an MLflow server, PostgreSQL and a controller process")
 
 # a few tens of seconds of training on one CPU, checkpoints every 100 steps
 TRIAL = {"model": {"embed_dim": 32, "n_layer": 1, "context_length": 5},

@@ -15,7 +15,7 @@ from service_testing import TINY  # the service tests' tiny trial: about a secon
 from condt.config import flatten
 from dashboard.form import BUDGET_FIELDS
 
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.slow(reason="drives chromium against a condt serve controller process")
 # TINY as the form takes it: the budget fields, and the rest as "More overrides" lines
 TINY_BUDGET = {k: v for k, v in flatten(TINY).items() if k in {key for key, _, _ in BUDGET_FIELDS}}
 TINY_OVERRIDES = {k: v for k, v in flatten(TINY).items() if k not in TINY_BUDGET}

@@ -11,7 +11,9 @@ import time
 from pathlib import Path
 
 import httpx
+import pytest
 
+pytestmark = pytest.mark.slow(reason="starts a condt serve controller process and trains sweeps on it")
 ROOT = Path(__file__).resolve().parents[2]
 # the paper's model at a quarter of its width and depth, a few hundred steps: long enough that
 # training and evaluation, not the per-run start, are most of the wall time

@@ -8,11 +8,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from service_testing import TINY, live_client, wait_for
 from sqlalchemy import inspect, text
 
 from service.db import Database
 
+pytestmark = pytest.mark.slow(reason="starts a PostgreSQL server")
 ROOT = Path(__file__).resolve().parents[2]
 
 

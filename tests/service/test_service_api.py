@@ -11,7 +11,8 @@ from service_testing import TINY, live_client
 GOOD = {"variants": ["dt", "condt"], "datasets": ["hopper-medium"], "seeds": [0, 1], "config": TINY}
 
 
-@pytest.fixture(scope="module", params=["sqlite", "postgres"])
+@pytest.fixture(scope="module", params=[
+    "sqlite", pytest.param("postgres", marks=pytest.mark.slow(reason="starts a PostgreSQL server"))])
 def api(request, tmp_path_factory, stored_hopper):
     """The same API over the default SQLite file and over a real PostgreSQL server."""
     db = (tmp_path_factory.mktemp("api") / "service.db" if request.param == "sqlite"

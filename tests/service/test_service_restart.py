@@ -20,6 +20,8 @@ import httpx
 import pytest
 from service_testing import TINY, assert_no_duplicate_points, mlflow_client, sweep_mlflow_runs, wait_for
 
+pytestmark = pytest.mark.slow(reason="starts condt serve controller processes and SIGKILLs them mid-sweep")
+
 # long enough that the trials are still training when the kill lands: the test sees step 40 and
 # kills a request later, and on a loaded machine that request may take seconds
 STEPS = 400

@@ -36,6 +36,7 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow(reason="starts a Ray cluster of its own in a fresh interpreter, once per auth mode")
 @pytest.mark.parametrize("auth_mode", [None, "token"], ids=["ray-default", "token-set-by-user"])
 def test_the_embedded_backend_starts_when_ray_was_imported_before_it(auth_mode, tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("RAY_ADDRESS", "RAY_AUTH_MODE")}
