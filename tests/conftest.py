@@ -31,3 +31,23 @@ def condt_home(tmp_path_factory):
 @pytest.fixture(scope="session")
 def hopper_small():
     return rollout_dataset()
+
+
+_SLOW_DESELECTED: dict[str, int] = {}  # reason -> tests that `-m "not slow"` left out
+
+
+def pytest_deselected(items):
+    for item in items:
+        marker = item.get_closest_marker("slow")
+        if marker is not None:
+            reason = marker.kwargs.get("reason") or (marker.args[0] if marker.args else "marked slow")
+            _SLOW_DESELECTED[reason] = _SLOW_DESELECTED.get(reason, 0) + 1
+
+
+def pytest_terminal_summary(terminalreporter):
+    """Under `make test`, what the fast tier left out and why (`make test-all` runs it)."""
+    if _SLOW_DESELECTED:
+        total = sum(_SLOW_DESELECTED.values())
+        terminalreporter.write_line(f"slow tests not run ({total}; `make test-all` runs them):")
+        for reason, n in sorted(_SLOW_DESELECTED.items(), key=lambda kv: -kv[1]):
+            terminalreporter.write_line(f"  {n:3d}  {reason}")

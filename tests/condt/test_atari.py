@@ -110,8 +110,10 @@ def test_a_contrastive_batch_cut_by_the_data_is_warned_about_and_recorded(breako
     import logging
 
     with caplog.at_level(logging.WARNING, logger="condt.train"):
+        # eval.max_steps: the one evaluation episode ends there, not at Breakout's 27,000-step horizon
         trainer = _atari_trainer(breakout, "condt", **{"contrastive.batch_size": 64,
-                                                       "contrastive.num_buckets": 64})
+                                                       "contrastive.num_buckets": 64,
+                                                       "eval.max_steps": 40})
     got = trainer.runtime["contrastive_batch_size"]
     assert got == trainer.con_sampler.B < 64
     assert f"contrastive.batch_size 64 cut to {got}" in caplog.text
@@ -136,6 +138,7 @@ print(json.dumps({"lengths": result.lengths.tolist(), "horizon": trainer.spec.ma
 """
 
 
+@pytest.mark.slow(reason="plays four Breakout episodes at the full 27,000-step horizon in a subprocess")
 def test_breakout_trains_then_evaluates_four_episodes_to_their_end_at_the_full_horizon_in_bounded_memory(
         breakout, condt_home):
     import json

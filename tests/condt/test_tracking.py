@@ -64,6 +64,7 @@ def server(tmp_path, monkeypatch):
     s.stop()
 
 
+@pytest.mark.slow(reason="starts an mlflow server process, stops it and starts it again")
 def test_points_logged_while_the_server_is_down_are_written_when_it_is_back(server):
     from mlflow.tracking import MlflowClient
 
