@@ -23,6 +23,7 @@ def _serve(*args: str, **env: str) -> subprocess.CompletedProcess:
                           text=True, timeout=60, cwd=ROOT, env={**clean, **env})
 
 
+@pytest.mark.slow(reason="runs condt serve in two subprocesses (it refuses to start)")
 def test_serving_every_interface_without_a_token_exits_naming_the_token_and_the_flag():
     out = _serve("--host", "0.0.0.0", "--port", "1")
     assert out.returncode == 2

@@ -163,6 +163,7 @@ def asha_sweep(live):
     return r.json()["id"]
 
 
+@pytest.mark.slow(reason="trains a search sweep of 3 to 8 runs on Ray (minutes)")
 def test_a_2x2_grid_with_2_seeds_runs_8_runs_and_ranks_its_configurations(live, asha_sweep):
     r = live.post("/api/sweeps", json=_payload(
         space={"train.lr": {"grid": [1e-3, 3e-4]}, "model.dropout": {"grid": [0.0, 0.1]}}, algorithm="grid"))
@@ -193,6 +194,7 @@ def test_a_2x2_grid_with_2_seeds_runs_8_runs_and_ranks_its_configurations(live, 
     assert not [row for row in table["rows"] if row.get("n")]
 
 
+@pytest.mark.slow(reason="trains a search sweep of 3 to 8 runs on Ray (minutes)")
 def test_asha_stops_the_run_that_cannot_learn_early_and_it_is_not_a_failure(live, asha_sweep):
     sweep = wait_for(lambda: _finished(live, asha_sweep), 600, "the ASHA search to finish")
     assert sweep["status"] == "succeeded", [(x["status"], x["error"]) for x in sweep["runs"]]
@@ -216,6 +218,7 @@ def test_asha_stops_the_run_that_cannot_learn_early_and_it_is_not_a_failure(live
     wait_for(mlflow_says_stopped, 120, "the stopped run's MLflow run to end KILLED with the reason")
 
 
+@pytest.mark.slow(reason="trains a search sweep of 3 to 8 runs on Ray (minutes)")
 def test_a_random_search_with_3_samples_runs_3_configurations(live):
     r = live.post("/api/sweeps", json={**GRID, "seeds": [0], "search": {
         "space": {"train.lr": {"loguniform": [1e-4, 3e-3]}}, "num_samples": 3, "seed": 1}})

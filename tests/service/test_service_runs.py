@@ -17,6 +17,7 @@ from service_testing import (
     wait_for,
 )
 
+pytestmark = pytest.mark.slow(reason="trains sweeps on Ray; cancels, kills, re-attaches trials (minutes)")
 NAMED_METRICS = ["loss/dt", "similarity/positive", "similarity/negative", "eval/return_mean",
                  "eval/return_std", "eval/normalized_mean", "time/train_seconds", "time/eval_seconds",
                  "time/total_seconds"]

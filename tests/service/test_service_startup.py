@@ -35,6 +35,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow(reason="starts a condt serve controller process (its embedded Ray fails to start)")
 def test_serve_exits_non_zero_within_30_s_naming_the_cause_when_the_embedded_ray_cannot_start(
         broken_ray_env, tmp_path):
     t0 = time.monotonic()
@@ -65,6 +66,7 @@ HEALTH_AND_PAGE = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow(reason="starts an app with a scheduler process in a subprocess (its Ray fails to start)")
 def test_health_and_every_page_report_a_scheduler_process_that_cannot_start_ray(broken_ray_env, tmp_path):
     proc = subprocess.run([sys.executable, "-c", HEALTH_AND_PAGE], env=broken_ray_env,
                           capture_output=True, text=True, timeout=90, cwd=tmp_path)
