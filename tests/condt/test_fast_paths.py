@@ -361,7 +361,7 @@ def _curve(precision: str, seed: int, ds) -> np.ndarray:
     return np.asarray(losses).reshape(-1, 50).mean(1)  # 8 windows of 50 steps
 
 
-@pytest.mark.slow(reason="trains 6 x 400 steps; on a CPU without native bf16 (AVX2) the plain path takes minutes")
+@pytest.mark.slow(reason="trains 6 x 400 steps; without native bf16 (AVX2) the plain path takes minutes")
 def test_bf16_dt_loss_curve_matches_fp32_within_seed_noise(hopper_small):
     """Same seeds, data order and dropout masks; only the precision differs. At every window the
     bf16 mean curve is within one seed-to-seed standard deviation of the fp32 mean curve, and
