@@ -106,8 +106,8 @@ class TrainConfig(_Strict):
     )
     pretrain_warmup_steps: int | None = Field(
         None, ge=1, description="lr_schedule='reference' only: the LambdaLR warmup whose first "
-        "factor scales pre-training (pre-training runs at pretrain_lr / this). The reference "
-        "preset keeps the code's 10,000 whatever warmup_steps a short budget scales to (the code's "
+        "factor scales pre-training (pre-training runs at pretrain_lr / this). The gym/Adroit "
+        "presets set the code's 10,000 whatever warmup_steps a short budget scales to (the code's "
         "pre-training lr is a constant ~6e-7, docs/fidelity.md item 8); None: warmup_steps")
     beta: float | None = Field(None, ge=0, description="weight of L_SimRCRL in parallel mode (Eq. 5)")
     beta_after_pretrain: float | None = Field(

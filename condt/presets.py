@@ -229,12 +229,16 @@ PRESETS: dict[tuple[Any, Any, Any], dict[str, Value]] = {
         "train.steps": epochs(10),
         "train.lr": 1e-4, "train.weight_decay": 1e-4, "train.betas": (0.9, 0.999),
         "train.warmup_steps": 10_000, "train.lr_decay": "none", "train.grad_clip": 0.25,
+        # the code's LambdaLR warmup, which its pre-training lr is divided by whatever the budget
+        # (~6e-7, item 8); only lr_schedule="reference" reads it
+        "train.pretrain_warmup_steps": 10_000,
         "eval.deterministic": True,  # greedy actions
     },
     (ANY, "atari", ANY): {
         "model.layout": "mingpt",  # the original DT's minGPT (docs/fidelity.md item 32)
         "train.lr": 6e-4, "train.weight_decay": 0.1, "train.betas": (0.9, 0.95),
         "train.warmup_steps": 3, "train.lr_decay": "cosine", "train.grad_clip": 1.0,
+        "train.pretrain_warmup_steps": 3,  # unread: Atari's schedule is the paper's in both presets
         "train.pretrain_lr": 6e-4,
         # actions sampled from the softmax over 10 episodes: the original DT's protocol
         "eval.deterministic": False, "eval.episodes": 10,
@@ -288,8 +292,6 @@ PRESETS: dict[tuple[Any, Any, Any], dict[str, Value]] = {
         "model.rotation_keeps_return_token": False,
         "train.lr_schedule": "reference",  # the code's LambdaLR quirk (item 8)
         "train.pretrain_lr": 0.00603217,  # the code's hard-coded tuned value (item 8)
-        # ... which its LambdaLR divides by its 10,000-step warmup: ~6e-7, at any budget (item 8)
-        "train.pretrain_warmup_steps": 10_000,
         "train.min_trajectory_length": 4,  # drops trajectories of <= 3 steps (item 17)
         "train.state_norm_eps": 1.1e-5,  # item 25
         "contrastive.batch_size": hyper("contrastive_batch_size"),

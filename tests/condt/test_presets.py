@@ -138,7 +138,7 @@ USER_VALUES = {
     "model.max_ep_len": 321, "model.compress_dim": 33, "model.embedding": "mlp",
     "model.rotation": "shifted_gaussian", "model.rotation_keeps_return_token": True,
     "model.layout": "mingpt",
-    "train.steps": 77, "train.batch_size": 9, "train.lr": 3e-5, "train.weight_decay": 0.05,
+    "train.steps": 77, "train.pretrain_warmup_steps": 17, "train.batch_size": 9, "train.lr": 3e-5, "train.weight_decay": 0.05,
     "train.betas": (0.8, 0.9), "train.warmup_steps": 11, "train.lr_decay": "cosine",
     "train.grad_clip": 0.5, "train.pretrain_steps": 13, "train.pretrain_lr": 1e-3,
     "train.embedding_lr_scale": 0.5, "train.lr_schedule": "reference", "train.beta": 0.3,
