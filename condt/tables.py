@@ -294,6 +294,8 @@ def _row(table: str, dataset: str, variant: str, cell: Cell, selector: str,
             "seeds": [s for s, _ in ordered], "values": values, "sources": sources,
             "budget": describe_budget(chosen, dataset, variant) if chosen else None,
             "other_budgets": others, "fidelity": fidelity_of(chosen) if chosen else None,
+            "target_returns": sorted({float(r["target_return"]) for _, (_, r) in ordered
+                                      if r.get("target_return") is not None}),
             "state_information": state_information([r for _, (_, r) in ordered])}
 
 
@@ -354,7 +356,8 @@ def aggregate_table(runs: Iterable[RunRecord], table: str, view: View = "last",
     ``budget`` (`describe_budget` of the runs the cell averages, chosen by `budget`: "auto" or a
     `main_budget` key) and ``other_budgets`` (the cell's other budgets with their seed counts),
     ``fidelity`` (the preset of those runs: `preset` "paper" or "reference" keeps one, "auto"
-    takes the chosen budget's) and ``state_information`` (`state_information` of those runs).
+    takes the chosen budget's), ``target_returns`` (the g_1 those runs were evaluated with) and
+    ``state_information`` (`state_information` of those runs).
     ``p_vs_dt`` is None between cells of different main budgets.
     ``table="overhead"`` gives `overhead_table` (Table 7).
     """

@@ -67,7 +67,7 @@ def run_record(run: Run) -> dict[str, Any]:
     return {"dataset": run.dataset, "variant": run.variant, "seed": run.seed,
             "eval_history": run.eval_history or [], "normalized_history": run.normalized_history or [],
             "dataset_source": run.dataset_source, "time/total_seconds": run.total_seconds,
-            "pretrain_steps": pretrain, "run_id": run.id,
+            "pretrain_steps": pretrain, "run_id": run.id, "target_return": cfg.eval.target_return,
             "eval_steps": [] if cfg.unresolved() else cfg.evaluation_steps(),
             # a run stored unresolved (by an older version) has no budget to tell: "unknown"
             "budget": None if cfg.unresolved() else {

@@ -73,6 +73,7 @@ def test_the_api_returns_both_presets_of_a_cell_with_their_difference(api):
     # auto shows the paper's preset where both have the same budget; the control picks either
     cells = {r["variant"]: r for r in data["rows"] if r["dataset"] == "hopper-medium"}
     assert cells["condt"]["fidelity"] == "paper" and cells["condt"]["p_vs_dt"] is not None
+    assert cells["condt"]["target_returns"] == [3600.0]  # the paper's hopper target, from the presets
     ref_rows = api.get("/api/results/gym?preset=reference").json()["rows"]
     ref_cell = next(r for r in ref_rows if (r["dataset"], r["variant"]) == ("hopper-medium", "condt"))
     assert ref_cell["fidelity"] == "reference" and ref_cell["mean"] == pytest.approx(np.mean(ref))
@@ -89,11 +90,12 @@ def test_the_page_shows_the_difference_and_the_exports_carry_the_preset(api):
     assert 'id="results-table"' not in page  # the difference view shows the comparison only
     both = api.get("/results/gym?preset=both").text
     assert 'id="results-table"' in both and 'id="preset-table"' in both
+    assert "g₁ = 3600" in both  # the target each cell's runs were evaluated with
     text = api.get("/api/results/gym?format=csv&preset=reference").text
     lines = [ln for ln in text.splitlines() if ln and not ln.startswith("#")]
     rows = list(csv.DictReader(io.StringIO("\n".join(lines))))
     cell = next(r for r in rows if (r["dataset"], r["variant"]) == ("hopper-medium", "condt"))
-    assert cell["fidelity"] == "reference"
+    assert cell["fidelity"] == "reference" and cell["target_return"] == "3600"
     assert "preset = reference" in text and "paper vs reference preset, hopper-medium ConDT" in text
 
 
