@@ -383,6 +383,30 @@ def aggregate_table(runs: Iterable[RunRecord], table: str, view: View = "last",
     return rows
 
 
+def _seed_curves(runs: Iterable[RunRecord], table: str, key: str,
+                 points: Callable[[RunRecord], Iterable[tuple[Any, Any]]], budget: str, preset: str
+                 ) -> list[tuple[str, str, str, int, list[int], list[tuple[Any, Any, int]]]]:
+    """Per cell with runs that have `key`: (dataset, variant, chosen budget, seeds, steps, μ ± SE
+    per step) over the (step, value) `points` of its runs, at the steps every seed has."""
+    groups = _per_seed(runs, lambda r: 0.0 if r.get(key) else None,
+                       lambda r: _belongs_to(r, table), lambda r: str(r["variant"]))
+    out = []
+    for dataset, variant in _order(table, groups):
+        cell = groups.get((dataset, variant))
+        chosen = _choose(cell, budget, preset) if cell else None
+        if chosen is None:
+            continue
+        seeds = cell[chosen]
+        per_step: dict[int, list[float]] = {}
+        for _, record in seeds.values():
+            for step, v in points(record):
+                if v is not None and math.isfinite(float(v)):
+                    per_step.setdefault(int(step), []).append(float(v))
+        steps = sorted(s for s, vs in per_step.items() if len(vs) == len(seeds))
+        out.append((dataset, variant, chosen, len(seeds), steps, [mean_se(per_step[s]) for s in steps]))
+    return out
+
+
 def learning_curves(runs: Iterable[RunRecord], table: str, score: Score = "return",
                     budget: str = AUTO_BUDGET, preset: str = "auto") -> list[dict[str, Any]]:
     """``[{dataset, variants: [{variant, budget, steps, mean, se, n}]}]``: each cell's evaluation
@@ -391,25 +415,13 @@ def learning_curves(runs: Iterable[RunRecord], table: str, score: Score = "retur
     runs are left out."""
     if table not in paper.TABLES:
         raise ValueError(f"learning curves are for the result tables: {', '.join(paper.TABLES)}")
-    groups = _per_seed(runs, lambda r: 0.0 if r.get("eval_steps") else None,
-                       lambda r: _belongs_to(r, table), lambda r: str(r["variant"]))
     out: dict[str, list[dict[str, Any]]] = {}
-    for dataset, variant in _order(table, groups):
-        cell = groups.get((dataset, variant))
-        chosen = _choose(cell, budget, preset) if cell else None
-        if chosen is None:
-            continue
-        per_step: dict[int, list[float]] = {}
-        seeds = cell[chosen]
-        for _, record in seeds.values():
-            for step, v in zip(record["eval_steps"], _run_history(record, score), strict=False):
-                if v is not None and math.isfinite(float(v)):
-                    per_step.setdefault(int(step), []).append(float(v))
-        steps = sorted(s for s, vs in per_step.items() if len(vs) == len(seeds))
-        stats = [mean_se(per_step[s]) for s in steps]
+    for dataset, variant, chosen, n, steps, ms in _seed_curves(
+            runs, table, "eval_steps", lambda r: zip(r["eval_steps"], _run_history(r, score), strict=False),
+            budget, preset):
         out.setdefault(dataset, []).append({
             "variant": variant, "budget": describe_budget(chosen, dataset, variant), "steps": steps,
-            "mean": [m for m, _, _ in stats], "se": [e for _, e, _ in stats], "n": len(seeds)})
+            "mean": [m for m, _, _ in ms], "se": [e for _, e, _ in ms], "n": n})
     return [{"dataset": d, "variants": v} for d, v in out.items()]
 
 
@@ -618,24 +630,11 @@ def probe_curves(runs: Iterable[RunRecord], table: str, budget: str = AUTO_BUDGE
     same runs as the table's cell."""
     if table not in paper.TABLES:
         return []
-    groups = _per_seed(runs, lambda r: 0.0 if r.get("state_r2_history") else None,
-                       lambda r: _belongs_to(r, table), lambda r: str(r["variant"]))
     out: dict[str, list[dict[str, Any]]] = {}
-    for dataset, variant in _order(table, groups):
-        cell = groups.get((dataset, variant))
-        chosen = _choose(cell, budget, preset) if cell else None
-        if chosen is None:
-            continue
-        seeds = cell[chosen]
-        per_step: dict[int, list[float]] = {}
-        for _, record in seeds.values():
-            for step, v in record["state_r2_history"]:
-                if v is not None and math.isfinite(float(v)):
-                    per_step.setdefault(int(step), []).append(float(v))
-        steps = sorted(s for s, vs in per_step.items() if len(vs) == len(seeds))
-        stats_ = [mean_se(per_step[s]) for s in steps]
+    for dataset, variant, chosen, n, steps, ms in _seed_curves(
+            runs, table, "state_r2_history", lambda r: r["state_r2_history"], budget, preset):
         out.setdefault(dataset, []).append({
             "variant": variant, "fidelity": fidelity_of(chosen), "steps": steps,
-            "mean": [m for m, _, _ in stats_], "se": [e for _, e, _ in stats_], "n": len(seeds),
-            "pretrain_steps": max(int(r.get("pretrain_steps") or 0) for _, r in seeds.values())})
+            "mean": [m for m, _, _ in ms], "se": [e for _, e, _ in ms], "n": n,
+            "pretrain_steps": 0 if chosen == "unknown" else _size(chosen)[2]})
     return [{"dataset": d, "variants": v} for d, v in out.items()]
