@@ -168,6 +168,17 @@ def test_the_form_offers_the_sweep_files_and_an_estimate_button(client):
     assert short["overrides"] == ["train.warmup_steps=80"] and len(short["datasets"]) == 3
 
 
+def _get_with(fake: FakeQueries, url: str) -> str:
+    """`url` of the dashboard's routes over `fake`."""
+    app = FastAPI()
+    app.include_router(routes.router)
+    app.dependency_overrides[routes.get_session] = lambda: None
+    with pytest.MonkeyPatch.context() as mp, TestClient(app) as c:
+        mp.setattr(routes, "sweeps", fake)
+        mp.setattr(routes, "results", fake)
+        return c.get(url).text
+
+
 def test_run_page_shows_the_runtime_facts_the_worker_reported():
     """`Trainer.runtime` (the run's MLflow runtime.* tags, relayed by the worker): the CPU kernels,
     which linear kernel the run's precision ran and on which CPU."""
@@ -175,13 +186,7 @@ def test_run_page_shows_the_runtime_facts_the_worker_reported():
     fake.runs[4] = {**fake.runs[4], "worker": {"runtime": {
         "cpu_kernels": True, "linear_kernel": "plain", "cpu": "AMD EPYC 7763 64-Core Processor",
         "cpu_isa": "avx2", "bf16_native": False}}}
-    app = FastAPI()
-    app.include_router(routes.router)
-    app.dependency_overrides[routes.get_session] = lambda: None
-    with pytest.MonkeyPatch.context() as mp, TestClient(app) as c:
-        mp.setattr(routes, "sweeps", fake)
-        mp.setattr(routes, "results", fake)
-        html = c.get("/runs/4").text
+    html = _get_with(fake, "/runs/4")
     runtime = re.search(r'<div id="run-runtime">(.*?)</div>', html, re.S).group(1)
     assert "CPU kernels on" in runtime and "linear plain" in runtime
     assert "AMD EPYC 7763 64-Core Processor, avx2, no native bf16" in runtime
