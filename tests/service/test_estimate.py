@@ -30,7 +30,6 @@ def _measured(api, body=GOOD):
                     "the step rates to be measured", interval=1.0)
 
 
-@pytest.mark.slow(reason="times real training runs in a child process for the step rates (minutes)")
 def test_a_dry_run_counts_the_grid_measures_once_and_stores_nothing(api, condt_home):
     first = _estimate(api)
     assert first["runs"] == first["runnable"] == 4
@@ -53,7 +52,6 @@ def test_a_dry_run_counts_the_grid_measures_once_and_stores_nothing(api, condt_h
     assert not again["measuring"] and again["wall_seconds"] == est["wall_seconds"]
 
 
-@pytest.mark.slow(reason="waits for the child process that times real training runs (minutes)")
 def test_a_longer_budget_costs_more_and_a_missing_dataset_is_priced_with_a_warning(api):
     base = _measured(api)
     longer = _estimate(api, {**GOOD, "config": {**TINY, "train": {**TINY["train"], "steps": 600}}})

@@ -57,7 +57,6 @@ def _fuzz(operation, mode: GenerationMode, examples: int) -> None:
         assert mode is GenerationMode.NEGATIVE
 
 
-@pytest.mark.slow(reason="schemathesis sends hundreds of generated requests through the whole app (minutes)")
 def test_no_request_makes_the_api_fail(fuzzed_app):
     """Every operation, with schema-valid and schema-violating data (paths, queries, bodies)."""
     schema = schemathesis.openapi.from_asgi("/openapi.json", fuzzed_app)
