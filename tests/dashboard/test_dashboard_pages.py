@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 
@@ -120,6 +121,18 @@ def test_run_page_has_config_provenance_and_figures(client):
     assert len(figs["fig-probe"]["data"]) == 1
 
 
+@contextlib.contextmanager
+def _client(fake: FakeQueries):
+    """A TestClient of the dashboard's routes over `fake`."""
+    app = FastAPI()
+    app.include_router(routes.router)
+    app.dependency_overrides[routes.get_session] = lambda: None
+    with pytest.MonkeyPatch.context() as mp, TestClient(app) as c:
+        mp.setattr(routes, "sweeps", fake)
+        mp.setattr(routes, "results", fake)
+        yield c
+
+
 def test_a_table_with_runs_of_two_budgets_shows_them_apart_each_labelled():
     fake = FakeQueries()
     longer = {"fidelity": "paper", "steps": 3000, "pretrain_steps": 0, "eval_episodes": 10}
@@ -127,12 +140,7 @@ def test_a_table_with_runs_of_two_budgets_shows_them_apart_each_labelled():
         rid = 100 + i
         fake.runs[rid] = {**fake.runs[1], "id": rid, "variant": variant, "seed": seed, "budget": longer,
                           "eval_history": [score]}
-    app = FastAPI()
-    app.include_router(routes.router)
-    app.dependency_overrides[routes.get_session] = lambda: None
-    with pytest.MonkeyPatch.context() as mp, TestClient(app) as c:
-        mp.setattr(routes, "sweeps", fake)
-        mp.setattr(routes, "results", fake)
+    with _client(fake) as c:
         html = c.get("/results/gym").text
         # auto: DT's cell takes the longer budget (2 seeds), ConDT's the short one (3 seeds vs 1)
         dt = re.search(r'data-variant="dt">(.*?)</td>', html, re.S).group(1)
@@ -168,15 +176,6 @@ def test_the_form_offers_the_sweep_files_and_an_estimate_button(client):
     assert short["overrides"] == ["train.warmup_steps=80"] and len(short["datasets"]) == 3
 
 
-def _get_with(fake: FakeQueries, url: str) -> str:
-    """`url` of the dashboard's routes over `fake`."""
-    app = FastAPI()
-    app.include_router(routes.router)
-    app.dependency_overrides[routes.get_session] = lambda: None
-    with pytest.MonkeyPatch.context() as mp, TestClient(app) as c:
-        mp.setattr(routes, "sweeps", fake)
-        mp.setattr(routes, "results", fake)
-        return c.get(url).text
 
 
 def test_run_page_shows_the_runtime_facts_the_worker_reported():
@@ -186,7 +185,8 @@ def test_run_page_shows_the_runtime_facts_the_worker_reported():
     fake.runs[4] = {**fake.runs[4], "worker": {"runtime": {
         "cpu_kernels": True, "linear_kernel": "plain", "cpu": "AMD EPYC 7763 64-Core Processor",
         "cpu_isa": "avx2", "bf16_native": False}}}
-    html = _get_with(fake, "/runs/4")
+    with _client(fake) as c:
+        html = c.get("/runs/4").text
     runtime = re.search(r'<div id="run-runtime">(.*?)</div>', html, re.S).group(1)
     assert "CPU kernels on" in runtime and "linear plain" in runtime
     assert "AMD EPYC 7763 64-Core Processor, avx2, no native bf16" in runtime
