@@ -51,7 +51,8 @@ def main() -> None:
     args = ap.parse_args()
     print(cpu_header(), file=sys.stderr, flush=True)  # which CPU gave the numbers
 
-    from service.search import EarlyStopper, Suggester, expand
+    from service.search.searchers import Suggester, expand
+    from service.search.stopping import EarlyStopper
 
     asha = {"space": {"train.lr": {"loguniform": [1e-5, 1e-2]}}, "metric": "loss/dt", "mode": "min",
             "early_stop": "asha", "asha": {"reduction_factor": 2.0}, "num_samples": 100, "seed": 0}

@@ -20,10 +20,12 @@ from fastapi.templating import Jinja2Templates
 from condt import paper
 from condt.config import VARIANT_LABELS, RunConfig, is_contrastive
 from condt.data.catalog import DATASETS
+from condt.tables import Score, View
 from condt.tracking import tracking_uri
 from dashboard import figures, form, tables
-from service import results, search_runs, sweeps
+from service import results, sweeps
 from service.api.deps import get_session
+from service.search import runs as search_runs
 
 HERE = Path(__file__).resolve().parent
 STATIC = HERE / "static"
@@ -217,8 +219,6 @@ def run_figures(run_id: int, session=Session) -> Response:
 
 
 # -- Tables 1-3 and 7 ---------------------------------------------------------------------------
-View = Literal["last", "best", "avg_last_3"]
-Score = Literal["return", "normalized"]
 
 
 def _budget(budget: str) -> str:

@@ -1,16 +1,17 @@
 """What a sweep will cost before it is submitted: `POST /api/sweeps?dry_run=true` and the form's
 "Estimate cost".
 
-Every run is resolved as at submission (`service.sweeps`), priced with this machine's measured
-rates (`condt.throughput`: seconds per pre-training step, main step, evaluation step, probe, and
-the load) and laid out on the cluster's parallel slots in submission order, as the scheduler
-starts them. Rates are measured once per kind of run and machine, by a child process that runs the
-real trainer for a few steps, and kept in ``$CONDT_HOME/step_rates.json``; a dry run that needs a
-kind not measured yet starts the measurement and answers ``measuring: true`` with the counts only.
-The estimate is for the sweep alone on an idle cluster; runs already queued say how many wait
-ahead of it. On this 2-core machine it came out low by a quarter (docs/reproduction.md): the
-trials of a sweep stepped 1.2-1.7x slower than the same steps timed alone or two at a time, the
-difference being the controller, Ray's own processes and the client sharing the cores.
+Every run is planned and resolved as at submission (`service.plan`, in the same order), priced
+with this machine's measured rates (`condt.throughput`: seconds per pre-training step, main step,
+evaluation step, probe, and the load) and laid out on the cluster's parallel slots in submission
+order, as the scheduler starts them. Rates are measured once per kind of run and machine, by a
+child process that runs the real trainer for a few steps, and kept in
+``$CONDT_HOME/step_rates.json``; a dry run that needs a kind not measured yet starts the
+measurement and answers ``measuring: true`` with the counts only. The estimate is for the sweep
+alone on an idle cluster; runs already queued say how many wait ahead of it. On this 2-core
+machine it came out low by a quarter (docs/reproduction.md): the trials of a sweep stepped
+1.2-1.7x slower than the same steps timed alone or two at a time, the difference being the
+controller, Ray's own processes and the client sharing the cores.
 """
 
 from __future__ import annotations
@@ -34,10 +35,11 @@ from condt.data.registry import DatasetFacts
 from condt.experiment import resolve_config
 from condt.paths import condt_home
 from condt.throughput import Rates, machine_id, predict, rate_key
+from service.api.schemas.requests import SweepCreate
 from service.core.config import get_settings
 from service.models import ACTIVE_STATUSES, Run
-from service.schemas import SweepCreate
-from service.sweeps import dataset_facts_or_problem, run_config
+from service.plan import PlannedRun, dataset_facts_or_problem, plan_runs
+from service.search.searchers import expand
 from service.transitions import needs
 
 log = logging.getLogger(__name__)
@@ -196,8 +198,6 @@ def _priced_configurations(payload: SweepCreate, problems: list[str]) -> list[di
     samples of the same space, since it picks as results come in)."""
     if payload.search is None:
         return [None]
-    from service.search import expand
-
     search = payload.search.model_dump()
     if search["algorithm"] == "optuna":
         problems.append("Optuna chooses its configurations as results come in: they are priced as "
@@ -209,33 +209,42 @@ def _priced_configurations(payload: SweepCreate, problems: list[str]) -> list[di
     return expand(search)
 
 
-def estimate_sweep(session: Session, payload: SweepCreate,
-                   cluster: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Runs, steps, evaluation episodes and the estimated wall time of `payload` on this cluster
-    (`cluster`: the scheduler's Ray description, with its resources)."""
-    cpus_per_run = get_settings().cpus_per_run
-    planned: list[_Planned] = []
-    problems: list[str] = []
-    n_runs = total_steps = episodes = 0
-    configurations = _priced_configurations(payload, problems)
-    for dataset in payload.datasets:
+def priced_plan(payload: SweepCreate, problems: list[str]) -> list[PlannedRun]:
+    """The runs the estimate prices: the submission's plan (`plan_runs`), in its order, with an
+    Optuna search's configurations priced as random ones."""
+    return plan_runs(payload, _priced_configurations(payload, problems))
+
+
+def _facts_for(dataset: str, known: dict[str, tuple[DatasetFacts, bool]],
+               problems: list[str]) -> tuple[DatasetFacts, bool]:
+    """The dataset's facts and whether it is here (else its full-size version's, with a problem)."""
+    if dataset not in known:
         facts = dataset_facts_or_problem(dataset)
-        runnable = not isinstance(facts, str)
-        if not runnable:
+        if isinstance(facts, str):
             problems.append(f"{dataset} is not on this machine (`condt data info {dataset}` says how to "
                             "get it): its runs would fail at once; they are priced as if its "
                             "full-size dataset were here")
-            facts = assumed_facts(dataset)
-        for params in configurations:
-            for fidelity, variant in ((f, v) for f in payload.fidelities() for v in payload.variants):
-                for seed in payload.seeds:
-                    cfg = resolve_config(run_config(payload, variant, dataset, seed, params, fidelity),
-                                         facts)
-                    threads = needs(cfg, cpus_per_run)[0]
-                    planned.append(_Planned(cfg, facts, threads, rate_key(cfg, threads), runnable))
-                    n_runs += 1
-                    total_steps += cfg.train.total_steps
-                    episodes += (cfg.eval.episodes or 0) * len(cfg.evaluation_steps())
+            known[dataset] = (assumed_facts(dataset), False)
+        else:
+            known[dataset] = (facts, True)
+    return known[dataset]
+
+
+def _resolved(payload: SweepCreate, problems: list[str], cpus_per_run: int) -> list[_Planned]:
+    """The priced plan's runs resolved with their datasets' facts, as at submission."""
+    known: dict[str, tuple[DatasetFacts, bool]] = {}
+    planned = []
+    for run in priced_plan(payload, problems):
+        facts, runnable = _facts_for(run.dataset, known, problems)
+        cfg = resolve_config(run.config, facts)
+        threads = needs(cfg, cpus_per_run)[0]
+        planned.append(_Planned(cfg, facts, threads, rate_key(cfg, threads), runnable))
+    return planned
+
+
+def _rates(planned: list[_Planned], problems: list[str]) -> tuple[dict[str, Rates | None], bool, bool]:
+    """Each kind's stored rates; whether some are missing, and whether they are being measured
+    (the missing ones are measured now, on data that is here where it can be)."""
     book = rate_book()
     rates = {p.key: book.get(p.key) for p in planned}
     missing: dict[str, tuple[RunConfig, int]] = {}
@@ -249,30 +258,43 @@ def estimate_sweep(session: Session, payload: SweepCreate,
     for key, error in failed.items():
         problems.append(f"the step rate of {key.split('|')[0]}/{key.split('|')[1]} could not be "
                         f"measured: {error}")
+    return rates, bool(missing), measuring or (bool(missing) and not failed)
+
+
+def _seconds(p: _Planned, r: Rates) -> tuple[float, dict[str, Any]]:
+    """The run's predicted wall time, and its row of the estimate's `per_run`."""
+    parts = predict(p.config, r, p.facts.num_transitions, p.facts.mean_episode_length)
+    seconds = parts["total"] + ACTOR_START_S
+    return seconds, {"variant": p.config.variant, "dataset": p.config.dataset, "seed": p.config.seed,
+                     "total_steps": p.config.train.total_steps, "seconds": round(seconds, 1),
+                     "parts": {k: round(v, 3) for k, v in parts.items() if k != "total"}}
+
+
+def estimate_sweep(session: Session, payload: SweepCreate,
+                   cluster: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Runs, steps, evaluation episodes and the estimated wall time of `payload` on this cluster
+    (`cluster`: the scheduler's Ray description, with its resources)."""
+    cpus_per_run = get_settings().cpus_per_run
+    problems: list[str] = []
+    planned = _resolved(payload, problems, cpus_per_run)
+    rates, missing, measuring = _rates(planned, problems)
     slots, note = _slots(cluster, max((p.threads for p in planned), default=cpus_per_run))
     if note:
         problems.append(note)
-    per_run: list[dict[str, Any]] = []
-    durations: list[float] = []
-    known = not missing
-    for p in planned:
-        r = rates[p.key]
-        if r is None:
-            continue
-        parts = predict(p.config, r, p.facts.num_transitions, p.facts.mean_episode_length)
-        seconds = parts["total"] + ACTOR_START_S
-        durations.append(seconds)
-        per_run.append({"variant": p.config.variant, "dataset": p.config.dataset, "seed": p.config.seed,
-                        "total_steps": p.config.train.total_steps, "seconds": round(seconds, 1),
-                        "parts": {k: round(v, 3) for k, v in parts.items() if k != "total"}})
+    priced = [_seconds(p, r) for p in planned if (r := rates[p.key]) is not None]
+    durations = [seconds for seconds, _ in priced]
+    per_run = [row for _, row in priced]
+    known = not missing and bool(planned)
     ahead = session.scalar(select(func.count()).select_from(Run).where(Run.status.in_(ACTIVE_STATUSES)))
     cpu_seconds = sum(d * p.threads for d, p in zip(durations, planned, strict=True)) if known else 0.0
     return {
-        "runs": n_runs, "runnable": sum(p.runnable for p in planned), "total_steps": total_steps,
-        "eval_episodes": episodes,
-        "slots": slots, "measuring": measuring or (bool(missing) and not failed),
-        "wall_seconds": round(_makespan(durations, slots), 1) if known and planned else None,
-        "cpu_hours": round(cpu_seconds / 3600, 2) if known and planned else None,
+        "runs": len(planned), "runnable": sum(p.runnable for p in planned),
+        "total_steps": sum(p.config.train.total_steps for p in planned),
+        "eval_episodes": sum((p.config.eval.episodes or 0) * len(p.config.evaluation_steps())
+                             for p in planned),
+        "slots": slots, "measuring": measuring,
+        "wall_seconds": round(_makespan(durations, slots), 1) if known else None,
+        "cpu_hours": round(cpu_seconds / 3600, 2) if known else None,
         "queued_ahead": int(ahead or 0), "machine": machine_id(), "per_run": per_run,
         "problems": problems,
     }

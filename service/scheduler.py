@@ -46,7 +46,7 @@ from service import mlflow_reader
 from service.core.config import Settings
 from service.db import Database
 from service.models import ACTIVE_STATUSES, TERMINAL_STATUSES, Run, Sweep, utcnow
-from service.search_runs import Stop, advance, early_stop, needs_advance, search_finished, stop_configuration
+from service.search.runs import Stop, advance, early_stop, needs_advance, search_finished, stop_configuration
 from service.transitions import (
     copy_progress,
     needs,

@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: done.set())
     scheduler = Scheduler(db, settings, on_fatal=lambda _message: done.set())
     scheduler.start()  # its own thread starts Ray and shuts it down (both in that thread)
-    from service.search import warm_up
+    from service.search.tune import warm_up
 
     warm_up()  # Ray Tune's imports, before a search's first early-stopping decision needs them
     while not done.wait(PUBLISH_EVERY_S):

@@ -19,11 +19,10 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, undefer
 from sqlalchemy.orm.exc import StaleDataError
 
-from condt.config import RunConfig, flatten
-from condt.data.registry import DatasetFacts, DatasetNotAvailable, dataset_facts
-from condt.experiment import resolve_config
+from condt.config import RunConfig
 from condt.paths import condt_home
 from service import mlflow_reader
+from service.api.schemas.requests import SweepCreate
 from service.core.config import get_settings
 from service.db import instance_id
 from service.jsonsafe import clean
@@ -36,7 +35,9 @@ from service.models import (
     run_progress,
     utcnow,
 )
-from service.schemas import SweepCreate
+from service.plan import add_runs, dataset_facts_or_problem, fidelities, plan_runs, resolve_run
+from service.search.runs import advance
+from service.search.searchers import planned_configurations, suggests_as_it_goes
 
 T = TypeVar("T")
 
@@ -92,20 +93,10 @@ def sweep_status(statuses: list[str], cancelled: bool, pending: int = 0) -> str:
     return "cancelled" if cancelled else "failed"
 
 
-def fidelities(sweep: SweepCreate | Sweep) -> list[str]:
-    """The presets a sweep's grid runs under: a submission's `fidelities()`, a stored sweep's
-    column (one preset, or several joined by '+')."""
-    if isinstance(sweep, SweepCreate):
-        return sweep.fidelities()
-    return (sweep.fidelity or "paper").split("+")
-
-
 def planned_runs(sweep: Sweep, made: int) -> int:
     """Runs the sweep has in all once its search has made every configuration."""
-    if not sweep.search or sweep.search.get("algorithm") != "optuna" or sweep.cancelled_at is not None:
+    if not suggests_as_it_goes(sweep.search) or sweep.cancelled_at is not None:
         return made
-    from service.search import planned_configurations
-
     per_config = len(sweep.variants) * len(sweep.datasets) * len(sweep.seeds) * len(fidelities(sweep))
     return max(made, planned_configurations(sweep.search) * per_config)
 
@@ -224,98 +215,20 @@ def _default_name(payload: SweepCreate) -> str:
     return f"{', '.join(payload.variants)} on {', '.join(payload.datasets)} x {seeds}"[:200]
 
 
-def run_config(payload: SweepCreate | Sweep, variant: str, dataset: str, seed: int,
-               params: dict[str, Any] | None = None, fidelity: str | None = None) -> RunConfig:
-    """One grid point's RunConfig: the sweep's overrides and a search configuration's values,
-    plus a checkpoint interval when they leave it unset, so that a run whose worker dies resumes
-    from somewhere. `fidelity`: one of the sweep's presets (default: its first)."""
-    overrides = {**flatten(payload.config or {}), **(params or {})}
-    if "train.checkpoint_every" not in overrides:
-        overrides["train.checkpoint_every"] = get_settings().checkpoint_every
-    base = RunConfig(variant=variant, dataset=dataset, seed=seed,
-                     fidelity=fidelity or fidelities(payload)[0])
-    return base.with_overrides(overrides)
-
-
-def search_configurations(payload: SweepCreate) -> list[dict[str, Any] | None]:
-    """The configurations known at submission: one (no search), every one of a grid or random
-    search (Tune's generator), none yet for Optuna (the scheduler asks it as runs finish)."""
-    if payload.search is None:
-        return [None]
-    if payload.search.algorithm == "optuna":
-        return []
-    from service.search import expand
-
-    return expand(payload.search.model_dump())
-
-
-def dataset_facts_or_problem(dataset: str) -> DatasetFacts | str:
-    """The dataset's facts, or why it cannot be used (not available here, unreadable)."""
-    try:
-        return dataset_facts(dataset)
-    except DatasetNotAvailable as exc:
-        return str(exc)
-    except Exception as exc:  # an unreadable store: the run fails with the reason
-        return f"dataset '{dataset}' cannot be read: {type(exc).__name__}: {exc}"
-
-
-def resolve_run(run: Run, config: RunConfig, facts: DatasetFacts | str) -> None:
-    """Give `run` its resolved config and exact total, or fail it with the dataset's problem."""
-    if isinstance(facts, str):
-        run.status, run.error, run.finished_at = "failed", facts, utcnow()
-        run.resolved_config, run.total_steps = None, None
-        return
-    resolved = resolve_config(config, facts)
-    run.resolved_config = resolved.model_dump(mode="json")
-    run.total_steps = resolved.train.total_steps
-    run.dataset_source = facts.source
-
-
-def add_runs(session: Session, sweep: Sweep, index: int | None, params: dict[str, Any] | None,
-             facts: dict[str, DatasetFacts | str] | None = None) -> list[Run]:
-    """Add one configuration's runs (every dataset x variant x seed) to `sweep`, resolved, with
-    their checkpoint directories; flushed, not committed."""
-    instance = instance_id(session)
-    facts = facts if facts is not None else {}
-    runs = []
-    for dataset in sweep.datasets:
-        if dataset not in facts:
-            facts[dataset] = dataset_facts_or_problem(dataset)
-        for fidelity, variant in ((f, v) for f in fidelities(sweep) for v in sweep.variants):
-            for seed in sweep.seeds:
-                cfg = run_config(sweep, variant, dataset, seed, params, fidelity)
-                run = Run(variant=variant, dataset=dataset, seed=seed, status="queued",
-                          config=cfg.model_dump(mode="json"), checkpoint_dir="", latest_metrics={},
-                          config_index=index, params=params)
-                resolve_run(run, cfg, facts[dataset])
-                sweep.runs.append(run)
-                runs.append(run)
-    session.flush()
-    for run in runs:
-        run.checkpoint_dir = str(get_settings().resolved_checkpoint_root() / instance / f"run-{run.id}")
-    return runs
-
-
 def submit_sweep(session: Session, payload: SweepCreate) -> dict[str, Any]:
     """Store the sweep and its runs, each with its resolved config (`queued`), or `failed` with
     the reason where its dataset is not available; the body of POST /api/sweeps' 201. A grid or
     random search stores every configuration's runs now; an Optuna search its first
-    configurations (`service.search_runs.advance`)."""
-    configurations = search_configurations(payload)
+    configurations (`service.search.runs.advance`)."""
+    planned = plan_runs(payload)
     instance_id(session)  # made (and committed) before anything is added
     search = payload.search.model_dump() if payload.search is not None else None
     sweep = Sweep(name=payload.name or _default_name(payload), fidelity="+".join(payload.fidelities()),
                   variants=list(payload.variants), datasets=list(payload.datasets),
                   seeds=list(payload.seeds), config=payload.config, search=search)
     session.add(sweep)
-    facts: dict[str, DatasetFacts | str] = {}
-    runs = []
-    for index, params in enumerate(configurations):
-        runs += add_runs(session, sweep, None if search is None else index, params, facts)
-    if search is not None and search["algorithm"] == "optuna":
-        from service.search_runs import advance
-
-        runs += advance(session, sweep)
+    runs = add_runs(session, sweep, planned)
+    runs += advance(session, sweep)  # an Optuna search's first configurations
     session.commit()
     return {"id": sweep.id, "name": sweep.name,
             "runs": [{"id": r.id, "variant": r.variant, "dataset": r.dataset, "seed": r.seed,

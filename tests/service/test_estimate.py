@@ -68,3 +68,34 @@ def test_a_dry_run_validates_like_a_submission_and_needs_the_token(api):
     assert bad.status_code == 422 and "variants" in bad.text
     anonymous = api.post("/api/sweeps?dry_run=true", json=GOOD, headers={"Authorization": ""})
     assert anonymous.status_code == 401
+
+
+def test_a_two_dataset_two_configuration_search_is_estimated_in_the_order_it_is_submitted(
+        tmp_path, stored_hopper):
+    """The estimate lays out the runs on the slots in the order the submission makes them (and
+    the scheduler starts them): configuration, then dataset, then variant, then seed."""
+    from service import sweeps
+    from service.api.schemas.requests import SweepCreate
+    from service.db import Database
+    from service.estimate import priced_plan
+
+    payload = SweepCreate.model_validate({
+        **GOOD, "datasets": ["hopper-medium", "walker2d-medium"],
+        "search": {"algorithm": "grid", "space": {"train.lr": {"grid": [1e-3, 3e-4]}}}})
+    problems: list[str] = []
+    priced = [(p.config_index, p.params, p.dataset, p.variant, p.seed)
+              for p in priced_plan(payload, problems)]
+    db = Database(f"sqlite:///{tmp_path / 'service.db'}")
+    db.create_all()
+    try:
+        with db.session() as s:
+            created = sweeps.submit_sweep(s, payload)
+            detail = sweeps.get_sweep(s, created["id"])
+    finally:
+        db.dispose()
+    submitted = [(r["config_index"], r["params"], r["dataset"], r["variant"], r["seed"])
+                 for r in detail["runs"]]  # in id order: the order they were made
+    assert priced == submitted and len(priced) == 2 * 2 * 2 * 2
+    # configuration first: both datasets of configuration 0 come before configuration 1
+    assert [(c, d) for c, _, d, _, _ in priced[::4]] == [
+        (0, "hopper-medium"), (0, "walker2d-medium"), (1, "hopper-medium"), (1, "walker2d-medium")]

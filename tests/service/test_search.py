@@ -12,8 +12,9 @@ import pickle
 import pytest
 from service_testing import LONG, TINY, live_client, sweep_mlflow_runs, wait_for
 
-from service.schemas import SweepCreate
-from service.search import EarlyStopper, Suggester, expand, planned_configurations
+from service.api.schemas.requests import SweepCreate
+from service.search.searchers import Suggester, expand, planned_configurations
+from service.search.stopping import EarlyStopper
 from service.sweeps import sweep_status
 
 GRID = {"variants": ["dt"], "datasets": ["hopper-medium"], "seeds": [0, 1], "config": TINY}

@@ -259,7 +259,7 @@ def test_the_contract_functions_exist_with_their_names():
 
 def test_the_demo_sweep_is_a_valid_payload():
     from condt.cli.demo import DATASET, demo_config
-    from service.schemas import SweepCreate
+    from service.api.schemas.requests import SweepCreate
 
     sweep = SweepCreate(variants=["dt", "dt_rot", "dt_prod", "condt_wo_prod", "condt"],
                         datasets=[DATASET], seeds=[0, 1], config=demo_config(300))

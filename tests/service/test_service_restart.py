@@ -193,7 +193,7 @@ def test_a_sigkilled_controller_resumes_an_optuna_search_without_making_a_config
 
     from service.db import Database
     from service.models import Sweep
-    from service.search import Suggester
+    from service.search.searchers import Suggester
 
     db = Database(controller_env["CONDT_DATABASE_URL"])
     with db.session() as s:

@@ -10,7 +10,7 @@ import pytest
 
 from condt import paper
 from condt.config import RunConfig, flatten
-from service.schemas import SweepCreate
+from service.api.schemas.requests import SweepCreate
 
 SWEEPS = Path(__file__).resolve().parents[2] / "sweeps"
 FILES = sorted(SWEEPS.glob("*.json"))
@@ -48,7 +48,7 @@ def test_the_short_hopper_block_scales_the_warmup_with_its_budget():
 
 
 def test_the_search_file_makes_six_configurations_of_beta_and_tau():
-    from service.search import expand
+    from service.search.searchers import expand
 
     payload = SweepCreate.model_validate(json.loads((SWEEPS / "hopper-search.json").read_text()))
     configs = expand(payload.search.model_dump())
@@ -63,7 +63,7 @@ def test_the_3pct_blocks_scale_the_warmup_and_keep_the_codes_pretraining_lr(name
     from condt.data.registry import DatasetFacts
     from condt.experiment import resolve_config
     from condt.train import learning_rates
-    from service.sweeps import run_config
+    from service.plan import run_config
 
     payload = SweepCreate.model_validate(json.loads((SWEEPS / name).read_text()))
     flat = flatten(payload.config)

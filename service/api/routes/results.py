@@ -8,14 +8,13 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, Query
 from fastapi.responses import Response
 
+from condt.tables import Score, View
 from service import exports, results
 from service.api.deps import SessionDep
-from service.schemas import ResultsTable
+from service.api.schemas.results import ResultsTable
 
 router = APIRouter(tags=["results"])
 Table = Literal["gym", "atari", "adroit", "overhead"]
-View = Literal["last", "best", "avg_last_3"]
-Score = Literal["return", "normalized"]
 Format = Literal["json", "csv", "md", "tex"]
 Preset = Annotated[Literal["auto", "paper", "reference"], Query(description=(
     "whose runs a cell shows: 'auto' (the chosen budget's preset, the paper's at equal budgets), "

@@ -9,7 +9,8 @@ from fastapi.responses import FileResponse
 
 from service import results, sweeps
 from service.api.deps import SessionDep, TokenDep
-from service.schemas import MetricPoint, Problem, RunDetail
+from service.api.schemas.common import Problem
+from service.api.schemas.runs import MetricPoint, RunDetail
 
 router = APIRouter(prefix="/runs", tags=["runs"])
 RunId = Annotated[int, Path(ge=1, le=2**31 - 1, description="a run id")]

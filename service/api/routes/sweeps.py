@@ -8,17 +8,12 @@ from fastapi import APIRouter, HTTPException, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
-from service import estimate, search_runs, sweeps
+from service import estimate, sweeps
 from service.api.deps import SessionDep, TokenDep
-from service.schemas import (
-    Problem,
-    SearchResults,
-    SweepCreate,
-    SweepCreated,
-    SweepDetail,
-    SweepEstimate,
-    SweepRow,
-)
+from service.api.schemas.common import Problem
+from service.api.schemas.requests import SweepCreate
+from service.api.schemas.sweeps import SearchResults, SweepCreated, SweepDetail, SweepEstimate, SweepRow
+from service.search import runs as search_runs
 
 router = APIRouter(prefix="/sweeps", tags=["sweeps"])
 SweepId = Annotated[int, Path(ge=1, le=2**31 - 1, description="a sweep id")]

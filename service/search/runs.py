@@ -1,4 +1,4 @@
-"""A search sweep's runs in the database: the Tune objects of `service.search` applied to rows.
+"""A search sweep's runs in the database: the searchers and ASHA applied to rows.
 
 * `advance`: an Optuna search is told of its finished configurations and asked for new ones,
   whose runs are added in the same transaction as the searcher's saved state (a restart either
@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from dataclasses import dataclass
 from typing import Any
@@ -19,24 +20,37 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from condt.config import flatten
+from condt.tables import mean_se
 from service.jsonsafe import clean
 from service.models import ACTIVE_STATUSES, TERMINAL_STATUSES, Run, Sweep, utcnow
-from service.search import (
+from service.plan import add_runs, fidelities, plan_configuration
+from service.search.searchers import (
     DEFAULT_MAX_CONCURRENT,
-    EarlyStopper,
     Suggester,
-    configuration_result,
-    grace_period,
-    mean_se,
     planned_configurations,
-    run_value,
+    suggests_as_it_goes,
 )
+from service.search.stopping import EarlyStopper, grace_period
 
 BEST_SEEDS = 5  # "run the best with more seeds": the paper reports 3 seeds; 5 narrows the SE
 
 
+def run_value(metric: str, latest_metrics: dict[str, Any] | None) -> float | None:
+    """The run's result: its latest value of the metric (the final evaluation once it finished;
+    the value it was stopped at when ASHA stopped it)."""
+    value = (latest_metrics or {}).get(metric)
+    return float(value) if isinstance(value, (int, float)) and math.isfinite(value) else None
+
+
+def configuration_result(metric: str, runs: list[Any]) -> float | None:
+    """What Optuna is told of a finished configuration: the mean of its runs' results (finished
+    and early-stopped runs; failed ones have none)."""
+    return mean_se(run_value(metric, r.latest_metrics) for r in runs
+                   if r.status in ("succeeded", "stopped"))[0]
+
+
 def needs_advance(sweep: Sweep) -> bool:
-    return bool(sweep.search) and sweep.search.get("algorithm") == "optuna"
+    return suggests_as_it_goes(sweep.search)
 
 
 def advance(session: Session, sweep: Sweep) -> list[Run]:
@@ -59,13 +73,11 @@ def advance(session: Session, sweep: Sweep) -> list[Run]:
     new: list[Run] = []
     limit = search.get("max_concurrent") or DEFAULT_MAX_CONCURRENT
     if sweep.cancelled_at is None:
-        from service.sweeps import add_runs
-
         while made < planned_configurations(search) and made - len(suggester.completed) < limit:
             params = suggester.suggest(made)
             if params is None:  # the searcher has nothing more to try
                 break
-            new += add_runs(session, sweep, made, params)
+            new += add_runs(session, sweep, plan_configuration(sweep, made, params))
             made += 1
             changed = True
     if changed:
@@ -132,7 +144,7 @@ def _cell(variant: str, dataset: str, metric: str, runs: list[Run]) -> dict[str,
     finished = [r for r in runs if r.status == "succeeded"]
     stopped = [r for r in runs if r.status == "stopped"]
     values = [v for r in finished if (v := run_value(metric, r.latest_metrics)) is not None]
-    mean, se = mean_se(values)
+    mean, se, _ = mean_se(values)
     return {"variant": variant, "dataset": dataset, "mean": mean, "se": se, "n": len(values),
             "values": values,
             "stopped": len(stopped),
@@ -164,7 +176,7 @@ def search_results(session: Session, sweep_id: int, seeds: int = BEST_SEEDS) -> 
             cells[(run.variant, run.dataset)].append(run)
         cell_rows = [_cell(v, d, metric, rs) for (v, d), rs in cells.items()]
         values = [x for c in cell_rows for x in c["values"]]
-        mean, se = mean_se(values)
+        mean, se, _ = mean_se(values)
         configurations.append({"index": index, "params": config_runs[0].params or {}, "cells": cell_rows,
                                "mean": mean, "se": se, "n": len(values), "rank": None})
     # ranked: configurations whose runs all finished (none stopped early), by their mean; after
@@ -184,7 +196,7 @@ def search_results(session: Session, sweep_id: int, seeds: int = BEST_SEEDS) -> 
     if configurations and configurations[0]["rank"] == 1:
         top = configurations[0]
         params = ", ".join(f"{k}={_short(v)}" for k, v in top["params"].items())
-        presets = (sweep.fidelity or "paper").split("+")  # one preset, or several joined by '+'
+        presets = fidelities(sweep)
         best = {"name": f"best of sweep #{sweep.id} ({params}) x {seeds} seeds"[:200],
                 "variants": list(sweep.variants), "datasets": list(sweep.datasets),
                 "seeds": list(range(seeds)), "fidelity": presets if len(presets) > 1 else presets[0],
