@@ -15,8 +15,8 @@ is laid out in its vocabulary:
   variant x dataset (their metrics are not comparable across them); time is the run's main step,
   the result its latest value of the metric;
 * `runs`: those objects applied to the database's rows (new configurations' runs, stopped runs),
-  and the configurations ranked by the mean +- SE of their runs;
-* `driver`: what the scheduler does with searches on each tick;
+  and the configurations ranked by the mean +- SE of their runs (the scheduler calls them on each
+  tick, `service.scheduler.searches`);
 * `tune`: Tune imported once, in the background, and its objects saved to bytes.
 
 The service drives these objects from its own scheduler instead of running a Tune experiment, so

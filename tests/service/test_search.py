@@ -129,6 +129,24 @@ def test_asha_stops_a_run_that_trails_at_a_rung_and_its_state_survives_a_restart
     assert set(pickle.loads(restored.dump())["groups"]) == {"dt|hopper-medium", "condt|hopper-medium"}
 
 
+def test_the_stoppers_record_of_rung_values_is_the_one_asha_keeps():
+    """The stop reason is told from the stopper's own record, never from ASHA's private
+    bookkeeping; this compares the two, so a Ray version that records elsewhere is caught here."""
+    search = _search(space={"train.lr": {"grid": [1e-3, 1e-9]}}, metric="loss/dt", mode="min",
+                     early_stop="asha", asha={"reduction_factor": 3.0})
+    stopper = EarlyStopper(search, None)
+    kw = {"max_t": 400, "grace_period": 10}
+    results = [(str(i % 4), step, 1.0 / (1 + i) + (i % 4) * 0.1) for i, step in
+               enumerate([5, 10, 10, 12, 30, 31, 45, 90, 95, 100, 270, 280, 300, 350])]
+    for trial, step, loss in results:
+        stopper.consider(trial, "dt|hopper-medium", step, loss, **kw)
+    bracket = stopper._live["dt|hopper-medium"]._trial_info["0"]
+    asha = {float(milestone): dict(recorded) for milestone, recorded in bracket._rungs}
+    ours = EarlyStopper(search, stopper.dump()).rungs["dt|hopper-medium"]
+    assert {m: v for m, v in ours.items() if v} == {m: v for m, v in asha.items() if v}
+    assert sorted(asha) == [10.0, 30.0, 90.0, 270.0]
+
+
 def test_early_stopped_runs_are_not_failures_and_a_search_with_runs_to_make_is_not_done():
     assert sweep_status(["succeeded", "stopped"], cancelled=False) == "succeeded"
     assert sweep_status(["succeeded", "failed", "stopped"], cancelled=False) == "failed"

@@ -88,6 +88,7 @@ def test_a_cluster_that_does_not_answer_is_reported_while_the_scheduler_still_wa
     from service import scheduler as scheduler_module
     from service.core.config import Settings
     from service.db import Database
+    from service.scheduler import connection
 
     class Unanswered:
         address = "10.255.255.1:6379"  # never contacted: connect() below only waits
@@ -100,7 +101,7 @@ def test_a_cluster_that_does_not_answer_is_reported_while_the_scheduler_still_wa
         def shutdown(self):
             pass
 
-    monkeypatch.setattr(scheduler_module, "SLOW_CONNECT_S", 0.3)
+    monkeypatch.setattr(connection, "SLOW_CONNECT_S", 0.3)
     db = Database(f"sqlite:///{tmp_path / 'service.db'}")
     db.create_all()
     backend = Unanswered()
