@@ -57,3 +57,44 @@ def test_connect_retries_ray_then_the_mlflow_store_and_says_what_it_waits_for(mo
     assert mlflow.startswith("cannot open the MLflow store") and "OSError: disk full" in mlflow
     assert connection.ray_problem("10.0.0.1:6379")(ConnectionError("refused")).startswith(
         "cannot reach the Ray cluster at 10.0.0.1:6379 (ConnectionError: refused)")
+
+
+def test_the_search_driver_stops_a_configuration_that_trails_at_a_rung_without_ray(tmp_path, stored_hopper):
+    """ASHA's verdicts through the driver alone, on a real database: configuration 1 trails
+    configuration 0 at the first rung, so both of its seeds stop; configuration 0 goes on."""
+    from service_testing import TINY
+    from sqlalchemy import select
+
+    from service.api.schemas.requests import SweepCreate
+    from service.db import Database
+    from service.models import Run
+    from service.scheduler.searches import SearchDriver
+    from service.sweeps import submit_sweep
+    from worker.trial import TrialState
+
+    payload = SweepCreate.model_validate({
+        "variants": ["dt"], "datasets": ["hopper-medium"], "seeds": [0, 1], "config": TINY,
+        "search": {"algorithm": "grid", "space": {"train.lr": {"grid": [1e-3, 1e-9]}},
+                   "metric": "loss/dt", "mode": "min", "early_stop": "asha", "asha": {"grace_period": 10}}})
+    db = Database(f"sqlite:///{tmp_path / 'service.db'}")
+    db.create_all()
+    reported: list[str] = []
+    driver = SearchDriver(db, reported.append, threading.Event())
+    try:
+        with db.session() as s:
+            submit_sweep(s, payload)
+        with db.session() as s:
+            good, good_seed, bad, bad_seed = s.scalars(select(Run).order_by(Run.id)).all()
+            for run in (good, good_seed, bad, bad_seed):
+                run.status = "running"
+            for run, loss in ((good, 0.3), (bad, 0.9)):  # both at main step 10, the first rung
+                driver.judge(run, TrialState(phase="running", metrics={"loss/dt": loss},
+                                             metric_steps={"loss/dt": 10}))
+            s.commit()
+            statuses = [r.status for r in (good, good_seed, bad, bad_seed)]
+            assert statuses == ["running", "running", "stopped", "stopped"]
+            assert "above the cutoff 0.3 that 1 earlier run set at the rung of 10" in bad.stop_reason
+            assert bad_seed.stop_reason.startswith(f"stopped with run #{bad.id}")
+    finally:
+        db.dispose()
+    assert reported == []
