@@ -110,6 +110,10 @@ class RateBook:
                 self._pending -= set(todo)
 
     def _run_child(self, threads: int, items: list[tuple[str, RunConfig]]) -> None:
+        """One child process times `items` in turn; each kind's rates are stored as soon as its
+        line arrives, so a dry run meanwhile prices what is measured and says how far it is."""
+        seen: set[str] = set()
+        timed_out = threading.Event()
         with tempfile.TemporaryDirectory(prefix="condt-rates-") as tmp:
             files = []
             for i, (_, cfg) in enumerate(items):
@@ -117,29 +121,36 @@ class RateBook:
                 path.write_text(cfg.model_dump_json())
                 files.append(str(path))
             env = dict(os.environ, OMP_NUM_THREADS=str(threads))
-            try:
-                proc = subprocess.run(
+            with open(Path(tmp) / "stderr.txt", "w+") as stderr:
+                proc = subprocess.Popen(
                     [sys.executable, "-m", "condt.throughput", "--threads", str(threads), *files],
-                    capture_output=True, text=True, timeout=MEASURE_TIMEOUT_S, env=env, check=False)
-            except subprocess.TimeoutExpired:
-                for key, _ in items:
-                    self.errors[key] = f"measuring took over {MEASURE_TIMEOUT_S:.0f} s"
-                return
-        seen = set()
-        for line in proc.stdout.splitlines():
-            try:
-                row = json.loads(line)
-            except ValueError:
-                continue
-            seen.add(row.get("key"))
-            if "rates" in row:
-                self._store(row["key"], row["rates"])
-            else:
-                self.errors[row.get("key", "?")] = row.get("error", "unknown error")
+                    stdout=subprocess.PIPE, stderr=stderr, text=True, env=env)
+                timer = threading.Timer(MEASURE_TIMEOUT_S, lambda: (timed_out.set(), proc.kill()))
+                timer.start()
+                try:
+                    for line in proc.stdout:
+                        self._take(line, seen)
+                    proc.wait()
+                finally:
+                    timer.cancel()
+                stderr.seek(0)
+                problem = stderr.read().strip()[-300:]
         for key, _ in items:
             if key not in seen:
-                self.errors[key] = (f"the measurement exited with code {proc.returncode}: "
-                                    f"{proc.stderr.strip()[-300:]}")
+                self.errors[key] = (f"measuring took over {MEASURE_TIMEOUT_S:.0f} s" if timed_out.is_set()
+                                    else f"the measurement exited with code {proc.returncode}: {problem}")
+
+    def _take(self, line: str, seen: set[str]) -> None:
+        """One line of the child's: a kind's rates (stored) or its error."""
+        try:
+            row = json.loads(line)
+        except ValueError:
+            return
+        seen.add(row.get("key"))
+        if "rates" in row:
+            self._store(row["key"], row["rates"])
+        else:
+            self.errors[row.get("key", "?")] = row.get("error", "unknown error")
 
 
 _book: RateBook | None = None
@@ -293,6 +304,7 @@ def estimate_sweep(session: Session, payload: SweepCreate,
         "eval_episodes": sum((p.config.eval.episodes or 0) * len(p.config.evaluation_steps())
                              for p in planned),
         "slots": slots, "measuring": measuring,
+        "kinds": len(rates), "kinds_measured": sum(r is not None for r in rates.values()),
         "wall_seconds": round(_makespan(durations, slots), 1) if known else None,
         "cpu_hours": round(cpu_seconds / 3600, 2) if known else None,
         "queued_ahead": int(ahead or 0), "machine": machine_id(), "per_run": per_run,

@@ -1,11 +1,11 @@
 """Sweeps and runs in the database: submit, list, inspect, cancel, retry (docs/service-contract.md).
 
 Every function takes a SQLAlchemy `Session` and returns plain JSON-able dicts. Mutations only
-change the database; the scheduler makes Ray follow. A run's config is resolved here, once, at
-submission (`condt.experiment.resolve_config` with the dataset's facts): the run page shows the
-exact config and total steps before the run starts, and the worker receives a config that needs
-nothing more. A run whose dataset is not available fails at once with the ways to get it; a retry
-resolves it again.
+change the database; the scheduler makes Ray follow. A run's config is resolved once, at
+submission, as `service.plan` lays the runs out (`condt.experiment.resolve_config` with the
+dataset's facts): the run page shows the exact config and total steps before the run starts, and
+the worker receives a config that needs nothing more. A run whose dataset is not available fails
+at once with the ways to get it; a retry resolves it again.
 """
 
 from __future__ import annotations

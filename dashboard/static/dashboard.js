@@ -351,7 +351,8 @@
   function describeEstimate(e) {
     var lines = [e.runs + " runs (" + e.runnable + " can start), " + e.total_steps.toLocaleString("en") +
                  " gradient steps, " + e.eval_episodes.toLocaleString("en") + " evaluation episodes."];
-    if (e.measuring) lines.push("Measuring this machine's step rates (once, a minute or two): estimating again shortly…");
+    if (e.measuring) lines.push("Measuring this machine's step rates (once, a minute or two; " + e.kinds_measured + " of " +
+                                e.kinds + " kinds of run done): estimating again shortly…");
     else lines.push("Estimated wall time: " + duration(e.wall_seconds) + " on " + e.slots + " parallel slot" +
                     (e.slots === 1 ? "" : "s") + " (" + e.cpu_hours.toFixed(1) + " CPU-hours).");
     if (e.queued_ahead) lines.push(e.queued_ahead + " runs of other sweeps are queued or running ahead of it.");

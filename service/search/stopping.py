@@ -101,7 +101,7 @@ class EarlyStopper:
     def _reason(self, main_step: int, value: float, rung: tuple[float, float, int] | None,
                 sign: float) -> str:
         where = ""
-        if rung is not None:
+        if rung is not None and rung[2] > 0:  # none: a state saved before the record was kept
             milestone, cutoff, n = rung
             side = "above" if sign < 0 else "below"
             where = (f", {side} the cutoff {sign * cutoff:.4g} that {n} earlier "

@@ -36,7 +36,9 @@ def test_a_dry_run_counts_the_grid_measures_once_and_stores_nothing(api, condt_h
     # 60 main steps each, and 20 pre-training steps for the two ConDT runs
     assert first["total_steps"] == 4 * 60 + 2 * 20
     assert first["eval_episodes"] == 4 * 2 * 2  # 2 episodes at main steps 30 and 60
+    assert first["measuring"] and (first["kinds"], first["kinds_measured"]) == (2, 0)
     est = _measured(api)
+    assert (est["kinds"], est["kinds_measured"]) == (2, 2)
     assert est["wall_seconds"] > 0 and est["cpu_hours"] > 0 and est["slots"] >= 1
     assert [r["variant"] for r in est["per_run"]] == ["dt", "dt", "condt", "condt"]
     assert all(r["parts"]["main"] > 0 and r["parts"]["start"] > 0 for r in est["per_run"])

@@ -44,6 +44,10 @@ class SweepEstimate(BaseModel):
     slots: int = Field(description="runs the cluster trains at once")
     measuring: bool = Field(description="this machine's step rates for some kind of run are being "
                             "measured (once, under a minute): ask again for the wall time")
+    kinds: int = Field(0, description="kinds of run the sweep has (one step rate each: model "
+                       "shape, batch sizes, variant, domain, precision, threads)")
+    kinds_measured: int = Field(0, description="of those, the kinds whose rates are measured "
+                                "(while `measuring`, how far the measurement is)")
     wall_seconds: float | None = Field(description="the sweep alone on an idle cluster")
     cpu_hours: float | None
     queued_ahead: int = Field(description="runs of other sweeps queued or running now")
