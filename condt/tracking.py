@@ -29,11 +29,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+from condt import mlflow_names as names
 from condt.paths import condt_home
 
 log = logging.getLogger(__name__)
 EXPERIMENT = "condt"
-RUN_KEY_TAG = "condt.run_key"  # a controller's unique key for a trial, shared by all its attempts
+RUN_KEY_TAG = names.RUN_KEY  # a controller's unique key for a trial, shared by all its attempts
 
 
 def tracking_uri() -> str:
@@ -116,6 +117,25 @@ def find_run(mlflow, key: str) -> str | None:
     return runs[0].info.run_id if runs else None
 
 
+# -- what the controller writes itself (the trial writes the rest, through `MLflowRun`) -----------
+def ensure_store() -> str:
+    """Create the MLflow store and the experiment once, before any trial starts: a fresh SQLite
+    store migrated by two trials at the same moment fails ('duplicate column')."""
+    return experiment_id(client())
+
+
+def mark_killed(run_id: str) -> None:
+    """A run whose worker was killed by force: KILLED in MLflow, as the worker would have set."""
+    c = client()
+    if c.get_run(run_id).info.status == "RUNNING":
+        c.set_terminated(run_id, "KILLED")
+
+
+def tag_stopped(run_id: str, reason: str) -> None:
+    """An early-stopped run: why, on its MLflow run (whose status the worker set to KILLED)."""
+    client().set_tag(run_id, names.STOPPED_EARLY, reason[:5000])
+
+
 def _patiently(fn, what: str, wait_s: float | None = None):
     """`fn()`, tried again (5 s, doubling up to 60 s) until it works or `wait_s` have passed."""
     deadline = time.monotonic() + (mlflow_wait_s() if wait_s is None else wait_s)
@@ -163,10 +183,10 @@ class MLflowRun:
             run_id = find_run(self.client, key)
         if run_id is None:
             exp = experiment_id(self.client, experiment)
-            all_tags = {"variant": config.variant, "dataset": config.dataset, "seed": str(config.seed),
-                        "fidelity": config.fidelity,
-                        "dataset_source": dataset_summary.get("source", "unknown"),
-                        "git_sha": git_sha(), "mlflow.runName": run_name or
+            all_tags = {names.VARIANT: config.variant, names.DATASET: config.dataset,
+                        names.SEED: str(config.seed), names.FIDELITY: config.fidelity,
+                        names.DATASET_SOURCE: dataset_summary.get("source", "unknown"),
+                        names.GIT_SHA: git_sha(), "mlflow.runName": run_name or
                         f"{config.variant}-{config.dataset}-s{config.seed}", **(tags or {})}
             if key is not None:
                 all_tags[RUN_KEY_TAG] = key
@@ -254,7 +274,7 @@ class MLflowRun:
         another machine may differ, e.g. without a compiler for the CPU kernels)."""
         from mlflow.entities import RunTag
 
-        self._pending_tags.extend(RunTag(f"runtime.{k}", str(v).lower() if isinstance(v, bool)
+        self._pending_tags.extend(RunTag(f"{names.RUNTIME_PREFIX}{k}", str(v).lower() if isinstance(v, bool)
                                          else str(v)) for k, v in facts.items())
         self.flush()
 
@@ -281,9 +301,7 @@ class MLflowRun:
         """Time metrics and artifacts; marks the run FINISHED. Waits for an unreachable MLflow
         (up to ``CONDT_MLFLOW_WAIT_S``) rather than lose what the trial kept."""
         final = result.steps
-        self.log_metrics(final, {"time/train_seconds": result.train_seconds,
-                                 "time/eval_seconds": result.eval_seconds,
-                                 "time/total_seconds": result.total_seconds})
+        self.log_metrics(final, result.time_metrics())
         self._flush_patiently()
         _patiently(lambda: self._write_results(result), "writing the results")
 
@@ -308,7 +326,7 @@ class MLflowRun:
     def fail(self, message: str) -> None:
         from mlflow.entities import RunTag
 
-        self._pending_tags.append(RunTag("error", message[:5000]))
+        self._pending_tags.append(RunTag(names.ERROR, message[:5000]))
         self._end("FAILED")
 
     def _end(self, status: str) -> None:

@@ -22,6 +22,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from condt import mlflow_names as names
 from condt.buckets import bucket_midpoints
 from condt.config import RunConfig, TrainConfig, is_contrastive, uses_rotation
 from condt.data.catalog import get_spec, normalized_score
@@ -79,6 +80,11 @@ class TrainResult:
             "checkpoint": str(self.checkpoint) if self.checkpoint else None,
             **{k: v for k, v in self.last_metrics.items()},
         }
+
+    def time_metrics(self) -> dict[str, float]:
+        """The ``time/*`` metrics of the finished run (logged once, at its final step)."""
+        return {names.TIME_TRAIN: self.train_seconds, names.TIME_EVAL: self.eval_seconds,
+                names.TIME_TOTAL: self.total_seconds}
 
 
 def learning_rates(tc: TrainConfig, step: int) -> tuple[float, float]:

@@ -1,5 +1,6 @@
 """What the service reads back from MLflow: metric histories for the curves, and a trial's
-record when its worker is gone.
+record when its worker is gone. It only reads: what the controller writes (the store at start, a
+killed or early-stopped run's status and reason) is `condt.tracking`'s.
 
 The trial writes MLflow (`condt.tracking`) and hands the controller its numbers directly; MLflow
 is read here only for the dashboard's curves (histories of finished runs never change, so they are
@@ -18,17 +19,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from condt import mlflow_names as names
 from condt import tracking
+from condt.records import TrialOutcome
 from service.jsonsafe import clean
-from worker.trial import TrialOutcome
 
 # the controller downloads a small JSON artifact per recovered run: no progress bars for that
 os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
-
-EVAL_RETURN = "eval/return_mean"
-EVAL_NORMALIZED = "eval/normalized_mean"
-TOTAL_SECONDS = "time/total_seconds"
-
 
 def client():
     return tracking.client()
@@ -66,30 +63,14 @@ def read_record(run_id: str) -> Recorded:
     metrics = clean(dict(run.data.metrics))
     outcome = None
     if run.info.status == "FINISHED":
-        outcome = TrialOutcome(
-            eval_history=[p["value"] for p in _history(c, run_id, EVAL_RETURN)],
-            normalized_history=[p["value"] for p in _history(c, run_id, EVAL_NORMALIZED)],
-            total_seconds=metrics.get(TOTAL_SECONDS), embeddings=_artifact_json(c, run_id, "embeddings.json"),
-            dataset_source=run.data.tags.get("dataset_source"))
-    return Recorded(run.info.status, run.data.tags.get("error"), metrics, outcome)
-
-
-def ensure_store() -> str:
-    """Create the MLflow store and the 'condt' experiment once, here, before any worker starts:
-    a fresh SQLite store migrated by two trials at the same moment fails ('duplicate column')."""
-    return tracking.experiment_id(client())
-
-
-def mark_killed(run_id: str) -> None:
-    """A run whose worker was killed by force: KILLED in MLflow, as the worker would have set."""
-    c = client()
-    if c.get_run(run_id).info.status == "RUNNING":
-        c.set_terminated(run_id, "KILLED")
-
-
-def tag_stopped(run_id: str, reason: str) -> None:
-    """An early-stopped run: why, on its MLflow run (whose status the worker set to KILLED)."""
-    client().set_tag(run_id, "condt.stopped_early", reason[:5000])
+        evals: dict[int, dict[str, Any]] = {}  # step -> the evaluation's metrics
+        for name in (names.EVAL_RETURN, names.EVAL_NORMALIZED):
+            for point in _history(c, run_id, name):
+                evals.setdefault(point["step"], {})[name] = point["value"]
+        outcome = TrialOutcome.from_evals(
+            [evals[step] for step in sorted(evals)], metrics.get(names.TIME_TOTAL),
+            _artifact_json(c, run_id, names.EMBEDDINGS_ARTIFACT), run.data.tags.get(names.DATASET_SOURCE))
+    return Recorded(run.info.status, run.data.tags.get(names.ERROR), metrics, outcome)
 
 
 def experiment_id(run_id: str) -> str:

@@ -41,7 +41,8 @@ from sqlalchemy.orm import Session, object_session
 from sqlalchemy.orm.exc import StaleDataError
 
 from condt.paths import condt_home
-from condt.tracking import find_run, tracking_uri
+from condt.records import TrialSpec, TrialState
+from condt.tracking import ensure_store, find_run, mark_killed, tag_stopped, tracking_uri
 from service import mlflow_reader
 from service.core.config import Settings
 from service.db import Database
@@ -57,7 +58,6 @@ from service.transitions import (
     worker_gone,
 )
 from worker.ray_backend import EmbeddedRayFailed, EmbeddedRayTimeout, RayBackend, TrialHandle, WorkerLost
-from worker.trial import TrialSpec, TrialState
 
 log = logging.getLogger("condt.service.scheduler")
 After = list[Callable[[], None]]
@@ -166,7 +166,7 @@ class Scheduler:
                 self._stop.wait(5.0)
         while not self._stop.is_set():
             try:
-                mlflow_reader.ensure_store()
+                ensure_store()
                 break
             except Exception as exc:
                 self.state = "error"
@@ -407,7 +407,7 @@ class Scheduler:
                 self.backend.kill(handle)
                 tracked.killed_at = now
                 if run.status == "cancelled" and run.mlflow_run_id:
-                    after.append(lambda rid=run.mlflow_run_id: mlflow_reader.mark_killed(rid))
+                    after.append(lambda rid=run.mlflow_run_id: mark_killed(rid))
         try:
             state = self.backend.poll(handle)
         except WorkerLost:
@@ -424,7 +424,7 @@ class Scheduler:
 
     def _tag_stopped(self, mlflow_run_id: str, reason: str) -> None:
         try:
-            mlflow_reader.tag_stopped(mlflow_run_id, reason)
+            tag_stopped(mlflow_run_id, reason)
         except Exception as exc:  # MLflow away: the reason is in the database all the same
             log.warning("could not tag MLflow run %s as stopped early: %s", mlflow_run_id, exc)
 

@@ -15,9 +15,9 @@ from __future__ import annotations
 from typing import Any, Literal
 
 from condt.config import RunConfig
+from condt.records import TrialOutcome, TrialState
 from service.jsonsafe import clean
 from service.models import Run, utcnow
-from worker.trial import TrialOutcome, TrialState
 
 Verdict = Literal["done", "running"]
 

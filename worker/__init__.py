@@ -2,9 +2,6 @@
 
 `worker.trial` runs one trial (one `RunConfig`) in a background thread and reports its state;
 `worker.ray_backend` wraps it in a detached, named Ray actor and gives the controller four verbs:
-submit, attach, poll and stop. Nothing here imports the service or the database.
+submit, attach, poll and stop. Nothing here imports the service or the database. The records a
+trial is described by (`TrialSpec`, `TrialState`, `TrialOutcome`) are `condt.records`'.
 """
-
-from worker.trial import TrialSpec, TrialState
-
-__all__ = ["TrialSpec", "TrialState"]

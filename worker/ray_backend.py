@@ -25,7 +25,8 @@ import threading
 from dataclasses import dataclass
 from typing import Any
 
-from worker.trial import TrialRunner, TrialSpec, TrialState
+from condt.records import TrialSpec, TrialState
+from worker.trial import TrialRunner
 
 NAMESPACE = "condt"
 log = logging.getLogger(__name__)

@@ -15,6 +15,9 @@ then `condt.experiment.run`, with
   ``train.log_every`` steps; the core writes a checkpoint and raises `TrainingCancelled`). The
   latest metrics come from the hooks, and a finished trial's numbers (`TrialOutcome`) from its
   result: the controller needs no MLflow read for either.
+
+The records it fills (`TrialSpec`, `TrialState`, `TrialOutcome`) live in `condt.records`, which the
+controller imports without this implementation.
 """
 
 from __future__ import annotations
@@ -25,71 +28,10 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-from condt.config import RunConfig
-
-Phase = Literal["starting", "preparing", "running", "succeeded", "failed", "cancelled"]
-TERMINAL_PHASES: frozenset[str] = frozenset({"succeeded", "failed", "cancelled"})
-
-
-@dataclass(frozen=True)
-class TrialSpec:
-    """Everything a worker needs to run (or resume) one trial. Plain data, sent over Ray."""
-
-    key: str  # unique per trial across controllers: "<controller instance>/<run id>"
-    config: RunConfig  # resolved by the controller at submission
-    checkpoint_dir: str
-    mlflow_run_id: str | None = None  # known after the first attempt created the run
-    num_cpus: int = 1  # torch threads; the Ray actor reserves as many CPUs
-    env: dict[str, str] = field(default_factory=dict)  # CONDT_HOME, MLFLOW_TRACKING_URI
-    tags: dict[str, str] = field(default_factory=dict)  # extra MLflow tags (sweep and run ids)
-
-
-@dataclass
-class TrialOutcome:
-    """What a finished trial hands the controller for the results tables."""
-
-    eval_history: list[float | None]  # eval/return_mean at each evaluation, in step order
-    normalized_history: list[float | None]
-    total_seconds: float
-    embeddings: dict[str, Any] | None  # the Fig. 4 export
-    dataset_source: str | None = None
-
-    @classmethod
-    def of(cls, result, dataset_source: str | None = None) -> TrialOutcome:
-        return cls([e.get("eval/return_mean") for e in result.evals],
-                   [e.get("eval/normalized_mean") for e in result.evals], result.total_seconds,
-                   result.embeddings, dataset_source)
-
-
-@dataclass
-class TrialState:
-    """What `poll()` returns: a snapshot, safe to pickle."""
-
-    phase: Phase = "starting"
-    step: int = 0
-    total_steps: int | None = None
-    metrics: dict[str, float] = field(default_factory=dict)  # latest value of each, this attempt
-    metric_steps: dict[str, int] = field(default_factory=dict)  # the step each latest value is of
-    mlflow_run_id: str | None = None
-    dataset_source: str | None = None
-    resumed_from_step: int | None = None  # step this attempt started from (0: a fresh start)
-    checkpoint_step: int | None = None
-    torch_threads: int | None = None  # what the trial's process really uses
-    runtime: dict[str, Any] | None = None  # `condt.train.Trainer.runtime`: CPU kernels, B_C
-    outcome: TrialOutcome | None = None  # once succeeded
-    error: str | None = None
-    traceback: str | None = None
-    pid: int = field(default_factory=os.getpid)
-    started_at: float = field(default_factory=time.time)
-    finished_at: float | None = None
-
-    @property
-    def done(self) -> bool:
-        return self.phase in TERMINAL_PHASES
+from condt.records import TrialOutcome, TrialSpec, TrialState
 
 
 class TrialRunner:
@@ -167,10 +109,9 @@ class TrialRunner:
                 if self._state.resumed_from_step is None:  # resumed from a final checkpoint
                     self._state.resumed_from_step = result.steps
                 self._state.step = self._state.total_steps = result.steps
-                self._state.metrics.update({"time/train_seconds": result.train_seconds,
-                                            "time/eval_seconds": result.eval_seconds,
-                                            "time/total_seconds": result.total_seconds})
-                self._state.outcome = TrialOutcome.of(result, prepared.dataset.source)
+                self._state.metrics.update(result.time_metrics())
+                self._state.outcome = TrialOutcome.from_evals(result.evals, result.total_seconds,
+                                                              result.embeddings, prepared.dataset.source)
                 self._state.phase = "succeeded"
         except TrainingCancelled:
             self._update(phase="cancelled")

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 
 from condt.config import RunConfig
+from condt.records import TrialOutcome, TrialState
 from service.models import Run
 from service.transitions import needs, on_report, resources_problem, succeed, worker_gone
-from worker.trial import TrialOutcome, TrialState
 
 WORKER = {"actor": "condt-x-run1-a1", "attempt": 1, "pid": 1, "node": "n", "torch_threads": 1,
           "runtime": None}

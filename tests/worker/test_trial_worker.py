@@ -10,9 +10,10 @@ import pytest
 from service_testing import LONG, TINY, assert_no_duplicate_points, mlflow_client, wait_for
 
 from condt.config import RunConfig
+from condt.records import TrialSpec
 from condt.tracking import find_run
 from worker.ray_backend import RayBackend, WorkerLost
-from worker.trial import TrialRunner, TrialSpec
+from worker.trial import TrialRunner
 
 
 def _spec(tmp_path, key: str, variant: str = "dt", dataset: str = "hopper-medium",

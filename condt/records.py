@@ -1,0 +1,186 @@
+"""The records that cross layers, in one home: plain dataclasses, no Ray, torch or web at import.
+
+* A trial between the controller and its worker: `TrialSpec` (what to run), `TrialState` (what
+  `poll()` answers) and `TrialOutcome` (what a finished trial hands back for the results tables).
+  The worker (`worker.trial`) fills them; the service's scheduler and transitions read them.
+* A finished run as the results tables read it: `RunRecord`, with its `Budget`. The service
+  builds them once from its database rows (`service.results.run_record`); `condt.tables` reads
+  them typed. A budget is text only at the edges: `Budget.key()` / `Budget.parse()` for the API's
+  query parameters and JSON, and the exports.
+
+The names of the MLflow metrics and tags these records are read from are `condt.mlflow_names`.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from condt import mlflow_names as names
+from condt.config import RunConfig
+
+# -- budgets ------------------------------------------------------------------------------------
+UNKNOWN_BUDGET = "unknown"  # the key of a run stored without a resolved config (no budget to tell)
+
+
+def _key_parts(key: str, n: int, form: str) -> list[str]:
+    parts = key.split("/")
+    if len(parts) != n or not parts[0] or not all(p.isdigit() for p in parts[1:]):
+        raise ValueError(f"budget '{key}' is not of the form {form} (e.g. "
+                         f"{'paper/100000/0/10' if n == 4 else 'paper/100000/10'})")
+    return parts
+
+
+@dataclass(frozen=True)
+class MainBudget:
+    """A budget without its pre-training part: what makes two cells comparable (the baselines
+    never pre-train) and what a results page's budget control picks."""
+
+    fidelity: str
+    steps: int
+    eval_episodes: int
+
+    def key(self) -> str:
+        """``fidelity/main steps/episodes``, the form of the API's ``budget`` parameter."""
+        return f"{self.fidelity}/{self.steps}/{self.eval_episodes}"
+
+    @classmethod
+    def parse(cls, key: str) -> MainBudget:
+        fidelity, steps, episodes = _key_parts(key, 3, "fidelity/steps/episodes")
+        return cls(fidelity, int(steps), int(episodes))
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.steps, self.eval_episodes
+
+    def label(self) -> str:
+        return f"{self.steps:,} main steps, {self.eval_episodes} eval episodes ({self.fidelity})"
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much training a run's number cost: the fidelity preset, main steps, pre-training
+    steps and evaluation episodes."""
+
+    fidelity: str
+    steps: int
+    pretrain_steps: int = 0
+    eval_episodes: int = 0
+
+    @classmethod
+    def of(cls, config: RunConfig) -> Budget:
+        """A resolved config's budget."""
+        return cls(config.fidelity, int(config.train.steps), int(config.train.pretrain_steps or 0),
+                   int(config.eval.episodes))
+
+    @property
+    def main(self) -> MainBudget:
+        return MainBudget(self.fidelity, self.steps, self.eval_episodes)
+
+    @property
+    def total_steps(self) -> int:
+        return self.steps + self.pretrain_steps
+
+    @property
+    def size(self) -> tuple[int, int, int]:
+        """What "larger" means between budgets: total steps, then episodes, then pre-training."""
+        return self.total_steps, self.eval_episodes, self.pretrain_steps
+
+    def key(self) -> str:
+        """``fidelity/main steps/pre-training steps/episodes``, as the API's JSON shows it."""
+        return f"{self.fidelity}/{self.steps}/{self.pretrain_steps}/{self.eval_episodes}"
+
+    @classmethod
+    def parse(cls, key: str) -> Budget:
+        fidelity, steps, pretrain, episodes = _key_parts(key, 4, "fidelity/steps/pretrain/episodes")
+        return cls(fidelity, int(steps), int(pretrain), int(episodes))
+
+
+# -- a finished run, as the tables read it --------------------------------------------------------
+@dataclass(frozen=True)
+class RunRecord:
+    """One training seed's run: its evaluations, budget and provenance. ``budget`` is None for a
+    run whose config was stored unresolved (its budget is unknown)."""
+
+    dataset: str
+    variant: str
+    seed: int
+    eval_history: Sequence[float | None] = ()  # eval/return_mean at each evaluation
+    normalized_history: Sequence[float | None] = ()  # eval/normalized_mean, when logged
+    eval_steps: Sequence[int] = ()  # the main step of each evaluation
+    budget: Budget | None = None
+    pretrain_steps: int = 0
+    total_seconds: float | None = None  # time/total_seconds: training + evaluation
+    dataset_source: str | None = None
+    domain: str | None = None  # for a dataset outside the catalog
+    target_return: float | None = None  # the g_1 the evaluations were conditioned on
+    state_r2_history: Sequence[tuple[int, float]] = ()  # probe/state_r2 as (step, value)
+    run_id: int | None = None
+
+
+# -- a trial between the controller and its worker ------------------------------------------------
+Phase = Literal["starting", "preparing", "running", "succeeded", "failed", "cancelled"]
+TERMINAL_PHASES: frozenset[str] = frozenset({"succeeded", "failed", "cancelled"})
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """Everything a worker needs to run (or resume) one trial. Plain data, sent over Ray."""
+
+    key: str  # unique per trial across controllers: "<controller instance>/<run id>"
+    config: RunConfig  # resolved by the controller at submission
+    checkpoint_dir: str
+    mlflow_run_id: str | None = None  # known after the first attempt created the run
+    num_cpus: int = 1  # torch threads; the Ray actor reserves as many CPUs
+    env: dict[str, str] = field(default_factory=dict)  # CONDT_HOME, MLFLOW_TRACKING_URI
+    tags: dict[str, str] = field(default_factory=dict)  # extra MLflow tags (sweep and run ids)
+
+
+@dataclass
+class TrialOutcome:
+    """What a finished trial hands the controller for the results tables."""
+
+    eval_history: list[float | None]  # eval/return_mean at each evaluation, in step order
+    normalized_history: list[float | None]
+    total_seconds: float
+    embeddings: dict[str, Any] | None  # the Fig. 4 export
+    dataset_source: str | None = None
+
+    @classmethod
+    def from_evals(cls, evals: Sequence[Mapping[str, Any]], total_seconds: float,
+                   embeddings: dict[str, Any] | None, dataset_source: str | None) -> TrialOutcome:
+        """The one construction: from the trial's evaluations in step order, each a mapping of
+        metric names (`condt.mlflow_names`) to values, as `condt.train.TrainResult.evals` holds
+        them and as the MLflow run's histories give them back."""
+        return cls([e.get(names.EVAL_RETURN) for e in evals], [e.get(names.EVAL_NORMALIZED) for e in evals],
+                   total_seconds, embeddings, dataset_source)
+
+
+@dataclass
+class TrialState:
+    """What `poll()` returns: a snapshot, safe to pickle."""
+
+    phase: Phase = "starting"
+    step: int = 0
+    total_steps: int | None = None
+    metrics: dict[str, float] = field(default_factory=dict)  # latest value of each, this attempt
+    metric_steps: dict[str, int] = field(default_factory=dict)  # the step each latest value is of
+    mlflow_run_id: str | None = None
+    dataset_source: str | None = None
+    resumed_from_step: int | None = None  # step this attempt started from (0: a fresh start)
+    checkpoint_step: int | None = None
+    torch_threads: int | None = None  # what the trial's process really uses
+    runtime: dict[str, Any] | None = None  # `condt.train.Trainer.runtime`: CPU kernels, B_C
+    outcome: TrialOutcome | None = None  # once succeeded
+    error: str | None = None
+    traceback: str | None = None
+    pid: int = field(default_factory=os.getpid)
+    started_at: float = field(default_factory=time.time)
+    finished_at: float | None = None
+
+    @property
+    def done(self) -> bool:
+        return self.phase in TERMINAL_PHASES
