@@ -33,6 +33,7 @@ COPY condt ./condt
 COPY service ./service
 COPY worker ./worker
 COPY dashboard ./dashboard
+COPY lab ./lab
 RUN uv pip install --system --no-cache -c requirements.lock ".[postgres,atari,adroit]"
 
 VOLUME ["/data"]

@@ -69,7 +69,7 @@ def start_server(home: Path, busy: bool, scheduler: str = "process") -> tuple[su
            "MLFLOW_DISABLE_TELEMETRY": "true"}
     env.pop("RAY_ADDRESS", None)
     env.pop("CONDT_API_TOKEN", None)
-    proc = subprocess.Popen([sys.executable, "-m", "condt.cli", "serve", "--port", str(port)], env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "lab", "serve", "--port", str(port)], env=env,
                             stdout=open(home / "server.log", "wb"), stderr=subprocess.STDOUT,
                             start_new_session=True)
     url = f"http://127.0.0.1:{port}"

@@ -102,10 +102,3 @@ def run(prepared: Prepared, *, checkpoint_dir: Path | None = None, hooks: TrainH
         tracker.finish(result)
     return result
 
-
-def run_experiment(config: RunConfig, *, progress: bool = False, track: bool = True,
-                   checkpoint_dir: Path | None = None, mlflow_run_id: str | None = None,
-                   hooks: TrainHooks | None = None) -> tuple[TrainResult, str | None]:
-    """`prepare` then `run`, for one call from a script; returns the result and the MLflow run id."""
-    prepared = prepare(config, track=track, mlflow_run_id=mlflow_run_id)
-    return run(prepared, checkpoint_dir=checkpoint_dir, hooks=hooks, progress=progress), prepared.run_id

@@ -182,14 +182,6 @@ def paper_cell(table: str, dataset: str, variant: str) -> PaperCell | None:
     return TABLES[table].get(dataset, {}).get(variant)
 
 
-def table_of(dataset: str) -> str | None:
-    """Which of Tables 1-3 reports `dataset` (``None`` if none does)."""
-    for name, rows in TABLES.items():
-        if dataset in rows:
-            return name
-    return None
-
-
 # -- the paper's claims, as data for the dashboard's verdicts -----------------------------------
 @dataclass(frozen=True)
 class Claim:

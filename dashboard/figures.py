@@ -165,13 +165,6 @@ def tsne_figure(export: Mapping[str, Any], cmin: float | None = None, cmax: floa
     return fig
 
 
-def tsne_figures(exports: Sequence[Mapping[str, Any]], seed: int | None = None) -> list[go.Figure]:
-    """Fig. 4's panels, DT beside ConDT (and any other variant run), on one colour scale."""
-    chosen = pick_tsne_exports(exports, seed)
-    lo, hi = bucket_range(chosen)
-    return [tsne_figure(e, lo, hi) for e in chosen]
-
-
 # -- a run's learning curves --------------------------------------------------------------------
 def loss_figure(metrics: Mapping[str, Points]) -> go.Figure:
     """Training losses over steps: L_DT (Eq. 1) and the contrastive term, if the run has one."""

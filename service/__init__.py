@@ -1,6 +1,6 @@
 """The experiment service: the only code that knows HTTP and the database.
 
-`service.app` is the composition root (API routers + the dashboard's router); `service.sweeps`
+`service.app` builds the API's app (`lab.app` mounts the dashboard beside it); `service.sweeps`
 (sweeps and runs) and `service.results` (tables, figures, histories) are what the dashboard and
 the REST routes read and do; `service.scheduler` drives the runs on Ray through `worker.ray_backend`.
 """

@@ -1,9 +1,10 @@
-"""The composition root of the web app: API routers, the dashboard's router, the scheduler.
+"""The service's web app: the API routers, authentication and the scheduler.
 
 `create_app()` reads the settings (`service.core.config`), opens the database, and on startup
 starts the scheduler (a child process for `condt serve`, a thread in tests), which starts or
-joins Ray; on shutdown it stops it. The dashboard
-mounts its pages with its own router and reads through `service.sweeps` and `service.results`.
+joins Ray; on shutdown it stops it. The dashboard's pages are mounted beside the API one floor
+up, by `lab.app` (the dashboard reads through `service.sweeps` and `service.results`; the
+service imports no dashboard code).
 """
 
 from __future__ import annotations
@@ -26,17 +27,6 @@ from service.scheduler_process import SchedulerProcess
 from service.sweeps import Conflict, NotFound
 
 log = logging.getLogger("condt.service")
-
-
-def _dashboard_router():
-    """The dashboard's pages, when that package provides them (`dashboard.routes.router`)."""
-    try:
-        from dashboard.routes import router
-    except ImportError as exc:
-        if exc.name and not exc.name.startswith("dashboard"):
-            raise  # the dashboard exists but one of its imports is missing: say so
-        return None
-    return router
 
 
 def create_app(*, scheduler: bool | None = None, scheduler_process: bool = False,
@@ -87,7 +77,4 @@ def create_app(*, scheduler: bool | None = None, scheduler_process: bool = False
     app.middleware("http")(auth.protect_reads)
     app.include_router(auth.router)
     app.include_router(api_router)
-    dashboard = _dashboard_router()
-    if dashboard is not None:
-        app.include_router(dashboard)
     return app

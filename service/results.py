@@ -12,8 +12,10 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session, undefer
 
+from condt import mlflow_names as names
 from condt import paper, tables
 from condt.data.catalog import DOMAINS
+from condt.records import Budget, RunRecord
 from service import mlflow_reader
 from service.jsonsafe import clean
 from service.models import TERMINAL_STATUSES, Run
@@ -60,33 +62,25 @@ def _finished_runs(session: Session, sweep_id: int | None = None) -> list[Run]:
     return list(session.scalars(query.order_by(Run.finished_at, Run.id)))
 
 
-def run_record(run: Run) -> dict[str, Any]:
-    """A run as `condt.tables` reads it, with its budget."""
+def run_record(run: Run, state_r2_history: list[tuple[int, float]] | None = None) -> RunRecord:
+    """A run as `condt.tables` reads it, with its budget: built here, once, from the row."""
     cfg = run.run_config
-    pretrain = cfg.train.pretrain_steps or 0
-    return {"dataset": run.dataset, "variant": run.variant, "seed": run.seed,
-            "eval_history": run.eval_history or [], "normalized_history": run.normalized_history or [],
-            "dataset_source": run.dataset_source, "time/total_seconds": run.total_seconds,
-            "pretrain_steps": pretrain, "run_id": run.id, "target_return": cfg.eval.target_return,
-            "eval_steps": [] if cfg.unresolved() else cfg.evaluation_steps(),
-            # a run stored unresolved (by an older version) has no budget to tell: "unknown"
-            "budget": None if cfg.unresolved() else {
-                "fidelity": cfg.fidelity, "steps": cfg.train.steps, "pretrain_steps": pretrain,
-                "eval_episodes": cfg.eval.episodes}}
+    resolved = not cfg.unresolved()  # a run stored unresolved (by an older version): budget unknown
+    return RunRecord(
+        dataset=run.dataset, variant=run.variant, seed=run.seed, eval_history=run.eval_history or [],
+        normalized_history=run.normalized_history or [],
+        eval_steps=cfg.evaluation_steps() if resolved else [],
+        budget=Budget.of(cfg) if resolved else None, pretrain_steps=cfg.train.pretrain_steps or 0,
+        total_seconds=run.total_seconds, dataset_source=run.dataset_source,
+        target_return=cfg.eval.target_return, state_r2_history=state_r2_history or [], run_id=run.id)
 
 
-def _records(session: Session, sweep_id: int | None) -> list[dict[str, Any]]:
+def _records(session: Session, sweep_id: int | None) -> list[RunRecord]:
     """The finished runs as table records, each with its state-information probe history
     (``probe/state_r2`` from MLflow, cached once a run has ended)."""
-    out = []
-    for run in _finished_runs(session, sweep_id):
-        record = run_record(run)
-        if run.mlflow_run_id:
-            record["state_r2_history"] = [
-                (p["step"], p["value"]) for p in
-                mlflow_reader.metric_history(run.mlflow_run_id, "probe/state_r2", final=True)]
-        out.append(record)
-    return out
+    return [run_record(run, [(p["step"], p["value"]) for p in mlflow_reader.metric_history(
+                run.mlflow_run_id, names.PROBE_STATE_R2, final=True)] if run.mlflow_run_id else None)
+            for run in _finished_runs(session, sweep_id)]
 
 
 def results_table(session: Session, table: str, view: str = "last", score: str = "return", *,
@@ -99,7 +93,8 @@ def results_table(session: Session, table: str, view: str = "last", score: str =
     if table not in paper.TABLE_NAMES:
         raise ValueError(f"unknown table '{table}'; tables: {', '.join(paper.TABLE_NAMES)}")
     records = _records(session, sweep_id)
-    rows = tables.aggregate_table(records, table, view, score, budget, preset)  # type: ignore[arg-type]
+    selector = tables.parse_selector(budget)
+    rows = tables.aggregate_table(records, table, view, score, selector, preset)  # type: ignore[arg-type]
     sources: dict[str, set[str]] = {}
     for row in rows:
         sources.setdefault(row["dataset"], set()).update(row.get("sources") or [])
@@ -117,13 +112,15 @@ def learning_curves(session: Session, table: str, score: str = "return", *,
     """Per dataset of the table, each variant's evaluation over main steps as mean +- SE over
     seeds, from the runs the table's cells average (`condt.tables.learning_curves`)."""
     records = [run_record(r) for r in _finished_runs(session, sweep_id)]
-    return clean(tables.learning_curves(records, table, score, budget, preset))  # type: ignore[arg-type]
+    return clean(tables.learning_curves(records, table, score, tables.parse_selector(budget),
+                                        preset))  # type: ignore[arg-type]
 
 
 def probe_curves(session: Session, table: str, *, sweep_id: int | None = None,
                  budget: str = tables.AUTO_BUDGET, preset: str = "auto") -> list[dict[str, Any]]:
     """Per dataset, each variant's state-information probe over steps, mean +- SE over seeds."""
-    return clean(tables.probe_curves(_records(session, sweep_id), table, budget, preset))
+    return clean(tables.probe_curves(_records(session, sweep_id), table, tables.parse_selector(budget),
+                                     preset))
 
 
 def _figure_runs(session: Session, dataset: str | None) -> list[Run]:
@@ -139,8 +136,8 @@ def similarity_curves(session: Session, dataset: str | None = None) -> list[dict
     out = []
     for run in _figure_runs(session, dataset):
         final = run.status in TERMINAL_STATUSES
-        positive = mlflow_reader.metric_history(run.mlflow_run_id, "similarity/positive", final=final)
-        negative = mlflow_reader.metric_history(run.mlflow_run_id, "similarity/negative", final=final)
+        positive = mlflow_reader.metric_history(run.mlflow_run_id, names.SIMILARITY_POSITIVE, final=final)
+        negative = mlflow_reader.metric_history(run.mlflow_run_id, names.SIMILARITY_NEGATIVE, final=final)
         if not positive and not negative:
             continue
         out.append({"run_id": run.id, "variant": run.variant, "dataset": run.dataset, "seed": run.seed,

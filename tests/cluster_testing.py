@@ -180,7 +180,7 @@ class Cluster:
     def start_controller(self) -> None:
         log = open(self.logs / "serve.log", "a")
         self.controller = subprocess.Popen(
-            [sys.executable, "-m", "condt.cli", "serve", "--host", "127.0.0.1", "--port", str(self.api_port)],
+            [sys.executable, "-m", "lab", "serve", "--host", "127.0.0.1", "--port", str(self.api_port)],
             env=self.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True, cwd=ROOT)
 
         def up() -> bool:

@@ -133,7 +133,7 @@ def live_client(db_path: Path | str, *, scheduler: bool = True, **env: str):
     `scheduler`, the scheduler thread runs on Ray."""
     from fastapi.testclient import TestClient
 
-    from service.app import create_app
+    from lab.app import create_app
 
     url = db_path if isinstance(db_path, str) and "://" in db_path else f"sqlite:///{db_path}"
     values = {"CONDT_DATABASE_URL": url, "CONDT_POLL_INTERVAL_S": "0.2",

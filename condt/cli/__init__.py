@@ -1,10 +1,10 @@
-"""The `condt` command: train, data, presets, serve, demo, sweep.
+"""The core's commands: train, presets, data, sweep.
 
-Composition root of the command line: it wires the core's entry points to argparse and imports
-the heavy modules lazily so `condt --help` is instant. `condt data ...` lives in `condt.cli.data`,
-`condt demo` in `condt.cli.demo`, `condt sweep ...` (a client of the REST API, through
-`condt.cli.http`) in `condt.cli.sweep`. This package is the only
-part of `condt` that imports `service`, and only inside the command functions.
+It wires the core's entry points to argparse and imports the heavy modules lazily so
+`condt --help` is instant. `condt data ...` lives in `condt.cli.data`, `condt sweep ...` (a
+client of the REST API over HTTP, through `condt.cli.http`) in `condt.cli.sweep`. The commands
+that start the service, `serve` and `demo`, are the top floor's (`lab.cli`), which the `condt`
+console script runs: this package imports no service, worker or dashboard code.
 """
 
 from __future__ import annotations
@@ -104,13 +104,7 @@ def cmd_presets(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_serve(args: argparse.Namespace) -> int:
-    from service.server import serve
-
-    return serve(args.host, args.port, insecure=args.insecure)
-
-
-def _command(module: str, name: str) -> Callable[[argparse.Namespace], int]:
+def lazy_command(module: str, name: str) -> Callable[[argparse.Namespace], int]:
     """A command's ``func`` that imports its module only when the command runs."""
 
     def run(args: argparse.Namespace) -> int:
@@ -119,7 +113,9 @@ def _command(module: str, name: str) -> Callable[[argparse.Namespace], int]:
     return run
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(*extensions: Callable[[Any], None]) -> argparse.ArgumentParser:
+    """The parser of the core's commands; each of `extensions` adds its own to the subparsers
+    (the top floor adds `serve` and `demo`: `lab.cli`)."""
     from condt.config import FIDELITIES, VARIANTS
 
     parser = argparse.ArgumentParser(prog="condt", description="Contrastive Decision Transformers lab")
@@ -148,28 +144,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fidelity", default="paper", choices=FIDELITIES)
     p.set_defaults(func=cmd_presets)
 
-    p = sub.add_parser("serve", help="the API, the dashboard and the scheduler in one process "
-                       "(an embedded Ray unless RAY_ADDRESS is set)")
-    p.add_argument("--host", default="127.0.0.1",
-                   help="bind address (default %(default)s; any other needs CONDT_API_TOKEN or --insecure)")
-    p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--insecure", action="store_true",
-                   help="serve a non-loopback address without CONDT_API_TOKEN (an open API)")
-    p.set_defaults(func=cmd_serve)
-
-    p = sub.add_parser("demo", help="the README's demo: the service and a sweep of the five variants")
-    p.add_argument("--steps", type=int, default=300, help="main-phase steps per run")
-    p.add_argument("--seeds", type=int, default=2, help="training seeds per variant")
-    p.add_argument("--transitions", type=int, default=20_000)
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
-    p.set_defaults(func=_command("condt.cli.demo", "cmd_demo"))
-
     from condt.cli.data import add_data_commands
     from condt.cli.sweep import add_sweep_commands
 
     add_data_commands(sub)
     add_sweep_commands(sub)
+    for extend in extensions:
+        extend(sub)
     return parser
 
 

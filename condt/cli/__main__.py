@@ -1,4 +1,5 @@
-"""``python -m condt.cli ...``: the same as the `condt` command."""
+"""``python -m condt.cli ...``: the core's commands (train, presets, data, sweep); the `condt`
+command adds `serve` and `demo` to them (``python -m lab``)."""
 
 import sys
 

@@ -253,16 +253,6 @@ def _write_extra_metadata(data_path: Path, extra: dict[str, Any]) -> None:
     f.write_text(json.dumps(meta))
 
 
-def delete_dataset(dataset_id: str) -> None:
-    path = dataset_path(dataset_id)
-    if path.exists():
-        trash = datasets_dir() / ".staging" / f"del-{uuid.uuid4().hex}"
-        trash.parent.mkdir(parents=True, exist_ok=True)
-        path.rename(trash)
-        shutil.rmtree(trash, ignore_errors=True)
-    invalidate_cache(dataset_id)
-
-
 # -- reading -----------------------------------------------------------------------------------
 _CACHE: dict[str, tuple[tuple[float, int], OfflineDataset]] = {}
 

@@ -40,10 +40,12 @@ def _client():
 
 
 def test_a_trial_is_one_finished_mlflow_run_with_the_named_metrics(stored_hopper):
-    from condt.experiment import run_experiment
+    from condt import experiment
 
     cfg = RunConfig(variant="condt", dataset="hopper-medium", seed=3).with_overrides(QUICK)
-    result, run_id = run_experiment(cfg)
+    prepared = experiment.prepare(cfg)
+    experiment.run(prepared)
+    run_id = prepared.run_id
     run = _client().get_run(run_id)
     assert run.info.status == "FINISHED"
     tags = run.data.tags
@@ -77,7 +79,7 @@ def test_a_trial_is_one_finished_mlflow_run_with_the_named_metrics(stored_hopper
 
 
 def test_a_cancelled_trial_resumes_into_the_same_run_without_duplicate_points(stored_hopper, tmp_path):
-    from condt.experiment import run_experiment
+    from condt import experiment
     from condt.train import TrainHooks, TrainingCancelled
 
     cfg = RunConfig(variant="dt", dataset="hopper-medium", seed=1).with_overrides(
@@ -89,11 +91,13 @@ def test_a_cancelled_trial_resumes_into_the_same_run_without_duplicate_points(st
         return calls["n"] >= 2
 
     with pytest.raises(TrainingCancelled):
-        run_experiment(cfg, checkpoint_dir=tmp_path, hooks=TrainHooks(should_stop=stop_after_two_checks))
+        experiment.run(experiment.prepare(cfg), checkpoint_dir=tmp_path,
+                       hooks=TrainHooks(should_stop=stop_after_two_checks))
     run = _client().search_runs([_client().get_experiment_by_name("condt").experiment_id],
                                 "tags.seed = '1' and tags.variant = 'dt'")[0]
     assert run.info.status == "KILLED"
-    result, run_id = run_experiment(cfg, checkpoint_dir=tmp_path, mlflow_run_id=run.info.run_id)
+    prepared = experiment.prepare(cfg, mlflow_run_id=run.info.run_id)
+    result, run_id = experiment.run(prepared, checkpoint_dir=tmp_path), prepared.run_id
     assert run_id == run.info.run_id and result.steps == 30
     steps = [m.step for m in _client().get_metric_history(run_id, "loss/dt")]
     assert steps == sorted(set(steps)) == [5, 10, 15, 20, 25, 30]

@@ -12,6 +12,8 @@ from condt import paper
 from condt.config import VARIANTS
 from condt.data.catalog import DATASETS
 from condt.presets import PAPER_TARGETS
+from condt.records import RunRecord
+from condt.tables.cells import belongs_to
 
 PAPER_TEXT = Path(__file__).resolve().parents[3] / "shared" / "paper" / "condt-paper.txt"
 CELL = re.compile(r"([\d.]+)±([\d.]+)")
@@ -120,4 +122,6 @@ def test_target_returns_agree_with_the_presets():
 def test_unknown_table_is_a_clear_error():
     with pytest.raises(KeyError, match="tables: gym, atari, adroit, overhead"):
         paper.table_datasets("mujoco")
-    assert paper.table_of("pen") == "adroit" and paper.table_of("nope") is None
+    # which table a run's dataset belongs to, as the tables decide it
+    assert [t for t in paper.RESULT_TABLES if belongs_to(RunRecord("pen", "dt", 0), t)] == ["adroit"]
+    assert not any(belongs_to(RunRecord("nope", "dt", 0), t) for t in paper.RESULT_TABLES)

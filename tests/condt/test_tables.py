@@ -11,10 +11,11 @@ from scipy import stats
 from condt import paper
 from condt import tables as A
 from condt.data.catalog import normalized_score
+from condt.records import Budget, MainBudget, RunRecord
 
 
 def run(dataset, variant, seed, history, **extra):
-    return {"dataset": dataset, "variant": variant, "seed": seed, "eval_history": history, **extra}
+    return RunRecord(dataset, variant, seed, history, **extra)
 
 
 # -- aggregation --------------------------------------------------------------------------------
@@ -96,9 +97,9 @@ def test_aggregate_table_normalized_scores():
 
 
 def test_overhead_table_minutes_and_gain():
-    runs = [run("hopper-medium", "dt", 0, [], **{"time/total_seconds": 600.0}),
-            run("hopper-medium", "dt", 1, [], **{"time/total_seconds": 1200.0}),
-            run("hopper-medium", "condt", 0, [], total_seconds=1800.0, **{"train.pretrain_steps": 100}),
+    runs = [run("hopper-medium", "dt", 0, [], total_seconds=600.0),
+            run("hopper-medium", "dt", 1, [], total_seconds=1200.0),
+            run("hopper-medium", "condt", 0, [], total_seconds=1800.0, pretrain_steps=100),
             run("hopper-medium", "condt", 1, [], total_seconds=1800.0, pretrain_steps=0)]
     rows = {(r["dataset"], r["variant"]): r for r in A.aggregate_table(runs, "overhead")}
     assert len(rows) == 16 * 5
@@ -143,7 +144,21 @@ def test_average_gains_mean_of_relative_gains():
 
 # -- budgets ------------------------------------------------------------------------------------
 def _b(steps, episodes=10, pretrain=0, fidelity="paper"):
-    return {"fidelity": fidelity, "steps": steps, "pretrain_steps": pretrain, "eval_episodes": episodes}
+    return Budget(fidelity, steps, pretrain, episodes)
+
+
+def test_a_budget_is_text_only_at_the_edges():
+    budget = Budget("reference", 3000, 200, 10)
+    assert budget.key() == "reference/3000/200/10" and Budget.parse(budget.key()) == budget
+    assert budget.main == MainBudget.parse("reference/3000/10") and budget.main.key() == "reference/3000/10"
+    assert budget.total_steps == 3200 and budget.size == (3200, 10, 200)
+    assert A.parse_selector("auto") == "auto" and A.parse_selector("unknown") == "unknown"
+    assert A.parse_selector("paper/300/10") == MainBudget("paper", 300, 10)
+    for bad in ("paper/300", "paper/x/10", "/300/10"):
+        with pytest.raises(ValueError, match="not of the form fidelity/steps/episodes"):
+            A.parse_selector(bad)
+    with pytest.raises(ValueError, match="parse_selector"):  # text past the edge is a mistake
+        A.aggregate_table([run("hopper-medium", "dt", 0, [1.0], budget=budget)], "gym", budget="paper/300/10")
 
 
 def test_a_cell_never_averages_two_budgets_and_auto_takes_the_largest_with_two_seeds():
@@ -156,7 +171,7 @@ def test_a_cell_never_averages_two_budgets_and_auto_takes_the_largest_with_two_s
     assert cell["budget"]["fraction"] == pytest.approx(0.3) and cell["budget"]["short"]
     assert "30,000 steps, 10 eval episodes (30 % of the paper's 100,000 steps)" == cell["budget"]["label"]
     assert [(o["budget"]["steps"], o["n"]) for o in cell["other_budgets"]] == [(90_000, 1), (300, 3)]
-    picked = next(r for r in A.aggregate_table(runs, "gym", budget="paper/300/10")
+    picked = next(r for r in A.aggregate_table(runs, "gym", budget=MainBudget.parse("paper/300/10"))
                   if r["dataset"] == "hopper-medium" and r["variant"] == "dt")
     assert picked["n"] == 3 and picked["mean"] == 101.0
     assert [b["key"] for b in A.table_budgets(runs, "gym")] == ["paper/90000/10", "paper/30000/10",

@@ -12,6 +12,7 @@ import numpy as np
 from condt import probes, tables
 from condt.config import VARIANTS
 from condt.data.catalog import DATASETS
+from condt.records import Budget, RunRecord
 
 ISO = "2025-12-12T06:00:00"
 
@@ -131,16 +132,26 @@ class FakeQueries:
         return self._run_row(self.runs[run_id])
 
     # -- tables and figures ----------------------------------------------------------------
+    def _records(self) -> list[RunRecord]:
+        """The finished runs as `service.results.run_record` makes them (probe history included)."""
+        return [RunRecord(r["dataset"], r["variant"], r["seed"], eval_history=r["eval_history"],
+                          eval_steps=r["eval_steps"], budget=Budget(**r["budget"]),
+                          total_seconds=r["time/total_seconds"], dataset_source=r["dataset_source"],
+                          state_r2_history=[(p["step"], p["value"]) for p in
+                                            self.metrics.get(r["id"], {}).get("probe/state_r2", [])],
+                          run_id=r["id"])
+                for r in self.runs.values() if r["status"] == "succeeded"]
+
     def results_table(self, session, table, view="last", score="return", budget="auto", preset="auto"):
-        records = [r for r in self.runs.values() if r["status"] == "succeeded"]
-        rows = tables.aggregate_table(records, table, view, score, budget, preset)
+        records = self._records()
+        rows = tables.aggregate_table(records, table, view, score, tables.parse_selector(budget), preset)
         from condt import paper
 
         sources: dict[str, list[str]] = {}
         for r in records:
-            sources.setdefault(r["dataset"], [])
-            if r["dataset_source"] not in sources[r["dataset"]]:
-                sources[r["dataset"]].append(r["dataset_source"])
+            sources.setdefault(r.dataset, [])
+            if r.dataset_source not in sources[r.dataset]:
+                sources[r.dataset].append(r.dataset_source)
         return {"table": table, "title": paper.TABLE_TITLES[table], "view": view, "score": score,
                 "rows": rows, "budget": budget, "budgets": tables.table_budgets(records, table),
                 "verdicts": tables.verdicts(rows) if table != "overhead" else [], "sources": sources,
@@ -152,14 +163,10 @@ class FakeQueries:
 
     def learning_curves(self, session, table, score="return", *, sweep_id=None, budget="auto",
                         preset="auto"):
-        records = [r for r in self.runs.values() if r["status"] == "succeeded"]
-        return tables.learning_curves(records, table, score, budget, preset)
+        return tables.learning_curves(self._records(), table, score, tables.parse_selector(budget), preset)
 
     def probe_curves(self, session, table, *, sweep_id=None, budget="auto", preset="auto"):
-        records = [{**r, "state_r2_history": [(p["step"], p["value"]) for p in
-                                              self.metrics.get(r["id"], {}).get("probe/state_r2", [])]}
-                   for r in self.runs.values() if r["status"] == "succeeded"]
-        return tables.probe_curves(records, table, budget, preset)
+        return tables.probe_curves(self._records(), table, tables.parse_selector(budget), preset)
 
     def similarity_curves(self, session, dataset=None):
         out = []

@@ -40,7 +40,9 @@ def test_rcrl_and_sim_rcrl_runs_of_condt_are_separate_series():
 
 def test_tsne_panels_put_dt_first_on_one_colour_scale(fake):
     exports = fake.tsne_exports(None, "hopper-medium")
-    figs = figures.tsne_figures(exports)
+    picked = figures.pick_tsne_exports(exports)  # as the Fig. 4 page picks and draws them
+    lo, hi = figures.bucket_range(picked)
+    figs = [figures.tsne_figure(e, lo, hi) for e in picked]
     assert [f.data[0].hovertemplate for f in figs]  # one scatter per panel
     titles = [f.layout.title.text for f in figs]
     assert titles[0].startswith("DT on hopper-medium, seed 0") and titles[1].startswith("ConDT")

@@ -1,4 +1,4 @@
-"""The pages as `service/app.py` serves them: the real app (scheduler off), its real SQLite
+"""The pages as `lab/app.py` serves them: the real app (scheduler off), its real SQLite
 database and query functions, a sweep submitted through the real API."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from fastapi.testclient import TestClient
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory, condt_home):
-    from service.app import create_app
+    from lab.app import create_app
     from service.core.config import get_settings
 
     db = tmp_path_factory.mktemp("dashboard_db") / "service.db"

@@ -60,7 +60,7 @@ def live_service(tmp_path_factory):
     _prepare_home(home)
     port = _free_port()
     log = open(home / "serve.log", "w")
-    proc = subprocess.Popen([sys.executable, "-m", "condt.cli", "serve", "--host", "127.0.0.1",
+    proc = subprocess.Popen([sys.executable, "-m", "lab", "serve", "--host", "127.0.0.1",
                              "--port", str(port)], env=_env(home), stdout=log, stderr=subprocess.STDOUT,
                             start_new_session=True, cwd=Path(__file__).resolve().parents[2])
     base = f"http://127.0.0.1:{port}"

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def _serve(*args: str, **env: str) -> subprocess.CompletedProcess:
     clean = {k: v for k, v in os.environ.items() if not k.startswith("CONDT_API_TOKEN")}
-    return subprocess.run([sys.executable, "-m", "condt.cli", "serve", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "lab", "serve", *args], capture_output=True,
                           text=True, timeout=60, cwd=ROOT, env={**clean, **env})
 
 

@@ -18,6 +18,7 @@ from service_testing import TINY, live_client
 
 from condt import paper, tables
 from condt.config import VARIANT_LABELS, RunConfig, flatten
+from condt.records import Budget, RunRecord
 from condt.tracking import git_sha
 from service import exports
 from service.jsonsafe import clean
@@ -29,34 +30,31 @@ NUMBERS = ("mean", "se", "p_vs_dt", "paper_mean", "paper_se", "gain_pct", "paper
 
 
 # -- results_table-shaped input from synthetic records --------------------------------------------
-def _budget(steps: int, pretrain: int = 0, episodes: int = 2) -> dict:
-    return {"fidelity": "reference", "steps": steps, "pretrain_steps": pretrain, "eval_episodes": episodes}
+def _budget(steps: int, pretrain: int = 0, episodes: int = 2) -> Budget:
+    return Budget("reference", steps, pretrain, episodes)
 
 
-def _records() -> list[dict]:
+def _records() -> list[RunRecord]:
     rng = np.random.default_rng(7)
     out = []
     for variant, base, pretrain in (("dt", 1500.0, 0), ("condt", 1650.0, 200), ("dt_prod", 1480.0, 0)):
         for seed in range(3):
             history = list(base + rng.normal(0, 80, size=3))
-            out.append({"dataset": "hopper-medium", "variant": variant, "seed": seed,
-                        "eval_history": history, "dataset_source": SOURCE,
-                        "time/total_seconds": 600.0 + 90 * (variant != "dt") + rng.normal(0, 5),
-                        "pretrain_steps": pretrain, "budget": _budget(1000, pretrain)})
+            out.append(RunRecord("hopper-medium", variant, seed, eval_history=history, dataset_source=SOURCE,
+                                 total_seconds=600.0 + 90 * (variant != "dt") + rng.normal(0, 5),
+                                 pretrain_steps=pretrain, budget=_budget(1000, pretrain)))
     # one seed: no SE; a second, shorter budget of DT beside the first
-    out.append({"dataset": "walker2d-medium", "variant": "condt", "seed": 0, "eval_history": [-3.21987654],
-                "dataset_source": "generated:walker", "time/total_seconds": 61.0,
-                "pretrain_steps": 0, "budget": _budget(500)})
-    out.append({"dataset": "hopper-medium", "variant": "dt", "seed": 5, "eval_history": [0.0123456789],
-                "dataset_source": SOURCE, "time/total_seconds": 5.0, "pretrain_steps": 0,
-                "budget": _budget(100)})
+    out.append(RunRecord("walker2d-medium", "condt", 0, eval_history=[-3.21987654],
+                         dataset_source="generated:walker", total_seconds=61.0, budget=_budget(500)))
+    out.append(RunRecord("hopper-medium", "dt", 5, eval_history=[0.0123456789], dataset_source=SOURCE,
+                         total_seconds=5.0, budget=_budget(100)))
     return out
 
 
 def _result(table: str, view: str = "last", score: str = "return", budget: str = "auto") -> dict:
     """What `service.results.results_table` returns for these records."""
     records = _records()
-    rows = tables.aggregate_table(records, table, view, score, budget)
+    rows = tables.aggregate_table(records, table, view, score, tables.parse_selector(budget))
     sources: dict[str, set[str]] = {}
     for row in rows:
         sources.setdefault(row["dataset"], set()).update(row["sources"])

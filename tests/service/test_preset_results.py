@@ -16,6 +16,7 @@ from service_testing import TINY, live_client
 
 from condt import tables
 from condt.config import RunConfig, flatten
+from condt.records import Budget, RunRecord
 
 VALUES = {("condt", "paper"): [60.0, 110.0, 85.0], ("condt", "reference"): [1150.0, 1210.0, 1260.0],
           ("dt", "paper"): [1400.0, 1450.0, 1380.0]}
@@ -101,10 +102,8 @@ def test_the_page_shows_the_difference_and_the_exports_carry_the_preset(api):
 
 def test_a_cell_says_when_most_seeds_lost_their_state_information():
     def record(seed, history, pretrain=3000):
-        return {"dataset": "hopper-medium", "variant": "condt", "seed": seed, "eval_history": [50.0],
-                "pretrain_steps": pretrain, "state_r2_history": history,
-                "budget": {"fidelity": "paper", "steps": 3000, "pretrain_steps": pretrain,
-                           "eval_episodes": 10}}
+        return RunRecord("hopper-medium", "condt", seed, eval_history=[50.0], pretrain_steps=pretrain,
+                         state_r2_history=history, budget=Budget("paper", 3000, pretrain, 10))
 
     runs = [record(0, [(0, 0.62), (3000, 0.2), (6000, 0.25)]),
             record(1, [(0, 0.60), (3000, 0.25), (6000, 0.3)]),

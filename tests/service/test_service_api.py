@@ -258,7 +258,7 @@ def test_the_contract_functions_exist_with_their_names():
 
 
 def test_the_demo_sweep_is_a_valid_payload():
-    from condt.cli.demo import DATASET, demo_config
+    from lab.demo import DATASET, demo_config
     from service.schemas import SweepCreate
 
     sweep = SweepCreate(variants=["dt", "dt_rot", "dt_prod", "condt_wo_prod", "condt"],
@@ -270,9 +270,9 @@ def test_the_cli_has_serve_and_demo_commands():
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-m", "condt.cli", "serve", "--help"], capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "lab", "serve", "--help"], capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 0 and "--port" in out.stdout and "127.0.0.1" in out.stdout
-    out = subprocess.run([sys.executable, "-m", "condt.cli", "demo", "--help"], capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "lab", "demo", "--help"], capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 0 and "--seeds" in out.stdout

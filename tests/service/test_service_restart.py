@@ -44,14 +44,14 @@ def _free_port() -> int:
 
 
 class Controller:
-    """`python -m condt.cli serve` on a free loopback port, in a process group of its own."""
+    """`python -m lab serve` on a free loopback port, in a process group of its own."""
 
     def __init__(self, env: dict[str, str], log: Path) -> None:
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.log = open(log, "ab")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "condt.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port)],
+            [sys.executable, "-m", "lab", "serve", "--host", "127.0.0.1", "--port", str(self.port)],
             env=env, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
 
     def ready(self) -> bool:

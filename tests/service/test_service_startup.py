@@ -39,7 +39,7 @@ def _free_port() -> int:
 def test_serve_exits_non_zero_within_30_s_naming_the_cause_when_the_embedded_ray_cannot_start(
         broken_ray_env, tmp_path):
     t0 = time.monotonic()
-    proc = subprocess.run([sys.executable, "-m", "condt.cli", "serve", "--port", str(_free_port())],
+    proc = subprocess.run([sys.executable, "-m", "lab", "serve", "--port", str(_free_port())],
                           env=broken_ray_env, capture_output=True, text=True, timeout=60, cwd=tmp_path)
     elapsed = time.monotonic() - t0
     assert proc.returncode == 1, proc.stderr[-3000:]

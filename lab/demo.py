@@ -4,7 +4,7 @@ The server runs in the main thread (uvicorn handles Ctrl-C and shuts the schedul
 a helper thread waits for it, submits the sweep over HTTP like any client, prints the URLs and
 reports progress until the sweep is done. Running the demo again reuses an unfinished or finished
 demo sweep rather than starting another (after a crash, the scheduler resumes its runs).
-The service is imported inside `run_demo` only, so the CLI's help does not load it.
+The service is imported inside `run_demo` only, so the command line's help does not load it.
 """
 
 from __future__ import annotations
@@ -115,9 +115,9 @@ def _port_free(host: str, port: int) -> bool:
 
 
 def run_demo(host: str = "127.0.0.1", port: int = 8000, steps: int = 300, seeds: int = 2) -> int:
+    from lab.server import make_server
     from service.auth import exposure_problem
     from service.core.config import get_settings
-    from service.server import make_server
 
     problem = exposure_problem(host, get_settings(), offer_insecure=False)
     if problem:

@@ -1,4 +1,4 @@
-"""`condt serve`: the API, the dashboard and the scheduler in one uvicorn process.
+"""`condt serve`: the API, the dashboard and the scheduler in one uvicorn process (`lab.app`).
 
 When the scheduler cannot run at all (the embedded Ray did not start), the server stops at once
 and `serve` returns 1 with the cause on stderr, rather than serving a dashboard where nothing can
@@ -13,7 +13,7 @@ import sys
 
 import uvicorn
 
-from service.app import create_app
+from lab.app import create_app
 
 
 def make_server(host: str, port: int, log_level: str = "info") -> tuple[uvicorn.Server, list[str]]:
