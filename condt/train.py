@@ -417,18 +417,34 @@ class Trainer:
         self._accum_n.clear()
         return out
 
+    def _progress_bar(self):
+        from tqdm import tqdm
+
+        return tqdm(total=self.total_steps, initial=self.step_count, desc=f"{self.cfg.variant}",
+                    unit="step", dynamic_ncols=True)
+
+    def _evaluate_at(self, step: int, hooks: TrainHooks) -> dict[str, float]:
+        """Evaluate now (timed as evaluation), keep the record, tell the hooks; its summary."""
+        t1 = time.perf_counter()
+        res = self.evaluate()
+        self.eval_seconds += time.perf_counter() - t1
+        self.evals.append({"step": step, "returns": res.returns.tolist(), **res.summary()})
+        if hooks.on_eval:
+            hooks.on_eval(step, res)
+        return res.summary()
+
+    def _checkpoint(self, path: Path, hooks: TrainHooks) -> None:
+        self.save_checkpoint(path)
+        if hooks.on_checkpoint:
+            hooks.on_checkpoint(self.step_count, path)
+
     def run(self, hooks: TrainHooks | None = None, checkpoint_dir: Path | None = None,
             progress: bool = False) -> TrainResult:
         hooks = hooks or TrainHooks()
         t, e = self.cfg.train, self.cfg.eval
         sim_every = e.similarity_every if e.similarity_every else t.log_every
         eval_every = e.every or 0
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=self.total_steps, initial=self.step_count, desc=f"{self.cfg.variant}",
-                       unit="step", dynamic_ncols=True)
+        bar = self._progress_bar() if progress else None
         last_metrics: dict[str, float] = {}
         ckpt_path = (checkpoint_dir / "checkpoint.pt") if checkpoint_dir else None
         if hooks.on_start:
@@ -473,36 +489,23 @@ class Trainer:
                         if hooks.on_metrics:
                             hooks.on_metrics(step, probe)
                 if due and e.episodes > 0:
-                    t1 = time.perf_counter()
-                    res = self.evaluate()
-                    self.eval_seconds += time.perf_counter() - t1
-                    record = {"step": step, "returns": res.returns.tolist(), **res.summary()}
-                    self.evals.append(record)
-                    last_metrics.update(res.summary())
-                    if hooks.on_eval:
-                        hooks.on_eval(step, res)
+                    last_metrics.update(self._evaluate_at(step, hooks))
                 if ckpt_path and t.checkpoint_every and step % t.checkpoint_every == 0:
-                    self.save_checkpoint(ckpt_path)
-                    if hooks.on_checkpoint:
-                        hooks.on_checkpoint(step, ckpt_path)
+                    self._checkpoint(ckpt_path, hooks)
                 if bar is not None:
                     bar.update(1)
                 if hooks.on_progress:
                     hooks.on_progress(step, self.total_steps)
                 if hooks.should_stop and step % t.log_every == 0 and hooks.should_stop():
                     if ckpt_path:
-                        self.save_checkpoint(ckpt_path)
-                        if hooks.on_checkpoint:
-                            hooks.on_checkpoint(step, ckpt_path)
+                        self._checkpoint(ckpt_path, hooks)
                     raise TrainingCancelled(f"stopped at step {step}")
         finally:
             if bar is not None:
                 bar.close()
         embeddings = self.embedding_export() if e.export_embeddings else None
         if ckpt_path:
-            self.save_checkpoint(ckpt_path)
-            if hooks.on_checkpoint:
-                hooks.on_checkpoint(self.step_count, ckpt_path)
+            self._checkpoint(ckpt_path, hooks)
         return TrainResult(self.cfg, self.step_count, self.evals, self.train_seconds,
                            self.eval_seconds, self.total_seconds(), ckpt_path, embeddings,
                            last_metrics)

@@ -1,4 +1,4 @@
-"""condt/tables.py: mu +- SE tables, Welch tests, verdicts, average gains."""
+"""condt/tables/: mu +- SE tables, Welch tests, budgets, verdicts, average gains."""
 
 from __future__ import annotations
 
