@@ -19,6 +19,7 @@ import pandas  # noqa: F401
 import plotly.graph_objects as go
 import plotly.io as pio
 
+from condt import mlflow_names as names
 from condt.config import VARIANT_LABELS, VARIANTS, is_contrastive
 
 Points = Sequence[Mapping[str, Any]]  # [{step, value}]
@@ -169,12 +170,12 @@ def tsne_figure(export: Mapping[str, Any], cmin: float | None = None, cmax: floa
 def loss_figure(metrics: Mapping[str, Points]) -> go.Figure:
     """Training losses over steps: L_DT (Eq. 1) and the contrastive term, if the run has one."""
     fig = go.Figure()
-    names = {"loss/dt": "L_DT (action loss)", "loss/contrastive": "contrastive loss"}
-    extra = sorted(k for k in metrics if k.startswith("loss/") and k not in names)
-    for i, key in enumerate([k for k in names if k in metrics] + extra):
+    labels = {names.LOSS_DT: "L_DT (action loss)", names.LOSS_CONTRASTIVE: "contrastive loss"}
+    extra = sorted(k for k in metrics if k.startswith("loss/") and k not in labels)
+    for i, key in enumerate([k for k in labels if k in metrics] + extra):
         x, y = _xy(metrics[key])
         if x:
-            fig.add_trace(go.Scatter(x=x, y=y, mode="lines", name=names.get(key, key),
+            fig.add_trace(go.Scatter(x=x, y=y, mode="lines", name=labels.get(key, key),
                                      line={"color": PALETTE[i % len(PALETTE)], "width": 2},
                                      hovertemplate="step %{x}<br>%{y:.4g}<extra>" + key + "</extra>"))
     _layout(fig, "Training losses")
@@ -185,11 +186,11 @@ def loss_figure(metrics: Mapping[str, Points]) -> go.Figure:
 
 def eval_figure(metrics: Mapping[str, Points], score: str = "return") -> go.Figure:
     """Evaluation return over steps (mean ± std over the evaluation episodes)."""
-    key = "eval/return_mean" if score == "return" else "eval/normalized_mean"
+    key = names.EVAL_RETURN if score == "return" else names.EVAL_NORMALIZED
     x, y = _xy(metrics.get(key))
     fig = go.Figure()
     if score == "return" and x:
-        sx, sd = _xy(metrics.get("eval/return_std"))
+        sx, sd = _xy(metrics.get(names.EVAL_RETURN_STD))
         std = dict(zip(sx, sd, strict=True))
         if all(s in std for s in x):
             upper = [m + std[s] for s, m in zip(x, y, strict=True)]
@@ -241,14 +242,14 @@ def run_similarity_curve(run: Mapping[str, Any], metrics: Mapping[str, Points],
     (`loss`: its contrastive.loss)."""
     return {"run_id": run["id"], "variant": run["variant"], "dataset": run["dataset"],
             "seed": run["seed"], "loss": loss,
-            "positive": list(metrics.get("similarity/positive") or []),
-            "negative": list(metrics.get("similarity/negative") or [])}
+            "positive": list(metrics.get(names.SIMILARITY_POSITIVE) or []),
+            "negative": list(metrics.get(names.SIMILARITY_NEGATIVE) or [])}
 
 
-PROBE_SERIES = {"probe/state_r2": "state (from the state token), R²",
-                "probe/action_r2": "action (from the action token), R²",
-                "probe/action_acc": "action (from the action token), accuracy",
-                "probe/return_r2": "return-to-go (from the state token), R²"}
+PROBE_SERIES = {names.PROBE_STATE_R2: "state (from the state token), R²",
+                names.PROBE_ACTION_R2: "action (from the action token), R²",
+                names.PROBE_ACTION_ACC: "action (from the action token), accuracy",
+                names.PROBE_RETURN_R2: "return-to-go (from the state token), R²"}
 
 
 def probe_figure(metrics: Mapping[str, Points]) -> go.Figure:
@@ -260,7 +261,7 @@ def probe_figure(metrics: Mapping[str, Points]) -> go.Figure:
         if x:
             fig.add_trace(go.Scatter(x=x, y=y, mode="lines+markers", name=name,
                                      line={"color": PALETTE[i % len(PALETTE)], "width": 2,
-                                           "dash": "solid" if key == "probe/state_r2" else "dot"},
+                                           "dash": "solid" if key == names.PROBE_STATE_R2 else "dot"},
                                      hovertemplate="step %{x}<br>%{y:.3f}<extra>" + key + "</extra>"))
     _layout(fig, "What the tokens still carry (held-out linear probe)")
     fig.update_xaxes(title_text="training step")

@@ -78,9 +78,12 @@ def run_record(run: Run, state_r2_history: list[tuple[int, float]] | None = None
 def _records(session: Session, sweep_id: int | None) -> list[RunRecord]:
     """The finished runs as table records, each with its state-information probe history
     (``probe/state_r2`` from MLflow, cached once a run has ended)."""
-    return [run_record(run, [(p["step"], p["value"]) for p in mlflow_reader.metric_history(
-                run.mlflow_run_id, names.PROBE_STATE_R2, final=True)] if run.mlflow_run_id else None)
-            for run in _finished_runs(session, sweep_id)]
+    out = []
+    for run in _finished_runs(session, sweep_id):
+        probe = (mlflow_reader.metric_history(run.mlflow_run_id, names.PROBE_STATE_R2, final=True)
+                 if run.mlflow_run_id else [])
+        out.append(run_record(run, [(p["step"], p["value"]) for p in probe]))
+    return out
 
 
 def results_table(session: Session, table: str, view: str = "last", score: str = "return", *,
