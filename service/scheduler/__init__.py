@@ -7,7 +7,7 @@ controller turns it into Ray work, one small transaction per run per tick:
   directory was stored at submission), *then* create the actor. Everything queued is submitted at
   once; Ray starts each actor when its CPUs free up, so the cluster bounds the concurrency.
 * **poll** every live actor (non-blocking) and copy progress, latest metrics and the MLflow run
-  id into the row; a finished trial reports its numbers itself (`worker.trial.TrialOutcome`).
+  id into the row; a finished trial reports its numbers itself (`condt.records.TrialOutcome`).
   How the row changes is `service.transitions` (pure, tested without Ray).
 * **stop** work the database no longer wants (a cancelled run, or an old attempt of a retried
   run): a cooperative stop first (the trial checkpoints), a kill after ``cancel_grace_s``. A new

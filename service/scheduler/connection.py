@@ -8,8 +8,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from condt.tracking import tracking_uri
-from service import mlflow_reader
+from condt.tracking import ensure_store, tracking_uri
 from worker.ray_backend import EmbeddedRayFailed, EmbeddedRayTimeout, RayBackend
 
 log = logging.getLogger("condt.service.scheduler")
@@ -56,7 +55,7 @@ def connect(backend: RayBackend, report: Callable[[str], None], stop: threading.
     """Connect to Ray, then open the MLflow store, each retried until it answers; False if
     `stop` is set first. Raises `EmbeddedRayFailed` when the embedded Ray cannot start at all."""
     return (retry(backend.connect, ray_problem(backend.address), report, stop, fatal=(EmbeddedRayFailed,))
-            and retry(mlflow_reader.ensure_store, mlflow_problem, report, stop))
+            and retry(ensure_store, mlflow_problem, report, stop))
 
 
 def slow_connect_problem(address: str | None, since: float | None) -> str | None:

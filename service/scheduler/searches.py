@@ -11,10 +11,10 @@ from collections.abc import Callable
 from sqlalchemy import select
 from sqlalchemy.orm import object_session
 
+from condt.records import TrialState
 from service.db import Database
 from service.models import Run, Sweep
 from service.search.runs import advance, early_stop, needs_advance, search_finished, stop_configuration
-from worker.trial import TrialState
 
 log = logging.getLogger("condt.service.scheduler")
 

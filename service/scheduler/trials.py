@@ -16,7 +16,8 @@ from sqlalchemy.orm import Session
 from sqlalchemy.orm.exc import StaleDataError
 
 from condt.paths import condt_home
-from condt.tracking import find_run, tracking_uri
+from condt.records import TrialSpec, TrialState
+from condt.tracking import find_run, mark_killed, tag_stopped, tracking_uri
 from service import mlflow_reader
 from service.core.config import Settings
 from service.db import Database
@@ -31,7 +32,6 @@ from service.transitions import (
     worker_gone,
 )
 from worker.ray_backend import RayBackend, TrialHandle, WorkerLost
-from worker.trial import TrialSpec, TrialState
 
 log = logging.getLogger("condt.service.scheduler")
 After = list[Callable[[], None]]
@@ -232,12 +232,12 @@ class Reconciler:
             self.backend.kill(handle)
             tracked.killed_at = now
             if run.status == "cancelled" and run.mlflow_run_id:
-                return [lambda rid=run.mlflow_run_id: mlflow_reader.mark_killed(rid)]
+                return [lambda rid=run.mlflow_run_id: mark_killed(rid)]
         return []
 
     def _tag_stopped(self, mlflow_run_id: str, reason: str) -> None:
         try:
-            mlflow_reader.tag_stopped(mlflow_run_id, reason)
+            tag_stopped(mlflow_run_id, reason)
         except Exception as exc:  # MLflow away: the reason is in the database all the same
             log.warning("could not tag MLflow run %s as stopped early: %s", mlflow_run_id, exc)
 

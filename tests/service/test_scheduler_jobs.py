@@ -65,12 +65,12 @@ def test_the_search_driver_stops_a_configuration_that_trails_at_a_rung_without_r
     from service_testing import TINY
     from sqlalchemy import select
 
+    from condt.records import TrialState
     from service.api.schemas.requests import SweepCreate
     from service.db import Database
     from service.models import Run
     from service.scheduler.searches import SearchDriver
     from service.sweeps import submit_sweep
-    from worker.trial import TrialState
 
     payload = SweepCreate.model_validate({
         "variants": ["dt"], "datasets": ["hopper-medium"], "seeds": [0, 1], "config": TINY,
