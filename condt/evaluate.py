@@ -14,6 +14,12 @@ model's CNN scales the window's frames to [0, 1] chunk by chunk: 10 Breakout epi
 27,000-step horizon need 2·30 rows of 4×84×84 bytes each, not the 30 GB of float32 that a
 whole-horizon history would (`benchmarks/atari_eval_memory.py`).
 
+Caches (`cache=True`, the default): what does not change as the window rolls is computed once
+per step, when its step arrives, and kept in a buffer beside the window. Atari: the state
+embedding of each frame stack (the Nature CNN's output), so the CNN sees one new frame stack per
+episode and step instead of the window's K. The same returns as recomputing every window
+(tests/condt/test_atari.py); `cache=False` recomputes (the benchmarks' peer).
+
 `batched=False` runs the same code one episode at a time; for a deterministic policy both give
 the same returns for the same seeds (tests/condt/test_evaluate.py).
 
@@ -71,8 +77,12 @@ class EvalResult:
 def evaluate(model: torch.nn.Module, spec: DatasetSpec, inputs: PolicyInputs, episodes: int,
              target_return: float, seed: int = 0, batched: bool = True, deterministic: bool = True,
              max_steps: int | None = None, normalize=None, device: str | torch.device = "cpu",
-             progress: bool = False, min_rows: int = 32) -> EvalResult:
-    """Roll out `episodes` episodes with env seeds ``seed * 10_000 + i``."""
+             progress: bool = False, min_rows: int = 32, cache: bool = True) -> EvalResult:
+    """Roll out `episodes` episodes with env seeds ``seed * 10_000 + i``.
+
+    `cache`: compute what does not change as the window rolls once per step instead of once per
+    window (see the module docstring); the same returns either way. False recomputes every
+    window in full (the benchmarks' peer)."""
     if episodes < 1:
         raise ValueError("evaluate needs at least one episode")
     seeds = [seed * 10_000 + i for i in range(episodes)]
@@ -90,7 +100,7 @@ def evaluate(model: torch.nn.Module, spec: DatasetSpec, inputs: PolicyInputs, ep
     try:
         for group in groups:
             r, n = _rollout_group(model, spec, inputs, group, target_return, horizon, deterministic,
-                                  torch.device(device), min_rows)
+                                  torch.device(device), min_rows, cache)
             returns.append(r)
             lengths.append(n)
             if bar is not None:
@@ -107,97 +117,156 @@ def evaluate(model: torch.nn.Module, spec: DatasetSpec, inputs: PolicyInputs, ep
 @torch.inference_mode()
 def _rollout_group(model, spec: DatasetSpec, inp: PolicyInputs, seeds: list[int], target: float,
                    horizon: int, deterministic: bool, device: torch.device,
-                   min_rows: int = 32) -> tuple[np.ndarray, np.ndarray]:
-    n, K = len(seeds), inp.context_length
-    atari = spec.domain == "atari"  # frame stacks and up-to-30 no-op starts, as DT's Atari eval
-    # the Atari base env counts raw frames (frameskip=1 under the preprocessing wrapper), so its
-    # horizon is left to ALE (108k frames) and the loop below stops at `horizon` agent steps
-    envs = [make_env(spec, frame_stack=4 if atari else 1, noop_max=30 if atari else 0,
-                     **({} if atari else {"max_episode_steps": horizon})) for _ in seeds]
-    obs0 = [env.reset(seed=s)[0] for env, s in zip(envs, seeds, strict=True)]
-    discrete = spec.discrete
-    state_shape = tuple(np.asarray(obs0[0]).shape)
-    act_dim = int(envs[0].action_space.n) if discrete else int(envs[0].action_space.shape[0])
-    cap = 2 * K  # rows of the rolling buffers: the window is the last min(t + 1, K) of them
-    frames = inp.frames
-    states = torch.zeros((n, cap, *state_shape), dtype=torch.uint8 if frames else torch.float32,
-                         device=device)
-    actions = (torch.zeros((n, cap), dtype=torch.long, device=device) if discrete
-               else torch.zeros((n, cap, act_dim), device=device))
-    rtg = torch.zeros((n, cap), device=device)
-    timesteps = torch.zeros((n, cap), dtype=torch.long, device=device)
-    buckets = torch.zeros((n, cap), dtype=torch.long, device=device)
-    buffers = (states, actions, rtg, timesteps, buckets)
-    mean = torch.as_tensor(inp.state_mean, device=device)
-    scale = torch.as_tensor(inp.state_std + inp.state_eps, device=device)
+                   min_rows: int = 32, cache: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    rollout = _Rollout(model, spec, inp, seeds, target, horizon, device, min_rows, cache)
+    try:
+        return rollout.run(deterministic)
+    finally:
+        rollout.close()
 
-    def to_state(o) -> torch.Tensor:  # one observation or a stack of them, as stored
-        x = torch.as_tensor(np.asarray(o), device=device)
-        return x.to(torch.uint8) if frames else (x.float() - mean) / scale
 
-    raw_rtg = np.full(n, float(target))
-    ep_return = np.zeros(n)
-    ep_len = np.zeros(n, dtype=np.int64)
-    live = np.ones(n, dtype=bool)
-    rngs = [np.random.default_rng(s) for s in seeds]  # per-episode: same draws batched or not
-    last_timestep = inp.max_ep_len - 1  # the timestep table's last row: later steps reuse it
-    row = 0  # the buffer row of step t
-    states[:, 0] = to_state(np.stack([np.asarray(o) for o in obs0]))
-    rtg[:, 0] = float(target) / inp.rtg_scale
-    if inp.bucket_edges is not None:
-        buckets[:, 0] = torch.from_numpy(assign_buckets(raw_rtg, inp.bucket_edges))
-    obs_next = np.zeros((n, *state_shape), dtype=np.asarray(obs0[0]).dtype)
-    rewards = np.zeros(n)
-    for t in range(horizon):
-        live_idx = np.flatnonzero(live)
-        n_live = len(live_idx)
-        padded = np.concatenate([live_idx, np.full(max(0, min_rows - n_live), live_idx[0])])
-        rows = torch.from_numpy(padded).to(device)
+class _Rollout:
+    """The episodes of one group, their rolling window and, with `cache`, the per-step state
+    embeddings beside it (Atari frames: each frame's Nature CNN runs once, when it arrives)."""
+
+    def __init__(self, model, spec: DatasetSpec, inp: PolicyInputs, seeds: list[int], target: float,
+                 horizon: int, device: torch.device, min_rows: int, cache: bool) -> None:
+        self.model, self.inp, self.seeds, self.horizon = model, inp, seeds, horizon
+        self.device, self.min_rows, self.target = device, min_rows, float(target)
+        n, K = len(seeds), inp.context_length
+        atari = spec.domain == "atari"  # frame stacks and up-to-30 no-op starts, as DT's Atari eval
+        # the Atari base env counts raw frames (frameskip=1 under the preprocessing wrapper), so its
+        # horizon is left to ALE (108k frames) and the loop stops at `horizon` agent steps
+        self.envs = [make_env(spec, frame_stack=4 if atari else 1, noop_max=30 if atari else 0,
+                              **({} if atari else {"max_episode_steps": horizon})) for _ in seeds]
+        self.obs0 = [np.asarray(env.reset(seed=s)[0]) for env, s in zip(self.envs, seeds, strict=True)]
+        self.discrete = spec.discrete
+        self.state_shape = tuple(self.obs0[0].shape)
+        space = self.envs[0].action_space
+        act_dim = int(space.n) if self.discrete else int(space.shape[0])
+        self.cap = cap = 2 * K  # rows of the rolling buffers: the window is the last min(t + 1, K)
+        frames = inp.frames
+        self.states = torch.zeros((n, cap, *self.state_shape),
+                                  dtype=torch.uint8 if frames else torch.float32, device=device)
+        self.actions = (torch.zeros((n, cap), dtype=torch.long, device=device) if self.discrete
+                        else torch.zeros((n, cap, act_dim), device=device))
+        self.rtg = torch.zeros((n, cap), device=device)
+        self.timesteps = torch.zeros((n, cap), dtype=torch.long, device=device)
+        self.buckets = torch.zeros((n, cap), dtype=torch.long, device=device)
+        self.buffers = [self.states, self.actions, self.rtg, self.timesteps, self.buckets]
+        # the frame-embedding cache: e_s of each step's frames, computed once, when they arrive
+        # (the Nature CNN is per frame, so a window's embeddings are those of its frames)
+        self.state_emb = None
+        if cache and frames and hasattr(model, "embed_states"):
+            self.state_emb = torch.zeros((n, cap, model.hidden), device=device)
+            self.buffers.append(self.state_emb)
+        self.mean = torch.as_tensor(inp.state_mean, device=device)
+        self.scale = torch.as_tensor(inp.state_std + inp.state_eps, device=device)
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+    def _to_state(self, o: np.ndarray) -> torch.Tensor:
+        """A stack of observations as stored: uint8 frames, or normalised float states."""
+        x = torch.as_tensor(o, device=self.device)
+        return x.to(torch.uint8) if self.inp.frames else (x.float() - self.mean) / self.scale
+
+    def _padded(self, idx: np.ndarray) -> torch.Tensor:
+        """Row indices `idx`, padded to `min_rows` by repeating the first (batch invariance)."""
+        padded = np.concatenate([idx, np.full(max(0, self.min_rows - len(idx)), idx[0])])
+        return torch.from_numpy(padded).to(self.device)
+
+    def _write_states(self, idx: np.ndarray, row: int, obs: np.ndarray) -> None:
+        """Store the observations `obs` of episodes `idx` at buffer row `row`, and their state
+        embeddings where the cache is on (computed over at least `min_rows` rows, as the forward)."""
+        li = torch.from_numpy(idx).to(self.device)
+        self.states[li, row] = self._to_state(obs)
+        if self.state_emb is not None:
+            rows = self._padded(np.arange(len(idx)))
+            self.state_emb[li, row] = self.model.embed_states(self.states[li, row][rows])[: len(idx)]
+
+    def _forward(self, live_idx: np.ndarray, row: int) -> torch.Tensor:
+        """The model's action output for step `row` of the live episodes, (n_live, act_dim)."""
+        rows = self._padded(live_idx)
+        K = self.inp.context_length
         # the real steps only: before step K-1 the window is shorter instead of left-padded, so
         # no padding mask is needed (SDPA's causal path) and the first steps cost less
         window = slice(max(0, row - K + 1), row + 1)
-        out = model(states[rows, window], actions[rows, window], rtg[rows, window],
-                    timesteps[rows, window], mask=None,
-                    buckets=buckets[rows, window] if inp.bucket_edges is not None else None,
-                    last_only=True)
-        out = out[:n_live].float()
-        if discrete:
-            if deterministic:
-                act = out.argmax(-1).cpu().numpy()
-            else:
-                probs = torch.softmax(out, -1).cpu().numpy().astype(np.float64)
-                cdf = np.cumsum(probs, axis=-1)
-                u = np.array([rngs[i].random() for i in live_idx])
-                act = np.minimum((cdf < (u * cdf[:, -1])[:, None]).sum(-1), out.shape[-1] - 1)
-        else:
-            act = out.cpu().numpy()
-        done = np.zeros(n_live, dtype=bool)
-        for j, i in enumerate(live_idx):  # the physics; all bookkeeping below is one op per step
-            o, r, term, trunc, _ = envs[i].step(act[j])
+        cached = self.state_emb is not None
+        out = self.model(None if cached else self.states[rows, window], self.actions[rows, window],
+                         self.rtg[rows, window], self.timesteps[rows, window], mask=None,
+                         buckets=self.buckets[rows, window] if self.inp.bucket_edges is not None else None,
+                         last_only=True,
+                         **({"state_embeddings": self.state_emb[rows, window]} if cached else {}))
+        return out[: len(live_idx)].float()
+
+    def _choose(self, out: torch.Tensor, live_idx: np.ndarray, deterministic: bool,
+                rngs: list[np.random.Generator]) -> np.ndarray:
+        """Actions from the model's output: argmax or sampled logits (discrete), else the output."""
+        if not self.discrete:
+            return out.cpu().numpy()
+        if deterministic:
+            return out.argmax(-1).cpu().numpy()
+        probs = torch.softmax(out, -1).cpu().numpy().astype(np.float64)
+        cdf = np.cumsum(probs, axis=-1)
+        u = np.array([rngs[i].random() for i in live_idx])
+        return np.minimum((cdf < (u * cdf[:, -1])[:, None]).sum(-1), out.shape[-1] - 1)
+
+    def _physics(self, live_idx: np.ndarray, act: np.ndarray, obs_next: np.ndarray,
+                 rewards: np.ndarray) -> np.ndarray:
+        """Step the live episodes' envs; fills obs_next and rewards, returns done (n_live,)."""
+        done = np.zeros(len(live_idx), dtype=bool)
+        for j, i in enumerate(live_idx):
+            o, r, term, trunc, _ = self.envs[i].step(act[j])
             obs_next[j], rewards[j], done[j] = o, r, term or trunc
-        r = rewards[:n_live]
-        ep_return[live_idx] += r
-        ep_len[live_idx] += 1
-        raw_rtg[live_idx] -= r
-        li = torch.from_numpy(live_idx).to(device)
-        actions[li, row] = torch.as_tensor(act, device=device).to(actions.dtype)
-        done |= t + 1 >= horizon
-        live[live_idx[done]] = False
-        if not live.any():
-            break
-        if row + 1 == cap:  # full: keep the last K-1 steps, at the front
-            for buf in buffers:
-                buf[:, : K - 1] = buf[:, cap - K + 1:].clone()
-            row = K - 2
-        go = ~done
-        ci = li[torch.from_numpy(go).to(device)]
-        states[ci, row + 1] = to_state(obs_next[:n_live][go])
-        rtg[ci, row + 1] = rtg[ci, row] - torch.as_tensor(r[go] / inp.rtg_scale, dtype=torch.float32,
-                                                          device=device)
-        timesteps[ci, row + 1] = min(t + 1, last_timestep)
+        return done
+
+    def _roll(self) -> int:
+        """The buffers are full: keep the last K-1 steps, at the front. Returns the new row."""
+        K = self.inp.context_length
+        for buf in self.buffers:
+            buf[:, : K - 1] = buf[:, self.cap - K + 1:].clone()
+        return K - 2
+
+    def run(self, deterministic: bool) -> tuple[np.ndarray, np.ndarray]:
+        n, inp = len(self.seeds), self.inp
+        raw_rtg = np.full(n, self.target)
+        ep_return, ep_len = np.zeros(n), np.zeros(n, dtype=np.int64)
+        live = np.ones(n, dtype=bool)
+        rngs = [np.random.default_rng(s) for s in self.seeds]  # per-episode: same draws batched or not
+        last_timestep = inp.max_ep_len - 1  # the timestep table's last row: later steps reuse it
+        row = 0  # the buffer row of step t
+        self._write_states(np.arange(n), 0, np.stack(self.obs0))
+        self.rtg[:, 0] = self.target / inp.rtg_scale
         if inp.bucket_edges is not None:
-            buckets[:, row + 1] = torch.from_numpy(assign_buckets(raw_rtg, inp.bucket_edges))
-        row += 1
-    for env in envs:
-        env.close()
-    return ep_return, ep_len
+            self.buckets[:, 0] = torch.from_numpy(assign_buckets(raw_rtg, inp.bucket_edges))
+        obs_next = np.zeros((n, *self.state_shape), dtype=self.obs0[0].dtype)
+        rewards = np.zeros(n)
+        for t in range(self.horizon):
+            live_idx = np.flatnonzero(live)
+            n_live = len(live_idx)
+            act = self._choose(self._forward(live_idx, row), live_idx, deterministic, rngs)
+            done = self._physics(live_idx, act, obs_next, rewards)  # all bookkeeping: one op a step
+            r = rewards[:n_live]
+            ep_return[live_idx] += r
+            ep_len[live_idx] += 1
+            raw_rtg[live_idx] -= r
+            li = torch.from_numpy(live_idx).to(self.device)
+            self.actions[li, row] = torch.as_tensor(act, device=self.device).to(self.actions.dtype)
+            done |= t + 1 >= self.horizon
+            live[live_idx[done]] = False
+            if not live.any():
+                break
+            if row + 1 == self.cap:
+                row = self._roll()
+            go = ~done
+            ci = li[torch.from_numpy(go).to(self.device)]
+            self._write_states(live_idx[go], row + 1, obs_next[:n_live][go])
+            self.rtg[ci, row + 1] = self.rtg[ci, row] - torch.as_tensor(
+                r[go] / inp.rtg_scale, dtype=torch.float32, device=self.device)
+            self.timesteps[ci, row + 1] = min(t + 1, last_timestep)
+            if inp.bucket_edges is not None:
+                self.buckets[:, row + 1] = torch.from_numpy(assign_buckets(raw_rtg, inp.bucket_edges))
+            row += 1
+        return ep_return, ep_len

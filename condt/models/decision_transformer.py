@@ -142,23 +142,31 @@ class DecisionTransformer(nn.Module):
         self.register_buffer("rotations", rotations)
 
     # -- Alg. 1 ---------------------------------------------------------------------------------
-    def embeddings(self, states: torch.Tensor, actions: torch.Tensor,
-                   returns_to_go: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    def embed_states(self, states: torch.Tensor) -> torch.Tensor:
+        """e_s(s) over any leading dims, (..., h): per state, so a rolling evaluation window can
+        compute each state's once and pass the window's as `forward(state_embeddings=...)`."""
+        return self.embed_state(states)
+
+    def embeddings(self, states: torch.Tensor | None, actions: torch.Tensor,
+                   returns_to_go: torch.Tensor, state_embeddings: torch.Tensor | None = None,
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Alg. 1 EMBEDDINGS over any leading dims: (z_s, z_a, z_g).
 
         Product variants: z_s = e_s(s) ⊙ z_g, z_a = e_a(a) ⊙ z_g. Others: plain e_s, e_a, and z_g
         is the return token's embedding (None for DT+Rot without a return token).
+        `state_embeddings`: e_s(s) already computed (`embed_states`); `states` is then unused.
         """
-        z_s = self.embed_state(states)
+        z_s = self.embed_state(states) if state_embeddings is None else state_embeddings
         z_a = self.embed_action(actions)
         z_g = None if self.embed_return is None else self.embed_return(returns_to_go.unsqueeze(-1))
         if self.uses_product:
             z_s, z_a = z_s * z_g, z_a * z_g
         return z_s, z_a, z_g
 
-    def forward(self, states: torch.Tensor, actions: torch.Tensor, returns_to_go: torch.Tensor,
+    def forward(self, states: torch.Tensor | None, actions: torch.Tensor, returns_to_go: torch.Tensor,
                 timesteps: torch.Tensor, mask: torch.Tensor | None = None,
-                buckets: torch.Tensor | None = None, last_only: bool = False) -> torch.Tensor:
+                buckets: torch.Tensor | None = None, last_only: bool = False,
+                state_embeddings: torch.Tensor | None = None) -> torch.Tensor:
         """Predicted actions (tanh) or logits at every step: (B, K, act_dim).
 
         states (B, K, *state_shape); actions (B, K, act_dim) float or (B, K) long; returns_to_go
@@ -166,9 +174,13 @@ class DecisionTransformer(nn.Module):
         buckets (B, K) long, required by DT+Rot. `last_only`: (B, act_dim) for step K−1 only.
         The prediction at step t never sees a_t (causal), so at inference a_t may be a placeholder.
         Pass mask=None when nothing is padded: attention then uses SDPA's causal fast path.
+        `state_embeddings` (B, K, h): e_s(s) of the window, already computed (`embed_states`); the
+        same result as from `states`, which may then be None.
         """
-        x = self.input_tokens(states, actions, returns_to_go, timesteps, mask, buckets)
-        B, K, n = x.shape[0], states.shape[1], self.tokens_per_step
+        x = self.input_tokens(states, actions, returns_to_go, timesteps, mask, buckets,
+                              state_embeddings)
+        B, n = x.shape[0], self.tokens_per_step
+        K = x.shape[1] // n
         token_mask = None if mask is None else mask.unsqueeze(-1).expand(B, K, n).reshape(B, K * n)
         # no state token attends to the last action token (causal): drop it (exact)
         x = x[:, :-1]
@@ -179,18 +191,20 @@ class DecisionTransformer(nn.Module):
         out = self.transformer(x, token_mask, outputs=slice(self._state_index, None, n))
         return self.predict_action(out)
 
-    def input_tokens(self, states: torch.Tensor, actions: torch.Tensor, returns_to_go: torch.Tensor,
-                     timesteps: torch.Tensor, mask: torch.Tensor | None = None,
-                     buckets: torch.Tensor | None = None) -> torch.Tensor:
+    def input_tokens(self, states: torch.Tensor | None, actions: torch.Tensor,
+                     returns_to_go: torch.Tensor, timesteps: torch.Tensor,
+                     mask: torch.Tensor | None = None, buckets: torch.Tensor | None = None,
+                     state_embeddings: torch.Tensor | None = None) -> torch.Tensor:
         """(B, K·n, h): the tokens the GPT sees, in the order (g,) s, a per step, after the
         positions and (layout ``dt``) embed_ln. Step t's state token is at
         ``t * tokens_per_step + state_token_index``. Inputs as in `forward`."""
-        B, K = self._check_inputs(states, actions, returns_to_go, timesteps, mask, buckets)
+        B, K = self._check_inputs(states, actions, returns_to_go, timesteps, mask, buckets,
+                                  state_embeddings)
         if returns_to_go.dim() == 3:
             returns_to_go = returns_to_go.squeeze(-1)
         if mask is not None and self.discrete:
             actions = torch.where(mask, actions, 0)  # padded ids may be out of range
-        z_s, z_a, z_g = self.embeddings(states, actions, returns_to_go)
+        z_s, z_a, z_g = self.embeddings(states, actions, returns_to_go, state_embeddings)
         if self.uses_rotation:  # T_g = R_b, applied before τ, as in the reference code
             if mask is not None:
                 buckets = torch.where(mask, buckets, 0)
@@ -261,14 +275,23 @@ class DecisionTransformer(nn.Module):
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
 
     # -- checks -----------------------------------------------------------------------------------
-    def _check_inputs(self, states: torch.Tensor, actions: torch.Tensor, rtg: torch.Tensor,
+    def _check_inputs(self, states: torch.Tensor | None, actions: torch.Tensor, rtg: torch.Tensor,
                       timesteps: torch.Tensor, mask: torch.Tensor | None,
-                      buckets: torch.Tensor | None) -> tuple[int, int]:
+                      buckets: torch.Tensor | None,
+                      state_embeddings: torch.Tensor | None = None) -> tuple[int, int]:
         """Shape checks only (no host syncs). Returns (B, K)."""
-        if states.dim() != 2 + len(self.state_shape) or tuple(states.shape[2:]) != self.state_shape:
+        if state_embeddings is not None:
+            if state_embeddings.dim() != 3 or state_embeddings.shape[2] != self.hidden:
+                raise ValueError(f"state_embeddings must be (B, K, {self.hidden}) (`embed_states` "
+                                 f"of the window's states), got {tuple(state_embeddings.shape)}")
+            B, K = state_embeddings.shape[:2]
+        elif states is None:
+            raise ValueError("pass `states` (B, K, *state_shape) or their `state_embeddings`")
+        elif states.dim() != 2 + len(self.state_shape) or tuple(states.shape[2:]) != self.state_shape:
             raise ValueError(f"states must be (B, K, {', '.join(map(str, self.state_shape))}), "
                              f"got {tuple(states.shape)}")
-        B, K = states.shape[:2]
+        else:
+            B, K = states.shape[:2]
         want_a = (B, K) if self.discrete else (B, K, self.act_dim)
         if tuple(actions.shape) != want_a:
             kind = "long action ids" if self.discrete else "float actions"

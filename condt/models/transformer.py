@@ -10,22 +10,35 @@ always attend to itself (the diagonal). Real queries never see padded keys, and 
 are ignored by the loss, so this changes no real output.
 
 This file is the whole model, in plain PyTorch. On CPU, by default, `GPT.forward` hands these
-same modules to `condt.models.fast` (in one marked place), which computes the same model faster:
+same modules to the CPU fast path (in one marked place), which computes the same model faster:
 fused oneDNN linears, cheaper dropout masks, a bf16 residual stream under autocast, and fused C++
 kernels where they build. `GPTConfig(fast=False)`, or any other device, runs the code below.
+
+The arrow points one way: `condt.models.fast` imports this module and installs its forward here
+(`install_cpu_forward`) when it is imported, which `condt.models` does; this module never imports
+the fast path.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Callable, Literal
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from condt.config import ModelConfig
-from condt.models import fast as fast_path
+
+# GPT.forward on CPU, installed by condt.models.fast (None until then: the plain path runs)
+_cpu_forward: Callable[..., torch.Tensor] | None = None
+
+
+def install_cpu_forward(forward: Callable[..., torch.Tensor]) -> None:
+    """Make `forward(gpt, x, attn_mask, queries, last_only)` compute `GPT.forward` on CPU when
+    ``GPTConfig.fast`` is on (`condt.models.fast` installs itself on import)."""
+    global _cpu_forward
+    _cpu_forward = forward
 
 
 @dataclass(frozen=True)
@@ -175,8 +188,8 @@ class GPT(nn.Module):
         T = x.shape[1]
         queries = slice(T - 1, T) if last_only else outputs
         # ---- the CPU fast path: these same modules, computed by condt/models/fast/ -------------
-        if self.cfg.fast and x.device.type == "cpu":
-            return fast_path.forward(self, x, attn_mask, queries, last_only)
+        if self.cfg.fast and x.device.type == "cpu" and _cpu_forward is not None:
+            return _cpu_forward(self, x, attn_mask, queries, last_only)
         # ---- plain PyTorch ---------------------------------------------------------------------
         x = self.drop(x)
         last = len(self.blocks) - 1

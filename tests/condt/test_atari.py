@@ -157,3 +157,32 @@ def test_breakout_trains_then_evaluates_four_episodes_to_their_end_at_the_full_h
     assert len(out["lengths"]) == 4 and min(out["lengths"]) < out["horizon"]  # ended by the game
     # a whole-horizon float32 history alone would be 4 x 27,029 x 4x84x84 x 4 B = 12 GB
     assert out["peak_rss_mb"] < 2048, out
+
+
+def test_atari_evaluation_embeds_each_frame_once_and_plays_the_same_episodes_as_recomputing(breakout):
+    """The frame-embedding cache beside the rolling window: the same sampled episodes for the same
+    seeds as the evaluation that runs the Nature CNN over every window, with about K times fewer
+    frames through the CNN."""
+    from condt.evaluate import PolicyInputs, evaluate
+
+    trainer = _atari_trainer(breakout, **{"train.steps": 4})
+    trainer.run()
+    model, m, t = trainer.model, trainer.cfg.model, trainer.cfg.train
+    inputs = PolicyInputs(breakout.state_mean, breakout.state_std, t.state_norm_eps, t.rtg_scale,
+                          m.context_length, m.max_ep_len, frames=True)
+    frames = []
+    hook = model.embed_state.register_forward_hook(
+        lambda mod, args, out: frames.append(out.shape[:-1].numel()))
+    runs = {}
+    try:
+        for cache in (True, False):
+            frames.clear()
+            runs[cache] = (evaluate(model, trainer.spec, inputs, 5, 90.0, seed=3, deterministic=False,
+                                    max_steps=200, cache=cache), sum(frames))
+    finally:
+        hook.remove()
+    (cached, n_cached), (full, n_full) = runs[True], runs[False]
+    np.testing.assert_array_equal(cached.lengths, full.lengths)
+    np.testing.assert_array_equal(cached.returns, full.returns)
+    assert len(set(cached.lengths.tolist())) > 1  # sampled episodes that differ: not trivially equal
+    assert n_full > (m.context_length - 1) * n_cached, (n_full, n_cached)

@@ -17,8 +17,6 @@ the plain PyTorch of `transformer.py`:
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -27,9 +25,7 @@ from condt.models.fast import kernels
 from condt.models.fast.attention import additive_mask, attention_with_dropout, manual_attention
 from condt.models.fast.dropout import dropout
 from condt.models.fast.linear import linear
-
-if TYPE_CHECKING:
-    from condt.models.transformer import GPT, MLP, CausalSelfAttention
+from condt.models.transformer import GPT, MLP, CausalSelfAttention
 
 
 def uses_cpu_kernels(gpt: GPT, device: torch.device | str) -> bool:
