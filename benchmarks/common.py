@@ -57,6 +57,14 @@ def cpu_header() -> str:
     return capability.probe().describe()
 
 
+def cpu_short() -> str:
+    """The CPU in a few words, for every figure's row: model, ISA (and oneDNN's cap, if set)."""
+    from condt.models.fast import capability
+
+    cap = capability.probe()
+    return f"{cap.model} ({cap.isa}" + (f", oneDNN capped at {cap.onednn_cap})" if cap.onednn_cap else ")")
+
+
 def bf16_supported() -> bool:
     """Whether this CPU runs bf16 figures: oneDNN's fused bf16 linear and native bf16
     instructions (elsewhere bf16 trains on the plain path, slower than fp32: no speed figure)."""

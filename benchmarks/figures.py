@@ -1,9 +1,16 @@
 """Speed measurements as ratios against a peer measured in the same run (what `make bench` runs).
 
-    .venv/bin/python benchmarks/figures.py train-step|overhead|eval|sweep|all [--json] [--reps N]
+    .venv/bin/python benchmarks/figures.py train-step|overhead|eval|sweep|atari-eval|all [--json] [--reps N]
 
 Every figure is the median of `--reps` repetitions, with min and max; `ratio` is a speed-up
-(higher is better). The train-step peer needs the `bench` extra (transformers). The header names
+(higher is better): the peer's median over ours, printed with the min / median / max of the
+per-repetition ratios (ours and the peer alternate, so repetition i of each ran side by side).
+Each figure names the CPU it ran on and its target, and says whether it met it. The targets:
+train step fp32 2.5x and bf16 5x the pipeline peer, evaluation 8x sequential or at most 1.1x
+its limit (physics + forwards at the matmul peak, where the CPU's peak makes 8x impossible),
+sweep scaling 1.9x, Atari evaluation 4x the evaluation that recomputes the Nature CNN.
+
+The train-step peer needs the `bench` extra (transformers). The header names
 the CPU (model, ISA flags, bf16/AMX support: `common.cpu_header`); a figure this CPU cannot run
 (bf16 without oneDNN's fused bf16 linear or native bf16 instructions, e.g. an AVX2-only CPU)
 says "not supported on this CPU" and the other figures run.
@@ -12,7 +19,10 @@ Peers:
 * train-step: `transformers.DecisionTransformerModel` (the original DT architecture as a pip
   package, same config) fed by a per-sample Python batch loop that behaves like the reference
   code's `get_batch` (draw a trajectory by length, slice, left-pad, normalise, stack).
-* eval: the same model and seeds, one episode at a time with a batch-1 forward.
+* eval: the same model and seeds, one episode at a time with a batch-1 forward that recomputes
+  every window (no caches).
+* atari-eval: the same Breakout evaluation with the Nature CNN recomputed over every window
+  (`evaluate(cache=False)`, the evaluation before the frame-embedding cache).
 * sweep: the same trials run one after the other with the same resources (and, as context,
   with both cores each, and concurrently without thread pinning).
 """
@@ -31,7 +41,7 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
-from common import bf16_supported, cpu_header, cpu_info, interleaved, rollout_dataset
+from common import bf16_supported, cpu_header, cpu_info, cpu_short, interleaved, rollout_dataset
 
 from condt.config import RunConfig
 
@@ -48,6 +58,13 @@ class Figure:
     peer_range: tuple[float, float] = (0.0, 0.0)
     note: str = ""
     supported: bool = True  # False: this CPU cannot run it (no numbers; it neither passes nor fails)
+    ratio_range: tuple[float, float] = (0.0, 0.0)  # min and max of the per-repetition ratios
+    ratio_median: float = 0.0  # median of the per-repetition ratios
+    # a second way to pass: ours within `limit_factor` x `limit` (same unit as ours), for a
+    # figure whose target the CPU's own limit may rule out
+    limit: float = 0.0
+    limit_factor: float = 0.0
+    cpu: str = ""  # the CPU it ran on (`report` fills it in)
 
     @classmethod
     def unsupported(cls, name: str, unit: str, target: float, why: str) -> Figure:
@@ -56,18 +73,40 @@ class Figure:
 
     @property
     def passed(self) -> bool:
-        return self.supported and self.ratio >= self.target
+        within_limit = self.limit > 0 and self.ours <= self.limit_factor * self.limit
+        return self.supported and (self.ratio >= self.target or within_limit)
+
+    def target_text(self) -> str:
+        text = f">= {self.target:g}x"
+        if self.limit > 0:
+            text += f" or <= {self.limit_factor:g}x its limit ({self.limit:.2f} {self.unit})"
+        return text
 
     def row(self) -> dict[str, Any]:
         return {"name": self.name, "unit": self.unit, "ours": round(self.ours, 4),
                 "peer": round(self.peer, 4), "ratio": round(self.ratio, 3), "target": self.target,
                 "pass": self.passed, "ours_min_max": [round(x, 4) for x in self.ours_range],
                 "peer_min_max": [round(x, 4) for x in self.peer_range], "note": self.note,
-                "supported": self.supported}
+                "supported": self.supported, "ratio_min_median_max": [
+                    round(x, 3) for x in (self.ratio_range[0], self.ratio_median, self.ratio_range[1])],
+                "target_text": self.target_text(), "limit": round(self.limit, 4), "cpu": self.cpu}
 
 
 def _med(xs: list[float]) -> tuple[float, tuple[float, float]]:
     return statistics.median(xs), (min(xs), max(xs))
+
+
+def _paired(name: str, unit: str, ours: list[float], peer: list[float], target: float,
+            note: str = "", scale: float = 1.0, **extra: Any) -> Figure:
+    """A figure from the per-repetition times of ours and the peer (repetition i of each ran side
+    by side): medians with min and max, scaled by `scale` for printing (e.g. 1e3 for ms), the
+    ratio of the medians, and the min / median / max of the per-repetition ratios."""
+    (o, o_rng), (p, p_rng) = _med(ours), _med(peer)
+    ratios = [b / a for a, b in zip(ours, peer, strict=True)]
+    r_med, r_rng = _med(ratios)
+    return Figure(name, unit, o * scale, p * scale, p / o, target, tuple(x * scale for x in o_rng),
+                  tuple(x * scale for x in p_rng), note, ratio_range=r_rng, ratio_median=r_med,
+                  **extra)
 
 
 @functools.lru_cache(maxsize=None)
@@ -210,29 +249,25 @@ def bench_train_step(reps: int = 9, inner: int = 5) -> list[Figure]:
                        reps, inner)
     flops = _train_step_flops(ours["fp32"])
     peer_flops = _peer_step_flops(peer, fixed)
-    p_full, p_rng = _med(res["peer"])
-    p_model, p_model_rng = _med(res["peer_model"])
+    p_full = statistics.median(res["peer"])
     peak32 = matmul_peak(torch.float32)
     peak16 = matmul_peak(torch.bfloat16) if "bf16" in ours else 0.0
     figs = []
-    for key, label, target in (("fp32", "train step, DT, fp32 (pipeline)", 1.5),
-                               ("bf16", "train step, DT, bf16 autocast (pipeline)", 3.0)):
+    for key, label, target in (("fp32", "train step, DT, fp32 (pipeline)", 2.5),
+                               ("bf16", "train step, DT, bf16 autocast (pipeline)", 5.0)):
         if key not in ours:
             figs.append(Figure.unsupported(label, "ms/step", target, _no_bf16()))
             continue
-        t, rng = _med(res[key])
+        t = statistics.median(res[key])
         peak = peak32 if key == "fp32" else peak16
-        figs.append(Figure(label, "ms/step", t * 1e3, p_full * 1e3, p_full / t, target,
-                           tuple(x * 1e3 for x in rng), tuple(x * 1e3 for x in p_rng),
-                           f"{flops / t / 1e9:.0f} GFLOP/s = {flops / t / 1e9 / peak:.0%} of the "
-                           f"{peak:.0f} GFLOP/s {key} matmul peak ({flops / 1e9:.1f} GFLOP/step; the "
-                           f"peer does {peer_flops / 1e9:.1f}, {peer_flops / p_full / 1e9:.0f} GFLOP/s)"
-                           + ("; bf16 counts: tests/condt/test_fast_paths.py checks its loss curve"
-                              if key == "bf16" else "")))
-    t, rng = _med(res["model_fp32"])
-    figs.append(Figure("train step, DT, fp32 (model only, fixed batch)", "ms/step", t * 1e3,
-                       p_model * 1e3, p_model / t, 1.0, tuple(x * 1e3 for x in rng),
-                       tuple(x * 1e3 for x in p_model_rng), "no target: context for the pipeline rows"))
+        figs.append(_paired(label, "ms/step", res[key], res["peer"], target,
+                            f"{flops / t / 1e9:.0f} GFLOP/s = {flops / t / 1e9 / peak:.0%} of the "
+                            f"{peak:.0f} GFLOP/s {key} matmul peak ({flops / 1e9:.1f} GFLOP/step; the "
+                            f"peer does {peer_flops / 1e9:.1f}, {peer_flops / p_full / 1e9:.0f} GFLOP/s)"
+                            + ("; bf16 counts: tests/condt/test_fast_paths.py checks its loss curve"
+                               if key == "bf16" else ""), scale=1e3))
+    figs.append(_paired("train step, DT, fp32 (model only, fixed batch)", "ms/step", res["model_fp32"],
+                        res["peer_model"], 1.0, "no target: context for the pipeline rows", scale=1e3))
     return figs
 
 
@@ -258,21 +293,17 @@ def bench_overhead(reps: int = 9, inner: int = 5) -> list[Figure]:
     main_after = make_trainer(gym_config("condt", **{"train.beta": 0.0}), ds)
     res = interleaved({"dt": dt.step, "condt": condt.step, "pre": pre.step,
                         "main": main_after.step}, reps, inner)
-    (t_dt, r_dt), (t_c, r_c) = _med(res["dt"]), _med(res["condt"])
-    (t_pre, r_pre), (t_main, r_main) = _med(res["pre"]), _med(res["main"])
-    total_pre = 100_000 * t_pre + 100_000 * t_main
-    total_dt = 100_000 * t_dt
-    # the totals' spread: from the fastest and the slowest repetition of each part
-    range_pre = tuple(100_000 * (a + b) for a, b in zip(r_pre, r_main, strict=True))
-    range_dt = tuple(100_000 * x for x in r_dt)
+    t_pre, t_main = statistics.median(res["pre"]), statistics.median(res["main"])
+    # the pre-training mode's total per repetition: 100k pre-train + 100k main steps, vs 100k DT
+    total_pre = [100_000 * (a + b) for a, b in zip(res["pre"], res["main"], strict=True)]
+    total_dt = [100_000 * x for x in res["dt"]]
     return [
-        Figure("ConDT overhead, parallel mode (DT time / ConDT time)", "ms/step", t_c * 1e3,
-               t_dt * 1e3, t_dt / t_c, round(1 / 1.10, 3), tuple(x * 1e3 for x in r_c),
-               tuple(x * 1e3 for x in r_dt), "paper: ConDT costs 1.23x DT (Table 7)"),
-        Figure("ConDT overhead, pre-training mode (DT time / ConDT time)", "s per 100k+100k steps",
-               total_pre, total_dt, total_dt / total_pre, round(1 / 1.38, 3), range_pre, range_dt, note=(
-                   f"pre-train step {t_pre * 1e3:.1f} ms, main step {t_main * 1e3:.1f} ms; the paper's"
-                   " pre-trained ConDT costs 1.38x DT; target here: no worse than the paper")),
+        _paired("ConDT overhead, parallel mode (DT time / ConDT time)", "ms/step", res["condt"],
+                res["dt"], round(1 / 1.10, 3), "paper: ConDT costs 1.23x DT (Table 7)", scale=1e3),
+        _paired("ConDT overhead, pre-training mode (DT time / ConDT time)", "s per 100k+100k steps",
+                total_pre, total_dt, round(1 / 1.38, 3), (
+                    f"pre-train step {t_pre * 1e3:.1f} ms, main step {t_main * 1e3:.1f} ms; the paper's"
+                    " pre-trained ConDT costs 1.38x DT; target here: no worse than the paper")),
     ]
 
 
@@ -301,16 +332,16 @@ def bench_eval(episodes: int = 100, max_steps: int = 100, reps: int = 5) -> list
     for _ in range(reps):
         ours.append(run(True, 32))
         peer.append(run(False, 1))
-    o, o_rng = _med(ours)
-    p, p_rng = _med(peer)
+    o = statistics.median(ours)
     physics = _physics_seconds(spec, episodes * max_steps)
     flops = _eval_forward_flops(tr, episodes) * max_steps
     peak = matmul_peak(torch.float32)
     limit = physics + flops / (peak * 1e9)
-    return [Figure(f"evaluation, {episodes} Hopper episodes x {max_steps} steps (batched vs one at a time)",
-                   "s", o, p, p / o, 4.0, o_rng, p_rng,
-                   f"limit {limit:.2f} s = physics {physics:.2f} s + {flops / 1e9:.0f} GFLOP of forwards at "
-                   f"the {peak:.0f} GFLOP/s fp32 peak; batched is {o / limit:.1f}x the limit")]
+    return [_paired(f"evaluation, {episodes} Hopper episodes x {max_steps} steps (batched vs one at a time)",
+                    "s", ours, peer, 8.0,
+                    f"limit {limit:.2f} s = physics {physics:.2f} s + {flops / 1e9:.0f} GFLOP of recomputing "
+                    f"forwards at the {peak:.0f} GFLOP/s fp32 peak; batched is {o / limit:.2f}x the limit",
+                    limit=limit, limit_factor=1.1)]
 
 
 def _eval_forward_flops(tr, rows: int) -> float:
@@ -389,29 +420,84 @@ def bench_sweep(steps: int = 25, episodes: int = 8, reps: int = 5) -> list[Figur
                 t0 = time.perf_counter()
                 pool.map(_sweep_trial, grid(threads), chunksize=1)
                 times[mode].append(time.perf_counter() - t0)
-    (c, c_rng), (s, s_rng) = _med(times["concurrent"]), _med(times["serial"])
-    (s2, s2_rng), (u, u_rng) = _med(times["serial_2t"]), _med(times["unpinned"])
     what = f"DT and ConDT x 2 seeds, trials of {steps} steps and {episodes} evaluation episodes"
+    conc = times["concurrent"]
     return [
-        Figure("sweep scaling, 2 trials at once vs one after the other (1 thread each)",
-               "s per sweep", c, s, s / c, 1.8, c_rng, s_rng, what),
-        Figure("sweep, 2 trials at once (1 thread each) vs serial with both cores per trial",
-               "s per sweep", c, s2, s2 / c, 1.0, c_rng, s2_rng,
-               "no target: context (what running trials one by one with torch's default threads gives)"),
-        Figure("sweep, pinned (1 thread each) vs unpinned (2 threads each) concurrent trials",
-               "s per sweep", c, u, u / c, 1.0, c_rng, u_rng,
-               "no target: context (why the workers pin threads)"),
+        _paired("sweep scaling, 2 trials at once vs one after the other (1 thread each)",
+                "s per sweep", conc, times["serial"], 1.9, what),
+        # the context rows ran fewer repetitions: paired with the first concurrent ones
+        _paired("sweep, 2 trials at once (1 thread each) vs serial with both cores per trial",
+                "s per sweep", conc[: len(times["serial_2t"])], times["serial_2t"], 1.0,
+                "no target: context (what running trials one by one with torch's default threads gives)"),
+        _paired("sweep, pinned (1 thread each) vs unpinned (2 threads each) concurrent trials",
+                "s per sweep", conc[: len(times["unpinned"])], times["unpinned"], 1.0,
+                "no target: context (why the workers pin threads)"),
     ]
 
 
+def bench_atari_eval(episodes: int = 4, max_steps: int = 100, reps: int = 3) -> list[Figure]:
+    """Breakout evaluation with the frame-embedding cache vs recomputing the Nature CNN over every
+    window (`evaluate(cache=False)`), same model and seeds, in seconds per evaluation. The model
+    is `benchmarks/atari_eval_memory.py`'s (the Atari DT shrunk to h 64, 2 layers, K 30, trained a
+    few steps on a generated Breakout set); both sides must play the same episodes."""
+    import os
+    import tempfile
+
+    try:
+        import ale_py  # noqa: F401
+    except ImportError:
+        return [Figure.unsupported("Atari evaluation", "s", 4.0,
+                                   "the `atari` extra (ale-py) is not installed")]
+    from condt.evaluate import PolicyInputs, evaluate
+
+    old_home = os.environ.get("CONDT_HOME")
+    with tempfile.TemporaryDirectory(prefix="condt-bench-atari-") as home:
+        os.environ["CONDT_HOME"] = home  # the generated set lives only for this figure
+        try:
+            from condt.data.generators import generate
+
+            ds = generate("breakout", transitions=3000, seed=0, progress=False)
+            tr = make_trainer(RunConfig(variant="dt", dataset="breakout").with_overrides({
+                "model.embed_dim": 64, "model.n_layer": 2, "model.n_head": 4, "train.steps": 20,
+                "train.batch_size": 8, "eval.episodes": 0, "eval.every": 0}), ds)
+            for _ in range(20):
+                tr.step()
+        finally:
+            if old_home is None:
+                os.environ.pop("CONDT_HOME", None)
+            else:
+                os.environ["CONDT_HOME"] = old_home
+    m, t = tr.cfg.model, tr.cfg.train
+    inputs = PolicyInputs(ds.state_mean, ds.state_std, t.state_norm_eps, t.rtg_scale, m.context_length,
+                          m.max_ep_len, frames=True)
+    results = {}
+
+    def run(cache: bool) -> float:
+        res = evaluate(tr.model, tr.spec, inputs, episodes, tr.cfg.eval.target_return, seed=1,
+                       deterministic=False, max_steps=max_steps, cache=cache)
+        results[cache] = (res.returns.tolist(), res.lengths.tolist())
+        return res.seconds
+
+    ours, peer = [], []
+    for _ in range(reps):
+        ours.append(run(True))
+        peer.append(run(False))
+    same = results[True] == results[False]
+    return [_paired(f"Atari evaluation, {episodes} Breakout episodes x {max_steps} steps, K "
+                    f"{m.context_length} (frame cache vs recomputing the CNN)", "s", ours, peer, 4.0,
+                    "the same episodes both ways" if same else
+                    f"DIFFERENT episodes: cached {results[True]}, recomputing {results[False]}")]
+
+
 BENCHES = {"train-step": bench_train_step, "overhead": bench_overhead, "eval": bench_eval,
-           "sweep": bench_sweep}
+           "sweep": bench_sweep, "atari-eval": bench_atari_eval}
 
 
 def run(which: str, reps: int | None = None) -> list[Figure]:
     """`reps` None: each bench's own default (9 short repetitions for the train steps, whose
     blocks of 5 steps alternate quickly enough that a slow spell of the machine hits ours and
-    the peer alike; 5 for evaluation and the sweep, whose repetitions take seconds)."""
+    the peer alike; 5 for evaluation and the sweep, whose repetitions take seconds; 3 for the
+    Atari evaluation, whose recomputing peer takes tens of seconds)."""
     names = list(BENCHES) if which == "all" else [which]
     figs: list[Figure] = []
     for name in names:
@@ -421,17 +507,25 @@ def run(which: str, reps: int | None = None) -> list[Figure]:
 
 
 def format_table(figs: list[Figure]) -> str:
-    lines = [f"{'figure':<72}{'ours':>10}{'peer':>10}{'ratio':>8}{'target':>8}  pass",
+    """One row per figure (medians, the ratio, the target, met or not), then its CPU, the min /
+    median / max of ours, the peer and the per-repetition ratios, the target in words and the note."""
+    lines = [f"{'figure':<72}{'ours':>10}{'peer':>10}{'ratio':>8}{'target':>8}  met",
              "-" * 112]
     for f in figs:
+        where = f"    on {f.cpu}" if f.cpu else ""
         if not f.supported:
             lines.append(f"{f.name:<72}{'not supported on this CPU':>36}  -")
-            lines.append(f"    {f.note}")
+            lines += [x for x in (where, f"    target {f.target_text()}; {f.note}") if x]
             continue
         lines.append(f"{f.name:<72}{f.ours:>10.2f}{f.peer:>10.2f}{f.ratio:>8.2f}{f.target:>8.2f}  "
                      f"{'yes' if f.passed else 'NO'}")
-        lines.append(f"    {f.unit}; ours min/max {f.ours_range[0]:.2f}/{f.ours_range[1]:.2f}, "
-                     f"peer {f.peer_range[0]:.2f}/{f.peer_range[1]:.2f}. {f.note}")
+        if where:
+            lines.append(where)
+        lines.append(f"    {f.unit}, min / median / max: ours {f.ours_range[0]:.2f} / {f.ours:.2f} / "
+                     f"{f.ours_range[1]:.2f}, peer {f.peer_range[0]:.2f} / {f.peer:.2f} / "
+                     f"{f.peer_range[1]:.2f}, ratio {f.ratio_range[0]:.2f} / {f.ratio_median:.2f} / "
+                     f"{f.ratio_range[1]:.2f}")
+        lines.append(f"    target {f.target_text()}: {'met' if f.passed else 'NOT met'}. {f.note}")
     return "\n".join(lines)
 
 
@@ -441,6 +535,9 @@ def report(which: str, as_json: bool = False, reps: int | None = None) -> int:
 
     on = kernels.available()  # built before any timing starts
     figs = run(which, reps=reps)
+    where = cpu_short()
+    for f in figs:
+        f.cpu = where
     if as_json:
         print(json.dumps({"threads": torch.get_num_threads(), "torch": torch.__version__,
                           "cpu_kernels": on, "cpu": cpu_info(), "figures": [f.row() for f in figs]},
@@ -470,7 +567,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("which", choices=[*BENCHES, "all"])
     parser.add_argument("--reps", type=_positive, default=None,
                         help="repetitions (median, min, max reported); default 9 for the "
-                             "train-step figures, 5 for evaluation and the sweep")
+                             "train-step figures, 5 for evaluation and the sweep, 3 for the "
+                             "Atari evaluation")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     return report(args.which, args.json, args.reps)

@@ -154,10 +154,19 @@ class _Rollout:
         self.timesteps = torch.zeros((n, cap), dtype=torch.long, device=device)
         self.buckets = torch.zeros((n, cap), dtype=torch.long, device=device)
         self.buffers = [self.states, self.actions, self.rtg, self.timesteps, self.buckets]
-        # the frame-embedding cache: e_s of each step's frames, computed once, when they arrive
-        # (the Nature CNN is per frame, so a window's embeddings are those of its frames)
-        self.state_emb = None
-        if cache and frames and hasattr(model, "embed_states"):
+        # the caches (module docstring): each step's GPT input tokens and the first block's q, k, v
+        # of them where tokens are per step (layout dt); else (Atari's minGPT layout) each step's
+        # state embedding (the Nature CNN's output), computed once, when the step arrives
+        self.tokens = self.qkv = self.state_emb = None
+        cache = cache and not torch.is_autocast_enabled(device.type)
+        if cache and getattr(model, "tokens_are_per_step", False):
+            m = model.tokens_per_step
+            self.tokens = torch.zeros((n, cap, m, model.hidden), device=device)
+            self.buffers.append(self.tokens)
+            if len(model.transformer.blocks) > 1:
+                self.qkv = torch.zeros((n, cap, m, 3 * model.hidden), device=device)
+                self.buffers.append(self.qkv)
+        elif cache and frames and hasattr(model, "embed_states"):
             self.state_emb = torch.zeros((n, cap, model.hidden), device=device)
             self.buffers.append(self.state_emb)
         self.mean = torch.as_tensor(inp.state_mean, device=device)
@@ -182,9 +191,25 @@ class _Rollout:
         embeddings where the cache is on (computed over at least `min_rows` rows, as the forward)."""
         li = torch.from_numpy(idx).to(self.device)
         self.states[li, row] = self._to_state(obs)
-        if self.state_emb is not None:
+        if self.state_emb is not None and len(idx):
             rows = self._padded(np.arange(len(idx)))
             self.state_emb[li, row] = self.model.embed_states(self.states[li, row][rows])[: len(idx)]
+
+    def _embed_step(self, idx: np.ndarray, row: int) -> None:
+        """The token cache: step `row`'s tokens (and their first-block q, k, v) of episodes `idx`,
+        from what the buffers hold at that row, computed over at least `min_rows` rows. Called when
+        a step arrives (its action a placeholder: the forward drops the window's last action
+        token) and again once its action is known."""
+        if self.tokens is None or len(idx) == 0:
+            return
+        li = torch.from_numpy(idx).to(self.device)
+        rows = self._padded(idx)
+        x = self.model.step_tokens(self.states[rows, row], self.actions[rows, row], self.rtg[rows, row],
+                                   self.timesteps[rows, row], self.buckets[rows, row]
+                                   if self.inp.bucket_edges is not None else None)
+        self.tokens[li, row] = x[: len(idx)]
+        if self.qkv is not None:
+            self.qkv[li, row] = self.model.first_qkv(x)[: len(idx)]
 
     def _forward(self, live_idx: np.ndarray, row: int) -> torch.Tensor:
         """The model's action output for step `row` of the live episodes, (n_live, act_dim)."""
@@ -193,6 +218,10 @@ class _Rollout:
         # the real steps only: before step K-1 the window is shorter instead of left-padded, so
         # no padding mask is needed (SDPA's causal path) and the first steps cost less
         window = slice(max(0, row - K + 1), row + 1)
+        if self.tokens is not None:
+            x = self.tokens[rows, window].flatten(1, 2)
+            qkv = None if self.qkv is None else self.qkv[rows, window].flatten(1, 2)
+            return self.model.act_from_tokens(x, qkv)[: len(live_idx)].float()
         cached = self.state_emb is not None
         out = self.model(None if cached else self.states[rows, window], self.actions[rows, window],
                          self.rtg[rows, window], self.timesteps[rows, window], mask=None,
@@ -215,7 +244,8 @@ class _Rollout:
 
     def _physics(self, live_idx: np.ndarray, act: np.ndarray, obs_next: np.ndarray,
                  rewards: np.ndarray) -> np.ndarray:
-        """Step the live episodes' envs; fills obs_next and rewards, returns done (n_live,)."""
+        """Step the live episodes' envs; fills obs_next and rewards, returns done (n_live,).
+        (Stepping them from two threads gained nothing here: docs/performance.md.)"""
         done = np.zeros(len(live_idx), dtype=bool)
         for j, i in enumerate(live_idx):
             o, r, term, trunc, _ = self.envs[i].step(act[j])
@@ -241,6 +271,7 @@ class _Rollout:
         self.rtg[:, 0] = self.target / inp.rtg_scale
         if inp.bucket_edges is not None:
             self.buckets[:, 0] = torch.from_numpy(assign_buckets(raw_rtg, inp.bucket_edges))
+        self._embed_step(np.arange(n), 0)
         obs_next = np.zeros((n, *self.state_shape), dtype=self.obs0[0].dtype)
         rewards = np.zeros(n)
         for t in range(self.horizon):
@@ -255,6 +286,7 @@ class _Rollout:
             li = torch.from_numpy(live_idx).to(self.device)
             self.actions[li, row] = torch.as_tensor(act, device=self.device).to(self.actions.dtype)
             done |= t + 1 >= self.horizon
+            self._embed_step(live_idx[~done], row)  # the step's action token, now known
             live[live_idx[done]] = False
             if not live.any():
                 break
@@ -268,5 +300,6 @@ class _Rollout:
             self.timesteps[ci, row + 1] = min(t + 1, last_timestep)
             if inp.bucket_edges is not None:
                 self.buckets[:, row + 1] = torch.from_numpy(assign_buckets(raw_rtg, inp.bucket_edges))
+            self._embed_step(live_idx[go], row + 1)
             row += 1
         return ep_return, ep_len

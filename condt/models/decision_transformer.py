@@ -218,6 +218,40 @@ class DecisionTransformer(nn.Module):
             return self.embed_ln(x.reshape(B, K * n, self.hidden))
         return x.reshape(B, K * n, self.hidden) + self._mingpt_positions(timesteps, mask, n)
 
+    # -- evaluation's caches (condt/evaluate.py) ---------------------------------------------------
+    @property
+    def tokens_are_per_step(self) -> bool:
+        """Layout ``dt``: a step's tokens depend on that step alone (its inputs and its timestep's
+        τ, no position in the window), so a rolling window can embed each step once
+        (`step_tokens`) and run the GPT on the cached tokens (`act_from_tokens`)."""
+        return self.layout == "dt"
+
+    def step_tokens(self, states: torch.Tensor, actions: torch.Tensor, returns_to_go: torch.Tensor,
+                    timesteps: torch.Tensor, buckets: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, tokens_per_step, h): the GPT's input tokens of one step per row, as `input_tokens`
+        makes them inside a window (layout ``dt`` only). Inputs as in `forward` without the K
+        dimension: states (B, *state_shape), actions (B, act_dim) or (B,), returns_to_go,
+        timesteps (and buckets) (B,)."""
+        if not self.tokens_are_per_step:
+            raise ValueError(f"layout '{self.layout}' places tokens by their position in the window: "
+                             "they cannot be embedded one step at a time")
+        return self.input_tokens(states[:, None], actions[:, None], returns_to_go[:, None],
+                                 timesteps[:, None], buckets=None if buckets is None else buckets[:, None])
+
+    def first_qkv(self, tokens: torch.Tensor) -> torch.Tensor | None:
+        """(..., 3h): the GPT's first-block projections of `tokens`, per token, or None where the
+        first block is also the last (it then projects only the queried positions)."""
+        if len(self.transformer.blocks) < 2:
+            return None
+        return self.transformer.first_qkv(tokens)
+
+    def act_from_tokens(self, tokens: torch.Tensor, qkv: torch.Tensor | None = None) -> torch.Tensor:
+        """`forward(..., last_only=True)` from the window's tokens (B, K·n, h) (`step_tokens` of
+        each step, in order) and, optionally, their `first_qkv` (B, K·n, 3h): (B, act_dim)."""
+        x = tokens[:, :-1]  # no state token attends to the last action token (causal)
+        return self.predict_action(self.transformer(
+            x, None, last_only=True, first_qkv=None if qkv is None else qkv[:, :-1]))
+
     @property
     def state_token_index(self) -> int:
         """Where a step's state token sits among its `tokens_per_step` (its action token follows)."""

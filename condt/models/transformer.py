@@ -17,6 +17,11 @@ kernels where they build. `GPTConfig(fast=False)`, or any other device, runs the
 The arrow points one way: `condt.models.fast` imports this module and installs its forward here
 (`install_cpu_forward`) when it is imported, which `condt.models` does; this module never imports
 the fast path.
+
+Evaluation may pass the first block's q, k, v in (`GPT.first_qkv`, `GPT.forward(first_qkv=)`):
+the tokens are embedded outside the GPT with their own timestep and no position in the window,
+so the first block's LayerNorm and projections are per token, and a rolling window can compute
+each token's once.
 """
 
 from __future__ import annotations
@@ -30,15 +35,19 @@ from torch import nn
 
 from condt.config import ModelConfig
 
-# GPT.forward on CPU, installed by condt.models.fast (None until then: the plain path runs)
+# GPT.forward and GPT.first_qkv on CPU, installed by condt.models.fast (None until then: the
+# plain path runs)
 _cpu_forward: Callable[..., torch.Tensor] | None = None
+_cpu_first_qkv: Callable[..., torch.Tensor] | None = None
 
 
-def install_cpu_forward(forward: Callable[..., torch.Tensor]) -> None:
-    """Make `forward(gpt, x, attn_mask, queries, last_only)` compute `GPT.forward` on CPU when
-    ``GPTConfig.fast`` is on (`condt.models.fast` installs itself on import)."""
-    global _cpu_forward
-    _cpu_forward = forward
+def install_cpu_forward(forward: Callable[..., torch.Tensor],
+                        first_qkv: Callable[..., torch.Tensor]) -> None:
+    """Make `forward(gpt, x, attn_mask, queries, last_only, first_qkv)` compute `GPT.forward`, and
+    `first_qkv(gpt, x)` `GPT.first_qkv`, on CPU when ``GPTConfig.fast`` is on (`condt.models.fast`
+    installs itself on import)."""
+    global _cpu_forward, _cpu_first_qkv
+    _cpu_forward, _cpu_first_qkv = forward, first_qkv
 
 
 @dataclass(frozen=True)
@@ -93,24 +102,33 @@ class CausalSelfAttention(nn.Module):
         self.c_proj = nn.Linear(cfg.n_embd, cfg.n_embd)
         self.resid_drop = nn.Dropout(cfg.dropout)
 
-    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None,
-                queries: slice | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor | None, attn_mask: torch.Tensor | None,
+                queries: slice | None = None, qkv: torch.Tensor | None = None) -> torch.Tensor:
         """x (B, T, C) -> (B, T, C), or (B, Tq, C) for the query positions `queries` only
-        (keys and values still cover every position)."""
-        B, T, C = x.shape
-        q, k, v, mask, is_causal = self.heads(x, attn_mask, queries)
+        (keys and values still cover every position). `qkv` (B, T, 3C): c_attn(x) already
+        computed (x is then unused)."""
+        q, k, v, mask, is_causal = self.heads(x, attn_mask, queries, qkv=qkv)
+        B, C = q.shape[0], q.shape[1] * q.shape[3]
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
                                            dropout_p=self.dropout if self.training else 0.0)
         y = y.transpose(1, 2).reshape(B, q.shape[2], C)
         return self.resid_drop(self.c_proj(y))
 
-    def heads(self, x: torch.Tensor, attn_mask: torch.Tensor | None, queries: slice | None = None,
-              linear=F.linear):
+    def heads(self, x: torch.Tensor | None, attn_mask: torch.Tensor | None,
+              queries: slice | None = None, linear=F.linear, qkv: torch.Tensor | None = None):
         """(q, k, v, mask, is_causal): the projections split into heads, (B, n_head, T, C/n_head)
         (q only at `queries`), and the mask SDPA takes. `linear(x, w, b)` makes the projections
-        (the CPU fast path passes its own)."""
-        B, T, C = x.shape
-        if queries is not None:
+        (the CPU fast path passes its own); `qkv` (B, T, 3C) is their output already computed
+        (every position's queries)."""
+        if qkv is not None:
+            if queries is not None:
+                raise ValueError("precomputed q, k, v hold every position's queries; pass queries=None")
+            B, T, C = qkv.shape[0], qkv.shape[1], qkv.shape[2] // 3
+            q, k, v = qkv.split(C, dim=2)
+            mask = attn_mask
+            is_causal = attn_mask is None
+        elif queries is not None:
+            B, T, C = x.shape
             w_q, w_kv = self.c_attn.weight.split([C, 2 * C])
             b_q, b_kv = self.c_attn.bias.split([C, 2 * C])
             q = linear(x[:, queries], w_q, b_q)
@@ -122,6 +140,7 @@ class CausalSelfAttention(nn.Module):
                 mask = pos[None, :] <= pos[queries][:, None]
             is_causal = False
         else:
+            B, T, C = x.shape
             q, k, v = linear(x, self.c_attn.weight, self.c_attn.bias).split(C, dim=2)
             mask = attn_mask
             is_causal = attn_mask is None
@@ -156,9 +175,12 @@ class Block(nn.Module):
         self.mlp = MLP(cfg)
 
     def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None,
-                queries: slice | None = None) -> torch.Tensor:
+                queries: slice | None = None, qkv: torch.Tensor | None = None) -> torch.Tensor:
+        """`qkv`: attn.c_attn(ln_1(x)), already computed."""
         if queries is not None:  # only these positions' outputs are needed after this block
             x = x[:, queries] + self.attn(self.ln_1(x), attn_mask, queries=queries)
+        elif qkv is not None:
+            x = x + self.attn(None, attn_mask, qkv=qkv)
         else:
             x = x + self.attn(self.ln_1(x), attn_mask)
         return x + self.mlp(self.ln_2(x))
@@ -176,27 +198,45 @@ class GPT(nn.Module):
         self.apply(_init_weights)
 
     def forward(self, x: torch.Tensor, key_padding_mask: torch.Tensor | None = None,
-                last_only: bool = False, outputs: slice | None = None) -> torch.Tensor:
+                last_only: bool = False, outputs: slice | None = None,
+                first_qkv: torch.Tensor | None = None) -> torch.Tensor:
         """x (B, T, C); key_padding_mask (B, T) bool, True = real.
 
         Returns (B, T, C); (B, C) for position T-1 when `last_only`; (B, Tq, C) for the positions
         `outputs` (e.g. every state token). The last layer then computes attention queries and
         the MLP for those positions alone: the same result as the full pass, less work (in
         training the DT loss reads only the state tokens, a third or half of the sequence).
+        `first_qkv` (B, T, 3C): `first_qkv(x)`, already computed (evaluation only: the first block
+        must not be the last, and nothing may drop out).
         """
+        if first_qkv is not None and (self.training and self.cfg.dropout > 0 or len(self.blocks) < 2):
+            raise ValueError("first_qkv needs eval mode (no dropout before the first block) and at "
+                             "least 2 blocks (the last computes only its queries' positions)")
         attn_mask = attention_mask(key_padding_mask) if key_padding_mask is not None else None
         T = x.shape[1]
         queries = slice(T - 1, T) if last_only else outputs
         # ---- the CPU fast path: these same modules, computed by condt/models/fast/ -------------
-        if self.cfg.fast and x.device.type == "cpu" and _cpu_forward is not None:
-            return _cpu_forward(self, x, attn_mask, queries, last_only)
+        if self._cpu_fast(x):
+            return _cpu_forward(self, x, attn_mask, queries, last_only, first_qkv)
         # ---- plain PyTorch ---------------------------------------------------------------------
         x = self.drop(x)
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
-            x = block(x, attn_mask, queries=queries if i == last else None)
+            x = block(x, attn_mask, queries=queries if i == last else None,
+                      qkv=first_qkv if i == 0 else None)
         x = self.ln_f(x)
         return x[:, -1] if last_only else x
+
+    def first_qkv(self, x: torch.Tensor) -> torch.Tensor:
+        """(..., C) -> (..., 3C): the first block's c_attn(ln_1(x)), per token, as `forward`
+        computes it, for `forward(first_qkv=)`."""
+        if self._cpu_fast(x):
+            return _cpu_first_qkv(self, x)
+        attn = self.blocks[0].attn
+        return F.linear(self.blocks[0].ln_1(x), attn.c_attn.weight, attn.c_attn.bias)
+
+    def _cpu_fast(self, x: torch.Tensor) -> bool:
+        return self.cfg.fast and x.device.type == "cpu" and _cpu_forward is not None
 
 
 def _init_weights(module: nn.Module) -> None:

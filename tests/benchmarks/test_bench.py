@@ -33,6 +33,25 @@ def test_overhead_bench_prints_the_figures_as_json(capsys):
             lo, hi = f[f"{side}_min_max"]
             assert 0 < lo <= f[side] <= hi, (f["name"], side, lo, f[side], hi)
     assert figs[0]["target"] == round(1 / 1.10, 3)
+    for f in figs:  # the CPU it ran on, and the spread of the per-repetition ratios
+        assert f["cpu"] and f["cpu"] == common.cpu_short()
+        lo, med, hi = f["ratio_min_median_max"]
+        assert 0 < lo <= med <= hi
+
+
+def test_a_figure_prints_its_cpu_spread_and_target_and_may_pass_by_its_limit():
+    fig = figures._paired("eval", "s", [2.0, 2.2, 2.1], [9.0, 8.8, 9.9], 8.0, "n", limit=1.95,
+                          limit_factor=1.1)
+    fig.cpu = "Some CPU (avx2)"
+    assert fig.ours == 2.1 and fig.peer == 9.0 and fig.ours_range == (2.0, 2.2)
+    assert fig.ratio_range == (4.0, 9.9 / 2.2) and fig.ratio_median == 9.0 / 2.1
+    assert fig.ratio < 8.0 and fig.passed  # 2.1 s is within 1.1 x the 1.95 s limit
+    table = figures.format_table([fig])
+    assert "on Some CPU (avx2)" in table
+    assert "ours 2.00 / 2.10 / 2.20, peer 8.80 / 9.00 / 9.90, ratio 4.00 / 4.29 / 4.50" in table
+    assert "target >= 8x or <= 1.1x its limit (1.95 s): met" in table
+    fig.limit = 1.5  # 2.1 s > 1.65 s: neither way
+    assert not fig.passed and "NOT met" in figures.format_table([fig])
 
 
 def test_format_table_marks_failures():

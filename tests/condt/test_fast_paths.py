@@ -410,3 +410,24 @@ def test_scale_mask_holds_zero_and_the_scale_in_the_dtype(dtype):
     values = torch.unique(m.float()).tolist()
     assert values[0] == 0.0 and values[1] == pytest.approx(1 / (1 - effective_p(0.1)), rel=1e-2)
     assert abs((m == 0).float().mean().item() - 0.1) < 0.01
+
+
+# -- the import arrow ------------------------------------------------------------------------------
+def test_the_plain_gpt_imports_no_fast_path_and_the_fast_path_installs_itself_on_import():
+    """One-way: condt/models/fast/ imports the plain model; transformer.py never imports back."""
+    import ast
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from condt.models import transformer
+
+    tree = ast.parse(Path(transformer.__file__).read_text())
+    imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module}
+    imported |= {a.name for node in ast.walk(tree) if isinstance(node, ast.Import) for a in node.names}
+    assert not {m for m in imported if m.startswith("condt.models")}, imported
+    # importing the plain model alone (its package runs first) installs the CPU fast path
+    code = ("import condt.models.transformer as t, condt.models.fast as f; "
+            "assert t._cpu_forward is f.forward, t._cpu_forward")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]

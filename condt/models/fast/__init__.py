@@ -20,8 +20,8 @@ of the fast path stays on).
 """
 
 from condt.models import transformer
-from condt.models.fast.blocks import forward, fused_joints, uses_cpu_kernels
+from condt.models.fast.blocks import first_qkv, forward, fused_joints, uses_cpu_kernels
 
-transformer.install_cpu_forward(forward)
+transformer.install_cpu_forward(forward, first_qkv)
 
-__all__ = ["forward", "fused_joints", "uses_cpu_kernels"]
+__all__ = ["first_qkv", "forward", "fused_joints", "uses_cpu_kernels"]

@@ -42,9 +42,10 @@ def fused_joints(gpt: GPT, x: torch.Tensor) -> bool:
 
 
 def forward(gpt: GPT, x: torch.Tensor, attn_mask: torch.Tensor | None, queries: slice | None,
-            last_only: bool) -> torch.Tensor:
+            last_only: bool, first_qkv: torch.Tensor | None = None) -> torch.Tensor:
     """`GPT.forward` on CPU: x (B, T, C), `attn_mask` from `transformer.attention_mask` (or None,
-    causal), the last layer computing only the positions `queries`; ln_f's output."""
+    causal), the last layer computing only the positions `queries`; ln_f's output. `first_qkv`:
+    the first block's projections, already computed (`first_qkv`)."""
     if attn_mask is not None and manual_attention(gpt.training, gpt.cfg.dropout):
         attn_mask = additive_mask(attn_mask)  # once for all layers (`attention_with_dropout`)
     if torch.is_autocast_enabled("cpu"):  # the whole block stack in the autocast dtype
@@ -52,12 +53,23 @@ def forward(gpt: GPT, x: torch.Tensor, attn_mask: torch.Tensor | None, queries: 
         with torch.autocast("cpu", enabled=False):
             if attn_mask is not None and attn_mask.is_floating_point():
                 attn_mask = attn_mask.to(dt)
-            return _stack(gpt, x.to(dt), attn_mask, queries, last_only)
-    return _stack(gpt, x, attn_mask, queries, last_only)
+            return _stack(gpt, x.to(dt), attn_mask, queries, last_only,
+                          None if first_qkv is None else first_qkv.to(dt))
+    return _stack(gpt, x, attn_mask, queries, last_only, first_qkv)
+
+
+def first_qkv(gpt: GPT, x: torch.Tensor) -> torch.Tensor:
+    """`GPT.first_qkv` on CPU: the first block's c_attn(ln_1(x)) as `forward` computes it."""
+    attn = gpt.blocks[0].attn
+    if torch.is_autocast_enabled("cpu"):
+        with torch.autocast("cpu", enabled=False):
+            x = x.to(torch.get_autocast_dtype("cpu"))
+            return linear(gpt.blocks[0].ln_1(x), attn.c_attn.weight, attn.c_attn.bias)
+    return linear(gpt.blocks[0].ln_1(x), attn.c_attn.weight, attn.c_attn.bias)
 
 
 def _stack(gpt: GPT, x: torch.Tensor, attn_mask: torch.Tensor | None, queries: slice | None,
-           last_only: bool) -> torch.Tensor:
+           last_only: bool, first_qkv: torch.Tensor | None = None) -> torch.Tensor:
     """`GPT`'s stack: embedding dropout, x += drop(attn(ln_1 x)), x += drop(mlp(ln_2 x)), ln_f."""
     if fused_joints(gpt, x):
         return _fused_stack(gpt, x, attn_mask, queries, last_only)
@@ -67,6 +79,8 @@ def _stack(gpt: GPT, x: torch.Tensor, attn_mask: torch.Tensor | None, queries: s
         q = queries if i == last else None
         if q is not None:  # only these positions' outputs are needed after this block
             x = x[:, q] + attention(block.attn, block.ln_1(x), attn_mask, queries=q)
+        elif i == 0 and first_qkv is not None:
+            x = x + attention(block.attn, None, attn_mask, qkv=first_qkv)
         else:
             x = x + attention(block.attn, block.ln_1(x), attn_mask)
         x = x + mlp(block.mlp, block.ln_2(x))
@@ -96,13 +110,13 @@ def _fused_stack(gpt: GPT, x: torch.Tensor, attn_mask: torch.Tensor | None, quer
     return h[:, -1] if last_only else h
 
 
-def attention(attn: CausalSelfAttention, x: torch.Tensor, attn_mask: torch.Tensor | None,
-              queries: slice | None = None, resid_dropout: bool = True) -> torch.Tensor:
+def attention(attn: CausalSelfAttention, x: torch.Tensor | None, attn_mask: torch.Tensor | None,
+              queries: slice | None = None, resid_dropout: bool = True,
+              qkv: torch.Tensor | None = None) -> torch.Tensor:
     """`CausalSelfAttention.forward` on CPU. `resid_dropout=False` leaves the output's dropout to
-    the caller (the fused residual joint)."""
-    B, T, C = x.shape
-    q, k, v, mask, is_causal = attn.heads(x, attn_mask, queries, linear=linear)
-    Tq = q.shape[2]
+    the caller (the fused residual joint). `qkv`: c_attn(x), already computed."""
+    q, k, v, mask, is_causal = attn.heads(x, attn_mask, queries, linear=linear, qkv=qkv)
+    B, Tq, C = q.shape[0], q.shape[2], q.shape[1] * q.shape[3]
     if manual_attention(attn.training, attn.dropout):
         y = attention_with_dropout(q, k, v, mask, attn.dropout)
     else:
