@@ -315,23 +315,28 @@ def _eval_model(ds):
 
 
 def bench_eval(episodes: int = 100, max_steps: int = 100, reps: int = 5) -> list[Figure]:
-    """100 Hopper episodes batched vs one at a time, same model and seeds. Hopper's unhealthy
-    termination is off so every episode runs `max_steps` steps in both modes (same work). The
-    repetitions alternate (ours, peer, ours, ...) so a slow spell of the machine hits both."""
+    """100 Hopper episodes batched (with the evaluation's caches) vs one at a time (recomputing
+    every window), same model and seeds. Hopper's unhealthy termination is off so every episode
+    runs `max_steps` steps in both modes (same work). The repetitions alternate (ours, peer,
+    ours, ...) so a slow spell of the machine hits both. The limit is that of an evaluation that
+    recomputes every window: physics + the full forwards' FLOPs at the fp32 matmul peak."""
     from condt.evaluate import evaluate
 
     ds = bench_dataset()
     tr = _eval_model(ds)
     spec = replace(tr.spec, env_kwargs={"terminate_when_unhealthy": False})
     inputs = _policy_inputs(tr)
-    run = lambda batched, min_rows: evaluate(  # noqa: E731
+    # ours: batched, with the caches; the peer: one episode at a time, every window recomputed
+    # (context: batched without the caches)
+    run = lambda batched, min_rows, cache: evaluate(  # noqa: E731
         tr.model, spec, inputs, episodes, 3600.0, batched=batched, max_steps=max_steps,
-        min_rows=min_rows).seconds
-    run(True, 32)  # warm-up
-    ours, peer = [], []
+        min_rows=min_rows, cache=cache).seconds
+    run(True, 32, True)  # warm-up
+    ours, peer, uncached = [], [], []
     for _ in range(reps):
-        ours.append(run(True, 32))
-        peer.append(run(False, 1))
+        ours.append(run(True, 32, True))
+        peer.append(run(False, 1, False))
+        uncached.append(run(True, 32, False))
     o = statistics.median(ours)
     physics = _physics_seconds(spec, episodes * max_steps)
     flops = _eval_forward_flops(tr, episodes) * max_steps
@@ -341,7 +346,9 @@ def bench_eval(episodes: int = 100, max_steps: int = 100, reps: int = 5) -> list
                     "s", ours, peer, 8.0,
                     f"limit {limit:.2f} s = physics {physics:.2f} s + {flops / 1e9:.0f} GFLOP of recomputing "
                     f"forwards at the {peak:.0f} GFLOP/s fp32 peak; batched is {o / limit:.2f}x the limit",
-                    limit=limit, limit_factor=1.1)]
+                    limit=limit, limit_factor=1.1),
+            _paired("evaluation, the same batched with the caches vs without", "s", ours, uncached, 1.0,
+                    "no target: context (what the token and first-block caches save)")]
 
 
 def _eval_forward_flops(tr, rows: int) -> float:
