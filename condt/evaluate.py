@@ -15,10 +15,13 @@ model's CNN scales the window's frames to [0, 1] chunk by chunk: 10 Breakout epi
 whole-horizon history would (`benchmarks/atari_eval_memory.py`).
 
 Caches (`cache=True`, the default): what does not change as the window rolls is computed once
-per step, when its step arrives, and kept in a buffer beside the window. Atari: the state
-embedding of each frame stack (the Nature CNN's output), so the CNN sees one new frame stack per
-episode and step instead of the window's K. The same returns as recomputing every window
-(tests/condt/test_atari.py); `cache=False` recomputes (the benchmarks' peer).
+per step, when its step arrives, and kept in a buffer beside the window (rolled with it). Layout
+dt (gym): each step's GPT input tokens, and the first block's q, k, v of them (with 2+ blocks);
+both are per token, as the tokens carry their own timestep and no position in the window.
+Atari's minGPT layout places tokens by window position, so there it is the state embedding of
+each frame stack (the Nature CNN's output): the CNN sees one new frame stack per episode and
+step instead of the window's K. The same returns as recomputing every window
+(tests/condt/test_evaluate.py, test_atari.py); `cache=False` recomputes (the benchmarks' peer).
 
 `batched=False` runs the same code one episode at a time; for a deterministic policy both give
 the same returns for the same seeds (tests/condt/test_evaluate.py).
@@ -126,8 +129,9 @@ def _rollout_group(model, spec: DatasetSpec, inp: PolicyInputs, seeds: list[int]
 
 
 class _Rollout:
-    """The episodes of one group, their rolling window and, with `cache`, the per-step state
-    embeddings beside it (Atari frames: each frame's Nature CNN runs once, when it arrives)."""
+    """The episodes of one group, their rolling window and, with `cache`, what is per step beside
+    it: each step's GPT tokens and first-block q, k, v (layout dt), or each step's state
+    embedding (Atari's minGPT layout: each frame stack's Nature CNN runs once, when it arrives)."""
 
     def __init__(self, model, spec: DatasetSpec, inp: PolicyInputs, seeds: list[int], target: float,
                  horizon: int, device: torch.device, min_rows: int, cache: bool) -> None:

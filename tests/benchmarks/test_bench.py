@@ -44,11 +44,12 @@ def test_a_figure_prints_its_cpu_spread_and_target_and_may_pass_by_its_limit():
                           limit_factor=1.1)
     fig.cpu = "Some CPU (avx2)"
     assert fig.ours == 2.1 and fig.peer == 9.0 and fig.ours_range == (2.0, 2.2)
-    assert fig.ratio_range == (4.0, 9.9 / 2.2) and fig.ratio_median == 9.0 / 2.1
+    # per repetition: 9.0 / 2.0, 8.8 / 2.2, 9.9 / 2.1
+    assert fig.ratio_range == (8.8 / 2.2, 9.9 / 2.1) and fig.ratio_median == 9.0 / 2.0
     assert fig.ratio < 8.0 and fig.passed  # 2.1 s is within 1.1 x the 1.95 s limit
     table = figures.format_table([fig])
     assert "on Some CPU (avx2)" in table
-    assert "ours 2.00 / 2.10 / 2.20, peer 8.80 / 9.00 / 9.90, ratio 4.00 / 4.29 / 4.50" in table
+    assert "ours 2.00 / 2.10 / 2.20, peer 8.80 / 9.00 / 9.90, ratio 4.00 / 4.50 / 4.71" in table
     assert "target >= 8x or <= 1.1x its limit (1.95 s): met" in table
     fig.limit = 1.5  # 2.1 s > 1.65 s: neither way
     assert not fig.passed and "NOT met" in figures.format_table([fig])
