@@ -490,10 +490,15 @@ def bench_atari_eval(episodes: int = 4, max_steps: int = 100, reps: int = 3) -> 
         ours.append(run(True))
         peer.append(run(False))
     same = results[True] == results[False]
-    return [_paired(f"Atari evaluation, {episodes} Breakout episodes x {max_steps} steps, K "
-                    f"{m.context_length} (frame cache vs recomputing the CNN)", "s", ours, peer, 4.0,
-                    "the same episodes both ways" if same else
-                    f"DIFFERENT episodes: cached {results[True]}, recomputing {results[False]}")]
+    fig = _paired(f"Atari evaluation, {episodes} Breakout episodes x {max_steps} steps (CNN cached vs not)",
+                  "s", ours, peer, 4.0,
+                  f"K {m.context_length}; the frame-embedding cache vs the Nature CNN over every window; "
+                  + ("the same episodes both ways" if same else
+                     f"DIFFERENT episodes (a fault, so it fails): cached {results[True]}, "
+                     f"recomputing {results[False]}"))
+    if not same:
+        fig.ratio = 0.0
+    return [fig]
 
 
 BENCHES = {"train-step": bench_train_step, "overhead": bench_overhead, "eval": bench_eval,
