@@ -431,3 +431,22 @@ def test_the_plain_gpt_imports_no_fast_path_and_the_fast_path_installs_itself_on
             "assert t._cpu_forward is f.forward, t._cpu_forward")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_the_first_blocks_projections_passed_in_give_the_same_output_bit_for_bit(fast):
+    """Evaluation's cache of the first block's q, k, v (`GPT.first_qkv`): per token, so computed
+    on other rows (here: one token at a time, padded to 32 rows) they give the same forward."""
+    torch.manual_seed(0)
+    gpt = GPT(GPTConfig(n_embd=32, n_layer=2, n_head=2, fast=fast)).eval()
+    x = torch.randn(40, 11, 32)
+    with torch.inference_mode():
+        want = gpt(x, last_only=True)
+        qkv = torch.stack([gpt.first_qkv(x[:32, i]) for i in range(11)], dim=1)
+        qkv = torch.cat([qkv, torch.stack([gpt.first_qkv(x[8:, i])[24:] for i in range(11)], dim=1)])
+        assert qkv.shape == (40, 11, 96)
+        assert torch.equal(gpt(x, last_only=True, first_qkv=qkv), want)
+        assert not torch.equal(gpt(x, last_only=True, first_qkv=qkv.roll(1, dims=0)), want)
+    one = GPT(GPTConfig(n_embd=32, n_layer=1, n_head=2, fast=fast)).eval()
+    with pytest.raises(ValueError, match="at least 2 blocks"):
+        one(x, last_only=True, first_qkv=qkv)
