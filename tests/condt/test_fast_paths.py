@@ -410,3 +410,43 @@ def test_scale_mask_holds_zero_and_the_scale_in_the_dtype(dtype):
     values = torch.unique(m.float()).tolist()
     assert values[0] == 0.0 and values[1] == pytest.approx(1 / (1 - effective_p(0.1)), rel=1e-2)
     assert abs((m == 0).float().mean().item() - 0.1) < 0.01
+
+
+# -- the import arrow ------------------------------------------------------------------------------
+def test_the_plain_gpt_imports_no_fast_path_and_the_fast_path_installs_itself_on_import():
+    """One-way: condt/models/fast/ imports the plain model; transformer.py never imports back."""
+    import ast
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from condt.models import transformer
+
+    tree = ast.parse(Path(transformer.__file__).read_text())
+    imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module}
+    imported |= {a.name for node in ast.walk(tree) if isinstance(node, ast.Import) for a in node.names}
+    assert not {m for m in imported if m.startswith("condt.models")}, imported
+    # importing the plain model alone (its package runs first) installs the CPU fast path
+    code = ("import condt.models.transformer as t, condt.models.fast as f; "
+            "assert t._cpu_forward is f.forward, t._cpu_forward")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_the_first_blocks_projections_passed_in_give_the_same_output_bit_for_bit(fast):
+    """Evaluation's cache of the first block's q, k, v (`GPT.first_qkv`): per token, so computed
+    on other rows (here: one token at a time, padded to 32 rows) they give the same forward."""
+    torch.manual_seed(0)
+    gpt = GPT(GPTConfig(n_embd=32, n_layer=2, n_head=2, fast=fast)).eval()
+    x = torch.randn(40, 11, 32)
+    with torch.inference_mode():
+        want = gpt(x, last_only=True)
+        qkv = torch.stack([gpt.first_qkv(x[:32, i]) for i in range(11)], dim=1)
+        qkv = torch.cat([qkv, torch.stack([gpt.first_qkv(x[8:, i])[24:] for i in range(11)], dim=1)])
+        assert qkv.shape == (40, 11, 96)
+        assert torch.equal(gpt(x, last_only=True, first_qkv=qkv), want)
+        assert not torch.equal(gpt(x, last_only=True, first_qkv=qkv.roll(1, dims=0)), want)
+    one = GPT(GPTConfig(n_embd=32, n_layer=1, n_head=2, fast=fast)).eval()
+    with pytest.raises(ValueError, match="at least 2 blocks"):
+        one(x, last_only=True, first_qkv=qkv)
