@@ -30,8 +30,9 @@ def get_run(run_id: RunId, session: SessionDep) -> dict:
                                     401: {"model": Problem, "description": "token required"}},
              summary="Queue a failed or cancelled run again; it resumes from its checkpoint")
 def retry_run(run_id: RunId, session: SessionDep, request: Request) -> dict:
-    request.app.state.status_cache.clear()
-    return sweeps.retry_run(session, run_id)
+    run = sweeps.retry_run(session, run_id)
+    request.app.state.status_cache.clear()  # after the commit: no poller caches the state before
+    return run
 
 
 @router.get("/{run_id}/metrics", response_model=dict[str, list[MetricPoint]], responses=NOT_FOUND,

@@ -5,10 +5,10 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response
-from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
 from service import estimate, search_runs, sweeps
+from service.api import status_feed
 from service.api.deps import SessionDep, TokenDep
 from service.schemas import (
     Problem,
@@ -39,8 +39,9 @@ def create_sweep(payload: SweepCreate, session: SessionDep, request: Request,
         cluster = (scheduler.status() or {}).get("ray") if scheduler is not None else None
         body = SweepEstimate.model_validate(estimate.estimate_sweep(session, payload, cluster))
         return JSONResponse(body.model_dump(mode="json"))
-    request.app.state.status_cache.clear()
-    return sweeps.submit_sweep(session, payload)
+    created = sweeps.submit_sweep(session, payload)
+    request.app.state.status_cache.clear()  # after the commit: no poller caches the state before
+    return created
 
 
 @router.get("", response_model=list[SweepRow], summary="Every sweep, newest first, with run counts")
@@ -48,19 +49,12 @@ def list_sweeps(session: SessionDep) -> list[dict]:
     return sweeps.list_sweeps(session)
 
 
-@router.get("/{sweep_id}", response_model=SweepDetail, responses=NOT_FOUND,
+@router.get("/{sweep_id}", response_model=SweepDetail, responses=NOT_FOUND | status_feed.NOT_MODIFIED,
             summary="A sweep with each run's status, progress and latest metrics")
-async def get_sweep(sweep_id: SweepId, session: SessionDep, request: Request) -> Response:
-    """Served from `StatusCache` (at most `CONDT_STATUS_CACHE_S` old) when many clients poll."""
-    cache = request.app.state.status_cache
-    body = cache.get(sweep_id)
-    if body is None:
-        async with cache.render_lock(sweep_id):
-            body = cache.get(sweep_id)  # rendered meanwhile by the request we waited for
-            if body is None:
-                body = await run_in_threadpool(_render_sweep, session, sweep_id)
-                cache.put(sweep_id, body)
-    return Response(body, media_type="application/json")
+async def get_sweep(sweep_id: SweepId, request: Request) -> Response:
+    """Rendered at most once per `CONDT_STATUS_CACHE_S` for all pollers, with an ETag (304 on
+    If-None-Match) and gzip where accepted: `service.api.status_feed`."""
+    return await status_feed.status_response(request, sweep_id, _render_sweep)
 
 
 def _render_sweep(session, sweep_id: int) -> bytes:
@@ -87,5 +81,6 @@ def search_results(sweep_id: SweepId, session: SessionDep,
 @router.post("/{sweep_id}/cancel", response_model=SweepDetail, dependencies=[TokenDep],
              responses=NOT_FOUND | AUTH, summary="Cancel every queued or running run of the sweep")
 def cancel_sweep(sweep_id: SweepId, session: SessionDep, request: Request) -> dict:
-    request.app.state.status_cache.clear()
-    return sweeps.cancel_sweep(session, sweep_id)
+    cancelled = sweeps.cancel_sweep(session, sweep_id)
+    request.app.state.status_cache.clear()  # after the commit: no poller caches the state before
+    return cancelled
