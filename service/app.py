@@ -17,6 +17,7 @@ from fastapi.responses import JSONResponse
 
 import service
 from service import auth, search
+from service.api import status_feed
 from service.api.cache import StatusCache
 from service.api.main import api_router
 from service.core.config import get_settings
@@ -85,6 +86,7 @@ def create_app(*, scheduler: bool | None = None, scheduler_process: bool = False
         return JSONResponse({"detail": str(exc)}, status_code=409)
 
     app.middleware("http")(auth.protect_reads)
+    status_feed.install(app)  # after (so in front of) protect_reads, which it applies itself
     app.include_router(auth.router)
     app.include_router(api_router)
     dashboard = _dashboard_router()

@@ -5,18 +5,24 @@ A sweep's status is rendered at most once per `CONDT_STATUS_CACHE_S` window whoe
 that sends the tag back (`If-None-Match`) while the status is unchanged gets `304 Not Modified`
 with no body; browsers do that by themselves for a response marked `Cache-Control: no-cache`.
 A client that accepts gzip gets the body gzipped (compressed once per render, not per request).
-A request that finds the status in the cache opens no database session at all.
+A request that finds the status in the cache opens no database session, and is answered by
+`CachedStatusFastPath` before the app's own middlewares and routing.
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 
-from fastapi import Request, Response
+from fastapi import FastAPI, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.orm import Session
+from starlette.datastructures import Headers
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.api.cache import Rendered
+from service.auth import presented_token, token_matches
+from service.core.config import get_settings
 
 GZIP_SUFFIX = "-gzip"  # the gzip encoding's tag: the identity tag with this appended
 NOT_MODIFIED = {304: {"description": "unchanged since the ETag sent in If-None-Match (no body)"}}
@@ -77,15 +83,56 @@ async def current(request: Request, sweep_id: int,
     return rendered
 
 
-async def status_response(request: Request, sweep_id: int,
-                          render: Callable[[Session, int], bytes]) -> Response:
+def respond(rendered: Rendered, if_none_match: str | None, accept_encoding: str | None) -> Response:
     """200 with the JSON (gzipped where accepted), or 304 when If-None-Match names it."""
-    rendered = await current(request, sweep_id, render)
-    gzipped = accepts_gzip(request.headers.get("accept-encoding"))
+    gzipped = accepts_gzip(accept_encoding)
     headers = {"ETag": etag(rendered, gzipped), "Cache-Control": "no-cache", "Vary": "Accept-Encoding"}
-    if matches(request.headers.get("if-none-match"), rendered):
+    if matches(if_none_match, rendered):
         return Response(status_code=304, headers=headers)
     if gzipped:
         headers["Content-Encoding"] = "gzip"
     return Response(rendered.gzipped if gzipped else rendered.body, media_type="application/json",
                     headers=headers)
+
+
+async def status_response(request: Request, sweep_id: int,
+                          render: Callable[[Session, int], bytes]) -> Response:
+    """The route's answer: from the cache, or rendered now."""
+    rendered = await current(request, sweep_id, render)
+    return respond(rendered, request.headers.get("if-none-match"), request.headers.get("accept-encoding"))
+
+
+STATUS_PATH = re.compile(r"/api/sweeps/([1-9][0-9]{0,9})")
+
+
+class CachedStatusFastPath:
+    """ASGI middleware: a GET of /api/sweeps/{id} whose status is in the cache is answered here,
+    before the framework's middlewares, routing and dependencies, which cost about as much CPU
+    as the rest of the request (HTTP parsing and the socket) together. Every other request, a
+    status not in the cache, and a request that needs a token it lacks (CONDT_PROTECT_READS) go
+    on to the app unchanged; the route answers them, with the same headers and bytes."""
+
+    def __init__(self, app: ASGIApp, owner: FastAPI) -> None:
+        self.app = app
+        self.owner = owner  # whose `state.status_cache` holds the statuses
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["method"] == "GET" and (
+                match := STATUS_PATH.fullmatch(scope["path"])):
+            rendered = self.owner.state.status_cache.get(int(match.group(1)))
+            if rendered is not None and self._may_read(scope):
+                headers = Headers(scope=scope)
+                response = respond(rendered, headers.get("if-none-match"), headers.get("accept-encoding"))
+                await response(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
+
+    @staticmethod
+    def _may_read(scope: Scope) -> bool:
+        settings = get_settings()
+        return not settings.protect_reads or token_matches(presented_token(Request(scope)), settings)
+
+
+def install(app: FastAPI) -> None:
+    """Put the fast path in front of `app`'s own middlewares."""
+    app.add_middleware(CachedStatusFastPath, owner=app)
