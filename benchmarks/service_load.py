@@ -113,13 +113,13 @@ def stop_server(proc: subprocess.Popen) -> None:
 
 # -- where the CPU goes: /proc ------------------------------------------------------------------
 
-def _stat(pid: int) -> tuple[int, float, int] | None:
-    """(session id, CPU seconds, niceness) of a process, or None once it is gone."""
+def _stat(pid: int) -> tuple[int, int, float, int] | None:
+    """(parent pid, session id, CPU seconds, niceness) of a process, or None once it is gone."""
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
     except OSError:
         return None
-    return int(fields[3]), (int(fields[11]) + int(fields[12])) / TICK, int(fields[16])
+    return int(fields[1]), int(fields[3]), (int(fields[11]) + int(fields[12])) / TICK, int(fields[16])
 
 
 def _cmdline(pid: int) -> str:
@@ -137,22 +137,22 @@ def _autogroup(pid: int) -> str | None:
 
 
 def controller_processes(server_pid: int) -> dict[int, str]:
-    """The controller's processes by role: the API (`condt serve`), the scheduler process, the
-    trials (Ray actors, `ray::...`) and Ray's own services; all are in the server's session or
-    in the scheduler's."""
+    """The controller's processes by role: the API (`condt serve`), the scheduler process (its
+    child, in a session of its own), the trials (`ray::TrialActor`) and Ray's own services;
+    all are in the server's session or in the scheduler's."""
     sessions = {server_pid}
     found: dict[int, str] = {}
     pids = [int(p) for p in os.listdir("/proc") if p.isdigit()]
     for pid in pids:
         if "service.scheduler_process" in _cmdline(pid) and (st := _stat(pid)) and st[0] == server_pid:
-            sessions.add(pid)
+            sessions.add(st[1])
             found[pid] = "scheduler"
     for pid in pids:
         st = _stat(pid)
-        if st is None or st[0] not in sessions or pid in found:
+        if st is None or st[1] not in sessions or pid in found:
             continue
         found[pid] = ("api" if pid == server_pid else
-                      "trials" if _cmdline(pid).startswith("ray::") else "ray services")
+                      "trials" if _cmdline(pid).startswith("ray::TrialActor") else "ray services")
     return found
 
 
@@ -170,7 +170,7 @@ class CpuMeter:
         return (sum(int(f) for f in fields[:8]) - idle) / TICK
 
     def _sample(self) -> dict[int, tuple[str, float]]:
-        return {pid: (role, st[1]) for pid, role in controller_processes(self.server_pid).items()
+        return {pid: (role, st[2]) for pid, role in controller_processes(self.server_pid).items()
                 if (st := _stat(pid)) is not None}
 
     def start(self) -> None:
@@ -336,14 +336,17 @@ def measure(home: Path, args: argparse.Namespace, scheduler: str) -> dict:
             "datasets": ["hopper-medium"], "seeds": [0, 1, 2, 3], "config": CONFIG})
         target = f"{url}/api/sweeps/{sweep['id']}"
         if args.busy:  # until both trials train, so the windows see steady training
-            deadline = time.monotonic() + 180
-            while (sum(r["status"] == "running" and r["step"] > 0 for r in _get(target)["runs"]) < 2
-                   and time.monotonic() < deadline):
+            deadline = time.monotonic() + 600
+            while sum(r["status"] == "running" and r["step"] > 0 for r in _get(target)["runs"]) < 2:
+                if time.monotonic() > deadline:
+                    raise SystemExit("two trials did not start training within 10 minutes; the "
+                                     f"machine's load is {os.getloadavg()[0]:.1f}")
                 time.sleep(1)
+            time.sleep(5)  # past the first steps' one-off costs
         size = len(urllib.request.urlopen(target).read())
         roles = controller_processes(proc.pid)
         groups = {role: _autogroup(pid) for pid, role in sorted(roles.items(), reverse=True)}
-        trial_nice = sorted({st[2] for pid, role in roles.items() if role == "trials" and (st := _stat(pid))})
+        trial_nice = sorted({st[3] for pid, role in roles.items() if role == "trials" and (st := _stat(pid))})
         kinds = {"both": [False, True], "no": [False], "yes": [True]}[args.revalidate]
         polled = [kinds[i % len(kinds)] for i in range(args.cycles * len(kinds))]
         plan = ["quiet", *[p for r in polled for p in (r, "quiet")]] if args.busy else polled
@@ -367,13 +370,18 @@ def measure(home: Path, args: argparse.Namespace, scheduler: str) -> dict:
             steps1, t1 = _steps(target)
             window["train_steps_per_s"] = round((steps1 - steps0) / (t1 - t0), 1)
             windows.append(window)
+            lat = sorted(window.get("latencies", []))
+            print(f"  window {len(windows)}/{len(plan)} {window['kind']}: training "
+                  f"{window['train_steps_per_s']} steps/s" + (f", p99 {_pct(lat, 0.99)} ms" if lat else ""),
+                  flush=True)
         final = _get(target)
     finally:
         stop_server(proc)
     for i, w in enumerate(windows):  # against the quiet windows either side
         if w["kind"] != "quiet" and args.busy:
             quiet = [windows[j]["train_steps_per_s"] for j in (i - 1, i + 1) if 0 <= j < len(windows)]
-            w["train_ratio"] = w["train_steps_per_s"] / statistics.fmean(quiet) if quiet else None
+            w["train_ratio"] = (w["train_steps_per_s"] / statistics.fmean(quiet)
+                                if quiet and statistics.fmean(quiet) > 0 else None)
     quiet = [w for w in windows if w["kind"] == "quiet"]
     result = {"busy": args.busy, "scheduler": scheduler if args.busy else None,
               "response_bytes": size, "sweep_status_after": final["status"],

@@ -128,7 +128,9 @@
       if (busy) return;
       if (document.hidden) { schedule(2000); return; }
       busy = true;
-      apiFetch(container.dataset.poll).then(function (res) {
+      // "no-cache": the browser sends the last answer's ETag (If-None-Match); an unchanged
+      // status comes back as a bodiless 304 and fetch hands us the cached text
+      apiFetch(container.dataset.poll, { cache: "no-cache" }).then(function (res) {
         if (!res.ok) throw new Error("poll " + res.status);
         return res.text();
       }).then(function (text) {

@@ -122,3 +122,17 @@ def test_header_parsing():
     assert accepts_gzip("gzip, deflate, br") and accepts_gzip("br;q=1.0, gzip;q=0.5")
     assert not accepts_gzip(None) and not accepts_gzip("identity") and not accepts_gzip("gzip;q=0")
     assert not accepts_gzip("deflate, br")
+
+
+def test_a_cached_status_still_needs_the_token_where_reads_are_protected(tmp_path, stored_hopper):
+    with live_client(tmp_path / "service.db", scheduler=False, CONDT_STATUS_CACHE_S="60",
+                     CONDT_API_TOKEN="sesame", CONDT_PROTECT_READS="1") as api:
+        bearer = {"Authorization": "Bearer sesame"}
+        sweep_id = api.post("/api/sweeps", json=GOOD, headers=bearer).json()["id"]
+        first = api.get(f"/api/sweeps/{sweep_id}", headers=bearer)
+        assert first.status_code == 200  # now in the cache, where the fast path finds it
+        for headers in ({}, {"Authorization": "Bearer wrong"}, {"If-None-Match": first.headers["etag"]}):
+            r = api.get(f"/api/sweeps/{sweep_id}", headers=headers)
+            assert r.status_code == 401 and "Bearer" in r.json()["detail"], headers
+        again = api.get(f"/api/sweeps/{sweep_id}", headers=bearer | {"If-None-Match": first.headers["etag"]})
+        assert again.status_code == 304
