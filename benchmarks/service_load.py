@@ -74,7 +74,10 @@ def _get(url: str, body: dict | None = None) -> dict:
         return json.loads(resp.read())
 
 
-def start_server(home: Path, busy: bool, scheduler: str = "process") -> tuple[subprocess.Popen, str]:
+def start_server(home: Path, busy: bool, scheduler: str = "process",
+                 source: Path | None = None) -> tuple[subprocess.Popen, str]:
+    """`condt serve` on a free loopback port; from the source tree `source` when given (e.g. an
+    older commit's `git archive`, to compare against), else from this one."""
     port = _free_port()
     env = {**os.environ, "CONDT_HOME": str(home), "CONDT_SCHEDULER": "1" if busy else "0",
            "CONDT_SCHEDULER_PROCESS": "1" if scheduler == "process" else "0",
@@ -83,9 +86,11 @@ def start_server(home: Path, busy: bool, scheduler: str = "process") -> tuple[su
            "MLFLOW_DISABLE_TELEMETRY": "true"}
     env.pop("RAY_ADDRESS", None)
     env.pop("CONDT_API_TOKEN", None)
+    if source is not None:
+        env["PYTHONPATH"] = os.pathsep.join([str(source.resolve()), env.get("PYTHONPATH", "")])
     proc = subprocess.Popen([sys.executable, "-m", "condt.cli", "serve", "--port", str(port)], env=env,
                             stdout=open(home / "server.log", "wb"), stderr=subprocess.STDOUT,
-                            start_new_session=True)
+                            start_new_session=True, cwd=source)  # `-m` looks in the cwd first
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 90
     while time.monotonic() < deadline:
@@ -329,7 +334,7 @@ def summarise(windows: list[dict]) -> dict:
 
 def measure(home: Path, args: argparse.Namespace, scheduler: str) -> dict:
     """One controller: submit the sweep, then quiet and polled windows in turn."""
-    proc, url = start_server(home, args.busy, scheduler)
+    proc, url = start_server(home, args.busy, scheduler, args.source)
     try:
         sweep = _get(f"{url}/api/sweeps", {
             "name": "load test", "variants": ["dt", "dt_rot", "dt_prod", "condt_wo_prod", "condt"],
@@ -431,9 +436,14 @@ def main() -> int:
                         help="the CPU the load generator is pinned to (-1: not pinned)")
     parser.add_argument("--client-nice", type=int, default=5, help="the load generator's niceness")
     parser.add_argument("--busy", action="store_true", help="let the sweep train on Ray meanwhile")
+    parser.add_argument("--source", type=Path, default=None,
+                        help="serve from this source tree instead (e.g. `git archive <commit> | tar "
+                             "-x -C DIR`), to measure an older controller with the same clients")
     parser.add_argument("--scheduler", choices=["process", "thread", "both"], default="both",
                         help="with --busy: where the scheduler runs (both: ours, then the peer)")
     args = parser.parse_args()
+    if args.source is not None and not (args.source / "service" / "app.py").is_file():
+        parser.error(f"--source {args.source}: no service/app.py there; give the root of a source tree")
     for name in ("clients", "window", "cycles"):
         if getattr(args, name) <= 0:
             parser.error(f"--{name} must be positive, got {getattr(args, name)}")
