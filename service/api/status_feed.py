@@ -76,7 +76,8 @@ async def current(request: Request, sweep_id: int,
             generation = cache.generation
             session = request.app.state.db.sessions()  # opened and closed on the event loop
             try:
-                rendered = Rendered(await run_in_threadpool(render, session, sweep_id))
+                # the digest and the gzip off the event loop too
+                rendered = await run_in_threadpool(lambda: Rendered(render(session, sweep_id)))
             finally:
                 session.close()
             cache.put(sweep_id, rendered, generation)
@@ -107,7 +108,7 @@ STATUS_PATH = re.compile(r"/api/sweeps/([1-9][0-9]{0,9})")
 
 class CachedStatusFastPath:
     """ASGI middleware: a GET of /api/sweeps/{id} whose status is in the cache is answered here,
-    before the framework's middlewares, routing and dependencies, which cost about as much CPU
+    before the framework's middlewares, routing and dependencies, which cost nearly as much CPU
     as the rest of the request (HTTP parsing and the socket) together. Every other request, a
     status not in the cache, and a request that needs a token it lacks (CONDT_PROTECT_READS) go
     on to the app unchanged; the route answers them, with the same headers and bytes."""
