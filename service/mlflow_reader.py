@@ -27,6 +27,7 @@ from service.jsonsafe import clean
 # the controller downloads a small JSON artifact per recovered run: no progress bars for that
 os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
 
+
 def client():
     return tracking.client()
 

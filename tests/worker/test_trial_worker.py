@@ -63,6 +63,16 @@ def test_a_cancelled_trial_checkpoints_and_a_new_attempt_finds_its_mlflow_run_by
     assert second.mlflow_run_id == run_id and second.resumed_from_step == stopped.step
     assert mlflow_client().get_run(run_id).info.status == "FINISHED"
     assert_no_duplicate_points(run_id)
+    # what a restarted controller reads back from MLflow is the outcome the trial handed over
+    from service import mlflow_reader
+
+    recorded = mlflow_reader.read_record(run_id)
+    got, want = recorded.outcome, second.outcome
+    assert recorded.status == "FINISHED" and got is not None and want.eval_history
+    assert (got.eval_history, got.normalized_history) == (want.eval_history, want.normalized_history)
+    assert (got.total_seconds, got.dataset_source) == (want.total_seconds, want.dataset_source)
+    assert (got.embeddings or {}).get("x") == (want.embeddings or {}).get("x")
+    assert second.metrics["time/total_seconds"] == want.total_seconds
 
 
 def test_a_ray_actor_runs_the_trial_pinned_to_its_cpus_and_can_be_found_by_name(local_ray, stored_hopper,
