@@ -52,7 +52,7 @@ def test_serve_exits_non_zero_within_30_s_naming_the_cause_when_the_embedded_ray
 HEALTH_AND_PAGE = textwrap.dedent("""
     import json, time
     from fastapi.testclient import TestClient
-    from service.app import create_app
+    from lab.app import create_app
 
     told = []
     with TestClient(create_app(scheduler_process=True, on_fatal=told.append)) as client:
