@@ -219,8 +219,6 @@ def run_figures(run_id: int, session=Session) -> Response:
 
 
 # -- Tables 1-3 and 7 ---------------------------------------------------------------------------
-
-
 def _budget(budget: str) -> str:
     """A budget key from the page's query, or "auto" for anything else (a stale link)."""
     return budget if BUDGET_KEY.match(budget) else "auto"
