@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import logging
 import os
-import signal
 import threading
 from dataclasses import dataclass
 from typing import Any
@@ -63,38 +62,35 @@ def _shutdown_quietly(ray) -> None:
         log.debug("ray.shutdown after a failed start", exc_info=True)
 
 
-def descendants() -> set[int]:
-    """The pids of this process's descendants (from /proc; empty where there is none)."""
-    children: dict[int, list[int]] = {}
+def _descendant_processes() -> list[Any]:
+    """This process's descendants as `psutil.Process` objects (any OS psutil supports)."""
+    import psutil
+
     try:
-        entries = [e for e in os.listdir("/proc") if e.isdigit()]
-    except OSError:
-        return set()
-    for entry in entries:
-        try:
-            with open(f"/proc/{entry}/stat") as f:
-                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
-        except (OSError, ValueError, IndexError):
-            continue
-        children.setdefault(ppid, []).append(int(entry))
-    out: set[int] = set()
-    todo = [os.getpid()]
-    while todo:
-        for child in children.get(todo.pop(), ()):
-            if child not in out:
-                out.add(child)
-                todo.append(child)
-    return out
+        return psutil.Process().children(recursive=True)
+    except psutil.Error:
+        return []
+
+
+def descendants() -> set[int]:
+    """The pids of this process's descendants (empty where there is none)."""
+    return {p.pid for p in _descendant_processes()}
 
 
 def _kill_new_descendants(before: set[int]) -> int:
-    """SIGKILL the processes a failed start left (descendants that were not there before it)."""
+    """SIGKILL the processes a failed start left (descendants that were not there before it).
+    psutil checks a process's start time before signalling it, so a pid reused meanwhile is
+    left alone."""
+    import psutil
+
     killed = 0
-    for pid in descendants() - before:
+    for proc in _descendant_processes():
+        if proc.pid in before:
+            continue
         try:
-            os.kill(pid, signal.SIGKILL)
+            proc.kill()  # SIGKILL (TerminateProcess on Windows)
             killed += 1
-        except OSError:
+        except psutil.Error:  # gone meanwhile
             pass
     return killed
 
