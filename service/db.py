@@ -1,4 +1,8 @@
-"""The database: an engine, sessions, and the controller's identity.
+"""The database: an engine, sessions, the controller's identity, and the schema's migrations.
+
+The tables are made and migrated by Alembic (service/migrations): `condt db upgrade`, and every
+start of the service (`Database.create_all`), upgrade a database to this version's schema,
+keeping its sweeps and runs.
 
 Any SQLAlchemy URL works; the default SQLite file runs in WAL mode with a busy timeout, so the
 API's reader threads and the scheduler's writes do not block each other.
@@ -6,18 +10,21 @@ API's reader threads and the scheduler's writes do not block each other.
 
 from __future__ import annotations
 
-import time
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from alembic import command
+from alembic.config import Config
+from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
 from sqlalchemy import create_engine, event, inspect, text
-from sqlalchemy.engine import Engine, make_url
-from sqlalchemy.exc import DBAPIError, IntegrityError, ProgrammingError
+from sqlalchemy.engine import Connection, Engine, make_url
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.models import Base, Meta
+from service.models import Meta
 
 INSTANCE_KEY = "instance_id"
 
@@ -61,50 +68,93 @@ def instance_id(session: Session) -> str:
     return row.value
 
 
-# columns earlier versions made and this one does not use: a NOT NULL column without a server
-# default would make every insert by this version fail
-OBSOLETE_COLUMNS = {"runs": ("cancel_requested",)}
+MIGRATIONS = Path(__file__).resolve().with_name("migrations")
+# the tables every version made (a database with some of them and no version table is not ours)
+TABLES = frozenset({"meta", "sweeps", "runs"})
 
 
-def drop_obsolete_columns(engine: Engine) -> None:
-    for table, columns in OBSOLETE_COLUMNS.items():
-        present = {c["name"] for c in inspect(engine).get_columns(table)}
-        for column in columns:
-            if column in present:
-                try:
-                    with engine.begin() as conn:
-                        conn.execute(text(f'ALTER TABLE {table} DROP COLUMN "{column}"'))
-                except DBAPIError:  # dropped meanwhile by another process
-                    if column in {c["name"] for c in inspect(engine).get_columns(table)}:
-                        raise
+def alembic_config(connection: Connection | None = None) -> Config:
+    """Alembic's configuration for the service's migrations (service/migrations), on
+    `connection` when given."""
+    config = Config()
+    config.set_main_option("script_location", str(MIGRATIONS))
+    config.attributes["connection"] = connection
+    return config
 
 
-def add_missing_columns(engine: Engine) -> None:
-    """Columns this version added to tables an earlier version made (`create_all` makes only
-    missing tables). Every added column is nullable, so `ALTER TABLE ... ADD COLUMN` suffices."""
-    inspector = inspect(engine)
+def head_revision() -> str:
+    return ScriptDirectory.from_config(alembic_config()).get_current_head()
+
+
+def unversioned_revision(connection: Connection) -> str | None:
+    """The revision a database the hand-written migrations of earlier versions made is at
+    (it has the tables but no alembic_version), told by the columns each revision added or
+    dropped; None for an empty database or one Alembic already manages."""
+    inspector = inspect(connection)
     tables = set(inspector.get_table_names())
-    for table in Base.metadata.sorted_tables:
-        if table.name not in tables:
-            continue
-        present = {c["name"] for c in inspector.get_columns(table.name)}
-        for column in table.columns:
-            if column.name in present:
-                continue
-            assert column.nullable, f"{table.name}.{column.name}: a new column must be nullable"
-            ddl = column.type.compile(dialect=engine.dialect)
-            try:
-                with engine.begin() as conn:
-                    conn.execute(text(f'ALTER TABLE {table.name} ADD COLUMN "{column.name}" {ddl}'))
-            except DBAPIError:  # added meanwhile by another process
-                if column.name not in {c["name"] for c in inspect(engine).get_columns(table.name)}:
-                    raise
-        for index in table.indexes:
-            try:
-                index.create(engine, checkfirst=True)
-            except DBAPIError:  # made meanwhile by another process
-                if index.name not in {i["name"] for i in inspect(engine).get_indexes(table.name)}:
-                    raise
+    if "alembic_version" in tables or not tables & TABLES:
+        return None
+    if not TABLES <= tables:
+        raise RuntimeError(
+            f"the database has the tables {', '.join(sorted(tables & TABLES))} but not "
+            f"{', '.join(sorted(TABLES - tables))}, and no alembic_version: it was not made by this "
+            "service; point CONDT_DATABASE_URL at the service's own database or an empty one")
+    runs = {c["name"] for c in inspector.get_columns("runs")}
+    sweeps = {c["name"] for c in inspector.get_columns("sweeps")}
+    if "cancel_requested" in runs:
+        return "0001"
+    if "search" not in sweeps:
+        return "0002"
+    if "stop_step" not in runs:
+        return "0003"
+    if "resources" not in sweeps:
+        return "0004"
+    return "0005"
+
+
+@contextmanager
+def _file_lock(engine: Engine) -> Iterator[None]:
+    """For a SQLite file, an exclusive lock on a file beside it (where the OS has flock), held
+    until the migration's transaction has committed; nothing for other databases."""
+    database = engine.url.database
+    if engine.dialect.name != "sqlite" or not database or database == ":memory:":
+        yield
+        return
+    try:
+        import fcntl
+    except ImportError:  # Windows: no flock; one process at a time is then the user's to keep
+        yield
+        return
+    with open(f"{Path(database).expanduser()}.migrate-lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+# pg_advisory_xact_lock's key: any constant the service's migrations alone use
+MIGRATION_LOCK_KEY = 0x636F6E6474  # "condt"
+
+
+def upgrade(engine: Engine, revision: str = "head") -> tuple[str | None, str]:
+    """Migrate the database to `revision` (default: the newest) in one transaction. A database
+    the hand-written migrations of earlier versions made is first stamped with the revision it
+    is at. Safe to run from several processes at once: one migrates while the others wait (an
+    advisory lock on PostgreSQL, a lock file beside a SQLite file), then find nothing to do.
+    Returns (revision before, revision after); before is None for an empty database."""
+    with _file_lock(engine), engine.begin() as connection:
+        if connection.dialect.name == "postgresql":  # held until this transaction ends
+            connection.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": MIGRATION_LOCK_KEY})
+        before = unversioned_revision(connection)
+        config = alembic_config(connection)
+        if before is not None:
+            command.stamp(config, before)
+        else:
+            before = MigrationContext.configure(connection).get_current_revision()
+        command.upgrade(config, revision)
+        after = MigrationContext.configure(connection).get_current_revision()
+    return before, after
 
 
 class Database:
@@ -114,21 +164,10 @@ class Database:
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._instance_id: str | None = None
 
-    def create_all(self) -> None:
-        """Create missing tables and drop columns this version no longer has; safe to repeat
-        and to run from several processes at once."""
-        for attempt in range(5):
-            try:
-                Base.metadata.create_all(self.engine)
-                break
-            except (IntegrityError, ProgrammingError):
-                # PostgreSQL: another process created the same table between the check and the
-                # CREATE (duplicate pg_type / relation); its tables are there on the next look
-                if attempt == 4:
-                    raise
-                time.sleep(0.2 * (attempt + 1))
-        drop_obsolete_columns(self.engine)
-        add_missing_columns(self.engine)
+    def create_all(self) -> tuple[str | None, str]:
+        """Make or migrate the tables to this version's (`upgrade`): safe to repeat and to run
+        from several processes at once."""
+        return upgrade(self.engine)
 
     @contextmanager
     def session(self) -> Iterator[Session]:
@@ -144,3 +183,22 @@ class Database:
 
     def dispose(self) -> None:
         self.engine.dispose()
+
+
+def cmd_upgrade(_args: object = None) -> int:
+    """`condt db upgrade`: the configured database (CONDT_DATABASE_URL, default the SQLite file
+    under $CONDT_HOME) migrated to this version's tables."""
+    from service.core.config import get_settings
+
+    url = get_settings().resolved_database_url()
+    engine = make_engine(url)
+    try:
+        before, after = upgrade(engine)
+    finally:
+        engine.dispose()
+    where = make_url(url).render_as_string(hide_password=True)
+    if before == after:
+        print(f"{where}: already at revision {after}, the newest")
+    else:
+        print(f"{where}: upgraded from revision {before or '(empty)'} to {after}")
+    return 0

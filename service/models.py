@@ -1,5 +1,7 @@
 """The service's tables (SQLAlchemy 2): sweeps, their runs, and a key-value meta table.
 
+Every change to them comes with a migration in service/migrations/versions (`service.db.upgrade`).
+
 The database is the desired state: the scheduler makes Ray match it. A run row holds everything
 needed to resume it on any controller — its config, checkpoint directory and MLflow run id — and
 what the dashboard shows (progress, latest metrics) plus, once finished, the numbers the paper
@@ -66,6 +68,8 @@ class Sweep(Base):
     search: Mapped[dict[str, Any] | None] = mapped_column(JSON(none_as_null=True), nullable=True)
     searcher_state: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True, deferred=True)
     stopper_state: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True, deferred=True)
+    # what each trial reserves on Ray (`service.resources.Resources`), as submitted; None: defaults
+    resources: Mapped[dict[str, Any] | None] = mapped_column(JSON(none_as_null=True), nullable=True)
 
     runs: Mapped[list[Run]] = relationship(back_populates="sweep", order_by="Run.id",
                                            cascade="all, delete-orphan")

@@ -157,6 +157,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="serve a non-loopback address without CONDT_API_TOKEN (an open API)")
     p.set_defaults(func=cmd_serve)
 
+    p = sub.add_parser("db", help="the service's database (CONDT_DATABASE_URL)")
+    db = p.add_subparsers(dest="db_command", required=True)
+    p = db.add_parser("upgrade", help="migrate it to this version's tables, keeping every sweep and "
+                      "run (`condt serve` does this at start)")
+    p.set_defaults(func=_command("service.db", "cmd_upgrade"))
+
     p = sub.add_parser("demo", help="the README's demo: the service and a sweep of the five variants")
     p.add_argument("--steps", type=int, default=300, help="main-phase steps per run")
     p.add_argument("--seeds", type=int, default=2, help="training seeds per variant")

@@ -119,18 +119,21 @@ def test_a_cluster_that_does_not_answer_is_reported_while_the_scheduler_still_wa
 
 
 def test_create_all_adds_this_versions_columns_to_a_database_an_older_version_made(tmp_path):
-    """`create_all` makes missing tables only: the search columns are added to existing ones."""
+    """A database the previous version made (its hand-written migrations, no alembic_version)
+    is stamped at the revision its columns say and upgraded: the search and resources columns
+    are added to its tables (every landed schema: tests/service/test_migrations.py)."""
     from sqlalchemy import inspect, text
 
-    from service.db import Database
+    from service.db import Database, head_revision
     from service.sweeps import list_sweeps
 
     url = f"sqlite:///{tmp_path / 'older.db'}"
     old = Database(url)
     old.create_all()
     added = {"runs": ["config_index", "params", "stop_reason", "stop_step"],
-             "sweeps": ["search", "searcher_state", "stopper_state"]}
+             "sweeps": ["search", "searcher_state", "stopper_state", "resources"]}
     with old.engine.begin() as conn:  # the tables as the previous version made them
+        conn.execute(text("DROP TABLE alembic_version"))
         conn.execute(text("DROP INDEX ix_runs_config_index"))
         for table, columns in added.items():
             for column in columns:
@@ -138,8 +141,8 @@ def test_create_all_adds_this_versions_columns_to_a_database_an_older_version_ma
     old.dispose()
 
     db = Database(url)
-    db.create_all()
-    db.create_all()  # and again: nothing left to add
+    assert db.create_all() == ("0002", head_revision())
+    assert db.create_all() == (head_revision(),) * 2  # and again: nothing left to add
     for table, columns in added.items():
         assert set(columns) <= {c["name"] for c in inspect(db.engine).get_columns(table)}
     assert "ix_runs_config_index" in {i["name"] for i in inspect(db.engine).get_indexes("runs")}

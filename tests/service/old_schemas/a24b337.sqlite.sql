@@ -1,0 +1,60 @@
+-- the service's tables at commit a24b337 (migration revision 0003), sqlite; made by make_schemas.py
+CREATE TABLE meta (
+	"key" VARCHAR(64) NOT NULL, 
+	value TEXT NOT NULL, 
+	PRIMARY KEY ("key")
+);
+CREATE TABLE sweeps (
+	id INTEGER NOT NULL, 
+	name VARCHAR(200) NOT NULL, 
+	created_at DATETIME NOT NULL, 
+	fidelity VARCHAR(16) NOT NULL, 
+	variants JSON NOT NULL, 
+	datasets JSON NOT NULL, 
+	seeds JSON NOT NULL, 
+	config JSON NOT NULL, 
+	cancelled_at DATETIME, 
+	search JSON, 
+	searcher_state BLOB, 
+	stopper_state BLOB, 
+	PRIMARY KEY (id)
+);
+CREATE TABLE runs (
+	id INTEGER NOT NULL, 
+	sweep_id INTEGER NOT NULL, 
+	variant VARCHAR(32) NOT NULL, 
+	dataset VARCHAR(64) NOT NULL, 
+	seed INTEGER NOT NULL, 
+	status VARCHAR(16) NOT NULL, 
+	config JSON NOT NULL, 
+	resolved_config JSON, 
+	step INTEGER NOT NULL, 
+	total_steps INTEGER, 
+	latest_metrics JSON NOT NULL, 
+	error TEXT, 
+	error_detail TEXT, 
+	checkpoint_dir TEXT NOT NULL, 
+	mlflow_run_id VARCHAR(64), 
+	actor_name VARCHAR(128), 
+	attempts INTEGER NOT NULL, 
+	failures INTEGER NOT NULL, 
+	resumed_from_step INTEGER, 
+	config_index INTEGER, 
+	params JSON, 
+	stop_reason TEXT, 
+	worker JSON, 
+	dataset_source VARCHAR(256), 
+	eval_history JSON, 
+	normalized_history JSON, 
+	total_seconds FLOAT, 
+	embeddings JSON, 
+	created_at DATETIME NOT NULL, 
+	started_at DATETIME, 
+	finished_at DATETIME, 
+	version INTEGER NOT NULL, 
+	PRIMARY KEY (id), 
+	FOREIGN KEY(sweep_id) REFERENCES sweeps (id)
+);
+CREATE INDEX ix_runs_config_index ON runs (config_index);
+CREATE INDEX ix_runs_status ON runs (status);
+CREATE INDEX ix_runs_sweep_id ON runs (sweep_id);
