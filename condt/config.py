@@ -185,11 +185,27 @@ class RunConfig(_Strict):
     dataset: str = "hopper-medium"
     seed: int = Field(0, ge=0)
     fidelity: Fidelity = "paper"
-    device: str = "cpu"
+    device: str = Field("cpu", description="torch device: 'cpu', 'cuda', 'cuda:N', or 'auto' (CUDA "
+                        "where the training process sees a GPU, else CPU; resolved when training "
+                        "starts, `resolve_device`)")
     model: ModelConfig = Field(default_factory=ModelConfig)
     train: TrainConfig = Field(default_factory=TrainConfig)
     contrastive: ContrastiveConfig = Field(default_factory=ContrastiveConfig)
     eval: EvalConfig = Field(default_factory=EvalConfig)
+
+    @field_validator("device")
+    @classmethod
+    def _known_device(cls, v: str) -> str:
+        v = v.strip()
+        if v != "auto":
+            import torch
+
+            try:
+                torch.device(v)
+            except (RuntimeError, ValueError):
+                raise ValueError(f"device {v!r} is not a torch device: use 'cpu', 'cuda', 'cuda:0' "
+                                 "or 'auto'") from None
+        return v
 
     @field_validator("dataset")
     @classmethod
@@ -286,3 +302,13 @@ def load_config_file(path: str) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise ValueError(f"config file '{path}' must hold a mapping of RunConfig fields")
     return data
+
+
+def resolve_device(device: str) -> str:
+    """The torch device a run's `device` means in this process: 'auto' is 'cuda' where torch
+    sees a CUDA device (under Ray: one the trial reserved), else 'cpu'; any other as given."""
+    if device != "auto":
+        return device
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"

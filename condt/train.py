@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from condt.buckets import bucket_midpoints
-from condt.config import RunConfig, TrainConfig, is_contrastive, uses_rotation
+from condt.config import RunConfig, TrainConfig, is_contrastive, resolve_device, uses_rotation
 from condt.data.catalog import get_spec, normalized_score
 from condt.data.samplers import (
     DTBatchSampler,
@@ -119,6 +119,22 @@ def _adamw(groups: list[dict[str, Any]], **kw: Any) -> torch.optim.AdamW:
         return torch.optim.AdamW(groups, **kw)
 
 
+def _cuda_rng_states() -> list[torch.Tensor] | None:
+    """Every CUDA device's generator state where this process has CUDA (a checkpoint of a GPU
+    run resumes with the same dropout masks there), else None."""
+    return torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
+
+
+def _set_cuda_rng_states(states: list[torch.Tensor] | None) -> None:
+    """Restore what `_cuda_rng_states` saved, for the devices this process has: a CPU run's
+    checkpoint (None) leaves the CUDA generators as seeded, a GPU run's loads on a CPU-only
+    machine, and a device the saving process had and this one lacks is skipped."""
+    if not states or not torch.cuda.is_available():
+        return
+    for index, state in enumerate(states[:torch.cuda.device_count()]):
+        torch.cuda.set_rng_state(state.cpu(), device=index)
+
+
 class Trainer:
     def __init__(self, config: RunConfig, dataset: OfflineDataset) -> None:
         """`config` must be resolved (`condt.experiment.resolve_config` or `prepare`)."""
@@ -126,7 +142,7 @@ class Trainer:
         self.cfg = cfg = config
         self._validate(cfg, dataset)
         self.ds = dataset
-        self.device = torch.device(cfg.device)
+        self.device = torch.device(resolve_device(cfg.device))  # 'auto' chosen here, in the trial's process
         if cfg.train.threads:
             torch.set_num_threads(cfg.train.threads)
         torch.manual_seed(cfg.seed)
@@ -192,7 +208,8 @@ class Trainer:
             num_actions=dataset.act_dim if dataset.discrete else None) if size >= 8 else None
 
     def _runtime_facts(self) -> dict[str, Any]:
-        """What this run really does where the config cannot say: whether the fused CPU kernels
+        """What this run really does where the config cannot say: the device it trains on ('auto'
+        resolved), whether the fused CPU kernels
         run (the same seed draws other dropout masks without them); on CPU, which linear kernel
         its precision runs on this CPU and the CPU itself (`condt.models.fast.capability`:
         linear_kernel, cpu, cpu_isa, bf16_native); and the contrastive batch
@@ -200,7 +217,7 @@ class Trainer:
         bucket: Pong's ~43 distinct returns give fewer than Table 5's 64)."""
         from condt.models import fast
 
-        facts: dict[str, Any] = {"cpu_kernels": bool(
+        facts: dict[str, Any] = {"device": str(self.device), "cpu_kernels": bool(
             self.cfg.model.dropout > 0 and fast.uses_cpu_kernels(self.model.transformer, self.device))}
         if self.device.type == "cpu":  # which linear this precision runs, on which CPU
             from condt.models.fast import capability
@@ -365,7 +382,7 @@ class Trainer:
         return {
             "format": 1, "config": self.cfg.model_dump(mode="json"), "step": self.step_count,
             "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
-            "torch_rng": torch.get_rng_state(), "samplers": samplers,
+            "torch_rng": torch.get_rng_state(), "cuda_rng": _cuda_rng_states(), "samplers": samplers,
             "accum": {k: v.clone() for k, v in self._accum.items()}, "accum_n": dict(self._accum_n),
             "evals": self.evals, "train_seconds": self.train_seconds, "eval_seconds": self.eval_seconds,
             "total_seconds": self.total_seconds(),
@@ -378,12 +395,14 @@ class Trainer:
         if state.get("format") != 1:
             raise ValueError("not a ConDT Lab checkpoint (unknown format)")
         saved = RunConfig.model_validate(state["config"])
-        if saved.model_dump() != self.cfg.model_dump():
+        # the device is where the run trains, not what it is: a checkpoint resumes on either
+        if saved.model_dump(exclude={"device"}) != self.cfg.model_dump(exclude={"device"}):
             raise ValueError("checkpoint was written by a different run config; resume with the "
                              "config stored in the checkpoint")
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
-        torch.set_rng_state(state["torch_rng"])
+        torch.set_rng_state(state["torch_rng"].cpu())
+        _set_cuda_rng_states(state.get("cuda_rng"))
         self.dt_sampler.rng.bit_generator.state = state["samplers"]["dt"]
         if self.con_sampler is not None:
             self.con_sampler.rng.bit_generator.state = state["samplers"]["contrastive"]

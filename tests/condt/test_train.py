@@ -96,6 +96,48 @@ def test_resume_from_checkpoint_is_bit_identical(hopper_small, tmp_path):
         assert torch.equal(a, b), k
 
 
+def test_device_auto_is_resolved_where_the_run_trains_and_a_bad_device_is_refused(hopper_small):
+    t = Trainer(resolve_config(tiny("dt", 2).with_overrides({"device": "auto"}), hopper_small), hopper_small)
+    assert t.device.type == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert t.runtime["device"] == str(t.device) and t.cfg.device == "auto"  # the config keeps 'auto'
+    with pytest.raises(ValueError, match="device 'gpu' is not a torch device: use 'cpu', 'cuda'"):
+        RunConfig(device="gpu")
+
+
+def test_checkpoints_carry_the_cuda_generators_where_cuda_is_present_and_load_on_any_device(
+        hopper_small, tmp_path):
+    """The CUDA RNG state is saved where the process has CUDA (None elsewhere), and restored; a
+    GPU run's checkpoint resumes on a CPU-only machine (its CUDA state unused there) and a CPU
+    run's on a GPU one, with the CPU generators and samplers exactly as saved."""
+    cfg = resolve_config(tiny("condt", 4, **{"model.dropout": 0.1}), hopper_small)
+    t1 = Trainer(cfg, hopper_small)
+    t1.run(TrainHooks())
+    saved = t1.state_dict()
+    if torch.cuda.is_available():
+        assert len(saved["cuda_rng"]) == torch.cuda.device_count()
+    else:
+        assert saved["cuda_rng"] is None
+    # as a run on another device wrote it: its device in the config, a CUDA state where this
+    # machine has none (and none where it has one)
+    other = "cpu" if torch.cuda.is_available() else "cuda"
+    foreign = {**saved, "config": {**saved["config"], "device": other},
+               "cuda_rng": None if torch.cuda.is_available() else [torch.zeros(16, dtype=torch.uint8)]}
+    torch.save(foreign, tmp_path / "checkpoint.pt")
+    torch.manual_seed(12345)  # the generators elsewhere: the load must put them back
+    t2 = Trainer(cfg, hopper_small)
+    t2.load_checkpoint(tmp_path / "checkpoint.pt")
+    assert torch.equal(torch.get_rng_state(), saved["torch_rng"])
+    assert t2.dt_sampler.rng.bit_generator.state == saved["samplers"]["dt"]
+    assert t2.con_sampler.rng.bit_generator.state == saved["samplers"]["contrastive"]
+    assert t2.step_count == t1.step_count
+    if torch.cuda.is_available():  # a GPU run's own checkpoint restores its CUDA generators
+        torch.save(saved, tmp_path / "checkpoint.pt")
+        torch.cuda.manual_seed_all(12345)
+        t2.load_checkpoint(tmp_path / "checkpoint.pt")
+        for state, want in zip(torch.cuda.get_rng_state_all(), saved["cuda_rng"], strict=True):
+            assert torch.equal(state, want)
+
+
 def test_learning_rate_schedules_paper_and_reference():
     from condt.presets import resolve
 
