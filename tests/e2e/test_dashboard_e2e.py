@@ -213,6 +213,37 @@ def test_run_page_draws_learning_curves_and_links_its_mlflow_run(page, live_serv
     assert not page.errors
 
 
+# every header value's content box (a Range over the dd's children: what overflows its column too)
+HEADER_BOXES = """() => [...document.querySelectorAll('dl.facts > div > dd')].map(dd => {
+  const range = document.createRange(); range.selectNodeContents(dd);
+  const r = range.getBoundingClientRect();
+  return {name: dd.previousElementSibling.textContent.trim(),
+          x: r.left, y: r.top, right: r.right, bottom: r.bottom};
+})"""
+
+
+def test_the_run_pages_header_values_never_overlap_from_1000_to_1600_px(browser, live_service,
+                                                                        finished_sweep):
+    """No two values of the run page's header intersect, with the run's own text and with the
+    longest progress text a paper-length run shows."""
+    run = finished_sweep["runs"][0]
+    for width in (1000, 1200, 1400, 1600):
+        context = browser.new_context(viewport={"width": width, "height": 900})
+        page = context.new_page()
+        page.goto(f"{live_service}/runs/{run['id']}")
+        page.wait_for_load_state("networkidle")
+        for step in (None, "step 1000000 / 1000000"):
+            if step is not None:
+                page.evaluate("t => { document.getElementById('run-step').textContent = t; }", step)
+            boxes = page.evaluate(HEADER_BOXES)
+            assert len(boxes) >= 8, boxes
+            overlaps = [(a["name"], b["name"]) for i, a in enumerate(boxes) for b in boxes[i + 1:]
+                        if a["x"] < b["right"] - 0.5 and b["x"] < a["right"] - 0.5
+                        and a["y"] < b["bottom"] - 0.5 and b["y"] < a["bottom"] - 0.5]
+            assert not overlaps, (width, step, overlaps)
+        context.close()
+
+
 PAGES = ["/", "/sweeps/new", "/sweeps/{sweep}", "/runs/{run}", "/results/gym", "/results/atari",
          "/results/adroit", "/results/overhead", "/figures/similarity", "/figures/tsne"]
 
