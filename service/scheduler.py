@@ -335,8 +335,8 @@ class Scheduler:
     # -- transitions -------------------------------------------------------------------------------
     def _submit(self, s: Session, run: Run) -> None:
         cfg = run.run_config
-        num_cpus, num_gpus = needs(cfg, self.settings.cpus_per_run)
-        problem = resources_problem(num_cpus, num_gpus, self._resources)
+        ask = needs(cfg, self.settings.cpus_per_run, run.sweep.resources)
+        problem = resources_problem(ask.num_cpus, ask.num_gpus, self._resources, ask.memory)
         if problem:
             set_changed(run, error=problem)
             return
@@ -345,11 +345,12 @@ class Scheduler:
         s.commit()  # the attempt is on record before the work exists
         spec = TrialSpec(
             key=self.run_key(run), config=cfg, checkpoint_dir=run.checkpoint_dir,
-            mlflow_run_id=run.mlflow_run_id, num_cpus=num_cpus,
+            mlflow_run_id=run.mlflow_run_id, num_cpus=ask.num_cpus,
             env={"CONDT_HOME": str(condt_home()), "MLFLOW_TRACKING_URI": tracking_uri()},
             tags={"condt.sweep_id": str(run.sweep_id), "condt.service_run_id": str(run.id)})
         try:
-            handle = self.backend.submit(run.actor_name, spec, num_cpus=num_cpus, num_gpus=num_gpus)
+            handle = self.backend.submit(run.actor_name, spec, num_cpus=ask.num_cpus,
+                                         num_gpus=ask.num_gpus, memory=ask.memory)
         except Exception as exc:
             run.actor_name = None
             run.error = f"could not submit to Ray ({type(exc).__name__}: {exc}); will try again"

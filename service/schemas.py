@@ -16,6 +16,7 @@ from condt.config import FIDELITIES, VARIANTS, RunConfig
 from condt.data.catalog import DATASETS
 from service.core.config import get_settings
 from service.models import RUN_STATUSES
+from service.resources import Resources
 
 VariantName = Literal[VARIANTS]  # type: ignore[valid-type]
 DatasetName = Literal[tuple(DATASETS)]  # type: ignore[valid-type]
@@ -223,6 +224,8 @@ class SweepCreate(BaseModel):
         "(['paper', 'reference']: every run under each preset, the paper's recipe beside the code's)")
     search: SearchSpec | None = Field(None, description="a hyperparameter search over config keys "
                                       "(Ray Tune); every configuration runs the whole grid")
+    resources: Resources | None = Field(None, description="what each trial reserves on Ray: "
+                                        "gpus_per_trial (a fraction shares a GPU), cpus_per_trial, memory_gb")
 
     @field_validator("variants", "datasets", "seeds")
     @classmethod
@@ -254,6 +257,13 @@ class SweepCreate(BaseModel):
     def _valid_overrides(cls, value: dict[str, Any]) -> dict[str, Any]:
         validate_overrides(value)
         return value
+
+    @model_validator(mode="after")
+    def _resources_fit_config(self) -> SweepCreate:
+        problem = self.resources.device_problem(self.config) if self.resources is not None else None
+        if problem:
+            raise ValueError(problem)
+        return self
 
     @model_validator(mode="after")
     def _search_fits_config(self) -> SweepCreate:

@@ -232,6 +232,7 @@ def run_config(payload: SweepCreate | Sweep, variant: str, dataset: str, seed: i
     overrides = {**flatten(payload.config or {}), **(params or {})}
     if "train.checkpoint_every" not in overrides:
         overrides["train.checkpoint_every"] = get_settings().checkpoint_every
+    overrides.setdefault("device", "auto")  # the service's default: CUDA where the trial has it
     base = RunConfig(variant=variant, dataset=dataset, seed=seed,
                      fidelity=fidelity or fidelities(payload)[0])
     return base.with_overrides(overrides)
@@ -306,7 +307,8 @@ def submit_sweep(session: Session, payload: SweepCreate) -> dict[str, Any]:
     search = payload.search.model_dump() if payload.search is not None else None
     sweep = Sweep(name=payload.name or _default_name(payload), fidelity="+".join(payload.fidelities()),
                   variants=list(payload.variants), datasets=list(payload.datasets),
-                  seeds=list(payload.seeds), config=payload.config, search=search)
+                  seeds=list(payload.seeds), config=payload.config, search=search,
+                  resources=payload.resources.model_dump(exclude_none=True) if payload.resources else None)
     session.add(sweep)
     facts: dict[str, DatasetFacts | str] = {}
     runs = []

@@ -17,6 +17,7 @@ from typing import Any, Literal
 from condt.config import RunConfig
 from service.jsonsafe import clean
 from service.models import Run, utcnow
+from service.resources import Ask, ask_problem, trial_ask
 from worker.trial import TrialOutcome, TrialState
 
 Verdict = Literal["done", "running"]
@@ -29,20 +30,17 @@ def set_changed(obj: Any, **values: Any) -> None:
             setattr(obj, key, value)
 
 
-def needs(config: RunConfig, cpus_per_run: int) -> tuple[int, int]:
-    """(CPUs, GPUs) the run's actor reserves: train.threads (else the service's default) and one
-    GPU for a CUDA device."""
-    return int(config.train.threads or cpus_per_run), 1 if config.device.startswith("cuda") else 0
+def needs(config: RunConfig, cpus_per_run: int, resources: dict[str, Any] | None = None) -> Ask:
+    """What the run's actor reserves (CPUs, GPUs, memory) under its sweep's `resources`
+    (`service.resources`): by default train.threads (else the service's default) CPUs, one GPU
+    for a CUDA device, and memory for Atari."""
+    return trial_ask(config, cpus_per_run, resources)
 
 
-def resources_problem(num_cpus: int, num_gpus: int, resources: dict[str, float]) -> str | None:
+def resources_problem(num_cpus: int, num_gpus: float, resources: dict[str, float],
+                      memory: int | None = None) -> str | None:
     """Why the run can never start on this cluster, if it asks for more than the cluster has."""
-    have_cpu, have_gpu = resources.get("CPU", 0.0), resources.get("GPU", 0.0)
-    if resources and (num_cpus > have_cpu or num_gpus > have_gpu):
-        return (f"waiting for resources: the run needs {num_cpus} CPU and {num_gpus} GPU but the Ray "
-                f"cluster has {have_cpu:g} CPU and {have_gpu:g} GPU in all; add nodes, or lower "
-                "train.threads / use device 'cpu'")
-    return None
+    return ask_problem(Ask(num_cpus, num_gpus, memory), resources)
 
 
 def copy_progress(run: Run, state: TrialState, worker: dict[str, Any]) -> None:

@@ -105,7 +105,9 @@ def local_ray(condt_home):
     import ray
 
     if not ray.is_initialized():
-        ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1",
+        # one GPU declared: Ray counts it without a device (its CUDA_VISIBLE_DEVICES names a GPU
+        # that CPU-only torch never sees), so GPU reservations are scheduled as on a GPU node
+        ray.init(num_cpus=2, num_gpus=1, include_dashboard=False, _node_ip_address="127.0.0.1",
                  namespace="condt", log_to_driver=False)
     yield ray
     ray.shutdown()

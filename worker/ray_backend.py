@@ -7,7 +7,7 @@ in the cluster, so a controller that was SIGKILLed re-attaches to trials that ke
 persistent cluster (`RAY_ADDRESS`). With the embedded local Ray the Ray processes die with the
 controller; then `attach` finds nothing and the controller resubmits from the checkpoint.
 
-The actor reserves ``num_cpus`` (and ``num_gpus``) for its whole life, so the number of trials
+The actor reserves ``num_cpus`` (and ``num_gpus``, ``memory``) for its whole life, so the number of trials
 running at once is bounded by the cluster's resources: everything queued is submitted, and Ray
 starts each actor when its resources free up. A finished actor keeps its final state for
 ``linger_s`` so the controller can collect it, then exits by itself (the result is in MLflow too).
@@ -213,14 +213,20 @@ class RayBackend:
         return dict(ray.cluster_resources())
 
     # -- trials ------------------------------------------------------------------------------------
-    def submit(self, name: str, spec: TrialSpec, num_cpus: int = 1, num_gpus: float = 0) -> TrialHandle:
+    def submit(self, name: str, spec: TrialSpec, num_cpus: int = 1, num_gpus: float = 0,
+               memory: int | None = None) -> TrialHandle:
+        """Start the trial's actor once Ray can reserve `num_cpus`, `num_gpus` (a fraction shares
+        a GPU) and `memory` bytes (None: no reservation) for it."""
         import ray
 
         if self._actor_class is None:
             self._actor_class = ray.remote(TrialActor)
+        reserve: dict[str, Any] = {"num_cpus": num_cpus, "num_gpus": num_gpus}
+        if memory is not None:
+            reserve["memory"] = memory
         actor = self._actor_class.options(
             name=name, namespace=self.namespace, lifetime="detached", max_restarts=0,
-            max_concurrency=2, num_cpus=num_cpus, num_gpus=num_gpus,
+            max_concurrency=2, **reserve,
         ).remote(spec, self.linger_s)
         return TrialHandle(name, actor)
 

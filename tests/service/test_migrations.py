@@ -1,7 +1,8 @@
 """The service database's migrations (Alembic, service/migrations): every landed schema, made as
-its version made it (tests/service/old_schemas, the DDL of each commit's models) and holding a
-sweep and its runs, is upgraded to the newest with every sweep and run kept, to exactly the
-tables `service.models` declares; on SQLite here, on PostgreSQL in the slow tier."""
+its version made it and holding a sweep and its runs, is upgraded to the newest with every sweep
+and run kept, to exactly the tables `service.models` declares; on SQLite here, on PostgreSQL in
+the slow tier. The landed schemas are today's tables less what each revision changed since,
+checked against each commit's own `service/models.py` where the git history is at hand."""
 
 from __future__ import annotations
 
@@ -14,30 +15,78 @@ from datetime import datetime
 from pathlib import Path
 
 import pytest
-from sqlalchemy import inspect, text
+from sqlalchemy import Boolean, Column, ForeignKeyConstraint, MetaData, Table, inspect, text
+from sqlalchemy.schema import CreateIndex, CreateTable
 
 from service.db import Database, head_revision, unversioned_revision
+from service.models import Base
 
 ROOT = Path(__file__).resolve().parents[2]
-SCHEMAS = Path(__file__).resolve().parent / "old_schemas"
-sys.path.insert(0, str(SCHEMAS))
-from make_schemas import COMMITS  # noqa: E402  (the landed schemas and their revisions)
-
+# every commit that changed the tables, oldest first, and the revision its tables are
+COMMITS = {"75ce841": "0001", "2ffc80d": "0002", "a24b337": "0003", "df188b1": "0004"}
+# the columns each later revision added: a table at revision r lacks those of revisions after r
+ADDED = {"0003": {"sweeps": ("search", "searcher_state", "stopper_state"),
+                  "runs": ("config_index", "params", "stop_reason")},
+         "0004": {"runs": ("stop_step",)},
+         "0005": {"sweeps": ("resources",)}}
 CREATED = datetime(2026, 12, 12, 7, 30, 0)
 RUN_CONFIG = {"variant": "dt", "dataset": "hopper-medium", "seed": 0, "train": {"steps": 40}}
+
+
+def landed_tables(revision: str) -> MetaData:
+    """The tables as the version at `revision` made them: today's, less the columns later
+    revisions added, plus runs.cancel_requested (NOT NULL, no default) that 0002 dropped."""
+    later = {(t, c) for r, tables in ADDED.items() if r > revision for t, cs in tables.items() for c in cs}
+    metadata = MetaData()
+    for table in Base.metadata.sorted_tables:
+        # Column._copy: what Table.to_metadata copies columns with (Column.copy is deprecated)
+        columns = [c._copy() for c in table.columns if (table.name, c.name) not in later]
+        if table.name == "runs" and revision == "0001":
+            at = [c.name for c in columns].index("worker") + 1
+            columns.insert(at, Column("cancel_requested", Boolean, nullable=False))
+        keys = [ForeignKeyConstraint([fk.parent.name], [fk.target_fullname]) for fk in table.foreign_keys]
+        Table(table.name, metadata, *columns, *keys)
+    return metadata
+
+
+def ddl(metadata: MetaData, dialect) -> list[str]:
+    out = []
+    for table in metadata.sorted_tables:
+        out.append(str(CreateTable(table).compile(dialect=dialect)).strip())
+        indexes = sorted(table.indexes, key=lambda i: i.name)
+        out += [str(CreateIndex(i).compile(dialect=dialect)) for i in indexes]
+    return out
+
+
+@pytest.mark.parametrize("commit", list(COMMITS))
+def test_the_landed_tables_are_those_each_commits_models_made(commit):
+    """The schemas these tests upgrade are the ones each version's `create_all` made (its
+    models.py from git), in both dialects."""
+    import types
+
+    from sqlalchemy.dialects import postgresql, sqlite
+
+    shown = subprocess.run(["git", "show", f"{commit}:service/models.py"], cwd=ROOT,
+                           capture_output=True, text=True)
+    if shown.returncode != 0:
+        pytest.skip(f"no git history with commit {commit} here (a shallow clone or an sdist)")
+    module = types.ModuleType(f"models_{commit}")
+    sys.modules[module.__name__] = module  # the declarative classes resolve their annotations there
+    try:
+        exec(compile(shown.stdout, f"{commit}:service/models.py", "exec"), module.__dict__)
+        for dialect in (sqlite.dialect(), postgresql.dialect()):
+            assert ddl(module.Base.metadata, dialect) == ddl(landed_tables(COMMITS[commit]), dialect)
+    finally:
+        del sys.modules[module.__name__]
 
 
 def build(url: str, commit: str) -> Database:
     """A database with the tables as `commit`'s version made them, holding one sweep of two runs
     (one succeeded with its results, one queued), with no alembic_version."""
     db = Database(url)
-    ddl = (SCHEMAS / f"{commit}.{db.engine.dialect.name}.sql").read_text()
     revision = COMMITS[commit]
+    landed_tables(revision).create_all(db.engine)
     with db.engine.begin() as conn:
-        for statement in ddl.split(";\n"):
-            body = "\n".join(line for line in statement.splitlines() if not line.startswith("--"))
-            if body.strip():
-                conn.execute(text(body))
         sweep = {"name": "old sweep", "created_at": CREATED, "fidelity": "paper",
                  "variants": json.dumps(["dt", "condt"]), "datasets": json.dumps(["hopper-medium"]),
                  "seeds": json.dumps([0]), "config": json.dumps({"train": {"steps": 40}})}

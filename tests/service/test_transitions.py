@@ -90,11 +90,54 @@ def test_a_recovered_outcome_also_merges_the_recorded_metrics():
 
 def test_resources_a_run_needs_and_when_the_cluster_cannot_give_them():
     cfg = RunConfig().with_overrides({"train.threads": 4, "device": "cuda:0"})
-    assert needs(cfg, 1) == (4, 1) and needs(RunConfig(), 2) == (2, 0)
+    assert needs(cfg, 1) == (4, 1, None) and needs(RunConfig(), 2) == (2, 0, None)
     assert resources_problem(1, 0, {}) is None  # not known yet: try
     assert resources_problem(2, 0, {"CPU": 2.0}) is None
     problem = resources_problem(4, 1, {"CPU": 2.0})
     assert "needs 4 CPU and 1 GPU" in problem and "has 2 CPU and 0 GPU" in problem
+
+
+def test_a_sweeps_resources_set_what_its_trials_reserve():
+    from service.resources import ATARI_MEMORY_GB, GB
+
+    auto = RunConfig().with_overrides({"device": "auto"})
+    assert needs(auto, 1) == (1, 0, None)  # auto reserves no GPU unless the sweep says so
+    assert needs(auto, 1, {"gpus_per_trial": 0.25}) == (1, 0.25, None)
+    cuda = RunConfig().with_overrides({"device": "cuda", "train.threads": 2})
+    assert needs(cuda, 1, {"gpus_per_trial": 0.5, "cpus_per_trial": 3}) == (3, 0.5, None)
+    assert needs(cuda, 1, {"memory_gb": 1.5}) == (2, 1, int(1.5 * GB))
+    atari = RunConfig(dataset="breakout")
+    assert needs(atari, 1) == (1, 0, int(ATARI_MEMORY_GB * GB))  # Atari's frames: memory by default
+    assert needs(atari, 1, {"memory_gb": 2}).memory == 2 * GB
+    problem = resources_problem(1, 0.5, {"CPU": 4.0, "GPU": 1.0, "memory": 4.0 * GB}, 8 * GB)
+    assert "needs 1 CPU and 0.5 GPU and 8 GiB" in problem and "has 4 CPU and 1 GPU and 4 GiB" in problem
+    assert resources_problem(1, 0.5, {"CPU": 4.0, "GPU": 1.0, "memory": 16.0 * GB}, 8 * GB) is None
+
+
+@pytest.mark.parametrize("resources, message", [
+    ({"gpus_per_trial": 1.5}, "above 1 it must be a whole number"),
+    ({"gpus_per_trial": 0.123456}, "steps of 0.0001"),
+    ({"gpus_per_trial": -1}, "greater than or equal to 0"),
+    ({"cpus_per_trial": 0}, "greater than or equal to 1"),
+    ({"memory_gb": 0}, "greater than 0"),
+    ({"gpu_per_trial": 1}, "Extra inputs are not permitted"),
+])
+def test_resources_that_ray_cannot_give_are_refused_saying_why(resources, message):
+    from pydantic import ValidationError
+
+    from service.resources import Resources
+
+    with pytest.raises(ValidationError, match=message):
+        Resources.model_validate(resources)
+
+
+def test_gpus_for_runs_told_to_train_on_the_cpu_are_refused():
+    from service.resources import Resources
+
+    share = Resources(gpus_per_trial=0.5)
+    assert "config.device is 'cpu'" in share.device_problem({"device": "cpu"})
+    assert share.device_problem({}) is None and share.device_problem({"device": "auto"}) is None
+    assert Resources(gpus_per_trial=0).device_problem({"device": "cpu"}) is None
 
 
 def test_the_transitions_import_no_ray_and_no_web_framework():

@@ -1,0 +1,117 @@
+"""What each trial of a sweep reserves on Ray: GPUs (a fraction of one, to share it), CPUs and
+memory; the sweep's ``resources`` block, and how a run's reservation follows from it.
+
+Ray starts a trial's actor only where its reservation fits, so the reservation bounds how many
+trials share a node: ``gpus_per_trial: 0.25`` puts four trials on each GPU. The default
+reservations:
+
+* GPUs: one whole GPU for ``device: 'cuda'`` (or ``'cuda:N'``); none for ``'cpu'`` and for
+  ``'auto'`` (the service's default), which trains on CUDA where the trial's process sees a GPU
+  (a trial that reserves none still sees its node's GPUs: Ray leaves CUDA_VISIBLE_DEVICES alone
+  then), so on a GPU cluster set ``gpus_per_trial`` to have Ray count them.
+* CPUs: ``train.threads``, else the service's ``CONDT_CPUS_PER_RUN``.
+* Memory: none for gym and Adroit; ``ATARI_MEMORY_GB`` for Atari, whose frames dominate.
+
+``gpus_per_trial > 0`` with ``device: 'cpu'`` is refused at submission: the GPU would be held and
+never used. Set ``device`` to ``'auto'`` (or ``'cuda'``), or leave ``gpus_per_trial`` out.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from condt.config import RunConfig, flatten
+from condt.data.catalog import get_spec
+
+GB = 1024**3
+# Peak RSS of an Atari trial: 2.4 GB measured at the paper's Atari preset on a small generated
+# Breakout set (benchmarks/atari_trial_memory.py, docs/performance.md), plus the in-memory
+# dataset of the paper's 1 % DQN-replay, 500k transitions x 7101 B = 3.3 GiB (docs/datasets.md),
+# rounded up
+ATARI_MEMORY_GB = 6.0
+# Ray counts fractional resources in units of 1/10,000
+RAY_RESOURCE_PRECISION = 4
+
+
+class Resources(BaseModel):
+    """A sweep's ``resources`` block: what each of its trials reserves on Ray."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"gpus_per_trial": 0.25}, {"gpus_per_trial": 1, "cpus_per_trial": 4, "memory_gb": 8}]})
+
+    gpus_per_trial: float | None = Field(
+        None, ge=0, description="GPUs each trial reserves: a fraction of one to share a GPU (0.25: "
+        "four trials per GPU), or a whole number; default 1 for device 'cuda', 0 otherwise")
+    cpus_per_trial: int | None = Field(
+        None, ge=1, description="CPUs each trial reserves (and its torch threads, unless "
+        "train.threads is set); default train.threads, else CONDT_CPUS_PER_RUN")
+    memory_gb: float | None = Field(
+        None, gt=0, description=f"memory each trial reserves, in GiB; default {ATARI_MEMORY_GB:g} "
+        "for Atari datasets, none otherwise")
+
+    @field_validator("gpus_per_trial")
+    @classmethod
+    def _ray_gpus(cls, v: float | None) -> float | None:
+        if v is None:
+            return v
+        if v > 1 and v != int(v):
+            raise ValueError(f"gpus_per_trial {v:g}: above 1 it must be a whole number of GPUs (Ray "
+                             "shares one GPU by fractions, not several), e.g. 1 or 2")
+        if round(v, RAY_RESOURCE_PRECISION) != v:
+            raise ValueError(f"gpus_per_trial {v!r}: Ray counts GPUs in steps of 0.0001; round it, "
+                             "e.g. 0.3333")
+        return v
+
+    def device_problem(self, config: dict[str, Any]) -> str | None:
+        """Why these resources do not fit the sweep's config overrides (`config`), if they do
+        not: GPUs reserved for runs that are told to train on the CPU."""
+        device = flatten(config).get("device")
+        if self.gpus_per_trial and device == "cpu":
+            return (f"resources.gpus_per_trial is {self.gpus_per_trial:g} but config.device is 'cpu': "
+                    "the GPU would be reserved and never used; set device to 'auto' or 'cuda', or "
+                    "leave gpus_per_trial out")
+        return None
+
+
+class Ask(NamedTuple):
+    """One trial's reservation, as Ray's actor options take it."""
+
+    num_cpus: int
+    num_gpus: float
+    memory: int | None  # bytes; None: none reserved
+
+
+def trial_ask(config: RunConfig, cpus_per_run: int, resources: dict[str, Any] | None = None) -> Ask:
+    """The reservation of a run with this (resolved) config under its sweep's `resources`
+    (as stored: `Resources.model_dump()`, or None for the defaults)."""
+    res = Resources.model_validate(resources or {})
+    cpus = res.cpus_per_trial or int(config.train.threads or cpus_per_run)
+    gpus = res.gpus_per_trial
+    if gpus is None:
+        gpus = 1 if config.device.startswith("cuda") else 0
+    memory_gb = res.memory_gb
+    if memory_gb is None and get_spec(config.dataset).domain == "atari":
+        memory_gb = ATARI_MEMORY_GB
+    return Ask(cpus, float(gpus), None if memory_gb is None else int(memory_gb * GB))
+
+
+def ask_problem(ask: Ask, cluster: dict[str, float]) -> str | None:
+    """Why the run can never start on this cluster (Ray's totals, `ray.cluster_resources()`),
+    if it asks for more than the whole cluster has; None while the totals are not known."""
+    if not cluster:
+        return None
+    have_cpu, have_gpu = cluster.get("CPU", 0.0), cluster.get("GPU", 0.0)
+    have_memory = cluster.get("memory")
+    short = ask.num_cpus > have_cpu or ask.num_gpus > have_gpu
+    if ask.memory is not None and have_memory is not None and ask.memory > have_memory:
+        short = True
+    if not short:
+        return None
+    memory = f" and {ask.memory / GB:.3g} GiB" if ask.memory is not None else ""
+    has_memory = f" and {have_memory / GB:.3g} GiB" if ask.memory is not None and have_memory else ""
+    return (f"waiting for resources: the run needs {ask.num_cpus} CPU and {ask.num_gpus:g} GPU{memory} "
+            f"but the Ray cluster has {have_cpu:g} CPU and {have_gpu:g} GPU{has_memory} in all; add "
+            "nodes, or lower the sweep's resources (gpus_per_trial, cpus_per_trial, memory_gb) / "
+            "train.threads / use device 'cpu'")
