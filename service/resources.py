@@ -26,10 +26,11 @@ from condt.config import RunConfig, flatten
 from condt.data.catalog import get_spec
 
 GB = 1024**3
-# Peak RSS of an Atari trial: 2.4 GB measured at the paper's Atari preset on a small generated
-# Breakout set (benchmarks/atari_trial_memory.py, docs/performance.md), plus the in-memory
-# dataset of the paper's 1 % DQN-replay, 500k transitions x 7101 B = 3.3 GiB (docs/datasets.md),
-# rounded up
+# An Atari trial's peak RSS: 2.1 GiB measured at the paper's Atari preset (Table 5: B = 128,
+# K = 30) on generated Breakout sets of 3k and 20k transitions, where the data is a small share
+# (benchmarks/atari_trial_memory.py, docs/performance.md), plus the in-memory dataset of the
+# paper's 1 % DQN-replay, 500k transitions x 7101 B = 3.3 GiB (docs/datasets.md), plus the
+# evaluation at the full horizon, 0.17 GiB: 5.6 GiB, rounded up
 ATARI_MEMORY_GB = 6.0
 # Ray counts fractional resources in units of 1/10,000
 RAY_RESOURCE_PRECISION = 4

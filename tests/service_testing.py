@@ -104,11 +104,22 @@ def postgres_server():
 def local_ray(condt_home):
     import ray
 
-    if not ray.is_initialized():
-        # one GPU declared: Ray counts it without a device (its CUDA_VISIBLE_DEVICES names a GPU
-        # that CPU-only torch never sees), so GPU reservations are scheduled as on a GPU node
-        ray.init(num_cpus=2, num_gpus=1, include_dashboard=False, _node_ip_address="127.0.0.1",
-                 namespace="condt", log_to_driver=False)
+    from worker.ray_backend import EMBEDDED_START_TRIES, _kill_new_descendants, descendants, is_start_timeout
+
+    for attempt in range(1, EMBEDDED_START_TRIES + 1):
+        if ray.is_initialized():
+            break
+        before = descendants()
+        try:
+            # one GPU declared: Ray counts it without a device (its CUDA_VISIBLE_DEVICES names a
+            # GPU that CPU-only torch never sees), so GPU reservations are scheduled as on a GPU node
+            ray.init(num_cpus=2, num_gpus=1, include_dashboard=False, _node_ip_address="127.0.0.1",
+                     namespace="condt", log_to_driver=False)
+        except Exception as exc:  # a busy machine: retried as the service's own start is
+            if not is_start_timeout(exc) or attempt == EMBEDDED_START_TRIES:
+                raise
+            ray.shutdown()
+            _kill_new_descendants(before)
     yield ray
     ray.shutdown()
 
