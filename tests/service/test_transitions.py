@@ -120,6 +120,7 @@ def test_a_sweeps_resources_set_what_its_trials_reserve():
     ({"gpus_per_trial": -1}, "greater than or equal to 0"),
     ({"cpus_per_trial": 0}, "greater than or equal to 1"),
     ({"memory_gb": 0}, "greater than 0"),
+    ({"memory_gb": 1e300}, "less than or equal to 1000000"),
     ({"gpu_per_trial": 1}, "Extra inputs are not permitted"),
 ])
 def test_resources_that_ray_cannot_give_are_refused_saying_why(resources, message):
