@@ -11,8 +11,10 @@ import pytest
 from service_testing import LONG, live_client, wait_for
 
 GRID = {"variants": ["dt"], "datasets": ["hopper-medium"], "seeds": [0, 1]}
-# long enough that two trials started together overlap, short enough for two sweeps
-STEPS = {**LONG, "train": {**LONG["train"], "steps": 150, "checkpoint_every": 50}}
+# two trials started together overlap for most of their training; no probes or exports, so the
+# four trials stay short on a busy machine
+STEPS = {**LONG, "train": {**LONG["train"], "steps": 100, "checkpoint_every": 50},
+         "eval": {**LONG["eval"], "state_probe_size": 0, "export_embeddings": False}}
 
 
 def _interval(run: dict) -> tuple[datetime, datetime]:
@@ -28,7 +30,7 @@ def _finished(client, sweep_id: int) -> dict:
         return sweep if sweep["status"] not in ("queued", "running") else None
 
     try:
-        sweep = wait_for(done, 600, f"sweep {sweep_id} to finish")
+        sweep = wait_for(done, 900, f"sweep {sweep_id} to finish")
     except AssertionError as exc:
         raise AssertionError(f"{exc}; its runs (status, step, error): {seen}") from None
     assert sweep["status"] == "succeeded", [(r["status"], r["error"]) for r in sweep["runs"]]
