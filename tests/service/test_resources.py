@@ -10,6 +10,9 @@ from datetime import datetime
 import pytest
 from service_testing import LONG, live_client, wait_for
 
+from service.db import Database
+from service.models import Sweep
+
 GRID = {"variants": ["dt"], "datasets": ["hopper-medium"], "seeds": [0, 1]}
 # two trials started together overlap for most of their training; no probes or exports, so the
 # four trials stay short on a busy machine
@@ -69,5 +72,8 @@ def test_bad_resources_are_refused_at_submission_saying_what_to_change(tmp_path)
         r = client.post("/api/sweeps", json={**GRID, "resources": {"gpus_per_trial": 0.25,
                                                                    "memory_gb": 3}})
         assert r.status_code == 201, r.text
-        sweep = client.get(f"/api/sweeps/{r.json()['id']}").json()
-        assert sweep["runs"] and all(x["status"] == "failed" for x in sweep["runs"])  # no dataset here
+        sweep_id = r.json()["id"]
+    db = Database(f"sqlite:///{tmp_path / 'service.db'}")  # stored with the sweep, as given
+    with db.session() as s:
+        assert s.get(Sweep, sweep_id).resources == {"gpus_per_trial": 0.25, "memory_gb": 3.0}
+    db.dispose()
