@@ -17,7 +17,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def add_service_commands(sub) -> None:
-    """`condt serve` and `condt demo` on the `condt` command's subparsers."""
+    """`condt serve`, `condt db upgrade` and `condt demo` on the `condt` command's subparsers."""
     p = sub.add_parser("serve", help="the API, the dashboard and the scheduler in one process "
                        "(an embedded Ray unless RAY_ADDRESS is set)")
     p.add_argument("--host", default="127.0.0.1",
@@ -26,6 +26,12 @@ def add_service_commands(sub) -> None:
     p.add_argument("--insecure", action="store_true",
                    help="serve a non-loopback address without CONDT_API_TOKEN (an open API)")
     p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("db", help="the service's database (CONDT_DATABASE_URL)")
+    db = p.add_subparsers(dest="db_command", required=True)
+    p = db.add_parser("upgrade", help="migrate it to this version's tables, keeping every sweep and "
+                      "run (`condt serve` does this at start)")
+    p.set_defaults(func=lazy_command("service.db", "cmd_upgrade"))
 
     p = sub.add_parser("demo", help="the README's demo: the service and a sweep of the five variants")
     p.add_argument("--steps", type=int, default=300, help="main-phase steps per run")

@@ -52,6 +52,7 @@ def run_config(payload: SweepCreate | Sweep, variant: str, dataset: str, seed: i
     overrides = {**flatten(payload.config or {}), **(params or {})}
     if "train.checkpoint_every" not in overrides:
         overrides["train.checkpoint_every"] = get_settings().checkpoint_every
+    overrides.setdefault("device", "auto")  # the service's default: CUDA where the trial has it
     base = RunConfig(variant=variant, dataset=dataset, seed=seed,
                      fidelity=fidelity or fidelities(payload)[0])
     return base.with_overrides(overrides)

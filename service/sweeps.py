@@ -225,7 +225,8 @@ def submit_sweep(session: Session, payload: SweepCreate) -> dict[str, Any]:
     search = payload.search.model_dump() if payload.search is not None else None
     sweep = Sweep(name=payload.name or _default_name(payload), fidelity="+".join(payload.fidelities()),
                   variants=list(payload.variants), datasets=list(payload.datasets),
-                  seeds=list(payload.seeds), config=payload.config, search=search)
+                  seeds=list(payload.seeds), config=payload.config, search=search,
+                  resources=payload.resources.model_dump(exclude_none=True) if payload.resources else None)
     session.add(sweep)
     runs = add_runs(session, sweep, planned)
     runs += advance(session, sweep)  # an Optuna search's first configurations

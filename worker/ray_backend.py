@@ -7,7 +7,7 @@ in the cluster, so a controller that was SIGKILLed re-attaches to trials that ke
 persistent cluster (`RAY_ADDRESS`). With the embedded local Ray the Ray processes die with the
 controller; then `attach` finds nothing and the controller resubmits from the checkpoint.
 
-The actor reserves ``num_cpus`` (and ``num_gpus``) for its whole life, so the number of trials
+The actor reserves ``num_cpus`` (and ``num_gpus``, ``memory``) for its whole life, so the number of trials
 running at once is bounded by the cluster's resources: everything queued is submitted, and Ray
 starts each actor when its resources free up. A finished actor keeps its final state for
 ``linger_s`` so the controller can collect it, then exits by itself (the result is in MLflow too).
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import logging
 import os
-import signal
 import threading
 from dataclasses import dataclass
 from typing import Any
@@ -64,38 +63,35 @@ def _shutdown_quietly(ray) -> None:
         log.debug("ray.shutdown after a failed start", exc_info=True)
 
 
-def descendants() -> set[int]:
-    """The pids of this process's descendants (from /proc; empty where there is none)."""
-    children: dict[int, list[int]] = {}
+def _descendant_processes() -> list[Any]:
+    """This process's descendants as `psutil.Process` objects (any OS psutil supports)."""
+    import psutil
+
     try:
-        entries = [e for e in os.listdir("/proc") if e.isdigit()]
-    except OSError:
-        return set()
-    for entry in entries:
-        try:
-            with open(f"/proc/{entry}/stat") as f:
-                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
-        except (OSError, ValueError, IndexError):
-            continue
-        children.setdefault(ppid, []).append(int(entry))
-    out: set[int] = set()
-    todo = [os.getpid()]
-    while todo:
-        for child in children.get(todo.pop(), ()):
-            if child not in out:
-                out.add(child)
-                todo.append(child)
-    return out
+        return psutil.Process().children(recursive=True)
+    except psutil.Error:
+        return []
+
+
+def descendants() -> set[int]:
+    """The pids of this process's descendants (empty where there is none)."""
+    return {p.pid for p in _descendant_processes()}
 
 
 def _kill_new_descendants(before: set[int]) -> int:
-    """SIGKILL the processes a failed start left (descendants that were not there before it)."""
+    """SIGKILL the processes a failed start left (descendants that were not there before it).
+    psutil checks a process's start time before signalling it, so a pid reused meanwhile is
+    left alone."""
+    import psutil
+
     killed = 0
-    for pid in descendants() - before:
+    for proc in _descendant_processes():
+        if proc.pid in before:
+            continue
         try:
-            os.kill(pid, signal.SIGKILL)
+            proc.kill()  # SIGKILL (TerminateProcess on Windows)
             killed += 1
-        except OSError:
+        except psutil.Error:  # gone meanwhile
             pass
     return killed
 
@@ -218,14 +214,20 @@ class RayBackend:
         return dict(ray.cluster_resources())
 
     # -- trials ------------------------------------------------------------------------------------
-    def submit(self, name: str, spec: TrialSpec, num_cpus: int = 1, num_gpus: float = 0) -> TrialHandle:
+    def submit(self, name: str, spec: TrialSpec, num_cpus: int = 1, num_gpus: float = 0,
+               memory: int | None = None) -> TrialHandle:
+        """Start the trial's actor once Ray can reserve `num_cpus`, `num_gpus` (a fraction shares
+        a GPU) and `memory` bytes (None: no reservation) for it."""
         import ray
 
         if self._actor_class is None:
             self._actor_class = ray.remote(TrialActor)
+        reserve: dict[str, Any] = {"num_cpus": num_cpus, "num_gpus": num_gpus}
+        if memory is not None:
+            reserve["memory"] = memory
         actor = self._actor_class.options(
             name=name, namespace=self.namespace, lifetime="detached", max_restarts=0,
-            max_concurrency=2, num_cpus=num_cpus, num_gpus=num_gpus,
+            max_concurrency=2, **reserve,
         ).remote(spec, self.linger_s)
         return TrialHandle(name, actor)
 
