@@ -69,7 +69,8 @@ def prepare(config: RunConfig, *, dataset: OfflineDataset | None = None, track: 
     if track:
         from condt.tracking import MLflowRun
 
-        tracker = MLflowRun(config, dataset.summary(), run_id=mlflow_run_id, key=run_key, tags=tags)
+        tracker = MLflowRun(config, dataset.summary(), run_id=mlflow_run_id, key=run_key, tags=tags,
+                            dataset=dataset)
     return Prepared(config, dataset, tracker)
 
 
@@ -99,7 +100,7 @@ def run(prepared: Prepared, *, checkpoint_dir: Path | None = None, hooks: TrainH
             tracker.fail(f"{type(exc).__name__}: {exc}")
         raise
     if tracker is not None:
-        tracker.finish(result)
+        tracker.finish(result, trainer)
     return result
 
 

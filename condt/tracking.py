@@ -2,9 +2,11 @@
 
 One MLflow run per trial: params = the flattened resolved RunConfig; tags variant, dataset, seed,
 fidelity, dataset_source, git_sha (and ``condt.run_key`` when a controller runs the trial);
-metrics loss/*, similarity/*, eval/*, time/*; artifacts: the run config, the final checkpoint,
-the per-episode eval returns and the embedding export. The training loop itself knows no MLflow:
-`MLflowRun.wrap` adds the logging to its `TrainHooks`.
+metrics loss/*, similarity/*, eval/*, time/*, and MLflow's system/* (`condt.system_metrics`);
+the dataset as the run's training input (`condt.mlflow_dataset`); artifacts: the run config,
+the final checkpoint, the per-episode eval returns and the embedding export; the final policy as
+a logged model (`condt.mlflow_model`). The experiment opens in MLflow's model-training view. The
+training loop itself knows no MLflow: `MLflowRun.wrap` adds the logging to its `TrainHooks`.
 
 Tracking URI: ``MLFLOW_TRACKING_URI``, default ``sqlite:///$CONDT_HOME/mlflow.db`` with artifacts
 under ``$CONDT_HOME/mlartifacts``. An MLflow server that goes away does not stop training: a
@@ -34,6 +36,9 @@ from condt.paths import condt_home
 log = logging.getLogger(__name__)
 EXPERIMENT = "condt"
 RUN_KEY_TAG = "condt.run_key"  # a controller's unique key for a trial, shared by all its attempts
+# which of MLflow 3's experiment views the UI opens: the classic one for training runs (not GenAI)
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+EXPERIMENT_KIND = "custom_model_development"
 
 
 def tracking_uri() -> str:
@@ -94,11 +99,14 @@ def experiment_id(client, name: str = EXPERIMENT) -> str:
 def _experiment_id(client, name: str) -> str:
     exp = client.get_experiment_by_name(name)
     if exp is not None:
+        if EXPERIMENT_KIND_TAG not in exp.tags:  # made before the tag was set: set it once
+            client.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
         return exp.experiment_id
     artifacts = condt_home() / "mlartifacts"
     artifacts.mkdir(parents=True, exist_ok=True)
     try:
-        return client.create_experiment(name, artifact_location=artifacts.as_uri())
+        return client.create_experiment(name, artifact_location=artifacts.as_uri(),
+                                        tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND})
     except Exception:  # created concurrently by another trial
         exp = client.get_experiment_by_name(name)
         if exp is None:
@@ -138,14 +146,17 @@ class MLflowRun:
     """One trial's MLflow run. `run_id` re-attaches to an existing run (resume); else `key` finds
     the run an earlier attempt made with that key, so a crash between "run created" and "the
     controller learnt its id" never leaves a second run behind; else a new run is made (tagged
-    with `key` and `tags`). On re-attaching, metrics at steps already logged are skipped, so a
-    resumed trial never duplicates a point."""
+    with `key` and `tags`, e.g. ``mlflow.parentRunId``). On re-attaching, metrics at steps
+    already logged are skipped, so a resumed trial never duplicates a point. `dataset` (the
+    loaded `OfflineDataset`) is logged as the run's training input, once. System metrics are
+    sampled from here until the run ends."""
 
     def __init__(self, config, dataset_summary: dict[str, Any], experiment: str = EXPERIMENT,
                  run_id: str | None = None, run_name: str | None = None, key: str | None = None,
-                 tags: dict[str, str] | None = None) -> None:
+                 tags: dict[str, str] | None = None, dataset=None) -> None:
         self.client = client()
         self.config = config
+        self.dataset = dataset
         self._pending_metrics: list[Any] = []
         self._pending_tags: list[Any] = []
         self._retry_at = 0.0
@@ -153,6 +164,9 @@ class MLflowRun:
         self.unreachable_since: float | None = None
         _patiently(lambda: self._open(config, dataset_summary, experiment, run_id, run_name, key, tags),
                    "opening the trial's run")
+        from condt import system_metrics
+
+        self._system_metrics = system_metrics.start(self.run_id, tracking_uri())
 
     def _open(self, config, dataset_summary, experiment, run_id, run_name, key, tags) -> None:
         """Create the run or re-attach to it; safe to repeat after a failure part-way (the key
@@ -174,14 +188,23 @@ class MLflowRun:
             self.run_id = run.info.run_id
             self._log_params(config, dataset_summary)
             self.client.log_batch(self.run_id, tags=[RunTag("mlflow.source.type", "LOCAL")])
+            self._log_dataset(logged=False)
             self.last_step: dict[str, int] = {}
         else:
             self.run_id = run_id
             with _store_lock():
                 self.client.update_run(run_id, status="RUNNING")
-            if not self.client.get_run(run_id).data.params:
+            run = self.client.get_run(run_id)
+            if not run.data.params:
                 self._log_params(config, dataset_summary)
+            self._log_dataset(logged=bool(run.inputs and run.inputs.dataset_inputs))
             self.last_step = self._logged_steps()
+
+    def _log_dataset(self, logged: bool) -> None:
+        if self.dataset is not None and not logged:
+            from condt.mlflow_dataset import log_dataset
+
+            log_dataset(self.client, self.run_id, self.dataset)
 
     def _log_params(self, config, dataset_summary: dict[str, Any]) -> None:
         from mlflow.entities import Param
@@ -277,15 +300,38 @@ class MLflowRun:
         return dataclasses.replace(hooks, on_metrics=chain(self.log_metrics, hooks.on_metrics),
                                    on_eval=chain(self.on_eval, hooks.on_eval))
 
-    def finish(self, result) -> None:
-        """Time metrics and artifacts; marks the run FINISHED. Waits for an unreachable MLflow
-        (up to ``CONDT_MLFLOW_WAIT_S``) rather than lose what the trial kept."""
+    def finish(self, result, trainer=None) -> None:
+        """Time metrics, artifacts and (given the `trainer`) the policy as a logged model; marks
+        the run FINISHED. Waits for an unreachable MLflow (up to ``CONDT_MLFLOW_WAIT_S``) rather
+        than lose what the trial kept."""
         final = result.steps
         self.log_metrics(final, {"time/train_seconds": result.train_seconds,
                                  "time/eval_seconds": result.eval_seconds,
                                  "time/total_seconds": result.total_seconds})
         self._flush_patiently()
         _patiently(lambda: self._write_results(result), "writing the results")
+        if trainer is not None:
+            self._log_policy(trainer, final)
+        self._stop_system_metrics()
+        _patiently(lambda: self.client.set_terminated(self.run_id, "FINISHED"), "marking the run finished")
+
+    def _log_policy(self, trainer, step: int) -> None:
+        """The policy as the run's logged model; a failure is a tag and a warning, never the
+        trial's failure (the checkpoint holds the same weights)."""
+        from condt.mlflow_model import log_policy
+
+        try:
+            log_policy(self.client, self.run_id, trainer, step, tracking_uri())
+        except Exception as exc:
+            log.warning("could not log the policy of MLflow run %s as a model (%s: %s)", self.run_id,
+                        type(exc).__name__, str(exc)[:300])
+            with contextlib.suppress(Exception):
+                self.client.set_tag(self.run_id, "condt.model_error", f"{type(exc).__name__}: {exc}"[:5000])
+
+    def _stop_system_metrics(self) -> None:
+        if self._system_metrics is not None:
+            self._system_metrics.stop()
+            self._system_metrics = None
 
     def _write_results(self, result) -> None:
         with tempfile.TemporaryDirectory() as tmp:
@@ -298,7 +344,6 @@ class MLflowRun:
             self.client.log_artifacts(self.run_id, str(d))
         if result.checkpoint and Path(result.checkpoint).exists():
             self.client.log_artifact(self.run_id, str(result.checkpoint), "checkpoint")
-        self.client.set_terminated(self.run_id, "FINISHED")
 
     def cancel(self) -> None:
         """Stopped on request: KILLED in MLflow; a resume re-attaches with `run_id`. At once:
@@ -312,6 +357,7 @@ class MLflowRun:
         self._end("FAILED")
 
     def _end(self, status: str) -> None:
+        self._stop_system_metrics()
         try:
             self.flush(force=True)
             self.client.set_terminated(self.run_id, status)

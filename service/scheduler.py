@@ -45,6 +45,7 @@ from condt.tracking import find_run, tracking_uri
 from service import mlflow_reader
 from service.core.config import Settings
 from service.db import Database
+from service.mlflow_parent import SweepParents
 from service.models import ACTIVE_STATUSES, TERMINAL_STATUSES, Run, Sweep, utcnow
 from service.search_runs import Stop, advance, early_stop, needs_advance, search_finished, stop_configuration
 from service.transitions import (
@@ -106,6 +107,7 @@ class Scheduler:
         self._judged: dict[int, int] = {}
         self._search_seen: dict[int, tuple] = {}
         self._searches_done: set[int] = set()
+        self.parents = SweepParents(db)  # each sweep's parent run in MLflow
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -225,6 +227,7 @@ class Scheduler:
     def tick(self) -> None:
         try:
             self._refresh_ray_info()
+            self.parents.tick(self.ray_info)  # before any submission: children name their parent
             with self.db.session() as s:
                 ids = set(s.scalars(select(Run.id).where(Run.status.in_(ACTIVE_STATUSES))))
             for run_id in sorted(ids | set(self.tracked)):
@@ -347,7 +350,8 @@ class Scheduler:
             key=self.run_key(run), config=cfg, checkpoint_dir=run.checkpoint_dir,
             mlflow_run_id=run.mlflow_run_id, num_cpus=num_cpus,
             env={"CONDT_HOME": str(condt_home()), "MLFLOW_TRACKING_URI": tracking_uri()},
-            tags={"condt.sweep_id": str(run.sweep_id), "condt.service_run_id": str(run.id)})
+            tags={"condt.sweep_id": str(run.sweep_id), "condt.service_run_id": str(run.id),
+                  **self.parents.child_tags(run)})
         try:
             handle = self.backend.submit(run.actor_name, spec, num_cpus=num_cpus, num_gpus=num_gpus)
         except Exception as exc:

@@ -1,0 +1,91 @@
+"""MLflow's system metrics (``system/cpu_utilization_percentage``, ``system/system_memory_usage_megabytes``,
+disk, network, and ``system/gpu_*`` where a GPU and pynvml are present) for a trial's run.
+
+MLflow's own monitor (`mlflow.system_metrics.system_metrics_monitor.SystemMetricsMonitor`)
+samples in a thread of the trial's process and logs to the trial's run. It needs psutil; without
+it system metrics are off, said once in the log. It samples every
+``MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL`` seconds (MLflow's variable; 5 s here unless set, as a
+demo trial lasts a minute or two), and once more when the trial ends, so even a run shorter than
+one interval has its point. A resumed attempt continues the steps of the attempts before it.
+``MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING=false`` turns them off.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+
+log = logging.getLogger(__name__)
+SAMPLING_INTERVAL_S = 5.0
+_said_off: list[bool] = []
+_said_no_gpu: list[bool] = []
+
+
+def _cuda() -> bool:
+    try:
+        import torch
+
+        return torch.cuda.is_available()
+    except Exception:
+        return False
+
+
+def enabled() -> bool:
+    """Off where ``MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING`` says false, or psutil is missing."""
+    if os.environ.get("MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING", "").strip().lower() in ("false", "0", "no"):
+        return False
+    try:
+        import psutil  # noqa: F401  (MLflow's CPU, memory, disk and network monitors read it)
+    except ImportError:
+        if not _said_off:
+            _said_off.append(True)
+            log.warning("system metrics are off: psutil is not installed (pip install psutil)")
+        return False
+    return True
+
+
+class Monitor:
+    """System metrics of one run while it trains: `start`, then `stop` before the run ends."""
+
+    def __init__(self, run_id: str, tracking_uri: str) -> None:
+        from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
+
+        interval = float(os.environ.get("MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL") or SAMPLING_INTERVAL_S)
+        self._monitor = SystemMetricsMonitor(run_id, sampling_interval=interval, resume_logging=True,
+                                             tracking_uri=tracking_uri)
+        self._first_step = self._monitor._logging_step
+        gpu = any(type(m).__name__ in ("GPUMonitor", "ROCMMonitor") for m in self._monitor.monitors)
+        if not gpu and not _said_no_gpu and _cuda():
+            _said_no_gpu.append(True)
+            log.warning("GPU system metrics are off: this machine has a CUDA GPU but nvidia-ml-py "
+                        "(pynvml) is not installed (pip install nvidia-ml-py)")
+
+    def start(self) -> None:
+        self._monitor.start()
+
+    def stop(self) -> None:
+        """Stop sampling and write what is kept, plus a last sample if none was written yet."""
+        m = self._monitor
+        try:
+            m.finish()
+            if m._logging_step == self._first_step:
+                m.collect_metrics()
+                m.publish_metrics(m.aggregate_metrics())
+                m.mlflow_logger.flush()
+        except Exception as exc:  # never the trial's failure: the metrics are a side view
+            log.warning("could not write the run's system metrics (%s: %s)", type(exc).__name__,
+                        str(exc)[:200])
+
+
+def start(run_id: str, tracking_uri: str) -> Monitor | None:
+    """A started monitor for `run_id`, or None where system metrics are off or cannot start."""
+    if not enabled():
+        return None
+    try:
+        monitor = Monitor(run_id, tracking_uri)
+        monitor.start()
+        return monitor
+    except Exception as exc:
+        log.warning("system metrics are off for run %s: %s: %s", run_id, type(exc).__name__,
+                    str(exc)[:200])
+        return None
