@@ -50,6 +50,8 @@ class Monitor:
     def __init__(self, run_id: str, tracking_uri: str) -> None:
         from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
 
+        # its "started", "stopping", "terminated" and "skip GPU" lines, at INFO, on every trial
+        logging.getLogger("mlflow.system_metrics").setLevel(logging.WARNING)
         interval = float(os.environ.get("MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL") or SAMPLING_INTERVAL_S)
         self._monitor = SystemMetricsMonitor(run_id, sampling_interval=interval, resume_logging=True,
                                              tracking_uri=tracking_uri)

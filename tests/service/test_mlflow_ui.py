@@ -89,7 +89,8 @@ def test_the_rest_api_shows_one_parent_with_its_children_their_dataset_metrics_a
         assert "system/cpu_utilization_percentage" in metrics and "eval/return_mean" in metrics
         [model] = child["outputs"]["model_outputs"]
         logged = _api(server, "GET", f"logged-models/{model['model_id']}")["model"]
-        assert logged["info"]["name"] == "policy" and logged["info"]["source_run_id"] == child["info"]["run_id"]
+        assert logged["info"]["name"] == "policy"
+        assert logged["info"]["source_run_id"] == child["info"]["run_id"]
     digests = {c["inputs"]["dataset_inputs"][0]["dataset"]["digest"] for c in children}
     assert len(digests) == 1  # the same data, the same digest
     files = {f["path"] for folder in ("sweep", "results")
@@ -103,16 +104,26 @@ def test_the_mlflow_ui_shows_the_dataset_in_the_runs_table(sweep, server, tmp_pa
         pytest.skip("Debian chromium is not installed (apt-get install -y chromium)")
     from playwright.sync_api import sync_playwright
 
+    sweep_id, instance = sweep
     exp = _api(server, "GET", "experiments/get-by-name", params={"experiment_name": "condt"})
     exp_id = exp["experiment"]["experiment_id"]
+    [parent] = _search(server, exp_id, f"tags.`condt.sweep_key` = '{instance}/{sweep_id}'")
+    [child, _] = _search(server, exp_id, f"tags.`mlflow.parentRunId` = '{parent['info']['run_id']}'")
+    digest = child["inputs"]["dataset_inputs"][0]["dataset"]["digest"]
     shots = Path(os.environ.get("CONDT_SCREENSHOT_DIR") or tmp_path)
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
             page = browser.new_page(viewport={"width": 1600, "height": 1000})
             page.goto(f"{server.uri}/#/experiments/{exp_id}/runs", timeout=120_000)
-            page.wait_for_selector("text=sweep", timeout=120_000)
+            row = page.locator('[role="row"]', has_text=f"sweep {sweep_id}: mlflow ui")
+            row.wait_for(timeout=120_000)
+            row.locator('button[data-component-id*="runnamecellrenderer"]').click()  # unfold its trials
+            page.wait_for_selector("text=dt-hopper-medium-s0", timeout=60_000)
             page.screenshot(path=str(shots / "mlflow-runs.png"), full_page=True)
             print(f"screenshot: {shots / 'mlflow-runs.png'}")
+            cells = page.locator('[role="gridcell"][col-id*="Dataset"]').all_inner_texts()
         finally:
             browser.close()
+    shown = [c for c in cells if c.startswith(f"hopper-medium ({digest})")]
+    assert len(shown) >= 2 and all("Training" in c for c in shown), cells
