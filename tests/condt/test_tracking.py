@@ -1,5 +1,8 @@
 """condt.tracking against a real `mlflow server` that goes away: a trial's points are kept while
-it is down, written once it is back, none lost and none twice; logging never waits on it."""
+it is down, written once it is back, none lost and none twice; logging never waits on it. And
+what a trial adds for MLflow's UI, on the real SQLite store: its dataset as a training input,
+system metrics (and none, said once, without psutil), the experiment's kind, and the policy as a
+logged model that `mlflow.pytorch.load_model` gives back and that acts in the real Hopper."""
 
 from __future__ import annotations
 
