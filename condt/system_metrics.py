@@ -65,9 +65,14 @@ class Monitor:
     def start(self) -> None:
         self._monitor.start()
 
-    def stop(self) -> None:
-        """Stop sampling and write what is kept, plus a last sample if none was written yet."""
+    def stop(self, wait: bool = True) -> None:
+        """Stop sampling and write what is kept, plus a last sample if none was written yet;
+        without `wait`, only tell the sampling thread to stop (for a run ended while MLflow is
+        unreachable: its thread may be waiting on MLflow)."""
         m = self._monitor
+        if not wait:
+            m._shutdown_event.set()
+            return
         try:
             m.finish()
             if m._logging_step == self._first_step:

@@ -328,9 +328,9 @@ class MLflowRun:
             with contextlib.suppress(Exception):
                 self.client.set_tag(self.run_id, "condt.model_error", f"{type(exc).__name__}: {exc}"[:5000])
 
-    def _stop_system_metrics(self) -> None:
+    def _stop_system_metrics(self, wait: bool = True) -> None:
         if self._system_metrics is not None:
-            self._system_metrics.stop()
+            self._system_metrics.stop(wait)
             self._system_metrics = None
 
     def _write_results(self, result) -> None:
@@ -357,7 +357,7 @@ class MLflowRun:
         self._end("FAILED")
 
     def _end(self, status: str) -> None:
-        self._stop_system_metrics()
+        self._stop_system_metrics(wait=self.unreachable_since is None)  # at once while unreachable
         try:
             self.flush(force=True)
             self.client.set_terminated(self.run_id, status)

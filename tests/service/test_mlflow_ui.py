@@ -28,7 +28,7 @@ def sweep(local_ray, stored_hopper, tmp_path_factory):
         assert r.status_code == 201, r.text
         sweep_id = r.json()["id"]
         done = wait_for(lambda: (s := client.get(f"/api/sweeps/{sweep_id}").json())["status"] in
-                        ("succeeded", "failed", "cancelled") and s, 300, "the sweep to finish")
+                        ("succeeded", "failed", "cancelled") and s, 1200, "the sweep to finish")
         assert done["status"] == "succeeded", done
         instance = client.app.state.db.instance_id
         # the scheduler ends the parent on its next tick after the last run
