@@ -14,6 +14,7 @@ from sqlalchemy import select
 
 from service.core.config import Settings
 from service.db import Database
+from service.mlflow_parent import SweepParents
 from service.models import ACTIVE_STATUSES, Run
 from service.scheduler import connection
 from service.scheduler.searches import SearchDriver
@@ -46,9 +47,10 @@ class Scheduler:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.searches = SearchDriver(db, self._report, self._stop)
+        self.parents = SweepParents(db)  # each sweep's parent run in MLflow
         self.trials = Reconciler(db, settings, self.backend, judge=self.searches.judge,
                                  rolled_back=self.searches.rolled_back, report=self._report,
-                                 clock=time.monotonic)
+                                 clock=time.monotonic, child_tags=self.parents.child_tags)
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -117,6 +119,7 @@ class Scheduler:
     def tick(self) -> None:
         try:
             self._refresh_ray_info()
+            self.parents.tick(self.ray_info)  # before any submission: children name their parent
             with self.db.session() as s:
                 ids = set(s.scalars(select(Run.id).where(Run.status.in_(ACTIVE_STATUSES))))
             for run_id in sorted(ids | set(self.trials.tracked)):

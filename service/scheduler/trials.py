@@ -57,9 +57,11 @@ class Reconciler:
 
     def __init__(self, db: Database, settings: Settings, backend: RayBackend, *,
                  judge: Callable[[Run, TrialState], None], rolled_back: Callable[[int], None],
-                 report: Callable[[str], None], clock: Callable[[], float]) -> None:
+                 report: Callable[[str], None], clock: Callable[[], float],
+                 child_tags: Callable[[Run], dict[str, str]] = lambda run: {}) -> None:
         self.db, self.settings, self.backend = db, settings, backend
         self.judge, self.rolled_back, self.report, self.clock = judge, rolled_back, report, clock
+        self.child_tags = child_tags  # the MLflow tags that make a trial its sweep's child
         self.tracked: dict[int, Tracked] = {}
         self.resources: dict[str, float] = {}
 
@@ -158,7 +160,8 @@ class Reconciler:
             key=self.run_key(run), config=cfg, checkpoint_dir=run.checkpoint_dir,
             mlflow_run_id=run.mlflow_run_id, num_cpus=ask.num_cpus,
             env={"CONDT_HOME": str(condt_home()), "MLFLOW_TRACKING_URI": tracking_uri()},
-            tags={"condt.sweep_id": str(run.sweep_id), "condt.service_run_id": str(run.id)})
+            tags={"condt.sweep_id": str(run.sweep_id), "condt.service_run_id": str(run.id),
+                  **self.child_tags(run)})
         try:
             handle = self.backend.submit(run.actor_name, spec, num_cpus=ask.num_cpus,
                                          num_gpus=ask.num_gpus, memory=ask.memory)
