@@ -9,7 +9,7 @@ import time
 from collections.abc import Callable
 
 from condt.tracking import ensure_store, tracking_uri
-from worker.ray_backend import EmbeddedRayFailed, EmbeddedRayTimeout, RayBackend
+from worker import EmbeddedRayFailed, EmbeddedRayTimeout, RayBackend
 
 log = logging.getLogger("condt.service.scheduler")
 RETRY_EVERY_S = 5.0

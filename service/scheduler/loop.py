@@ -19,7 +19,7 @@ from service.models import ACTIVE_STATUSES, Run
 from service.scheduler import connection
 from service.scheduler.searches import SearchDriver
 from service.scheduler.trials import Reconciler
-from worker.ray_backend import EmbeddedRayFailed, RayBackend
+from worker import EmbeddedRayFailed, RayBackend
 
 log = logging.getLogger("condt.service.scheduler")
 RAY_INFO_EVERY_S = 5.0

@@ -31,7 +31,7 @@ from service.transitions import (
     succeed,
     worker_gone,
 )
-from worker.ray_backend import RayBackend, TrialHandle, WorkerLost
+from worker import RayBackend, TrialHandle, WorkerLost
 
 log = logging.getLogger("condt.service.scheduler")
 After = list[Callable[[], None]]
