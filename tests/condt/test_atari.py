@@ -177,8 +177,9 @@ def test_atari_evaluation_embeds_each_frame_once_and_plays_the_same_episodes_as_
     try:
         for cache in (True, False):
             frames.clear()
+            # min_rows 5: the 5 episodes unpadded (the CNN over 32 padded rows per window is slow)
             runs[cache] = (evaluate(model, trainer.spec, inputs, 5, 90.0, seed=3, deterministic=False,
-                                    max_steps=200, cache=cache), sum(frames))
+                                    max_steps=200, cache=cache, min_rows=5), sum(frames))
     finally:
         hook.remove()
     (cached, n_cached), (full, n_full) = runs[True], runs[False]
