@@ -18,6 +18,7 @@ def served(tmp_path_factory):
     """The app (no scheduler) under uvicorn on a loopback port, with one sweep."""
     import uvicorn
 
+    from service import search
     from service.app import create_app
 
     db = tmp_path_factory.mktemp("load") / "service.db"
@@ -34,6 +35,9 @@ def served(tmp_path_factory):
         while not server.started:
             assert time.monotonic() < deadline and thread.is_alive(), "uvicorn did not start"
             time.sleep(0.05)
+        # the app's start-up imports Ray Tune in a thread; wait for it here, or it goes on
+        # importing while the next test modules run (they iterate sys.modules meanwhile)
+        search.import_tune()
         # its dataset is not on this machine: the runs fail at submission, the sweep stays put
         sweep = service_load._get(f"{url}/api/sweeps", {"variants": ["dt", "condt"],
                                                         "datasets": ["hopper-medium"], "seeds": [0]})
