@@ -19,14 +19,6 @@ FORBIDDEN = {
     "service": {"dashboard", "lab"},
     "dashboard": {"lab"},
 }
-# Import loops known and being removed, each named by its modules; drop an entry once its loop
-# is gone. The plain GPT and its CPU fast path import each other (condt.models.transformer
-# picks the fast blocks at module level, condt.models.fast.blocks imports the plain ones inside
-# a function); a sweep's submission and its search's runs too (each inside a function).
-KNOWN_LOOPS: set[frozenset[str]] = {
-    frozenset({"condt.models.transformer", "condt.models.fast", "condt.models.fast.blocks"}),
-    frozenset({"service.sweeps", "service.search_runs"}),
-}
 
 
 def _modules() -> dict[str, Path]:
@@ -146,4 +138,4 @@ def test_no_import_loop_among_the_projects_modules():
     assert "condt.records" in graph["service.results"]  # the graph sees `from a import b`
     assert "lab.server" in graph["lab.demo"]  # ... and imports inside functions
     assert "lab.server" not in _import_graph(module_level=True)["lab.demo"]
-    assert set(_loops(graph)) - KNOWN_LOOPS == set(), "import loops"
+    assert set(_loops(graph)) == set(), "import loops"

@@ -74,13 +74,13 @@ def stored_dataset(condt_home):
 
 @pytest.fixture(scope="module")
 def finished_trial(stored_dataset, tmp_path_factory):
-    from condt.experiment import run_experiment
+    from condt import experiment
     from condt.tracking import client
 
-    result, run_id = run_experiment(RunConfig(variant="dt_rot", dataset="hopper-medium", seed=4)
-                                    .with_overrides(QUICK),
-                                    checkpoint_dir=tmp_path_factory.mktemp("trial"))
-    return result, client().get_run(run_id)
+    prepared = experiment.prepare(RunConfig(variant="dt_rot", dataset="hopper-medium", seed=4)
+                                  .with_overrides(QUICK))
+    result = experiment.run(prepared, checkpoint_dir=tmp_path_factory.mktemp("trial"))
+    return result, client().get_run(prepared.run_id)
 
 
 def test_a_trial_logs_its_dataset_as_a_training_input_with_digest_and_profile(finished_trial,

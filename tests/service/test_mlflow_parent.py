@@ -26,7 +26,7 @@ def db(tmp_path, stored_hopper):
 
 
 def _submit(db, **body) -> dict:
-    from service.schemas import SweepCreate
+    from service.api.schemas.requests import SweepCreate
     from service.sweeps import submit_sweep
 
     with db.session() as s:
@@ -68,7 +68,7 @@ def test_a_sweep_has_one_parent_through_a_restart_ended_with_its_results_and_sta
         assert parents.child_tags(s.get(Run, first)) == {"mlflow.parentRunId": parent_id}
     payload = json.loads(_artifact(parent_id, "sweep/payload.json"))
     assert payload["variants"] == ["dt", "condt"] and payload["config"] == TINY
-    from service.schemas import SweepCreate
+    from service.api.schemas.requests import SweepCreate
 
     SweepCreate.model_validate(payload)  # the body that would submit it again
     estimate = json.loads(_artifact(parent_id, "sweep/estimate.json"))

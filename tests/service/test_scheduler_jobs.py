@@ -47,7 +47,7 @@ def test_connect_retries_ray_then_the_mlflow_store_and_says_what_it_waits_for(mo
         connect = Flaky(1, EmbeddedRayTimeout("the embedded Ray did not start in 60 s"))
 
     store = Flaky(1, OSError("disk full"))
-    monkeypatch.setattr(connection.mlflow_reader, "ensure_store", store)
+    monkeypatch.setattr(connection, "ensure_store", store)
     monkeypatch.setattr(connection, "RETRY_EVERY_S", 0.01)
     reported: list[str] = []
     assert connection.connect(Backend(), reported.append, threading.Event())
