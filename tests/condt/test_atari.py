@@ -120,7 +120,7 @@ def test_a_contrastive_batch_cut_by_the_data_is_warned_about_and_recorded(breako
     seen = []
     trainer.run(__import__("condt.train", fromlist=["TrainHooks"]).TrainHooks(on_start=seen.append))
     assert seen == [trainer.runtime] and set(seen[0]) - {"onednn_max_cpu_isa"} == {
-        "cpu_kernels", "contrastive_batch_size", "linear_kernel", "cpu", "cpu_isa", "bf16_native"}
+        "device", "cpu_kernels", "contrastive_batch_size", "linear_kernel", "cpu", "cpu_isa", "bf16_native"}
 
 
 RSS_SCRIPT = """
