@@ -49,8 +49,8 @@ class Resources(BaseModel):
         None, ge=1, description="CPUs each trial reserves (and its torch threads, unless "
         "train.threads is set); default train.threads, else CONDT_CPUS_PER_RUN")
     memory_gb: float | None = Field(
-        None, gt=0, le=1_000_000, description=f"memory each trial reserves, in GiB; default {ATARI_MEMORY_GB:g} "
-        "for Atari datasets, none otherwise")
+        None, gt=0, le=1_000_000, description="memory each trial reserves, in GiB; default "
+        f"{ATARI_MEMORY_GB:g} for Atari datasets, none otherwise")
 
     @field_validator("gpus_per_trial")
     @classmethod
