@@ -6,6 +6,7 @@ UI in headless chromium (the Dataset column names the dataset)."""
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
@@ -111,19 +112,26 @@ def test_the_mlflow_ui_shows_the_dataset_in_the_runs_table(sweep, server, tmp_pa
     [child, _] = _search(server, exp_id, f"tags.`mlflow.parentRunId` = '{parent['info']['run_id']}'")
     digest = child["inputs"]["dataset_inputs"][0]["dataset"]["digest"]
     shots = Path(os.environ.get("CONDT_SCREENSHOT_DIR") or tmp_path)
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1600, "height": 1000})
-            page.goto(f"{server.uri}/#/experiments/{exp_id}/runs", timeout=120_000)
-            row = page.locator('[role="row"]', has_text=f"sweep {sweep_id}: mlflow ui")
-            row.wait_for(timeout=120_000)
-            row.locator('button[data-component-id*="runnamecellrenderer"]').click()  # unfold its trials
-            page.wait_for_selector("text=dt-hopper-medium-s0", timeout=60_000)
-            page.screenshot(path=str(shots / "mlflow-runs.png"), full_page=True)
-            print(f"screenshot: {shots / 'mlflow-runs.png'}")
-            cells = page.locator('[role="gridcell"][col-id*="Dataset"]').all_inner_texts()
-        finally:
-            browser.close()
+    # In its own thread: a browser session of another test module (tests/e2e's, session-scoped)
+    # may still hold this thread's event loop, and Playwright's sync API refuses to run inside one.
+    def look() -> list[str]:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+            try:
+                page = browser.new_page(viewport={"width": 1600, "height": 1000})
+                page.goto(f"{server.uri}/#/experiments/{exp_id}/runs", timeout=120_000)
+                row = page.locator('[role="row"]', has_text=f"sweep {sweep_id}: mlflow ui")
+                row.wait_for(timeout=120_000)
+                row.locator('button[data-component-id*="runnamecellrenderer"]').click()  # unfold its trials
+                page.wait_for_selector("text=dt-hopper-medium-s0", timeout=60_000)
+                page.screenshot(path=str(shots / "mlflow-runs.png"), full_page=True)
+                print(f"screenshot: {shots / 'mlflow-runs.png'}")
+                cells = page.locator('[role="gridcell"][col-id*="Dataset"]').all_inner_texts()
+            finally:
+                browser.close()
+        return cells
+
+    with ThreadPoolExecutor(1) as pool:
+        cells = pool.submit(look).result()
     shown = [c for c in cells if c.startswith(f"hopper-medium ({digest})")]
     assert len(shown) >= 2 and all("Training" in c for c in shown), cells
