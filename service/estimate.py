@@ -253,9 +253,10 @@ def _resolved(payload: SweepCreate, problems: list[str], cpus_per_run: int) -> l
     return planned
 
 
-def _rates(planned: list[_Planned], problems: list[str]) -> tuple[dict[str, Rates | None], bool, bool]:
+def _rates(planned: list[_Planned], problems: list[str],
+           measure: bool = True) -> tuple[dict[str, Rates | None], bool, bool]:
     """Each kind's stored rates; whether some are missing, and whether they are being measured
-    (the missing ones are measured now, on data that is here where it can be)."""
+    (with `measure`, the missing ones are measured now, on data that is here where it can be)."""
     book = rate_book()
     rates = {p.key: book.get(p.key) for p in planned}
     missing: dict[str, tuple[RunConfig, int]] = {}
@@ -263,7 +264,7 @@ def _rates(planned: list[_Planned], problems: list[str]) -> tuple[dict[str, Rate
         if rates[p.key] is None and p.key not in missing:
             missing[p.key] = (p.config, p.threads)
     failed = {k: book.errors[k] for k in missing if k in book.errors}
-    if missing:
+    if missing and measure:
         book.measure(missing)
     measuring = book.pending(set(missing))
     for key, error in failed.items():
@@ -282,13 +283,14 @@ def _seconds(p: _Planned, r: Rates) -> tuple[float, dict[str, Any]]:
 
 
 def estimate_sweep(session: Session, payload: SweepCreate,
-                   cluster: dict[str, Any] | None = None) -> dict[str, Any]:
+                   cluster: dict[str, Any] | None = None, *, measure: bool = True) -> dict[str, Any]:
     """Runs, steps, evaluation episodes and the estimated wall time of `payload` on this cluster
-    (`cluster`: the scheduler's Ray description, with its resources)."""
+    (`cluster`: the scheduler's Ray description, with its resources). `measure=False` prices
+    from the rates already stored and starts no measurement (one would compete with trials)."""
     cpus_per_run = get_settings().cpus_per_run
     problems: list[str] = []
     planned = _resolved(payload, problems, cpus_per_run)
-    rates, missing, measuring = _rates(planned, problems)
+    rates, missing, measuring = _rates(planned, problems, measure)
     slots, note = _slots(cluster, max((p.threads for p in planned), default=cpus_per_run))
     if note:
         problems.append(note)

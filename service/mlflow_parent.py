@@ -40,6 +40,7 @@ from sqlalchemy import select
 from condt import tracking
 from condt.config import flatten
 from service.models import ACTIVE_STATUSES, Run, Sweep
+from service.plan import fidelities
 
 log = logging.getLogger("condt.service.mlflow_parent")
 PARENT_TAG = "mlflow.parentRunId"
@@ -197,10 +198,10 @@ class SweepParents:
 
 def payload(sweep: Sweep) -> dict[str, Any]:
     """The stored sweep as the body of ``POST /api/sweeps`` that would submit it again."""
-    fidelities = (sweep.fidelity or "paper").split("+")
+    presets = fidelities(sweep)
     body: dict[str, Any] = {"name": sweep.name, "variants": list(sweep.variants),
                             "datasets": list(sweep.datasets), "seeds": list(sweep.seeds),
-                            "fidelity": fidelities[0] if len(fidelities) == 1 else fidelities,
+                            "fidelity": presets[0] if len(presets) == 1 else presets,
                             "config": sweep.config or {}}
     if sweep.search:
         body["search"] = sweep.search
@@ -216,12 +217,7 @@ def sweep_estimate(session, body: dict[str, Any], cluster: dict[str, Any] | None
         from service import estimate
         from service.api.schemas.requests import SweepCreate
 
-        book = estimate.rate_book()
-        book.measure = lambda configs: None  # this instance only, removed below
-        try:
-            return estimate.estimate_sweep(session, SweepCreate.model_validate(body), cluster)
-        finally:
-            del book.measure
+        return estimate.estimate_sweep(session, SweepCreate.model_validate(body), cluster, measure=False)
     except Exception as exc:
         return {"error": f"{type(exc).__name__}: {exc}"}
 
