@@ -119,6 +119,29 @@ def _die_with_parent() -> None:
         pass
 
 
+def lower_autogroup(nice: int | None) -> str | None:
+    """Give this process's autogroup (its session: the scheduler, Ray's services and the trials it
+    starts, since Ray forks them with `setpgrp`, not `setsid`) the weight of one process at `nice`.
+
+    With `kernel.sched_autogroup_enabled = 1`, the default of many distribution kernels, the CPU
+    is shared between sessions first and by niceness only inside each: the trials' nice 15 then
+    counts for nothing against the API's session, and two trials take half the CPU from it.
+    Returns what the kernel reads back (e.g. "/autogroup-12 nice 19"), or None where there are no
+    autogroups (another OS, a kernel without them); writing while they are switched off is kept
+    for when they are switched on, and costs nothing."""
+    path = "/proc/self/autogroup"
+    if nice is None or not os.path.exists(path):
+        return None
+    try:
+        with open(path, "w") as f:
+            f.write(str(nice))
+        with open(path) as f:
+            return f.read().strip()
+    except OSError as exc:  # raising it needs CAP_SYS_NICE: leave it as it is
+        log.warning("could not set the scheduler's autogroup to nice %s: %s", nice, exc)
+        return None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m service.scheduler_process")
     parser.add_argument("--log-level", default="info")
@@ -130,6 +153,9 @@ def main(argv: list[str] | None = None) -> int:
     from service.core.config import get_settings
 
     settings = get_settings()
+    group = lower_autogroup(settings.scheduler_autogroup_nice)
+    if group:
+        log.info("scheduler process %d: %s", os.getpid(), group)
     db = Database(settings.resolved_database_url())
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):

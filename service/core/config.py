@@ -45,6 +45,11 @@ class Settings(BaseSettings):
     scheduler_process: bool = Field(True, description="`condt serve` runs the scheduler (Ray's "
                                     "driver) in a child process, so the API stays responsive "
                                     "while trials train; off: a thread of the API's process")
+    scheduler_autogroup_nice: int | None = Field(
+        19, ge=-20, le=19, description="the nice value the scheduler process gives its autogroup (its "
+        "session: itself, Ray's services and the trials) where the kernel groups sessions "
+        "(kernel.sched_autogroup_enabled = 1), so that the trials yield the CPU to the API; "
+        "unset: leave it")
     poll_interval_s: float = Field(0.5, gt=0, le=60, description="scheduler tick")
     status_cache_s: float = Field(0.5, ge=0, le=60, description="how long GET /api/sweeps/{id} "
                                   "may serve a rendered status to pollers (0: never)")

@@ -72,3 +72,11 @@ def test_bad_sweep_files_and_payloads_are_errors_that_say_why(live_service, tmp_
     assert out.returncode == 2 and "422" in out.stderr and "variants" in out.stderr
     out = _cli("submit", str(ROOT / "sweeps" / "hopper-smoke.json"), "--url", "http://127.0.0.1:9")
     assert out.returncode == 2 and "no ConDT Lab service" in out.stderr
+
+
+@pytest.mark.skipif(not Path("/proc/self/autogroup").exists(), reason="this kernel has no autogroups")
+def test_condt_serves_scheduler_process_runs_in_an_autogroup_of_nice_19_apart_from_the_api(live_service):
+    process = httpx.get(f"{live_service}/api/health", timeout=10).json()["scheduler"]["process"]
+    group = Path(f"/proc/{process['pid']}/autogroup").read_text().split()
+    assert group[1:] == ["nice", "19"], group
+    assert group[0] != Path("/proc/self/autogroup").read_text().split()[0]

@@ -149,3 +149,24 @@ def test_create_all_adds_this_versions_columns_to_a_database_an_older_version_ma
     assert "ix_runs_config_index" in {i["name"] for i in inspect(db.engine).get_indexes("runs")}
     with db.session() as s:
         assert list_sweeps(s) == []
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/autogroup"), reason="this kernel has no autogroups")
+def test_the_scheduler_process_lowers_its_sessions_autogroup_and_a_session_started_from_it_shares_it():
+    # in a session of its own, as `condt serve` starts the scheduler: writing /proc/self/autogroup
+    # here would lower the test runner's own session
+    code = textwrap.dedent("""
+        import subprocess, sys
+        from service.scheduler_process import lower_autogroup
+        print(lower_autogroup(None))
+        print(lower_autogroup(17))
+        # a child forked as Ray forks its services and workers (no setsid) is in the same group
+        print(subprocess.run(["cat", "/proc/self/autogroup"], capture_output=True, text=True).stdout.strip())
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         start_new_session=True, check=True).stdout.split("\n")
+    assert out[0] == "None"  # unset: left alone
+    assert out[1].endswith("nice 17"), out
+    assert out[2] == out[1]
+    with open("/proc/self/autogroup") as f:  # the test runner's own group is untouched
+        assert f.read().split()[0] != out[1].split()[0]
