@@ -260,10 +260,13 @@ def bench_train_step(reps: int = 9, inner: int = 5) -> list[Figure]:
             continue
         t = statistics.median(res[key])
         peak = peak32 if key == "fp32" else peak16
+        floor = flops / (peak * 1e9)  # every FLOP of the step at the matmul peak, nothing else
         figs.append(_paired(label, "ms/step", res[key], res["peer"], target,
                             f"{flops / t / 1e9:.0f} GFLOP/s = {flops / t / 1e9 / peak:.0%} of the "
                             f"{peak:.0f} GFLOP/s {key} matmul peak ({flops / 1e9:.1f} GFLOP/step; the "
-                            f"peer does {peer_flops / 1e9:.1f}, {peer_flops / p_full / 1e9:.0f} GFLOP/s)"
+                            f"peer does {peer_flops / 1e9:.1f}, {peer_flops / p_full / 1e9:.0f} GFLOP/s). "
+                            f"Bound: this step's FLOPs at that peak take {floor * 1e3:.1f} ms, so no step "
+                            f"doing them reaches more than {p_full / floor:.2f}x this peer here"
                             + ("; bf16 counts: tests/condt/test_fast_paths.py checks its loss curve"
                                if key == "bf16" else ""), scale=1e3))
     figs.append(_paired("train step, DT, fp32 (model only, fixed batch)", "ms/step", res["model_fp32"],

@@ -76,7 +76,11 @@ def test_bad_sweep_files_and_payloads_are_errors_that_say_why(live_service, tmp_
 
 @pytest.mark.skipif(not Path("/proc/self/autogroup").exists(), reason="this kernel has no autogroups")
 def test_condt_serves_scheduler_process_runs_in_an_autogroup_of_nice_19_apart_from_the_api(live_service):
-    process = httpx.get(f"{live_service}/api/health", timeout=10).json()["scheduler"]["process"]
-    group = Path(f"/proc/{process['pid']}/autogroup").read_text().split()
+    deadline = time.monotonic() + 120
+    while (scheduler := httpx.get(f"{live_service}/api/health", timeout=10).json()["scheduler"])[
+            "state"] == "starting":  # published by the parent, with the parent's pid
+        assert time.monotonic() < deadline, scheduler
+        time.sleep(0.5)
+    group = Path(f"/proc/{scheduler['process']['pid']}/autogroup").read_text().split()
     assert group[1:] == ["nice", "19"], group
     assert group[0] != Path("/proc/self/autogroup").read_text().split()[0]
