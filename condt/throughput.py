@@ -27,8 +27,10 @@ from typing import Any
 from condt.config import RunConfig
 
 EVAL_PROBE_STEPS = 60  # steps per episode of the timed evaluation
-TIMED_STEPS = 12  # timed train steps per phase, after WARMUP_STEPS untimed ones
-WARMUP_STEPS = 3
+TIMED_STEPS = 12  # at most this many timed train steps per phase, after WARMUP_STEPS untimed ones
+MIN_TIMED_STEPS = 2  # at least this many, however long they take
+PHASE_BUDGET_S = 2.0  # a phase stops being timed after this many seconds (once MIN_TIMED_STEPS ran)
+WARMUP_STEPS = 1
 # loading 1M transitions and building the trainer on them (hopper-medium here: 3.5 s + 6.4 s), for
 # kinds timed on a stand-in dataset
 LOAD_S_PER_MILLION = 10.0
@@ -57,9 +59,9 @@ class Rates:
 
 
 def stand_in_dataset(name: str, episodes: int = 24, max_steps: int = 200, seed: int = 0):
-    """A small dataset of random-action episodes in the dataset's own environment, for timing a
-    kind of run whose dataset is not on this machine (the step costs depend on its shapes only).
-    Not for Atari, whose frames the timing needs from a real dataset."""
+    """A small dataset of the dataset's own shapes, for timing a kind of run without loading (or
+    having) its data: the step costs depend on the shapes only. Gym and Adroit: random-action
+    episodes in the dataset's environment; Atari: `synthetic_atari_dataset`."""
     import numpy as np
 
     from condt.data.catalog import get_spec
@@ -68,7 +70,7 @@ def stand_in_dataset(name: str, episodes: int = 24, max_steps: int = 200, seed: 
 
     spec = get_spec(name)
     if spec.domain == "atari":
-        raise ValueError(f"{name}: timing an Atari run needs its dataset (condt data info {name})")
+        return synthetic_atari_dataset(name, seed=seed)
     env = make_env(spec, max_episode_steps=max_steps)
     env.action_space.seed(seed)
     obs, act, rew, lengths = [], [], [], []
@@ -91,6 +93,125 @@ def stand_in_dataset(name: str, episodes: int = 24, max_steps: int = 200, seed: 
                           rewards=np.asarray(rew, dtype=np.float32),
                           episode_starts=np.concatenate([[0], np.cumsum(lengths_a)[:-1]]),
                           episode_lengths=lengths_a, source="stand-in:random-actions")
+
+
+def synthetic_atari_dataset(name: str, episodes: int = 6, length: int = 400, seed: int = 0):
+    """An Atari dataset of the real format (single 84x84 uint8 frames stacked 4 at sample time,
+    the game's actions, sparse rewards), with random frames: what timing an Atari run needs when
+    the game's DQN-replay data are not on this machine."""
+    import numpy as np
+
+    from condt.data.catalog import get_spec
+    from condt.data.generators.atari import NUM_ACTIONS
+    from condt.data.trajectories import OfflineDataset
+
+    spec = get_spec(name)
+    if spec.domain != "atari" or name not in NUM_ACTIONS:
+        raise ValueError(f"{name} is not an Atari game; known: {', '.join(NUM_ACTIONS)}")
+    rng = np.random.default_rng(seed)
+    n = episodes * length
+    lengths = np.full(episodes, length, dtype=np.int64)
+    return OfflineDataset(
+        name=name, env_id=spec.env_id, observations=rng.integers(0, 256, (n, 84, 84), dtype=np.uint8),
+        actions=rng.integers(0, NUM_ACTIONS[name], n).astype(np.int64),
+        rewards=(rng.random(n) < 0.05).astype(np.float32),  # returns-to-go over 0-20: many buckets
+        episode_starts=np.arange(episodes, dtype=np.int64) * length, episode_lengths=lengths,
+        source="stand-in:synthetic-frames", frame_stack=4,
+        metadata={"num_actions": NUM_ACTIONS[name]})
+
+
+# The shapes of each environment's states and actions (what `stand_in_dataset` builds, and what
+# the cost model needs without building it): (state shape, action dim or number of actions).
+_SHAPES = {"hopper": ((11,), 3), "halfcheetah": ((17,), 6), "walker2d": ((17,), 6),
+           "pen": ((45,), 24), "hammer": ((46,), 26), "relocate": ((39,), 30)}
+
+
+def kind_shapes(dataset: str) -> tuple[tuple[int, ...], int]:
+    """The dataset's state shape and action dimension (number of actions for Atari)."""
+    from condt.data.catalog import get_spec
+    from condt.data.generators.atari import NUM_ACTIONS
+
+    spec = get_spec(dataset)
+    if spec.domain == "atari":
+        return (4, 84, 84), NUM_ACTIONS[spec.env_name]
+    return _SHAPES[spec.env_name]
+
+
+# -- the analytic cost model: FLOPs of a step, for pricing a kind before it is measured ---------
+
+
+def _embed_flops(state_shape: tuple[int, ...], act_dim: int, discrete: bool, h: int,
+                 mlp: bool) -> tuple[float, float]:
+    """Forward FLOPs of one state's and one action's embedding."""
+    if len(state_shape) == 3:  # the Nature CNN (condt.models.embeddings.NatureCNN)
+        c, hh, ww = state_shape
+        state = 0.0
+        for out_c, k, stride in ((32, 8, 4), (64, 4, 2), (64, 3, 1)):
+            hh, ww = (hh - k) // stride + 1, (ww - k) // stride + 1
+            state += 2.0 * hh * ww * out_c * c * k * k
+            c = out_c
+        state += 2.0 * c * hh * ww * h
+    else:
+        state = 2.0 * state_shape[0] * h + (2.0 * h * h if mlp else 0.0)
+    action = 0.0 if discrete else 2.0 * act_dim * h + (2.0 * h * h if mlp else 0.0)
+    return state, action
+
+
+def step_flops(cfg: RunConfig, state_shape: tuple[int, ...] | None = None,
+               act_dim: int | None = None) -> dict[str, float]:
+    """FLOPs of the pieces a rate prices, for a run of `cfg` (resolved): one pre-training step,
+    one main-phase step (backward counted as twice the forward), one evaluation step of one
+    episode (a forward of its window), one latent (the similarity probe's unit). Matrix products
+    only: the embeddings, the GPT's blocks and attention, the head and DTSA's compression."""
+    from condt.config import is_contrastive, uses_product, uses_rotation
+    from condt.data.catalog import get_spec
+
+    if state_shape is None or act_dim is None:
+        state_shape, act_dim = kind_shapes(cfg.dataset)
+    m, t, c = cfg.model, cfg.train, cfg.contrastive
+    h, K, layers = m.embed_dim, m.context_length, m.n_layer
+    discrete = get_spec(cfg.dataset).discrete
+    contrastive = is_contrastive(cfg.variant)
+    state, action = _embed_flops(state_shape, act_dim, discrete, h, contrastive and m.embedding == "mlp")
+    return_token = not uses_product(cfg.variant) and (
+        not uses_rotation(cfg.variant) or bool(m.rotation_keeps_return_token))
+    tokens = K * (3 if return_token else 2)
+    per_step = state + action + 2.0 * h  # the return's embedding
+    window = K * per_step + layers * tokens * (24.0 * h * h + 4.0 * tokens * h) + K * 2.0 * h * act_dim
+    latent = state + action + 2.0 * h + (4.0 * h * (m.compress_dim or h) if contrastive else 0.0)
+    con = 3.0 * latent * (c.batch_size or 0) * (c.samples_per_class or 2) if contrastive else 0.0
+    beta = (t.beta_after_pretrain if t.pretrain_steps else t.beta) or 0.0
+    return {"pretrain": con if t.pretrain_steps else 0.0,
+            "main": 3.0 * window * t.batch_size + (con / t.contrastive_every if beta > 0 else 0.0),
+            "eval": window, "latent": latent}
+
+
+def rate_group(cfg: RunConfig, threads: int) -> str:
+    """The kinds whose rates one another's can be scaled from by FLOPs: same domain, device,
+    precision and threads."""
+    from condt.data.catalog import get_spec
+
+    return f"{get_spec(cfg.dataset).domain}|{cfg.device}|{cfg.train.precision}|threads={threads}"
+
+
+def scaled_rates(source: Rates, source_flops: dict[str, float], flops: dict[str, float]) -> Rates:
+    """A kind's provisional rates from a measured kind of its group (`rate_group`): each timed
+    piece scaled by the ratio of their FLOPs (`step_flops`); a piece the source does not have
+    (a DT's pre-training) at the source's main step's seconds per FLOP. The export (t-SNE of a
+    fixed number of points) and the load are the source's."""
+    per_flop = source.main_step_s / max(source_flops["main"], 1.0)
+
+    def scale(seconds: float, key: str) -> float:
+        if not flops[key]:
+            return 0.0
+        if seconds > 0 and source_flops[key] > 0:
+            return seconds * flops[key] / source_flops[key]
+        return per_flop * flops[key]
+
+    return Rates(scale(source.pretrain_step_s, "pretrain"), scale(source.main_step_s, "main"),
+                 source.eval_step_s * flops["eval"] / max(source_flops["eval"], 1.0),
+                 source.probe_s * flops["latent"] / max(source_flops["latent"], 1.0),
+                 source.export_s, source.load_s, source.transitions, source.measured_at, source.machine)
 
 
 def machine_id() -> str:
@@ -119,18 +240,26 @@ def rate_key(cfg: RunConfig, threads: int) -> str:
         f"E={cfg.eval.episodes}"))
 
 
-def _timed(fn, n: int) -> float:
+def _timed(fn, n: int = TIMED_STEPS, budget_s: float = PHASE_BUDGET_S) -> float:
+    """Mean seconds of `fn` over up to `n` calls (at least MIN_TIMED_STEPS, fewer than `n` once
+    `budget_s` is spent), after WARMUP_STEPS untimed ones."""
     for _ in range(WARMUP_STEPS):
         fn()
     t0 = time.perf_counter()
-    for _ in range(n):
+    done = 0
+    while done < n and (done < MIN_TIMED_STEPS or time.perf_counter() - t0 < budget_s):
         fn()
-    return (time.perf_counter() - t0) / n
+        done += 1
+    return (time.perf_counter() - t0) / done
 
 
-def measure(cfg: RunConfig, threads: int = 1, dataset=None, load_seconds: float = 0.0) -> Rates:
+def measure(cfg: RunConfig, threads: int = 1, dataset=None, load_seconds: float = 0.0,
+            export_s: float | None = None, problems: list[str] | None = None) -> Rates:
     """Time the pieces of a run of `cfg` (resolved) on this machine, with `threads` torch threads;
-    `dataset` if it is loaded already (it took `load_seconds`)."""
+    `dataset` if it is loaded already (it took `load_seconds`). `export_s`: the embedding
+    export's seconds timed already for this domain (a t-SNE of a fixed number of points, the same
+    for every variant), else timed here. Where the evaluation's environment cannot be made, the
+    evaluation is priced from the model's forward alone, and why is appended to `problems`."""
     import torch
 
     from condt.data.registry import load_dataset
@@ -143,23 +272,48 @@ def measure(cfg: RunConfig, threads: int = 1, dataset=None, load_seconds: float 
     tr = Trainer(probe_cfg, ds)
     load_s = load_seconds + time.perf_counter() - t0
     pretrain = cfg.train.pretrain_steps
-    pre_s = _timed(tr.step, TIMED_STEPS) if pretrain else 0.0
+    pre_s = _timed(tr.step) if pretrain else 0.0
     tr.step_count = pretrain  # the main phase from here
-    main_s = _timed(lambda: (tr.step(), setattr(tr, "step_count", pretrain)), TIMED_STEPS)
+    main_s = _timed(lambda: (tr.step(), setattr(tr, "step_count", pretrain)))
     eval_s = 0.0
     if cfg.eval.episodes:
-        res = tr.evaluate()
-        eval_s = res.seconds / max(int(res.lengths.sum()), 1)
+        try:
+            res = tr.evaluate()
+            eval_s = res.seconds / max(int(res.lengths.sum()), 1)
+        except Exception as exc:  # no environment (no ROMs, no MuJoCo): the forward alone
+            eval_s = _forward_seconds(tr)
+            if problems is not None:
+                problems.append(f"{cfg.dataset}'s environment could not be made ({type(exc).__name__}: "
+                                f"{exc}): its evaluation is priced from the model's forward alone, "
+                                "without the environment's own time")
     t1 = time.perf_counter()
     tr.similarity()
     probe_s = time.perf_counter() - t1
-    export_s = 0.0
-    if cfg.eval.export_embeddings:
+    if not cfg.eval.export_embeddings:
+        export_s = 0.0
+    elif export_s is None:
         t2 = time.perf_counter()
         tr.embedding_export()
         export_s = time.perf_counter() - t2
     return Rates(pre_s, main_s, eval_s, probe_s, export_s, load_s, ds.num_transitions, time.time(),
                  machine_id())
+
+
+def _forward_seconds(tr) -> float:
+    """Seconds of one window's forward, batched as a main-phase batch (an evaluation step's
+    model cost without its environment)."""
+    import torch
+
+    b = tr.dt_sampler.sample()
+    dev = tr.device
+    args = (b.states.to(dev), b.actions.to(dev), b.returns_to_go.to(dev), b.timesteps.to(dev))
+    kwargs = {"mask": b.mask.to(dev), "buckets": None if b.buckets is None else b.buckets.to(dev)}
+    was = tr.model.training
+    tr.model.eval()
+    with torch.no_grad():
+        seconds = _timed(lambda: tr.model(*args, **kwargs), n=3, budget_s=1.0)
+    tr.model.train(was)
+    return seconds / len(b.states)
 
 
 def eval_episode_steps(cfg: RunConfig, mean_episode_length: float) -> float:
@@ -190,35 +344,39 @@ def predict(cfg: RunConfig, rates: Rates, transitions: int, mean_episode_length:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Measure each config file given (JSON of a resolved RunConfig); one JSON line per config:
-    {"key": ..., "rates": {...}} or {"key": ..., "error": "..."}."""
+    """Measure each config file given (JSON of a resolved RunConfig), in order, each on a stand-in
+    dataset of its shapes (`stand_in_dataset`: the load of the real data is priced per transition,
+    `predict`); one JSON line per config: {"key", "group", "flops", "seconds", "rates",
+    "problems"} or {"key", "error"}. `seconds`: the measurement's own wall time."""
     import argparse
+
+    from condt.data.catalog import get_spec
 
     parser = argparse.ArgumentParser(prog="python -m condt.throughput")
     parser.add_argument("configs", nargs="+", metavar="CONFIG.json")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     datasets: dict[str, tuple[Any, float]] = {}
+    exports: dict[str, float] = {}  # seconds of the embedding export, per domain
     for path in args.configs:
         with open(path) as f:
             cfg = RunConfig.model_validate(json.load(f))
         key = rate_key(cfg, args.threads)
+        t_kind = time.perf_counter()
         try:
-            if cfg.dataset not in datasets:
-                from condt.data.registry import load_dataset
-
-                datasets.clear()  # one dataset in memory at a time
-                from condt.data.registry import DatasetNotAvailable
-
+            spec = get_spec(cfg.dataset)
+            if spec.env_name not in datasets:
+                datasets.clear()  # one stand-in in memory at a time
                 t0 = time.perf_counter()
-                try:
-                    ds = load_dataset(cfg.dataset)
-                except DatasetNotAvailable:
-                    ds = stand_in_dataset(cfg.dataset)
-                datasets[cfg.dataset] = ds, time.perf_counter() - t0
-            ds, load_seconds = datasets[cfg.dataset]
-            rates = measure(cfg, args.threads, ds, load_seconds)
-            print(json.dumps({"key": key, "rates": rates.to_json()}), flush=True)
+                datasets[spec.env_name] = stand_in_dataset(cfg.dataset), time.perf_counter() - t0
+            ds, load_seconds = datasets[spec.env_name]
+            problems: list[str] = []
+            rates = measure(cfg, args.threads, ds, load_seconds, exports.get(spec.domain), problems)
+            exports.setdefault(spec.domain, rates.export_s)
+            print(json.dumps({"key": key, "group": rate_group(cfg, args.threads),
+                              "flops": step_flops(cfg, ds.state_shape, ds.act_dim),
+                              "seconds": time.perf_counter() - t_kind, "rates": rates.to_json(),
+                              "problems": problems}), flush=True)
         except Exception as exc:  # the service shows it; the other configs are still measured
             print(json.dumps({"key": key, "error": f"{type(exc).__name__}: {exc}"}), flush=True)
     return 0

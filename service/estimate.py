@@ -34,10 +34,11 @@ from condt.config import RunConfig
 from condt.data.registry import DatasetFacts
 from condt.experiment import resolve_config
 from condt.paths import condt_home
-from condt.throughput import Rates, machine_id, predict, rate_key
+from condt.throughput import Rates, machine_id, predict, rate_group, rate_key, scaled_rates, step_flops
 from service.api.schemas.requests import SweepCreate
 from service.core.config import get_settings
-from service.models import ACTIVE_STATUSES, Run
+from service.db import INSTANCE_KEY
+from service.models import ACTIVE_STATUSES, Meta, Run
 from service.plan import PlannedRun, dataset_facts_or_problem, plan_runs
 from service.search.searchers import expand
 from service.transitions import needs
@@ -48,16 +49,28 @@ log = logging.getLogger(__name__)
 # demo's runs; docs/reproduction.md)
 ACTOR_START_S = 12.0
 MEASURE_TIMEOUT_S = 600.0
+CALIBRATION_RUNS = 20  # the recent finished runs whose wall time over its prediction is applied
+KIND_PRIOR_S = 40.0  # a kind's measurement, before one of its group has been timed (time left)
 
 
 class RateBook:
-    """The measured rates of this machine, on disk, and the one measurement in progress."""
+    """The measured rates of this machine, on disk, and the measurements in progress.
+
+    The kinds to measure are timed by as many child processes as the machine has slots for
+    their threads (two children of one thread on two cores): the kinds finish sooner, and each
+    is timed sharing the cores as a sweep's trials share them. The first kind of each group
+    (`condt.throughput.rate_group`) is timed first, so that every other kind of the group can be
+    priced provisionally from it by FLOPs until its own rates arrive."""
 
     def __init__(self, path: Path | None = None) -> None:
         self.path = path or condt_home() / "step_rates.json"
         self._lock = threading.Lock()
         self._one_at_a_time = threading.Lock()
         self._pending: set[str] = set()
+        # the measurement in progress: each child's kinds not yet timed, and when it began one
+        self._queues: list[list[tuple[str, str]]] = []  # [(key, group)] per child
+        self._began: list[float] = []
+        self._procs: set[subprocess.Popen] = set()
         self.errors: dict[str, str] = {}
 
     def _read(self) -> dict[str, Any]:
@@ -66,25 +79,70 @@ class RateBook:
         except (FileNotFoundError, ValueError):
             return {}
 
+    def entries(self) -> dict[str, dict[str, Any]]:
+        """This machine's stored entries by key: the rates' fields, and, for kinds measured by
+        this version, "group", "flops" and "seconds" (the measurement's wall time)."""
+        return {k: v for k, v in self._read().get(machine_id(), {}).items() if not k.startswith("_")}
+
     def get(self, key: str) -> Rates | None:
-        entry = self._read().get(machine_id(), {}).get(key)
+        entry = self.entries().get(key)
         try:
             return None if entry is None else Rates.from_json(entry)
         except (KeyError, TypeError):
             return None  # written by an older version: measured again
 
-    def _store(self, key: str, rates: dict[str, Any]) -> None:
+    def _update(self, change) -> None:
         with self._lock:
             data = self._read()
-            data.setdefault(machine_id(), {})[key] = rates
+            change(data.setdefault(machine_id(), {}))
             tmp = self.path.with_suffix(".tmp")
             self.path.parent.mkdir(parents=True, exist_ok=True)
             tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
             tmp.replace(self.path)
 
+    def _store(self, key: str, entry: dict[str, Any]) -> None:
+        self._update(lambda machine: machine.__setitem__(key, entry))
+
+    def calibration_ratios(self) -> dict[str, float]:
+        """Finished runs' wall seconds over their predicted seconds, by run ("<instance>/<id>")."""
+        return dict(self._read().get(machine_id(), {}).get("_calibration", {}))
+
+    def add_calibration(self, ratios: dict[str, float]) -> None:
+        def change(machine: dict[str, Any]) -> None:
+            machine.setdefault("_calibration", {}).update(ratios)
+        if ratios:
+            self._update(change)
+
     def pending(self, keys: set[str]) -> bool:
         with self._lock:
             return bool(keys & self._pending)
+
+    def seconds_left(self) -> float | None:
+        """Expected seconds until the measurement in progress has timed every kind: per child,
+        its kinds left at the mean time a kind of their group took (KIND_PRIOR_S before one
+        did), less what its current kind has run; the slowest child's."""
+        import time
+
+        took: dict[str, list[float]] = {}
+        for entry in self.entries().values():
+            if "group" in entry and "seconds" in entry:
+                took.setdefault(entry["group"], []).append(float(entry["seconds"]))
+        with self._lock:
+            queues, began = [list(q) for q in self._queues], list(self._began)
+        if not any(queues):
+            return None
+        left = []
+        for queue, start in zip(queues, began, strict=True):
+            each = [sum(took[g]) / len(took[g]) if took.get(g) else KIND_PRIOR_S for _, g in queue]
+            left.append(max(sum(each) - (time.monotonic() - start if each else 0.0), 0.0))
+        return round(max(left), 1)
+
+    def stop(self) -> None:
+        """End the measurement children running now (their kinds are measured again next time)."""
+        with self._lock:
+            procs = list(self._procs)
+        for proc in procs:
+            proc.kill()
 
     def measure(self, configs: dict[str, tuple[RunConfig, int]]) -> None:
         """Start measuring the kinds in `configs` ({key: (resolved config, threads)}) that are
@@ -104,12 +162,25 @@ class RateBook:
             # one measurement at a time: two would slow each other and store wrong rates
             with self._one_at_a_time:
                 for threads, items in by_threads.items():
-                    self._run_child(threads, sorted(items, key=lambda kv: kv[1].dataset))
+                    children = max(1, min((os.cpu_count() or 1) // threads, len(items)))
+                    ordered = measure_order(items, threads)
+                    shares = [ordered[i::children] for i in range(children)]
+                    with self._lock:
+                        self._queues = [[(k, rate_group(c, threads)) for k, c in share] for share in shares]
+                        self._began = [_now()] * children
+                    workers = [threading.Thread(target=self._run_child, args=(threads, share, i),
+                                                daemon=True, name=f"condt-measure-rates-{i}")
+                               for i, share in enumerate(shares)]
+                    for w in workers:
+                        w.start()
+                    for w in workers:
+                        w.join()
         finally:
             with self._lock:
                 self._pending -= set(todo)
+                self._queues, self._began = [], []
 
-    def _run_child(self, threads: int, items: list[tuple[str, RunConfig]]) -> None:
+    def _run_child(self, threads: int, items: list[tuple[str, RunConfig]], child: int = 0) -> None:
         """One child process times `items` in turn; each kind's rates are stored as soon as its
         line arrives, so a dry run meanwhile prices what is measured and says how far it is."""
         seen: set[str] = set()
@@ -125,14 +196,18 @@ class RateBook:
                 proc = subprocess.Popen(
                     [sys.executable, "-m", "condt.throughput", "--threads", str(threads), *files],
                     stdout=subprocess.PIPE, stderr=stderr, text=True, env=env)
+                with self._lock:
+                    self._procs.add(proc)
                 timer = threading.Timer(MEASURE_TIMEOUT_S, lambda: (timed_out.set(), proc.kill()))
                 timer.start()
                 try:
                     for line in proc.stdout:
-                        self._take(line, seen)
+                        self._take(line, seen, child)
                     proc.wait()
                 finally:
                     timer.cancel()
+                    with self._lock:
+                        self._procs.discard(proc)
                 stderr.seek(0)
                 problem = stderr.read().strip()[-300:]
         for key, _ in items:
@@ -140,17 +215,48 @@ class RateBook:
                 self.errors[key] = (f"measuring took over {MEASURE_TIMEOUT_S:.0f} s" if timed_out.is_set()
                                     else f"the measurement exited with code {proc.returncode}: {problem}")
 
-    def _take(self, line: str, seen: set[str]) -> None:
-        """One line of the child's: a kind's rates (stored) or its error."""
+    def _take(self, line: str, seen: set[str], child: int = 0) -> None:
+        """One line of the child's: a kind's rates (stored, with its group, FLOPs and the
+        measurement's seconds) or its error."""
         try:
             row = json.loads(line)
         except ValueError:
             return
-        seen.add(row.get("key"))
+        key = row.get("key", "?")
+        seen.add(key)
         if "rates" in row:
-            self._store(row["key"], row["rates"])
+            self._store(key, {**row["rates"], **{k: row[k] for k in ("group", "flops", "seconds",
+                                                                       "problems") if k in row}})
         else:
-            self.errors[row.get("key", "?")] = row.get("error", "unknown error")
+            self.errors[key] = row.get("error", "unknown error")
+        with self._lock:
+            if child < len(self._queues):
+                self._queues[child] = [(k, g) for k, g in self._queues[child] if k != key]
+                self._began[child] = _now()
+
+
+def _now() -> float:
+    import time
+
+    return time.monotonic()
+
+
+def measure_order(items: list[tuple[str, RunConfig]], threads: int) -> list[tuple[str, RunConfig]]:
+    """The order the kinds are timed in (dealt to the children in turn): first, in each group,
+    its cheapest kind (the first to answer) and its cheapest pre-training kind (so that the
+    group's pre-training is priced from a measured one), then the rest, cheapest first."""
+    flops = {k: step_flops(c)["main"] for k, c in items}
+    by_group: dict[str, list[tuple[str, RunConfig]]] = {}
+    for key, cfg in sorted(items, key=lambda kc: (flops[kc[0]], kc[0])):
+        by_group.setdefault(rate_group(cfg, threads), []).append((key, cfg))
+    first, second, rest = [], [], []
+    for kinds in by_group.values():
+        first.append(kinds[0])
+        pre = [kc for kc in kinds[1:] if kc[1].train.pretrain_steps]
+        if pre and not kinds[0][1].train.pretrain_steps:
+            second.append(pre[0])
+        rest += [kc for kc in kinds[1:] if kc not in second]
+    return first + second + sorted(rest, key=lambda kc: flops[kc[0]])
 
 
 _book: RateBook | None = None
@@ -181,6 +287,10 @@ class _Planned:
     threads: int
     key: str
     runnable: bool
+
+    @property
+    def group(self) -> str:
+        return rate_group(self.config, self.threads)
 
 
 def _slots(cluster: dict[str, Any] | None, threads: int) -> tuple[int, str | None]:
@@ -253,14 +363,32 @@ def _resolved(payload: SweepCreate, problems: list[str], cpus_per_run: int) -> l
     return planned
 
 
+def _provisional(p: _Planned, entries: dict[str, dict[str, Any]]) -> Rates | None:
+    """`p`'s kind priced from the measured kind of its group nearest in FLOPs (`scaled_rates`),
+    or None where none of its group is measured yet."""
+    import math
+
+    flops = step_flops(p.config)
+    same = [e for e in entries.values() if e.get("group") == p.group and e.get("flops")]
+    if not same:
+        return None
+    source = min(same, key=lambda e: abs(math.log(max(e["flops"]["main"], 1.0) / max(flops["main"], 1.0))))
+    try:
+        return scaled_rates(Rates.from_json(source), source["flops"], flops)
+    except (KeyError, TypeError):
+        return None
+
+
 def _rates(planned: list[_Planned], problems: list[str],
-           measure: bool = True) -> tuple[dict[str, Rates | None], bool, bool]:
-    """Each kind's stored rates; whether some are missing, and whether they are being measured
-    (with `measure`, the missing ones are measured now, on data that is here where it can be)."""
+           measure: bool = True) -> tuple[dict[str, Rates | None], set[str], bool, bool]:
+    """Each kind's rates: stored, else provisional (scaled from a measured kind of its group),
+    else None; the provisional kinds; whether some kind is not measured, and whether that is
+    being measured (with `measure`, the missing ones are measured now)."""
     book = rate_book()
-    rates = {p.key: book.get(p.key) for p in planned}
+    entries = book.entries()
+    rates: dict[str, Rates | None] = {p.key: book.get(p.key) for p in planned}
     missing: dict[str, tuple[RunConfig, int]] = {}
-    for p in sorted(planned, key=lambda p: not p.runnable):  # time a kind on data that is here
+    for p in planned:
         if rates[p.key] is None and p.key not in missing:
             missing[p.key] = (p.config, p.threads)
     failed = {k: book.errors[k] for k in missing if k in book.errors}
@@ -270,45 +398,119 @@ def _rates(planned: list[_Planned], problems: list[str],
     for key, error in failed.items():
         problems.append(f"the step rate of {key.split('|')[0]}/{key.split('|')[1]} could not be "
                         f"measured: {error}")
-    return rates, bool(missing), measuring or (bool(missing) and not failed)
+    provisional: set[str] = set()
+    for p in planned:
+        if rates[p.key] is None and p.key not in failed:
+            rates[p.key] = _provisional(p, entries)
+            if rates[p.key] is not None:
+                provisional.add(p.key)
+    for key in {p.key for p in planned}:
+        for problem in (entries.get(key) or {}).get("problems", []):
+            if problem not in problems:
+                problems.append(problem)
+    return rates, provisional, bool(missing), measuring or (bool(missing) and not failed)
 
 
-def _seconds(p: _Planned, r: Rates) -> tuple[float, dict[str, Any]]:
-    """The run's predicted wall time, and its row of the estimate's `per_run`."""
+def _predicted(p: _Planned, r: Rates) -> dict[str, float]:
     parts = predict(p.config, r, p.facts.num_transitions, p.facts.mean_episode_length)
-    seconds = parts["total"] + ACTOR_START_S
+    parts["start"] += ACTOR_START_S
+    parts["total"] += ACTOR_START_S
+    return parts
+
+
+def _seconds(p: _Planned, r: Rates, factor: float = 1.0,
+             provisional: bool = False) -> tuple[float, dict[str, Any]]:
+    """The run's predicted wall time (times the machine's calibration `factor`), and its row of
+    the estimate's `per_run`."""
+    parts = _predicted(p, r)
+    seconds = parts["total"] * factor
     return seconds, {"variant": p.config.variant, "dataset": p.config.dataset, "seed": p.config.seed,
                      "total_steps": p.config.train.total_steps, "seconds": round(seconds, 1),
+                     "provisional": provisional,
                      "parts": {k: round(v, 3) for k, v in parts.items() if k != "total"}}
+
+
+def calibration(session: Session, cpus_per_run: int) -> dict[str, Any]:
+    """This machine's calibration: the median, over its last CALIBRATION_RUNS finished runs
+    (succeeded in one attempt, their kind measured), of each run's wall seconds (started to
+    finished, as the scheduler records them) over the seconds `predict` gives it from the stored
+    rates. It carries what the timing of the kinds does not see: the controller, Ray's and
+    MLflow's processes sharing the cores. Each run's ratio is kept in the rate book."""
+    import statistics
+
+    book = rate_book()
+    known = book.calibration_ratios()
+    instance = session.scalar(select(Meta.value).where(Meta.key == INSTANCE_KEY)) or "?"
+    rows = session.execute(
+        select(Run.id, Run.dataset, Run.started_at, Run.finished_at, Run.resolved_config)
+        .where(Run.status == "succeeded", Run.attempts <= 1, Run.started_at.is_not(None),
+               Run.finished_at.is_not(None), Run.resolved_config.is_not(None))
+        .order_by(Run.finished_at.desc()).limit(CALIBRATION_RUNS)).all()
+    facts: dict[str, DatasetFacts | str] = {}
+    ratios, new = [], {}
+    for run_id, dataset, started, finished, resolved in rows:
+        name = f"{instance}/{run_id}"
+        if name not in known:
+            cfg = RunConfig.model_validate(resolved)
+            threads = needs(cfg, cpus_per_run)[0]
+            rates = book.get(rate_key(cfg, threads))
+            if dataset not in facts:
+                facts[dataset] = dataset_facts_or_problem(dataset)
+            if rates is None or isinstance(facts[dataset], str):
+                continue
+            planned = _Planned(cfg, facts[dataset], threads, rate_key(cfg, threads), True)
+            predicted = _predicted(planned, rates)["total"]
+            new[name] = round((finished - started).total_seconds() / predicted, 4)
+        ratios.append(known.get(name, new.get(name)))
+    book.add_calibration(new)
+    if not ratios:
+        return {"factor": 1.0, "runs": 0}
+    return {"factor": round(statistics.median(ratios), 3), "runs": len(ratios)}
 
 
 def estimate_sweep(session: Session, payload: SweepCreate,
                    cluster: dict[str, Any] | None = None, *, measure: bool = True) -> dict[str, Any]:
     """Runs, steps, evaluation episodes and the estimated wall time of `payload` on this cluster
     (`cluster`: the scheduler's Ray description, with its resources). `measure=False` prices
-    from the rates already stored and starts no measurement (one would compete with trials)."""
+    from the rates already stored and starts no measurement (one would compete with trials).
+    Kinds not measured yet are priced provisionally by FLOPs from a measured kind of their group
+    (`provisional`, per run and in `kinds_provisional`); every run's seconds are multiplied by
+    the machine's `calibration` factor, learnt from its finished runs."""
     cpus_per_run = get_settings().cpus_per_run
     problems: list[str] = []
     planned = _resolved(payload, problems, cpus_per_run)
-    rates, missing, measuring = _rates(planned, problems, measure)
+    rates, provisional, missing, measuring = _rates(planned, problems, measure)
     slots, note = _slots(cluster, max((p.threads for p in planned), default=cpus_per_run))
     if note:
         problems.append(note)
-    priced = [_seconds(p, r) for p in planned if (r := rates[p.key]) is not None]
+    calib = calibration(session, cpus_per_run)
+    priced = [_seconds(p, r, calib["factor"], p.key in provisional)
+              for p in planned if (r := rates[p.key]) is not None]
     durations = [seconds for seconds, _ in priced]
     per_run = [row for _, row in priced]
-    known = not missing and bool(planned)
+    known = bool(planned) and all(r is not None for r in rates.values())
+    if provisional and known:
+        problems.append(f"{len(provisional)} of {len(rates)} kinds of run are priced provisionally, "
+                        "from a measured kind scaled by FLOPs, until their own rates are measured")
+    if calib["runs"]:
+        problems.append(f"run times are multiplied by {calib['factor']:g}, the median of this "
+                        f"machine's last {calib['runs']} finished runs' wall time over their estimate")
     ahead = session.scalar(select(func.count()).select_from(Run).where(Run.status.in_(ACTIVE_STATUSES)))
     cpu_seconds = sum(d * p.threads for d, p in zip(durations, planned, strict=True)) if known else 0.0
+    book = rate_book()
     return {
         "runs": len(planned), "runnable": sum(p.runnable for p in planned),
         "total_steps": sum(p.config.train.total_steps for p in planned),
         "eval_episodes": sum((p.config.eval.episodes or 0) * len(p.config.evaluation_steps())
                              for p in planned),
         "slots": slots, "measuring": measuring,
-        "kinds": len(rates), "kinds_measured": sum(r is not None for r in rates.values()),
+        "kinds": len(rates), "kinds_measured": len(rates) - len(provisional) - sum(
+            r is None for r in rates.values()),
+        "kinds_provisional": len(provisional), "provisional": bool(provisional),
+        "measure_seconds_left": book.seconds_left() if measuring else None,
         "wall_seconds": round(_makespan(durations, slots), 1) if known else None,
         "cpu_hours": round(cpu_seconds / 3600, 2) if known else None,
+        "calibration": calib,
         "queued_ahead": int(ahead or 0), "machine": machine_id(), "per_run": per_run,
         "problems": problems,
     }

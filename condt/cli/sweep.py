@@ -53,22 +53,59 @@ def _duration(seconds: float | None) -> str:
     return f"{seconds / 3600:.1f} h"
 
 
+def _measuring_line(est: dict[str, Any]) -> str:
+    """How far the service's measuring of this machine's step rates is."""
+    left = est.get("measure_seconds_left")
+    return (f"measuring step rates: {est.get('kinds_measured', 0)}/{est.get('kinds', 0)} kinds measured, "
+            f"{est.get('kinds_provisional', 0)} priced provisionally"
+            + (f", about {_duration(left)} left" if left is not None else ""))
+
+
 def describe_estimate(est: dict[str, Any]) -> str:
     """The dry run's answer in a few lines."""
     lines = [f"{est['runs']} runs ({est['runnable']} can start), {est['total_steps']:,} gradient steps, "
              f"{est['eval_episodes']:,} evaluation episodes"]
-    if est.get("measuring"):
+    if est.get("wall_seconds") is None:
         lines.append("wall time: not known yet - the service is measuring this machine's step rates "
-                     "(once per machine and kind of run, a minute or two); ask again shortly")
+                     "(once per machine and kind of run); ask again shortly")
     else:
-        lines.append(f"estimated wall time: {_duration(est['wall_seconds'])} on {est['slots']} "
+        provisional = " (provisional)" if est.get("provisional") else ""
+        lines.append(f"estimated wall time{provisional}: {_duration(est['wall_seconds'])} on {est['slots']} "
                      f"parallel slot{'s' if est['slots'] != 1 else ''} "
                      f"({est['cpu_hours']:.1f} CPU-hours of training and evaluation)")
+    if est.get("measuring"):
+        lines.append(_measuring_line(est))
     if est.get("queued_ahead"):
         lines.append(f"{est['queued_ahead']} runs of other sweeps are queued or running ahead of it")
     for problem in est.get("problems", []):
         lines.append(f"warning: {problem}")
     return "\n".join(lines)
+
+
+def wait_for_estimate(base: str, payload: dict[str, Any], token: str | None, poll_s: float = 2.0,
+                      timeout_s: float = 900.0, progress: bool = True) -> dict[str, Any]:
+    """Ask for the dry run until it has a wall time for every run (measured, or provisional for
+    the kinds not measured yet); a progress bar over the kinds measured on stderr meanwhile."""
+    from tqdm import tqdm
+
+    est = request(base, "POST", "/api/sweeps?dry_run=true", payload, token)
+    if est.get("wall_seconds") is not None or not est.get("measuring"):
+        return est
+    deadline = time.monotonic() + timeout_s
+    bar = tqdm(total=est.get("kinds") or 0, desc="measuring step rates", unit="kind",
+               disable=not progress, dynamic_ncols=True,
+               bar_format="{l_bar}{bar}| {n}/{total} kinds [{elapsed}]{postfix}")
+    try:
+        while est.get("measuring") and est.get("wall_seconds") is None and time.monotonic() < deadline:
+            bar.n = est.get("kinds_measured", 0)
+            left = est.get("measure_seconds_left")
+            bar.set_postfix_str("" if left is None else f"about {_duration(left)} left")
+            bar.refresh()
+            time.sleep(poll_s)
+            est = request(base, "POST", "/api/sweeps?dry_run=true", payload, token)
+    finally:
+        bar.close()
+    return est
 
 
 def _status_line(detail: dict[str, Any]) -> str:
@@ -126,7 +163,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
         return _err(str(exc))
     base, token = args.url, args.token
     try:
-        est = request(base, "POST", "/api/sweeps?dry_run=true", payload, token)
+        est = wait_for_estimate(base, payload, token, progress=not args.quiet)
         print(describe_estimate(est), flush=True)
         if args.dry_run:
             return 0

@@ -353,10 +353,15 @@
   function describeEstimate(e) {
     var lines = [e.runs + " runs (" + e.runnable + " can start), " + e.total_steps.toLocaleString("en") +
                  " gradient steps, " + e.eval_episodes.toLocaleString("en") + " evaluation episodes."];
-    if (e.measuring) lines.push("Measuring this machine's step rates (once, a minute or two; " + e.kinds_measured + " of " +
-                                e.kinds + " kinds of run done): estimating again shortly…");
-    else lines.push("Estimated wall time: " + duration(e.wall_seconds) + " on " + e.slots + " parallel slot" +
-                    (e.slots === 1 ? "" : "s") + " (" + e.cpu_hours.toFixed(1) + " CPU-hours).");
+    if (e.wall_seconds !== null && e.wall_seconds !== undefined)
+      lines.push("Estimated wall time" + (e.provisional ? " (provisional)" : "") + ": " + duration(e.wall_seconds) +
+                 " on " + e.slots + " parallel slot" + (e.slots === 1 ? "" : "s") + " (" + e.cpu_hours.toFixed(1) +
+                 " CPU-hours).");
+    if (e.measuring)
+      lines.push("Measuring this machine's step rates (once per kind of run): " + e.kinds_measured + " of " + e.kinds +
+                 " kinds measured, " + (e.kinds_provisional || 0) + " priced provisionally" +
+                 (e.measure_seconds_left !== null && e.measure_seconds_left !== undefined
+                   ? ", about " + duration(e.measure_seconds_left) + " left" : "") + "; estimating again shortly…");
     if (e.queued_ahead) lines.push(e.queued_ahead + " runs of other sweeps are queued or running ahead of it.");
     (e.problems || []).forEach(function (p) { lines.push("Note: " + p); });
     return lines;
@@ -383,7 +388,7 @@
         out.replaceChildren.apply(out, describeEstimate(body).map(function (t) {
           var p = document.createElement("p"); p.textContent = t; return p;
         }));
-        if (body.measuring && (attempt || 0) < 60) setTimeout(function () { estimate(form, (attempt || 0) + 1); }, 3000);
+        if (body.measuring && (attempt || 0) < 300) setTimeout(function () { estimate(form, (attempt || 0) + 1); }, 3000);
       });
     }).catch(function (err) { out.textContent = "Could not reach the API: " + err; });
   }

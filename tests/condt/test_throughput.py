@@ -3,6 +3,9 @@ run from them phase by phase."""
 
 from __future__ import annotations
 
+import time
+
+import numpy as np
 import pytest
 
 from condt.config import RunConfig
@@ -59,5 +62,69 @@ def test_the_rate_key_ignores_length_and_seed_but_not_the_shape(hopper_small):
 def test_a_stand_in_dataset_times_a_kind_whose_data_is_missing():
     ds = stand_in_dataset("walker2d-medium", episodes=4, max_steps=30)
     assert ds.state_shape == (17,) and ds.act_dim == 6 and ds.num_transitions > 4
-    with pytest.raises(ValueError, match="needs its dataset"):
-        stand_in_dataset("breakout")
+    # Atari too: synthetic frames of the real shapes (below)
+    assert stand_in_dataset("breakout").state_shape == (4, 84, 84)
+
+
+def test_an_atari_stand_in_has_the_real_format_and_times_a_run():
+    """Atari runs are priced on synthetic frames of the real shapes: 84x84 uint8 frames stacked
+    4 at sample time, the game's number of actions, returns to bucket."""
+    from condt.throughput import kind_shapes, synthetic_atari_dataset
+
+    ds = stand_in_dataset("seaquest")
+    assert ds.observations.dtype == np.uint8 and ds.observations.shape[1:] == (84, 84)
+    assert ds.state_shape == (4, 84, 84) == kind_shapes("seaquest")[0]
+    assert ds.discrete and ds.act_dim == 18 == kind_shapes("seaquest")[1]
+    assert ds.num_episodes > 1 and len(np.unique(ds.returns_to_go)) > 8
+    with pytest.raises(ValueError, match="not an Atari game"):
+        synthetic_atari_dataset("hopper-medium")
+    small = synthetic_atari_dataset("breakout", episodes=3, length=60)
+    cfg = resolve_config(RunConfig(variant="condt", dataset="breakout").with_overrides({
+        "model.embed_dim": 16, "model.n_layer": 1, "model.n_head": 1, "model.context_length": 4,
+        "train.steps": 4, "train.pretrain_steps": 2, "train.batch_size": 2, "train.log_every": 2,
+        "contrastive.batch_size": 2, "contrastive.num_buckets": 4, "eval.episodes": 1,
+        "eval.max_steps": 5, "eval.export_embeddings": False}), small)
+    rates = measure(cfg, threads=1, dataset=small)  # evaluated in the real ALE environment
+    assert rates.main_step_s > 0 and rates.pretrain_step_s > 0 and rates.eval_step_s > 0
+
+
+@pytest.mark.parametrize("dataset", ["hopper-medium", "halfcheetah-medium", "walker2d-medium"])
+def test_the_cost_model_knows_each_environments_shapes(dataset):
+    from condt.throughput import kind_shapes
+
+    ds = stand_in_dataset(dataset, episodes=1, max_steps=5)
+    assert kind_shapes(dataset) == (ds.state_shape, ds.act_dim)
+
+
+def test_the_cost_model_scales_a_measured_kind_to_another_of_its_group(hopper_small):
+    """Provisional rates: a kind not measured yet is priced from a measured one by FLOPs."""
+    from condt.throughput import rate_group, scaled_rates, step_flops
+
+    dt, condt = _cfg(hopper_small, "dt"), _cfg(hopper_small, "condt")
+    big = _cfg(hopper_small, "dt", **{"train.batch_size": 32})
+    f_dt, f_condt, f_big = step_flops(dt), step_flops(condt), step_flops(big)
+    assert f_dt["pretrain"] == 0 < f_condt["pretrain"] and f_condt["main"] > 0
+    assert f_big["main"] == pytest.approx(2 * f_dt["main"])  # twice the batch, twice the GEMMs
+    assert f_big["eval"] == f_dt["eval"]  # an evaluation step is one window whatever B is
+    assert rate_group(dt, 1) == rate_group(condt, 1) != rate_group(dt, 2)
+    measured = Rates(pretrain_step_s=0.0, main_step_s=0.1, eval_step_s=0.001, probe_s=0.5, export_s=2.0,
+                     load_s=10.0, transitions=600, measured_at=0.0, machine="m")
+    bigger = scaled_rates(measured, f_dt, f_big)
+    assert bigger.main_step_s == pytest.approx(0.2) and bigger.export_s == 2.0 and bigger.load_s == 10.0
+    # DT has no pre-training: ConDT's is priced at DT's seconds per FLOP of its main step
+    con = scaled_rates(measured, f_dt, f_condt)
+    assert con.pretrain_step_s == pytest.approx(0.1 / f_dt["main"] * f_condt["pretrain"])
+    assert con.pretrain_step_s > 0 and scaled_rates(measured, f_dt, f_dt) == measured
+
+
+def test_a_slow_step_is_timed_fewer_times_within_the_phase_budget():
+    from condt import throughput
+
+    calls = []
+    seconds = throughput._timed(lambda: (calls.append(1), time.sleep(0.05)), n=50, budget_s=0.2)
+    # one warm-up, then timed calls until 0.2 s are spent (at least MIN_TIMED_STEPS)
+    assert throughput.WARMUP_STEPS + throughput.MIN_TIMED_STEPS <= len(calls) <= 1 + 6
+    assert seconds == pytest.approx(0.05, rel=0.5)
+    calls.clear()
+    throughput._timed(lambda: (calls.append(1), time.sleep(0.05)), n=50, budget_s=0.0)
+    assert len(calls) == throughput.WARMUP_STEPS + throughput.MIN_TIMED_STEPS

@@ -4,6 +4,7 @@ nothing stored. The rates are measured by a real child process running the train
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 from service_testing import TINY, live_client, wait_for
@@ -101,3 +102,124 @@ def test_a_two_dataset_two_configuration_search_is_estimated_in_the_order_it_is_
     # configuration first: both datasets of configuration 0 come before configuration 1
     assert [(c, d) for c, _, d, _, _ in priced[::4]] == [
         (0, "hopper-medium"), (0, "walker2d-medium"), (1, "hopper-medium"), (1, "walker2d-medium")]
+
+
+def _stored_kind(book, cfg, threads, **rates):
+    """Store `cfg`'s kind in `book` as the measurement child does: its rates, group and FLOPs."""
+    from condt.throughput import machine_id, rate_group, rate_key, step_flops
+
+    entry = {"pretrain_step_s": 0.0, "main_step_s": 0.1, "eval_step_s": 0.001, "probe_s": 0.01,
+             "export_s": 1.0, "load_s": 1.0, "transitions": 600, "measured_at": 0.0,
+             "machine": machine_id(), **rates, "group": rate_group(cfg, threads),
+             "flops": step_flops(cfg), "seconds": 5.0}
+    book._store(rate_key(cfg, threads), entry)
+    return rate_key(cfg, threads)
+
+
+@pytest.fixture()
+def priced(tmp_path, stored_hopper, monkeypatch):
+    """A database, a rate book of its own and the planned runs of GOOD, priced without measuring."""
+    from service import estimate
+    from service.api.schemas.requests import SweepCreate
+    from service.db import Database
+
+    monkeypatch.setattr(estimate, "_book", estimate.RateBook(tmp_path / "step_rates.json"))
+    monkeypatch.setattr(estimate, "rate_book", lambda: estimate._book)
+    db = Database(f"sqlite:///{tmp_path / 'service.db'}")
+    db.create_all()
+    payload = SweepCreate.model_validate(GOOD)
+    planned = estimate._resolved(payload, [], 1)
+    try:
+        yield db, payload, planned, estimate._book
+    finally:
+        db.dispose()
+
+
+def test_a_kind_not_measured_yet_is_priced_provisionally_from_its_group(priced):
+    from service.estimate import estimate_sweep
+
+    db, payload, planned, book = priced
+    dt = next(p for p in planned if p.config.variant == "dt")
+    condt = next(p for p in planned if p.config.variant == "condt")
+    with db.session() as s:
+        assert estimate_sweep(s, payload, measure=False)["wall_seconds"] is None  # nothing measured
+        _stored_kind(book, dt.config, dt.threads)
+        est = estimate_sweep(s, payload, measure=False)
+    assert (est["kinds"], est["kinds_measured"], est["kinds_provisional"]) == (2, 1, 1)
+    assert est["provisional"] and est["wall_seconds"] > 0
+    assert [r["provisional"] for r in est["per_run"]] == [False, False, True, True]
+    assert all(r["parts"]["pretrain"] > 0 for r in est["per_run"] if r["variant"] == "condt")
+    assert any("priced provisionally" in p for p in est["problems"])
+    # its own measurement replaces the provisional price
+    _stored_kind(book, condt.config, condt.threads, main_step_s=0.3, pretrain_step_s=0.05)
+    with db.session() as s:
+        final = estimate_sweep(s, payload, measure=False)
+    assert not final["provisional"] and final["kinds_measured"] == 2
+    assert final["per_run"][2]["parts"]["main"] == pytest.approx(0.3 * condt.config.train.steps, rel=1e-3)
+
+
+def test_finished_runs_calibrate_the_price_by_their_wall_time_over_its_prediction(priced):
+    """A run that took twice what the rates predict doubles the next estimate (the median of the
+    machine's recent runs), and the estimate says so."""
+    from datetime import timedelta
+
+    from service import sweeps
+    from service.estimate import ACTOR_START_S, estimate_sweep
+    from service.models import Run
+
+    db, payload, planned, book = priced
+    for p in planned[::2]:
+        _stored_kind(book, p.config, p.threads, pretrain_step_s=0.01)
+    with db.session() as s:
+        before = estimate_sweep(s, payload, measure=False)
+        assert before["calibration"] == {"factor": 1.0, "runs": 0}
+        sweeps.submit_sweep(s, payload)
+        runs = s.query(Run).order_by(Run.id).all()
+        for run, row in zip(runs, before["per_run"], strict=True):
+            run.status, run.attempts = "succeeded", 1
+            run.started_at = run.created_at
+            run.finished_at = run.created_at + timedelta(seconds=2 * row["seconds"])
+        s.commit()
+        after = estimate_sweep(s, payload, measure=False)
+    assert after["calibration"] == {"factor": pytest.approx(2.0, rel=1e-3), "runs": 4}
+    assert after["wall_seconds"] == pytest.approx(2 * before["wall_seconds"], rel=1e-3)
+    assert any("multiplied by 2" in p for p in after["problems"])
+    assert len(book.calibration_ratios()) == 4  # kept in the rate book
+    assert before["per_run"][0]["parts"]["start"] >= ACTOR_START_S
+
+
+def test_the_first_kinds_timed_are_each_groups_cheapest_and_its_cheapest_pre_training_one(priced):
+    from service.estimate import measure_order
+
+    _, _, planned, _ = priced
+    items = {p.key: p.config for p in planned}
+    order = measure_order(list(items.items()), 1)
+    assert [c.variant for _, c in order] == ["dt", "condt"]
+
+
+@pytest.mark.slow(reason="times the paper protocol's 30 kinds of Table 1 on a fresh machine (1-5 min)")
+def test_table1_gym_gets_a_first_price_within_60_s_on_a_new_machine(tmp_path_factory):
+    """A fresh $CONDT_HOME, no datasets: every run is priced as its full-size dataset, first
+    provisionally, within 60 s; the measuring says how far it is."""
+    import time
+
+    from service_testing import settings_env
+
+    body = json.loads((Path(__file__).parents[2] / "sweeps" / "table1-gym.json").read_text())
+    home = tmp_path_factory.mktemp("fresh-home")
+    with settings_env(CONDT_HOME=str(home)), \
+            live_client(home / "service.db", scheduler=False) as client:
+        t0 = time.monotonic()
+        est = client.post("/api/sweeps?dry_run=true", json=body).json()
+        assert est["measuring"] and est["wall_seconds"] is None and est["kinds"] == 30
+        est = wait_for(lambda: (lambda e: e if e["wall_seconds"] is not None else None)(
+            client.post("/api/sweeps?dry_run=true", json=body).json()), 60, "a first price")
+        took = time.monotonic() - t0
+        print(f"\nfirst price of table1-gym.json after {took:.0f} s: {est['kinds_measured']} kinds "
+              f"measured, {est['kinds_provisional']} provisional")
+        assert est["runs"] == 135 and est["wall_seconds"] > 0
+        assert est["kinds_measured"] + est["kinds_provisional"] == 30
+        assert est["measuring"] and est["measure_seconds_left"] is not None
+        from service.estimate import rate_book
+
+        rate_book().stop()  # the rest of the kinds are not needed here

@@ -31,7 +31,16 @@ class RunEstimate(BaseModel):
     seed: int
     total_steps: int
     seconds: float
-    parts: dict[str, float] = Field(description="seconds by phase: start, pretrain, main, eval, probes")
+    provisional: bool = Field(False, description="priced from a measured kind of its group scaled "
+                              "by FLOPs, until its own kind is measured")
+    parts: dict[str, float] = Field(description="seconds by phase: start, pretrain, main, eval, probes "
+                                    "(before the calibration factor)")
+
+
+class Calibration(BaseModel):
+    factor: float = Field(description="the median of recent finished runs' wall seconds over their "
+                          "predicted seconds; every run's seconds are multiplied by it")
+    runs: int = Field(description="finished runs it is the median of (0: none yet, factor 1)")
 
 
 class SweepEstimate(BaseModel):
@@ -43,13 +52,20 @@ class SweepEstimate(BaseModel):
     eval_episodes: int
     slots: int = Field(description="runs the cluster trains at once")
     measuring: bool = Field(description="this machine's step rates for some kind of run are being "
-                            "measured (once, under a minute): ask again for the wall time")
+                            "measured (once per kind and machine): ask again for the final price")
     kinds: int = Field(0, description="kinds of run the sweep has (one step rate each: model "
                        "shape, batch sizes, variant, domain, precision, threads)")
     kinds_measured: int = Field(0, description="of those, the kinds whose rates are measured "
                                 "(while `measuring`, how far the measurement is)")
-    wall_seconds: float | None = Field(description="the sweep alone on an idle cluster")
+    kinds_provisional: int = Field(0, description="kinds not measured yet, priced from a measured "
+                                   "kind of the same domain, device, precision and threads by FLOPs")
+    provisional: bool = Field(False, description="some runs are priced provisionally")
+    measure_seconds_left: float | None = Field(None, description="while `measuring`: the expected "
+                                               "seconds until every kind is measured")
+    wall_seconds: float | None = Field(description="the sweep alone on this cluster (null until "
+                                       "one kind of each group is measured)")
     cpu_hours: float | None
+    calibration: Calibration = Field(default_factory=lambda: Calibration(factor=1.0, runs=0))
     queued_ahead: int = Field(description="runs of other sweeps queued or running now")
     machine: str
     per_run: list[RunEstimate]
