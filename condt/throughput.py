@@ -31,6 +31,9 @@ TIMED_STEPS = 12  # at most this many timed train steps per phase, after WARMUP_
 MIN_TIMED_STEPS = 2  # at least this many, however long they take
 PHASE_BUDGET_S = 2.0  # a phase stops being timed after this many seconds (once MIN_TIMED_STEPS ran)
 WARMUP_STEPS = 1
+# the first kind a process times also warms up what every later kind reuses (the allocator, the
+# kernels' code, the environment's): more untimed steps and an untimed evaluation episode
+FIRST_WARMUP_STEPS = 4
 # loading 1M transitions and building the trainer on them (hopper-medium here: 3.5 s + 6.4 s), for
 # kinds timed on a stand-in dataset
 LOAD_S_PER_MILLION = 10.0
@@ -240,10 +243,10 @@ def rate_key(cfg: RunConfig, threads: int) -> str:
         f"E={cfg.eval.episodes}"))
 
 
-def _timed(fn, n: int = TIMED_STEPS, budget_s: float = PHASE_BUDGET_S) -> float:
+def _timed(fn, n: int = TIMED_STEPS, budget_s: float = PHASE_BUDGET_S, warmup: int = WARMUP_STEPS) -> float:
     """Mean seconds of `fn` over up to `n` calls (at least MIN_TIMED_STEPS, fewer than `n` once
-    `budget_s` is spent), after WARMUP_STEPS untimed ones."""
-    for _ in range(WARMUP_STEPS):
+    `budget_s` is spent), after `warmup` untimed ones."""
+    for _ in range(warmup):
         fn()
     t0 = time.perf_counter()
     done = 0
@@ -254,12 +257,14 @@ def _timed(fn, n: int = TIMED_STEPS, budget_s: float = PHASE_BUDGET_S) -> float:
 
 
 def measure(cfg: RunConfig, threads: int = 1, dataset=None, load_seconds: float = 0.0,
-            export_s: float | None = None, problems: list[str] | None = None) -> Rates:
+            export_s: float | None = None, problems: list[str] | None = None,
+            first: bool = True) -> Rates:
     """Time the pieces of a run of `cfg` (resolved) on this machine, with `threads` torch threads;
     `dataset` if it is loaded already (it took `load_seconds`). `export_s`: the embedding
     export's seconds timed already for this domain (a t-SNE of a fixed number of points, the same
     for every variant), else timed here. Where the evaluation's environment cannot be made, the
-    evaluation is priced from the model's forward alone, and why is appended to `problems`."""
+    evaluation is priced from the model's forward alone, and why is appended to `problems`.
+    `first`: the process has timed nothing yet (it warms up longer, FIRST_WARMUP_STEPS)."""
     import torch
 
     from condt.data.registry import load_dataset
@@ -272,12 +277,19 @@ def measure(cfg: RunConfig, threads: int = 1, dataset=None, load_seconds: float 
     tr = Trainer(probe_cfg, ds)
     load_s = load_seconds + time.perf_counter() - t0
     pretrain = cfg.train.pretrain_steps
-    pre_s = _timed(tr.step) if pretrain else 0.0
+    warmup = FIRST_WARMUP_STEPS if first else WARMUP_STEPS
+    pre_s = _timed(tr.step, warmup=warmup) if pretrain else 0.0
     tr.step_count = pretrain  # the main phase from here
-    main_s = _timed(lambda: (tr.step(), setattr(tr, "step_count", pretrain)))
+    main_s = _timed(lambda: (tr.step(), setattr(tr, "step_count", pretrain)), warmup=warmup)
     eval_s = 0.0
     if cfg.eval.episodes:
         try:
+            if first:  # untimed: one episode of at most 10 steps
+                timed_cfg, tr.cfg = tr.cfg, tr.cfg.with_overrides({"eval.episodes": 1, "eval.max_steps": 10})
+                try:
+                    tr.evaluate()
+                finally:
+                    tr.cfg = timed_cfg
             res = tr.evaluate()
             eval_s = res.seconds / max(int(res.lengths.sum()), 1)
         except Exception as exc:  # no environment (no ROMs, no MuJoCo): the forward alone
@@ -371,7 +383,8 @@ def main(argv: list[str] | None = None) -> int:
                 datasets[spec.env_name] = stand_in_dataset(cfg.dataset), time.perf_counter() - t0
             ds, load_seconds = datasets[spec.env_name]
             problems: list[str] = []
-            rates = measure(cfg, args.threads, ds, load_seconds, exports.get(spec.domain), problems)
+            rates = measure(cfg, args.threads, ds, load_seconds, exports.get(spec.domain), problems,
+                            first=path == args.configs[0])
             exports.setdefault(spec.domain, rates.export_s)
             print(json.dumps({"key": key, "group": rate_group(cfg, args.threads),
                               "flops": step_flops(cfg, ds.state_shape, ds.act_dim),
