@@ -4,14 +4,17 @@
 Every run is planned and resolved as at submission (`service.plan`, in the same order), priced
 with this machine's measured rates (`condt.throughput`: seconds per pre-training step, main step,
 evaluation step, probe, and the load) and laid out on the cluster's parallel slots in submission
-order, as the scheduler starts them. Rates are measured once per kind of run and machine, by a
-child process that runs the real trainer for a few steps, and kept in
-``$CONDT_HOME/step_rates.json``; a dry run that needs a kind not measured yet starts the
-measurement and answers ``measuring: true`` with the counts only. The estimate is for the sweep
-alone on an idle cluster; runs already queued say how many wait ahead of it. On this 2-core
-machine it came out low by a quarter (docs/reproduction.md): the trials of a sweep stepped
-1.2-1.7x slower than the same steps timed alone or two at a time, the difference being the
-controller, Ray's own processes and the client sharing the cores.
+order, as the scheduler starts them. Rates are measured once per kind of run and machine, by
+child processes that run the real trainer for a few steps on a stand-in dataset of the kind's
+shapes, one child per slot (two children of one thread on two cores, so each kind is timed
+sharing the cores as a sweep's trials share them), and kept in ``$CONDT_HOME/step_rates.json``.
+While they measure, a kind not measured yet is priced provisionally from a measured kind of its
+group scaled by FLOPs (`condt.throughput.scaled_rates`), and the answer says how far the
+measuring is (`kinds_measured`, `kinds_provisional`, `measure_seconds_left`). Every run's price is
+multiplied by the machine's calibration: the median, over its recent finished runs, of wall
+seconds over predicted seconds, which carries what timing the kinds cannot see (the controller,
+Ray's and MLflow's processes beside the trials). Runs already queued say how many wait ahead of
+the sweep; its price is for the sweep alone.
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ log = logging.getLogger(__name__)
 # MLflow run: 10-14 s per run here (a run's wall time less its trainer's time and load, on the
 # demo's runs; docs/reproduction.md)
 ACTOR_START_S = 12.0
-MEASURE_TIMEOUT_S = 600.0
+MEASURE_TIMEOUT_S = 300.0  # per kind: a child is stopped after this times its number of kinds
 CALIBRATION_RUNS = 20  # the recent finished runs whose wall time over its prediction is applied
 KIND_PRIOR_S = 40.0  # a kind's measurement, before one of its group has been timed (time left)
 
@@ -198,7 +201,8 @@ class RateBook:
                     stdout=subprocess.PIPE, stderr=stderr, text=True, env=env)
                 with self._lock:
                     self._procs.add(proc)
-                timer = threading.Timer(MEASURE_TIMEOUT_S, lambda: (timed_out.set(), proc.kill()))
+                timer = threading.Timer(MEASURE_TIMEOUT_S * len(items),
+                                        lambda: (timed_out.set(), proc.kill()))
                 timer.start()
                 try:
                     for line in proc.stdout:
@@ -212,8 +216,9 @@ class RateBook:
                 problem = stderr.read().strip()[-300:]
         for key, _ in items:
             if key not in seen:
-                self.errors[key] = (f"measuring took over {MEASURE_TIMEOUT_S:.0f} s" if timed_out.is_set()
-                                    else f"the measurement exited with code {proc.returncode}: {problem}")
+                self.errors[key] = (
+                    f"measuring took over {MEASURE_TIMEOUT_S:.0f} s a kind" if timed_out.is_set()
+                    else f"the measurement exited with code {proc.returncode}: {problem}")
 
     def _take(self, line: str, seen: set[str], child: int = 0) -> None:
         """One line of the child's: a kind's rates (stored, with its group, FLOPs and the
