@@ -56,6 +56,20 @@ CALIBRATION_RUNS = 20  # the recent finished runs whose wall time over its predi
 KIND_PRIOR_S = 40.0  # a kind's measurement, before one of its group has been timed (time left)
 
 
+def trial_niceness() -> int:
+    """The niceness Ray starts its workers, and so the trials, at (``RAY_worker_niceness``, 15 by
+    default): the measurement runs at it too, so that on a machine shared with other work the
+    kinds are timed with the share of the CPU the trials will get."""
+    try:
+        return int(os.environ.get("RAY_worker_niceness", "15"))
+    except ValueError:
+        return 15
+
+
+def _lower_priority() -> None:  # in the measurement child, before it runs
+    os.nice(max(trial_niceness() - os.nice(0), 0))
+
+
 class RateBook:
     """The measured rates of this machine, on disk, and the measurements in progress.
 
@@ -198,7 +212,8 @@ class RateBook:
             with open(Path(tmp) / "stderr.txt", "w+") as stderr:
                 proc = subprocess.Popen(
                     [sys.executable, "-m", "condt.throughput", "--threads", str(threads), *files],
-                    stdout=subprocess.PIPE, stderr=stderr, text=True, env=env)
+                    stdout=subprocess.PIPE, stderr=stderr, text=True, env=env,
+                    preexec_fn=_lower_priority if hasattr(os, "nice") else None)
                 with self._lock:
                     self._procs.add(proc)
                 timer = threading.Timer(MEASURE_TIMEOUT_S * len(items),
