@@ -181,20 +181,29 @@ def test_finished_runs_calibrate_the_price_by_their_wall_time_over_its_predictio
             run.finished_at = run.created_at + timedelta(seconds=2 * row["seconds"])
         s.commit()
         after = estimate_sweep(s, payload, measure=False)
-    assert after["calibration"] == {"factor": pytest.approx(2.0, rel=1e-3), "runs": 4}
-    assert after["wall_seconds"] == pytest.approx(2 * before["wall_seconds"], rel=1e-3)
+    assert after["calibration"] == {"factor": pytest.approx(2.0, rel=1e-2), "runs": 4}  # seconds rounded
+    assert after["wall_seconds"] == pytest.approx(2 * before["wall_seconds"], rel=1e-2)
     assert any("multiplied by 2" in p for p in after["problems"])
     assert len(book.calibration_ratios()) == 4  # kept in the rate book
     assert before["per_run"][0]["parts"]["start"] >= ACTOR_START_S
 
 
 def test_the_first_kinds_timed_are_each_groups_cheapest_and_its_cheapest_pre_training_one(priced):
+    from condt.throughput import step_flops
     from service.estimate import measure_order
 
     _, _, planned, _ = priced
-    items = {p.key: p.config for p in planned}
-    order = measure_order(list(items.items()), 1)
-    assert [c.variant for _, c in order] == ["dt", "condt"]
+    con = planned[-1].config  # a ConDT run: pre-trains
+    kinds = {v: con.model_copy(update={"variant": v}) for v in ("dt", "dt_rot", "condt_wo_prod", "condt")}
+    for v in ("dt_rot", "dt"):
+        kinds[v] = kinds[v].with_overrides({"train.pretrain_steps": 0})
+    for v in ("condt_wo_prod", "condt"):  # the pre-training kinds dearer than DT+Rot
+        kinds[v] = kinds[v].with_overrides({"train.batch_size": 2 * con.train.batch_size})
+    order = [k for k, _ in measure_order(list(kinds.items()), 1)]
+    flops = {k: step_flops(c)["main"] for k, c in kinds.items()}
+    assert order[0] == min(flops, key=flops.get) == "dt_rot"  # the cheapest, no pre-training
+    assert order[1] == min(("condt_wo_prod", "condt"), key=flops.get)  # the cheapest pre-training one
+    assert sorted(order) == sorted(kinds) and flops[order[2]] <= flops[order[3]]
 
 
 @pytest.mark.slow(reason="times the paper protocol's 30 kinds of Table 1 on a fresh machine (1-5 min)")
