@@ -355,6 +355,21 @@ def predict(cfg: RunConfig, rates: Rates, transitions: int, mean_episode_length:
     return parts
 
 
+def _exit_with_parent(poll_s: float = 1.0) -> None:
+    """End this process when the one that started it (the service) has ended: a measurement
+    nobody will read must not keep taking the CPU."""
+    import threading
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(0)
+
+    threading.Thread(target=watch, daemon=True, name="condt-parent-watch").start()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Measure each config file given (JSON of a resolved RunConfig), in order, each on a stand-in
     dataset of its shapes (`stand_in_dataset`: the load of the real data is priced per transition,
@@ -368,6 +383,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("configs", nargs="+", metavar="CONFIG.json")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
+    _exit_with_parent()
     datasets: dict[str, tuple[Any, float]] = {}
     exports: dict[str, float] = {}  # seconds of the embedding export, per domain
     for path in args.configs:
