@@ -273,7 +273,8 @@ def measure(cfg: RunConfig, threads: int = 1, dataset=None, load_seconds: float 
     torch.set_num_threads(threads)
     t0 = time.perf_counter()
     ds = dataset if dataset is not None else load_dataset(cfg.dataset)
-    probe_cfg = cfg.with_overrides({"eval.max_steps": min(EVAL_PROBE_STEPS, cfg.model.max_ep_len)})
+    steps = min(EVAL_PROBE_STEPS, cfg.eval.max_steps or EVAL_PROBE_STEPS, cfg.model.max_ep_len)
+    probe_cfg = cfg.with_overrides({"eval.max_steps": steps})
     tr = Trainer(probe_cfg, ds)
     load_s = load_seconds + time.perf_counter() - t0
     pretrain = cfg.train.pretrain_steps

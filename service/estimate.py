@@ -54,6 +54,12 @@ ACTOR_START_S = 12.0
 MEASURE_TIMEOUT_S = 300.0  # per kind: a child is stopped after this times its number of kinds
 CALIBRATION_RUNS = 20  # the recent finished runs whose wall time over its prediction is applied
 KIND_PRIOR_S = 40.0  # a kind's measurement, before one of its group has been timed (time left)
+# a group whose cheapest kind's main step is above this many FLOPs (an Atari step: 2.5e11) is
+# first timed on a quick probe: that kind at a 16th of its batch, 20-step evaluation episodes and
+# no t-SNE export, a source for the group's provisional prices within seconds
+QUICK_PROBE_FLOPS = 2e10
+QUICK_PROBE_SHRINK = 16
+QUICK_SUFFIX = "|quick-probe"
 
 
 def trial_niceness() -> int:
@@ -88,6 +94,7 @@ class RateBook:
         self._queues: list[list[tuple[str, str]]] = []  # [(key, group)] per child
         self._began: list[float] = []
         self._procs: set[subprocess.Popen] = set()
+        self._quick: set[str] = set()  # the keys the children print for the quick probes
         self.errors: dict[str, str] = {}
 
     def _read(self) -> dict[str, Any]:
@@ -141,8 +148,8 @@ class RateBook:
         import time
 
         took: dict[str, list[float]] = {}
-        for entry in self.entries().values():
-            if "group" in entry and "seconds" in entry:
+        for key, entry in self.entries().items():
+            if "group" in entry and "seconds" in entry and not key.endswith(QUICK_SUFFIX):
                 took.setdefault(entry["group"], []).append(float(entry["seconds"]))
         with self._lock:
             queues, began = [list(q) for q in self._queues], list(self._began)
@@ -181,6 +188,10 @@ class RateBook:
                 for threads, items in by_threads.items():
                     children = max(1, min((os.cpu_count() or 1) // threads, len(items)))
                     ordered = measure_order(items, threads)
+                    quick = quick_probes(ordered, threads)
+                    with self._lock:
+                        self._quick |= {k for k, _ in quick}
+                    ordered = quick + ordered
                     shares = [ordered[i::children] for i in range(children)]
                     with self._lock:
                         self._queues = [[(k, rate_group(c, threads)) for k, c in share] for share in shares]
@@ -245,7 +256,9 @@ class RateBook:
         key = row.get("key", "?")
         seen.add(key)
         if "rates" in row:
-            self._store(key, {**row["rates"], **{k: row[k] for k in ("group", "flops", "seconds",
+            with self._lock:
+                stored = key + QUICK_SUFFIX if key in self._quick else key
+            self._store(stored, {**row["rates"], **{k: row[k] for k in ("group", "flops", "seconds",
                                                                        "problems") if k in row}})
         else:
             self.errors[key] = row.get("error", "unknown error")
@@ -259,6 +272,26 @@ def _now() -> float:
     import time
 
     return time.monotonic()
+
+
+def quick_probes(ordered: list[tuple[str, RunConfig]], threads: int) -> list[tuple[str, RunConfig]]:
+    """A quick probe (QUICK_PROBE_FLOPS) for each group of `ordered` whose first kind is slow to
+    time: its config at a QUICK_PROBE_SHRINK-th of the batch, short evaluation episodes and no
+    export; (the key its child prints, config). Stored under that key + QUICK_SUFFIX, it is a
+    source for provisional prices (by FLOPs, as any measured kind), never a kind's own rates."""
+    probes, groups, keys = [], set(), {k for k, _ in ordered}
+    for _, cfg in ordered:
+        group = rate_group(cfg, threads)
+        if group in groups:
+            continue
+        groups.add(group)
+        if step_flops(cfg)["main"] > QUICK_PROBE_FLOPS:
+            quick = cfg.with_overrides({
+                "train.batch_size": max(2, cfg.train.batch_size // QUICK_PROBE_SHRINK),
+                "eval.max_steps": 20, "eval.export_embeddings": False})
+            if rate_key(quick, threads) not in keys:  # a kind of the sweep already
+                probes.append((rate_key(quick, threads), quick))
+    return probes
 
 
 def measure_order(items: list[tuple[str, RunConfig]], threads: int) -> list[tuple[str, RunConfig]]:

@@ -9,6 +9,8 @@ from pathlib import Path
 import pytest
 from service_testing import TINY, live_client, wait_for
 
+from condt.config import RunConfig
+
 GOOD = {"variants": ["dt", "condt"], "datasets": ["hopper-medium"], "seeds": [0, 1], "config": TINY}
 
 
@@ -232,3 +234,25 @@ def test_table1_gym_gets_a_first_price_within_60_s_on_a_new_machine(tmp_path_fac
         from service.estimate import rate_book
 
         rate_book().stop()  # the rest of the kinds are not needed here
+
+
+def test_a_group_slow_to_time_is_first_timed_on_a_quick_probe_of_its_cheapest_kind(priced):
+    """Atari's paper step (a Nature CNN over 30-frame windows, B = 128) takes seconds: its group
+    is first timed at a 16th of the batch, a source for provisional prices within seconds."""
+    from condt.experiment import resolve_config
+    from condt.throughput import step_flops
+    from service.estimate import QUICK_PROBE_FLOPS, assumed_facts, measure_order, quick_probes
+
+    _, _, planned, _ = priced
+    gym = [(p.key, p.config) for p in planned]
+    assert quick_probes(measure_order(gym, 1), 1) == []  # tiny kinds are timed as they are
+    atari = {v: resolve_config(RunConfig(variant=v, dataset="breakout"), assumed_facts("breakout"))
+             for v in ("dt", "condt")}
+    ordered = measure_order(list(atari.items()), 1)
+    (key, quick), = quick_probes(ordered, 1)
+    first = ordered[0][1]
+    assert step_flops(first)["main"] > QUICK_PROBE_FLOPS
+    assert quick.train.batch_size == first.train.batch_size // 16 and quick.variant == first.variant
+    assert not quick.eval.export_embeddings and quick.eval.max_steps == 20
+    assert step_flops(quick)["main"] < step_flops(first)["main"] / 10
+    assert key not in atari
