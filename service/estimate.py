@@ -109,11 +109,7 @@ class RateBook:
         return {k: v for k, v in self._read().get(machine_id(), {}).items() if not k.startswith("_")}
 
     def get(self, key: str) -> Rates | None:
-        entry = self.entries().get(key)
-        try:
-            return None if entry is None else Rates.from_json(entry)
-        except (KeyError, TypeError):
-            return None  # written by an older version: measured again
+        return _from_entry(self.entries().get(key))
 
     def _update(self, change) -> None:
         with self._lock:
@@ -432,6 +428,13 @@ def _provisional(p: _Planned, entries: dict[str, dict[str, Any]]) -> Rates | Non
         return None
 
 
+def _from_entry(entry: dict[str, Any] | None) -> Rates | None:
+    try:
+        return None if entry is None else Rates.from_json(entry)
+    except (KeyError, TypeError):
+        return None  # written by an older version: measured again
+
+
 def _rates(planned: list[_Planned], problems: list[str],
            measure: bool = True) -> tuple[dict[str, Rates | None], set[str], bool, bool]:
     """Each kind's rates: stored, else provisional (scaled from a measured kind of its group),
@@ -439,7 +442,7 @@ def _rates(planned: list[_Planned], problems: list[str],
     being measured (with `measure`, the missing ones are measured now)."""
     book = rate_book()
     entries = book.entries()
-    rates: dict[str, Rates | None] = {p.key: book.get(p.key) for p in planned}
+    rates: dict[str, Rates | None] = {p.key: _from_entry(entries.get(p.key)) for p in planned}
     missing: dict[str, tuple[RunConfig, int]] = {}
     for p in planned:
         if rates[p.key] is None and p.key not in missing:
