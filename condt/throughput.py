@@ -402,7 +402,8 @@ def main(argv: list[str] | None = None) -> int:
             problems: list[str] = []
             rates = measure(cfg, args.threads, ds, load_seconds, exports.get(spec.domain), problems,
                             first=path == args.configs[0])
-            exports.setdefault(spec.domain, rates.export_s)
+            if cfg.eval.export_embeddings:  # a quick probe's has none
+                exports.setdefault(spec.domain, rates.export_s)
             print(json.dumps({"key": key, "group": rate_group(cfg, args.threads),
                               "flops": step_flops(cfg, ds.state_shape, ds.act_dim),
                               "seconds": time.perf_counter() - t_kind, "rates": rates.to_json(),
