@@ -128,3 +128,24 @@ def test_a_slow_step_is_timed_fewer_times_within_the_phase_budget():
     calls.clear()
     throughput._timed(lambda: (calls.append(1), time.sleep(0.05)), n=50, budget_s=0.0)
     assert len(calls) == throughput.WARMUP_STEPS + throughput.MIN_TIMED_STEPS
+
+
+def test_the_child_times_each_config_on_a_stand_in_and_the_export_only_where_it_runs(
+        hopper_small, tmp_path, capsys):
+    """`python -m condt.throughput`: one line per config, with its group, FLOPs and seconds; a
+    config without the export (a quick probe) leaves the next one's export timed."""
+    import json
+
+    from condt.throughput import main
+
+    files = []
+    for i, export in enumerate((False, True)):
+        cfg = _cfg(hopper_small, **{"eval.export_embeddings": export})
+        files.append(tmp_path / f"{i}.json")
+        files[-1].write_text(cfg.model_dump_json())
+    assert main([str(f) for f in files]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [r["rates"]["export_s"] > 0 for r in rows] == [False, True]
+    assert all(r["group"] == "gym|cpu|fp32|threads=1" and r["flops"]["main"] > 0 and r["seconds"] > 0
+               for r in rows)
+    assert rows[0]["rates"]["transitions"] < 100_000  # a stand-in, not the stored data
