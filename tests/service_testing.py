@@ -30,6 +30,13 @@ LONG: dict[str, Any] = {**TINY, "train": {**TINY["train"], "steps": 600, "checkp
                         "eval": {"episodes": 1, "every": 0, "max_steps": 30}}
 
 
+def lean(config: dict[str, Any]) -> dict[str, Any]:
+    """`config` without the end-of-run work that only some tests read: Fig. 4's embedding export
+    (a 300-point exact t-SNE, most of a tiny trial's time) and the state-information probe
+    (``probe/*``). For tests whose assertions read neither."""
+    return {**config, "eval": {**config["eval"], "export_embeddings": False, "state_probe_size": 0}}
+
+
 @pytest.fixture(scope="session")
 def stored_hopper(condt_home):
     """A small real Hopper dataset in the store under the registry name hopper-medium."""

@@ -10,7 +10,7 @@ import time
 
 import httpx
 import pytest
-from service_testing import TINY  # the service tests' tiny trial: about a second of training
+from service_testing import TINY, lean  # the service tests' tiny trial: about a second of training
 
 from condt.config import flatten
 from dashboard.form import BUDGET_FIELDS
@@ -307,7 +307,7 @@ def test_a_search_sweep_shows_its_ranked_configurations_and_plot_and_submits_the
     """The acceptance search: random, 4 samples, ASHA, 2 seeds, tiny budget, on `condt serve`."""
     r = httpx.post(f"{live_service}/api/sweeps", timeout=60, json={
         "name": "e2e search", "variants": ["dt"], "datasets": ["hopper-medium"], "seeds": [0, 1],
-        "config": TINY, "search": SEARCH})
+        "config": lean(TINY), "search": SEARCH})
     assert r.status_code == 201, r.text
     sweep_id = r.json()["id"]
     assert len(r.json()["runs"]) == 8
@@ -317,7 +317,7 @@ def test_a_search_sweep_shows_its_ranked_configurations_and_plot_and_submits_the
     url = f"{live_service}/api/sweeps/{sweep_id}"
     while httpx.get(url, timeout=30).json()["status"] in ("queued", "running"):
         assert time.monotonic() < deadline, "the search did not finish"
-        time.sleep(1)
+        time.sleep(0.3)
     sweep = httpx.get(f"{live_service}/api/sweeps/{sweep_id}", timeout=30).json()
     assert sweep["status"] == "succeeded", [(x["status"], x["error"]) for x in sweep["runs"]]
     results = httpx.get(f"{live_service}/api/sweeps/{sweep_id}/search", timeout=30).json()

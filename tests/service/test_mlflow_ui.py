@@ -12,7 +12,7 @@ from pathlib import Path
 import httpx
 import pytest
 from mlflow_testing import Server
-from service_testing import TINY, live_client, wait_for
+from service_testing import TINY, lean, live_client, wait_for
 
 pytestmark = pytest.mark.slow(reason="trains a sweep on Ray, starts an mlflow server and drives chromium")
 CHROMIUM = "/usr/bin/chromium"
@@ -25,7 +25,8 @@ def sweep(local_ray, stored_hopper, tmp_path_factory):
     """A finished sweep of 2 trials: (its id, the controller's instance id)."""
     with live_client(tmp_path_factory.mktemp("ui") / "service.db") as client:
         r = client.post("/api/sweeps", json={"name": "mlflow ui", "variants": ["dt", "condt"],
-                                             "datasets": ["hopper-medium"], "seeds": [0], "config": TINY})
+                                             "datasets": ["hopper-medium"], "seeds": [0],
+                                             "config": lean(TINY)})
         assert r.status_code == 201, r.text
         sweep_id = r.json()["id"]
         done = wait_for(lambda: (s := client.get(f"/api/sweeps/{sweep_id}").json())["status"] in

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from service_testing import TINY, live_client, wait_for
+from service_testing import TINY, lean, live_client, wait_for
 from sqlalchemy import inspect, text
 
 from service.db import Database
@@ -36,7 +36,7 @@ def test_a_sweep_runs_to_the_end_with_its_state_in_postgres(postgres_server, loc
     url = postgres_server("condt_runs")
     with live_client(url) as client:
         r = client.post("/api/sweeps", json={"variants": ["dt", "condt"], "datasets": ["hopper-medium"],
-                                             "seeds": [0], "config": TINY})
+                                             "seeds": [0], "config": lean(TINY)})
         assert r.status_code == 201, r.text
         sweep_id = r.json()["id"]
         sweep = wait_for(lambda: (lambda s: s if s["status"] not in ("queued", "running") else None)(

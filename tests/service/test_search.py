@@ -10,14 +10,14 @@ from __future__ import annotations
 import pickle
 
 import pytest
-from service_testing import LONG, TINY, live_client, sweep_mlflow_runs, wait_for
+from service_testing import LONG, TINY, lean, live_client, sweep_mlflow_runs, wait_for
 
 from service.api.schemas.requests import SweepCreate
 from service.search.searchers import Suggester, expand, planned_configurations
 from service.search.stopping import EarlyStopper
 from service.sweeps import sweep_status
 
-GRID = {"variants": ["dt"], "datasets": ["hopper-medium"], "seeds": [0, 1], "config": TINY}
+GRID = {"variants": ["dt"], "datasets": ["hopper-medium"], "seeds": [0, 1], "config": lean(TINY)}
 
 
 def _payload(**search) -> dict:
@@ -172,7 +172,7 @@ def asha_sweep(live):
     """Three learning rates of which one cannot learn (1e-9), ranked by the DT loss; two start
     at once (two CPUs), the bad one only when a good one has finished, so the good ones have set
     the rungs it is judged at. Submitted first, so that it runs beside the grid test's sweep."""
-    config = {**LONG, "train": {**LONG["train"], "steps": 200, "log_every": 10}}
+    config = lean({**LONG, "train": {**LONG["train"], "steps": 200, "log_every": 10}})
     r = live.post("/api/sweeps", json={
         "variants": ["dt"], "datasets": ["hopper-medium"], "seeds": [0], "config": config,
         "search": {"space": {"train.lr": {"grid": [3e-3, 1e-3, 1e-9]}}, "algorithm": "grid",

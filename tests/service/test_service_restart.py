@@ -18,7 +18,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from service_testing import TINY, assert_no_duplicate_points, mlflow_client, sweep_mlflow_runs, wait_for
+from service_testing import TINY, assert_no_duplicate_points, lean, mlflow_client, sweep_mlflow_runs, wait_for
 
 pytestmark = pytest.mark.slow(reason="starts condt serve controller processes and SIGKILLs them mid-sweep")
 
@@ -33,8 +33,8 @@ HTTP_S = 30  # a request to a controller on a loaded machine may take seconds
 # two other Ray clusters and a test suite on the same 2 cores
 START_S = 240
 FINISH_S = 400
-CONFIG = {**TINY, "train": {**TINY["train"], "steps": STEPS, "checkpoint_every": 20},
-          "eval": {"episodes": 1, "every": 0, "max_steps": 30}}
+CONFIG = lean({**TINY, "train": {**TINY["train"], "steps": STEPS, "checkpoint_every": 20},
+               "eval": {"episodes": 1, "every": 0, "max_steps": 30}})
 
 
 def _free_port() -> int:

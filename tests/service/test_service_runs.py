@@ -11,6 +11,7 @@ from service_testing import (
     LONG,
     TINY,
     assert_no_duplicate_points,
+    lean,
     live_client,
     mlflow_client,
     sweep_mlflow_runs,
@@ -32,7 +33,7 @@ def live(local_ray, stored_hopper, tmp_path_factory):
 @pytest.fixture(scope="module")
 def missing_dataset_sweep(live):
     """Submitted early, so that it runs beside the first test's sweep."""
-    r = live.post("/api/sweeps", json={"variants": ["dt"], "seeds": [5], "config": TINY,
+    r = live.post("/api/sweeps", json={"variants": ["dt"], "seeds": [5], "config": lean(TINY),
                                        "datasets": ["hopper-medium", "walker2d-medium-expert"]})
     assert r.status_code == 201
     return r.json()["id"]
@@ -127,7 +128,7 @@ def test_a_missing_dataset_fails_that_run_with_the_reason_and_the_others_go_on(
 
 def test_cancel_stops_the_ray_work_promptly_and_retry_resumes_into_the_same_mlflow_run(live, local_ray):
     r = live.post("/api/sweeps", json={"variants": ["dt"], "datasets": ["hopper-medium"],
-                                       "seeds": [11], "config": LONG})
+                                       "seeds": [11], "config": lean(LONG)})
     sweep_id, run_id = r.json()["id"], r.json()["runs"][0]["id"]
     wait_for(lambda: _run(live, run_id)["step"] >= 60, 90, "the run to train 60 steps")
     actor = _run(live, run_id)["worker"]["actor"]
@@ -156,7 +157,7 @@ def test_cancel_stops_the_ray_work_promptly_and_retry_resumes_into_the_same_mlfl
 
 def test_a_killed_worker_is_resubmitted_and_resumes_from_its_checkpoint(live):
     r = live.post("/api/sweeps", json={"variants": ["dt"], "datasets": ["hopper-medium"],
-                                       "seeds": [12], "config": LONG})
+                                       "seeds": [12], "config": lean(LONG)})
     run_id = r.json()["runs"][0]["id"]
     run = wait_for(lambda: (x := _run(live, run_id))["step"] >= 60 and x, 90, "60 steps")
     os.kill(run["worker"]["pid"], signal.SIGKILL)  # the trial's Ray worker process dies mid-run
@@ -177,7 +178,7 @@ def test_a_restarted_controller_reattaches_to_a_trial_that_kept_running(local_ra
     db = tmp_path / "reattach.db"
     with live_client(db) as first:  # its Ray is the test's: stopping it leaves the actors running
         r = first.post("/api/sweeps", json={"variants": ["dt"], "datasets": ["hopper-medium"],
-                                            "seeds": [21], "config": LONG})
+                                            "seeds": [21], "config": lean(LONG)})
         run_id = r.json()["runs"][0]["id"]
         actor = wait_for(lambda: (x := _run(first, run_id))["step"] >= 20 and x["worker"]["actor"],
                          90, "20 steps")
