@@ -115,6 +115,8 @@ def test_cli_train_reads_the_store_and_prints_a_json_summary(stored_hopper):
     sets = [f"--set={k}={v}" for k, v in QUICK.items() if not k.startswith(("eval.", "train.steps"))]
     out = _condt("train", "--variant", "dt_prod", "--dataset", "hopper-medium", "--seed", "0",
                  "--steps", "10", "--eval-episodes", "1", "--set", "eval.max_steps=20", *sets,
+                 # the Fig. 4 export's t-SNE and the state probe would be most of its time
+                 "--set", "eval.export_embeddings=false", "--set", "eval.state_probe_size=0",
                  "--json", "--no-mlflow")
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)
