@@ -6,7 +6,6 @@ import shutil
 import subprocess
 import sys
 import tempfile
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -36,14 +35,11 @@ def cluster(tmp_path_factory, request):
         database_url = f"sqlite:///{home / 'service.db'}"
     c = Cluster(home, temp, database_url)
     try:
-        # what does not depend on the head starts beside it (each waits mostly on processes it
-        # started); the controller last, once the nodes, the MLflow server and the dataset are there
-        with ThreadPoolExecutor(3) as pool:
-            started = [pool.submit(_store_dataset, c.env), pool.submit(c.start_mlflow)]
-            c.start_head()
-            started += [pool.submit(c.start_node, "a"), pool.submit(c.start_node, "b")]
-            for future in started:
-                future.result()
+        _store_dataset(c.env)
+        c.start_head()
+        c.start_node("a")
+        c.start_node("b")
+        c.start_mlflow()
         c.start_controller()
         yield c
     finally:
