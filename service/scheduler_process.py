@@ -137,7 +137,7 @@ def lower_autogroup(nice: int | None) -> str | None:
             f.write(str(nice))
         with open(path) as f:
             return f.read().strip()
-    except OSError as exc:  # raising it needs CAP_SYS_NICE: leave it as it is
+    except OSError as exc:  # a value below 0 needs CAP_SYS_NICE: leave it as it is
         log.warning("could not set the scheduler's autogroup to nice %s: %s", nice, exc)
         return None
 
