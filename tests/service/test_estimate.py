@@ -209,12 +209,16 @@ def test_the_first_kinds_timed_are_each_groups_cheapest_and_its_cheapest_pre_tra
 
 
 @pytest.mark.slow(reason="times the paper protocol's 30 kinds of Table 1 on a fresh machine (1-5 min)")
-def test_table1_gym_gets_a_first_price_within_60_s_on_a_new_machine(tmp_path_factory):
+def test_table1_gym_gets_a_first_price_within_60_s_on_a_new_machine(tmp_path_factory, monkeypatch):
     """A fresh $CONDT_HOME, no datasets: every run is priced as its full-size dataset, first
     provisionally, within 60 s; the measuring says how far it is."""
     import time
 
     from service_testing import settings_env
+
+    # a server of its own, without the token that this module's `api` fixture (alive meanwhile)
+    # puts in the environment
+    monkeypatch.delenv("CONDT_API_TOKEN", raising=False)
 
     body = json.loads((Path(__file__).parents[2] / "sweeps" / "table1-gym.json").read_text())
     home = tmp_path_factory.mktemp("fresh-home")
