@@ -59,8 +59,10 @@ lint: setup
 bench: setup
 	$(PY) benchmarks/figures.py all
 
-# Regenerate the lock from pyproject.toml: the newest versions its ranges allow today, resolved
-# for CPython $(LOCK_PYTHON) on Linux with torch fixed to $(TORCH) (its CPU build, so no CUDA wheels).
+# Regenerate the lock from pyproject.toml, resolved for CPython $(LOCK_PYTHON) on Linux with torch
+# fixed to $(TORCH) (its CPU build, so no CUDA wheels). The pins already in the lock are kept where
+# pyproject still allows them, so adding a dependency moves nothing else; `make lock UPGRADE=1`
+# takes the newest versions the ranges allow today (after `make test-latest` passed).
 # uv reads pip's find-links (where the CPU torch wheel lies) only when told, so it is passed on.
 lock: setup
 	links=$$($(PY) -m pip config get global.find-links 2>/dev/null); \
@@ -68,7 +70,7 @@ lock: setup
 	$(UV) pip compile pyproject.toml $(addprefix --extra ,$(LOCK_EXTRAS)) \
 	  --python-version $(LOCK_PYTHON) --python-platform x86_64-manylinux_2_28 \
 	  $${links:+--find-links $$links} -c $(VENV)/torch-constraint.txt --no-emit-package torch \
-	  --generate-hashes --upgrade --custom-compile-command "make lock" -o $(LOCK)
+	  --generate-hashes $(if $(UPGRADE),--upgrade) --custom-compile-command "make lock" -o $(LOCK)
 
 # The canary: the newest versions pyproject allows (torch kept at $(TORCH)), in a scratch venv,
 # through the whole suite. Run it before `make lock`, and whenever an upstream release may have
