@@ -26,6 +26,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -127,11 +128,14 @@ class RateBook:
         """Finished runs' wall seconds over their predicted seconds, by run ("<instance>/<id>")."""
         return dict(self._read().get(machine_id(), {}).get("_calibration", {}))
 
-    def add_calibration(self, ratios: dict[str, float]) -> None:
+    def set_calibration(self, instance: str, ratios: dict[str, float]) -> None:
+        """Keep `ratios` as the service `instance`'s runs (its recent ones: the older are dropped);
+        other services' runs on this machine stay."""
         def change(machine: dict[str, Any]) -> None:
-            machine.setdefault("_calibration", {}).update(ratios)
-        if ratios:
-            self._update(change)
+            others = {k: v for k, v in machine.get("_calibration", {}).items()
+                      if not k.startswith(instance + "/")}
+            machine["_calibration"] = others | ratios
+        self._update(change)
 
     def pending(self, keys: set[str]) -> bool:
         with self._lock:
@@ -141,8 +145,6 @@ class RateBook:
         """Expected seconds until the measurement in progress has timed every kind: per child,
         its kinds left at the mean time a kind of their group took (KIND_PRIOR_S before one
         did), less what its current kind has run; the slowest child's."""
-        import time
-
         took: dict[str, list[float]] = {}
         for key, entry in self.entries().items():
             if "group" in entry and "seconds" in entry and not key.endswith(QUICK_SUFFIX):
@@ -191,7 +193,7 @@ class RateBook:
                     shares = [ordered[i::children] for i in range(children)]
                     with self._lock:
                         self._queues = [[(k, rate_group(c, threads)) for k, c in share] for share in shares]
-                        self._began = [_now()] * children
+                        self._began = [time.monotonic()] * children
                     workers = [threading.Thread(target=self._run_child, args=(threads, share, i),
                                                 daemon=True, name=f"condt-measure-rates-{i}")
                                for i, share in enumerate(shares)]
@@ -261,13 +263,7 @@ class RateBook:
         with self._lock:
             if child < len(self._queues):
                 self._queues[child] = [(k, g) for k, g in self._queues[child] if k != key]
-                self._began[child] = _now()
-
-
-def _now() -> float:
-    import time
-
-    return time.monotonic()
+                self._began[child] = time.monotonic()
 
 
 def quick_probes(ordered: list[tuple[str, RunConfig]], threads: int) -> list[tuple[str, RunConfig]]:
@@ -495,33 +491,35 @@ def calibration(session: Session, cpus_per_run: int) -> dict[str, Any]:
     import statistics
 
     book = rate_book()
-    known = book.calibration_ratios()
     instance = session.scalar(select(Meta.value).where(Meta.key == INSTANCE_KEY)) or "?"
+    stored = {k: v for k, v in book.calibration_ratios().items() if k.startswith(instance + "/")}
+    known = dict(stored)
     rows = session.execute(
         select(Run.id, Run.dataset, Run.started_at, Run.finished_at, Run.resolved_config)
         .where(Run.status == "succeeded", Run.attempts <= 1, Run.started_at.is_not(None),
                Run.finished_at.is_not(None), Run.resolved_config.is_not(None))
         .order_by(Run.finished_at.desc()).limit(CALIBRATION_RUNS)).all()
     facts: dict[str, DatasetFacts | str] = {}
-    ratios, new = [], {}
+    recent: dict[str, float] = {}
     for run_id, dataset, started, finished, resolved in rows:
         name = f"{instance}/{run_id}"
         if name not in known:
             cfg = RunConfig.model_validate(resolved)
             threads = needs(cfg, cpus_per_run)[0]
-            rates = book.get(rate_key(cfg, threads))
+            key = rate_key(cfg, threads)
+            rates = book.get(key)
             if dataset not in facts:
                 facts[dataset] = dataset_facts_or_problem(dataset)
             if rates is None or isinstance(facts[dataset], str):
                 continue
-            planned = _Planned(cfg, facts[dataset], threads, rate_key(cfg, threads), True)
-            predicted = _predicted(planned, rates)["total"]
-            new[name] = round((finished - started).total_seconds() / predicted, 4)
-        ratios.append(known.get(name, new.get(name)))
-    book.add_calibration(new)
-    if not ratios:
+            predicted = _predicted(_Planned(cfg, facts[dataset], threads, key, True), rates)["total"]
+            known[name] = round((finished - started).total_seconds() / predicted, 4)
+        recent[name] = known[name]
+    if recent != stored:
+        book.set_calibration(instance, recent)  # only the recent runs are kept
+    if not recent:
         return {"factor": 1.0, "runs": 0}
-    return {"factor": round(statistics.median(ratios), 3), "runs": len(ratios)}
+    return {"factor": round(statistics.median(recent.values()), 3), "runs": len(recent)}
 
 
 def estimate_sweep(session: Session, payload: SweepCreate,

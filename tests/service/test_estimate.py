@@ -188,6 +188,12 @@ def test_finished_runs_calibrate_the_price_by_their_wall_time_over_its_predictio
     assert any("multiplied by 2" in p for p in after["problems"])
     assert len(book.calibration_ratios()) == 4  # kept in the rate book
     assert before["per_run"][0]["parts"]["start"] >= ACTOR_START_S
+    from service import estimate
+
+    with pytest.MonkeyPatch.context() as mp, db.session() as s:  # only the recent runs are kept
+        mp.setattr(estimate, "CALIBRATION_RUNS", 2)
+        assert estimate_sweep(s, payload, measure=False)["calibration"]["runs"] == 2
+    assert len(book.calibration_ratios()) == 2
 
 
 def test_the_first_kinds_timed_are_each_groups_cheapest_and_its_cheapest_pre_training_one(priced):
