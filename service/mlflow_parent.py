@@ -11,7 +11,9 @@ before it submits any run:
   ``sweep/estimate.json`` (the dry run's estimate, from the rates measured so far: none is
   started for it, a measurement would compete with the sweep's own trials);
 * each trial is created with ``mlflow.parentRunId`` and, in a search, ``condt.config_index``
-  (`child_tags`; the tags travel to the Ray worker in the trial's spec);
+  (`child_tags`; the tags travel to the Ray worker in the trial's spec); a trial made while the
+  parent could not be, or one whose run an earlier attempt made without the tag, is tagged when
+  the sweep ends;
 * when the sweep ends, its results (``results/sweep.json``: the sweep and every run as the API
   answers them; ``results/runs.csv``: one row per run; ``results/search.json`` for a search: its
   ranked configurations) are logged and the parent ends FINISHED, FAILED or KILLED (cancelled);
@@ -21,7 +23,8 @@ Restart-safe: the parent is found again by its ``condt.sweep_key`` tag (one sear
 controller restart never makes a second one, and a parent whose artifacts were not written yet
 gets them. A sweep that had ended before its first tick here (an older database, or every run
 failed at submission for a missing dataset) gets no parent. MLflow being unreachable never stops
-the scheduler: the work is tried again 30 s later, and trials submitted meanwhile have no parent.
+the scheduler: the work is tried again 30 s later, and trials submitted meanwhile get their parent
+when the sweep ends.
 """
 
 from __future__ import annotations
@@ -189,11 +192,26 @@ class SweepParents:
 
             files["search.json"] = search_results(session, sweep.id)
         _log_json(self.client, run_id, "results", files)
+        self._adopt(detail["runs"], run_id)
         self.client.set_tag(run_id, "condt.sweep_status", detail["status"])
         self.client.set_terminated(run_id, END_STATUS[detail["status"]])
         self.open.discard(sweep.id)
         self.done.add(sweep.id)
         log.info("sweep %s: MLflow parent run %s ended %s", sweep.id, run_id, END_STATUS[detail["status"]])
+
+
+    def _adopt(self, runs: list[dict[str, Any]], parent_id: str) -> None:
+        """Tag as `parent_id`'s children the sweep's trials that were submitted without it (MLflow
+        was unreachable when the sweep's first tick tried to make the parent): one read each of
+        the runs not tagged yet, in one search."""
+        ids = [r["mlflow_run_id"] for r in runs if r.get("mlflow_run_id")]
+        exp = tracking.experiment_id(self.client)
+        for i in range(0, len(ids), 100):
+            quoted = ", ".join(f"'{rid}'" for rid in ids[i:i + 100])
+            for run in self.client.search_runs([exp], f"attributes.run_id IN ({quoted})", max_results=100):
+                if run.data.tags.get(PARENT_TAG) != parent_id:
+                    self.client.set_tag(run.info.run_id, PARENT_TAG, parent_id)
+                    log.info("MLflow run %s: made a child of sweep parent %s", run.info.run_id, parent_id)
 
 
 def payload(sweep: Sweep) -> dict[str, Any]:

@@ -83,4 +83,6 @@ def test_condt_serves_scheduler_process_runs_in_an_autogroup_of_nice_19_apart_fr
         time.sleep(0.5)
     group = Path(f"/proc/{scheduler['process']['pid']}/autogroup").read_text().split()
     assert group[1:] == ["nice", "19"], group
-    assert group[0] != Path("/proc/self/autogroup").read_text().split()[0]
+    # the runner's group: empty where it is the kernel's default one (a runner never started with
+    # setsid, e.g. a container's), which is apart from the scheduler's in any case
+    assert Path("/proc/self/autogroup").read_text().split()[:1] != group[:1]

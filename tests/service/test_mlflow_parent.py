@@ -127,3 +127,25 @@ def test_a_sweep_that_ended_before_it_was_seen_gets_no_parent(db):
     parents = SweepParents(db)
     parents.tick()
     assert _parents_of(db, created["id"]) == [] and created["id"] in parents.done
+
+
+def test_a_trial_made_before_its_parent_is_tagged_its_child_when_the_sweep_ends(db):
+    # as when MLflow could not be reached at the sweep's first tick: the trial was submitted, and
+    # made its MLflow run, without the parent tag
+    from condt import tracking
+
+    created = _submit(db, variants=["dt"])
+    sweep_id, run_id = created["id"], created["runs"][0]["id"]
+    c = mlflow_client()
+    orphan = c.create_run(tracking.experiment_id(c), tags={"variant": "dt"}).info.run_id
+    with db.session() as s:
+        s.get(Run, run_id).mlflow_run_id = orphan
+        s.commit()
+    parents = SweepParents(db)
+    parents.tick()
+    parent_id = parents.parents[sweep_id]
+    assert "mlflow.parentRunId" not in c.get_run(orphan).data.tags  # not while the sweep runs
+    _set_status(db, {run_id: "succeeded"})
+    parents.tick()
+    assert c.get_run(parent_id).info.status == "FINISHED"
+    assert c.get_run(orphan).data.tags["mlflow.parentRunId"] == parent_id

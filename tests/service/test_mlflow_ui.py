@@ -67,6 +67,14 @@ def _search(server, exp: str, flt: str) -> list[dict]:
                                                       "max_results": 100}).get("runs", [])
 
 
+def _what_mlflow_holds(server, exp: str) -> list[dict]:
+    """Every run of the experiment, by id, status and the tags that link it (for a failure's
+    message)."""
+    keys = ("mlflow.parentRunId", "condt.role", "condt.sweep_key", "condt.run_key", "variant")
+    return [{"id": r["info"]["run_id"], "status": r["info"]["status"],
+             **{k: v for k, v in _tags(r).items() if k in keys}} for r in _search(server, exp, "")]
+
+
 def _tags(run: dict) -> dict[str, str]:
     return {t["key"]: t["value"] for t in run["data"].get("tags", [])}
 
@@ -80,7 +88,8 @@ def test_the_rest_api_shows_one_parent_with_its_children_their_dataset_metrics_a
     parent_id = parent["info"]["run_id"]
     assert parent["info"]["status"] == "FINISHED" and _tags(parent)["condt.role"] == "sweep"
     children = _search(server, exp_id, f"tags.`mlflow.parentRunId` = '{parent_id}'")
-    assert sorted(_tags(c)["variant"] for c in children) == ["condt", "dt"]
+    assert sorted(_tags(c)["variant"] for c in children) == ["condt", "dt"], \
+        _what_mlflow_holds(server, exp_id)
     for child in children:
         assert child["info"]["status"] == "FINISHED"
         assert _tags(child)["condt.sweep_id"] == str(sweep_id)

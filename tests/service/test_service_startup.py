@@ -168,5 +168,7 @@ def test_the_scheduler_process_lowers_its_sessions_autogroup_and_a_session_start
     assert out[0] == "None"  # unset: left alone
     assert out[1].endswith("nice 17"), out
     assert out[2] == out[1]
-    with open("/proc/self/autogroup") as f:  # the test runner's own group is untouched
-        assert f.read().split()[0] != out[1].split()[0]
+    # the test runner's own group is untouched (it reads empty where it is the kernel's default
+    # group: a runner never started with setsid, e.g. in a container)
+    with open("/proc/self/autogroup") as f:
+        assert f.read().split()[:1] != out[1].split()[:1]
