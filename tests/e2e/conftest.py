@@ -52,10 +52,12 @@ def _env(home: Path) -> dict[str, str]:
     return env
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="package")
 def live_service(tmp_path_factory):
-    """Base URL of a running `condt serve --port P` (127.0.0.1 only), stopped when the module
-    ends (its embedded Ray must not outlive the browser tests)."""
+    """Base URL of a running `condt serve --port P` (127.0.0.1 only), one for the browser tests
+    and the sweep client's (a start costs a dataset, Ray and the app: tens of seconds), stopped
+    when they have run (its embedded Ray must not outlive them: the package scope needs this
+    folder's `__init__.py`)."""
     home = tmp_path_factory.mktemp("e2e_home")
     _prepare_home(home)
     port = _free_port()

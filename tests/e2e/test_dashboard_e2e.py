@@ -38,6 +38,7 @@ def _api_422(base: str, payload: dict) -> dict[str, list[str]]:
 
 
 def test_an_invalid_form_shows_the_apis_own_messages_inline(page, live_service, screenshot_dir):
+    stored = httpx.get(f"{live_service}/api/sweeps", timeout=10).json()
     page.goto(f"{live_service}/sweeps/new")
     page.select_option("#preset", "gym:hopper-medium")  # "Table 1 row: hopper-medium"
     page.click("#apply-preset")
@@ -60,7 +61,7 @@ def test_an_invalid_form_shows_the_apis_own_messages_inline(page, live_service, 
     assert page.is_visible("#form-errors") and page.evaluate("document.activeElement.id") == "form-errors"
     assert page.get_attribute('input[name="variants"][value="dt"]', "aria-invalid") == "true"
     page.screenshot(path=str(screenshot_dir / "sweeps-new-invalid.png"), full_page=True)
-    assert httpx.get(f"{live_service}/api/sweeps").json() == []  # nothing was submitted
+    assert httpx.get(f"{live_service}/api/sweeps", timeout=10).json() == stored  # nothing was submitted
     assert not page.errors
 
 

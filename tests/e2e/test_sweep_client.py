@@ -32,6 +32,7 @@ def _cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
 def test_submit_waits_to_the_end_and_the_estimate_is_within_2x_of_the_wall_time(live_service, tmp_path):
     file = tmp_path / "sweep.json"
     file.write_text(json.dumps(SWEEP))
+    stored = httpx.get(f"{live_service}/api/sweeps", timeout=10).json()  # the browser tests' sweeps
     deadline = time.monotonic() + 180
     while True:  # the first dry run starts measuring this machine's rates
         dry = _cli("submit", str(file), "--url", live_service, "--dry-run")
@@ -43,7 +44,7 @@ def test_submit_waits_to_the_end_and_the_estimate_is_within_2x_of_the_wall_time(
         time.sleep(2)
     assert "4 runs (4 can start), 1,000 gradient steps" in dry.stdout
     estimate = httpx.post(f"{live_service}/api/sweeps?dry_run=true", json=SWEEP, timeout=30).json()
-    assert httpx.get(f"{live_service}/api/sweeps", timeout=10).json() == []  # dry runs store nothing
+    assert httpx.get(f"{live_service}/api/sweeps", timeout=10).json() == stored  # dry runs store nothing
 
     t0 = time.monotonic()
     done = _cli("submit", str(file), "--url", live_service, "--yes", "--wait", "--quiet", timeout=600)

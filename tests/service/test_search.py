@@ -182,24 +182,25 @@ def asha_sweep(live):
     return r.json()["id"]
 
 
-@pytest.mark.slow(reason="trains a search sweep of 3 to 8 runs on Ray (minutes)")
-def test_a_2x2_grid_with_2_seeds_runs_8_runs_and_ranks_its_configurations(live, asha_sweep):
+@pytest.mark.slow(reason="trains a search sweep of 3 or 4 runs on Ray (minutes)")
+def test_a_grid_of_two_axes_with_2_seeds_runs_each_pair_and_ranks_its_configurations(live, asha_sweep):
+    # two axes (their product is tested without Ray, in the fast tier), two configurations
     r = live.post("/api/sweeps", json=_payload(
-        space={"train.lr": {"grid": [1e-3, 3e-4]}, "model.dropout": {"grid": [0.0, 0.1]}}, algorithm="grid"))
+        space={"train.lr": {"grid": [1e-3, 3e-4]}, "model.dropout": {"grid": [0.1]}}, algorithm="grid"))
     assert r.status_code == 201, r.text
     sweep_id = r.json()["id"]
-    assert len(r.json()["runs"]) == 8
+    assert len(r.json()["runs"]) == 4
     sweep = wait_for(lambda: _finished(live, sweep_id), 600, "the grid search to finish")
     assert sweep["status"] == "succeeded", [(x["status"], x["error"]) for x in sweep["runs"]]
-    assert sweep["n_runs"] == sweep["planned_runs"] == 8 and sweep["search"]["algorithm"] == "grid"
+    assert sweep["n_runs"] == sweep["planned_runs"] == 4 and sweep["search"]["algorithm"] == "grid"
     pairs = {(x["config_index"], x["seed"]) for x in sweep["runs"]}
-    assert pairs == {(i, s) for i in range(4) for s in (0, 1)}
+    assert pairs == {(i, s) for i in range(2) for s in (0, 1)}
     run = live.get(f"/api/runs/{sweep['runs'][0]['id']}").json()
     assert run["config"]["train"]["lr"] == run["params"]["train.lr"]  # the values reach the run
 
     results = live.get(f"/api/sweeps/{sweep_id}/search").json()
     configs = results["configurations"]
-    assert [c["rank"] for c in configs] == [1, 2, 3, 4]
+    assert [c["rank"] for c in configs] == [1, 2]
     means = [c["mean"] for c in configs]
     assert means == sorted(means, reverse=True)  # eval/normalized_mean, mode max: best first
     for c in configs:
@@ -213,7 +214,7 @@ def test_a_2x2_grid_with_2_seeds_runs_8_runs_and_ranks_its_configurations(live, 
     assert not [row for row in table["rows"] if row.get("n")]
 
 
-@pytest.mark.slow(reason="trains a search sweep of 3 to 8 runs on Ray (minutes)")
+@pytest.mark.slow(reason="trains a search sweep of 3 or 4 runs on Ray (minutes)")
 def test_asha_stops_the_run_that_cannot_learn_early_and_it_is_not_a_failure(live, asha_sweep):
     sweep = wait_for(lambda: _finished(live, asha_sweep), 600, "the ASHA search to finish")
     assert sweep["status"] == "succeeded", [(x["status"], x["error"]) for x in sweep["runs"]]
@@ -237,7 +238,7 @@ def test_asha_stops_the_run_that_cannot_learn_early_and_it_is_not_a_failure(live
     wait_for(mlflow_says_stopped, 120, "the stopped run's MLflow run to end KILLED with the reason")
 
 
-@pytest.mark.slow(reason="trains a search sweep of 3 to 8 runs on Ray (minutes)")
+@pytest.mark.slow(reason="trains a search sweep of 3 or 4 runs on Ray (minutes)")
 def test_a_random_search_with_3_samples_runs_3_configurations(live):
     r = live.post("/api/sweeps", json={**GRID, "seeds": [0], "search": {
         "space": {"train.lr": {"loguniform": [1e-4, 3e-3]}}, "num_samples": 3, "seed": 1}})

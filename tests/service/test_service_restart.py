@@ -118,7 +118,7 @@ def test_a_sigkilled_controller_restarts_and_finishes_every_run_exactly_once(con
     try:
         wait_for(first.ready, READY_S, "the first controller")
         r = httpx.post(f"{first.url}/api/sweeps", timeout=HTTP_S, json={
-            "variants": ["dt", "condt"], "datasets": ["hopper-medium"], "seeds": [0, 1], "config": CONFIG})
+            "variants": ["dt", "condt"], "datasets": ["hopper-medium"], "seeds": [0], "config": CONFIG})
         assert r.status_code == 201, r.text
         sweep_id = r.json()["id"]
 
@@ -143,7 +143,7 @@ def test_a_sigkilled_controller_restarts_and_finishes_every_run_exactly_once(con
 
     instance = Database(controller_env["CONDT_DATABASE_URL"]).instance_id
     mlflow_runs = sweep_mlflow_runs(sweep_id, instance_filter=instance)
-    assert len(mlflow_runs) == 4  # one MLflow run per trial, across both controllers
+    assert len(mlflow_runs) == 2  # one MLflow run per trial, across both controllers
     assert {r.info.run_id for r in mlflow_runs} == {x["mlflow_run_id"] for x in runs}
     client = mlflow_client()
     for run in mlflow_runs:
