@@ -48,17 +48,8 @@ demo: setup
 test: setup
 	$(PY) -m pytest -q -m "not slow" --durations=15
 
-# test-all runs the fast tier beside the slow one, at the lowest CPU priority: the slow tier's
-# tests mostly wait on processes they started (controllers, Ray nodes, a browser), which leaves a
-# core idle a third of the time, and the fast tier fills it. Its output follows the slow tier's.
 test-all: setup
-	@fast_log=$$(mktemp); \
-	nice -n 19 $(PY) -m pytest -q -m "not slow" --durations=5 > $$fast_log 2>&1 & fast=$$!; \
-	$(PY) -m pytest -q -m slow --durations=15; slow_rc=$$?; \
-	wait $$fast; fast_rc=$$?; \
-	echo "== the fast tier, run beside the slow one (nice 19) =="; cat $$fast_log; rm -f $$fast_log; \
-	echo "test-all: slow tier exit $$slow_rc, fast tier exit $$fast_rc"; \
-	test $$slow_rc -eq 0 -a $$fast_rc -eq 0
+	$(PY) -m pytest -q --durations=15
 
 # ruff's rules and settings are in pyproject.toml ([tool.ruff]); `ruff check --fix` applies the safe
 # fixes. No `ruff format --check`: the code is not in ruff's format (it would rewrite most files).
