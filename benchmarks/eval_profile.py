@@ -23,7 +23,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=figures._positive, default=100)
     ap.add_argument("--steps", type=figures._positive, default=100)
     ap.add_argument("--rows", type=figures._positive, default=25)
-    ap.add_argument("--no-cache", action="store_true", help="recompute every window (the bench's context row)")
+    ap.add_argument("--no-cache", action="store_true",
+                    help="recompute every window (the bench's context row)")
     args = ap.parse_args(argv)
     from condt.evaluate import evaluate
 

@@ -4,9 +4,9 @@ Every way of running a trial goes through here: the CLI's `condt train` and the 
 `prepare` and then `run`; the service resolves a sweep's configs at submission with
 `resolve_config`, so its workers receive configs that need nothing more.
 
-* `resolve_config(config, facts)` is the one place where the presets meet the dataset (Atari's
-  epoch length and the timestep table's rows depend on it); `condt.presets.resolve` is called
-  nowhere else.
+* `resolve_config(config, facts)` (in `condt.presets`, which imports no torch, so the service
+  resolves without it) is the one place where the presets meet the dataset (Atari's epoch length
+  and the timestep table's rows depend on it); `condt.presets.resolve` is called nowhere else.
 * `prepare(config)` loads the dataset, resolves the config if it is not resolved yet, and opens
   the trial's MLflow run (a new one, the one given, or the one carrying the trial's key).
 * `run(prepared)` trains with the MLflow hooks plus the caller's, resumes from a checkpoint in
@@ -19,28 +19,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from condt import presets
 from condt.config import RunConfig
-from condt.data.catalog import get_spec
-from condt.data.registry import DatasetFacts, load_dataset
+from condt.data.registry import load_dataset
 from condt.data.trajectories import OfflineDataset
 from condt.paths import runs_dir
+from condt.presets import resolve_config
 from condt.train import Trainer, TrainHooks, TrainingCancelled, TrainResult
 
 if TYPE_CHECKING:
     from condt.tracking import MLflowRun
-
-
-def resolve_config(config: RunConfig, facts: DatasetFacts | OfflineDataset) -> RunConfig:
-    """`config` with every preset field filled for this dataset (user-set values stay)."""
-    if isinstance(facts, OfflineDataset):
-        facts = DatasetFacts.of(facts)
-    spec = get_spec(config.dataset)
-    # Atari: one timestep row per step the data has, so evaluation past the longest episode reuses
-    # its last trained row (docs/fidelity.md item 33); gym/Adroit: at least the env's horizon
-    rows = facts.max_episode_length
-    max_ep_len = rows if spec.domain == "atari" else max(spec.max_ep_len, rows)
-    return presets.resolve(config, num_transitions=facts.num_transitions, max_ep_len=max_ep_len)
 
 
 @dataclass

@@ -19,6 +19,8 @@ from typing import Any, Callable, NamedTuple
 
 from condt.config import VARIANTS, RunConfig, is_contrastive, uses_product
 from condt.data.catalog import get_spec
+from condt.data.registry import DatasetFacts
+from condt.data.trajectories import OfflineDataset
 
 # -- the paper's tables ------------------------------------------------------------------------
 
@@ -370,3 +372,16 @@ def resolve(cfg: RunConfig, num_transitions: int | None = None, max_ep_len: int 
 def preset_summary(dataset: str, variant: str, fidelity: str = "paper") -> dict[str, Any]:
     """The resolved config as a flat dict (for `condt presets` and the dashboard form)."""
     return resolve(RunConfig(dataset=dataset, variant=variant, fidelity=fidelity)).flat()
+
+
+def resolve_config(config: RunConfig, facts: DatasetFacts | OfflineDataset) -> RunConfig:
+    """`config` with every preset field filled for this dataset (user-set values stay): the one
+    caller of `resolve`, where the presets meet the dataset."""
+    if isinstance(facts, OfflineDataset):
+        facts = DatasetFacts.of(facts)
+    spec = get_spec(config.dataset)
+    # Atari: one timestep row per step the data has, so evaluation past the longest episode reuses
+    # its last trained row (docs/fidelity.md item 33); gym/Adroit: at least the env's horizon
+    rows = facts.max_episode_length
+    max_ep_len = rows if spec.domain == "atari" else max(spec.max_ep_len, rows)
+    return resolve(config, num_transitions=facts.num_transitions, max_ep_len=max_ep_len)

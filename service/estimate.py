@@ -36,8 +36,8 @@ from sqlalchemy.orm import Session
 
 from condt.config import RunConfig
 from condt.data.registry import DatasetFacts
-from condt.experiment import resolve_config
 from condt.paths import condt_home
+from condt.presets import resolve_config
 from condt.throughput import Rates, machine_id, predict, rate_group, rate_key, scaled_rates, step_flops
 from service.api.schemas.requests import SweepCreate
 from service.core.config import get_settings

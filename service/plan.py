@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session
 
 from condt.config import RunConfig, flatten
 from condt.data.registry import DatasetFacts, DatasetNotAvailable, dataset_facts
-from condt.experiment import resolve_config
+from condt.presets import resolve_config
 from service.api.schemas.requests import SweepCreate
 from service.core.config import get_settings
 from service.db import instance_id

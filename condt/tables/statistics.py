@@ -11,7 +11,6 @@ from collections.abc import Iterable, Sequence
 from typing import Literal
 
 import numpy as np
-from scipy import stats
 
 View = Literal["last", "best", "avg_last_3"]
 Score = Literal["return", "normalized"]
@@ -51,6 +50,8 @@ def welch_t_test(a: Iterable[float | None], b: Iterable[float | None],
         return None
     if np.ptp(x) == 0 and np.ptp(y) == 0:
         return None
+    from scipy import stats  # here: scipy.stats takes 1.6 s to import, and the API starts without it
+
     with warnings.catch_warnings():  # one constant side is fine for Welch; scipy warns anyway
         warnings.simplefilter("ignore", RuntimeWarning)
         p = stats.ttest_ind(x, y, equal_var=False, alternative=alternative).pvalue

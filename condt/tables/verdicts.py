@@ -8,7 +8,6 @@ from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
 from condt import paper
 from condt.config import VARIANT_LABELS
@@ -23,6 +22,8 @@ def _paper_p(a: Row | None, b: Row | None) -> float | None:
     (std = SE * sqrt(3))."""
     if not a or not b or not a["paper_se"] or not b["paper_se"]:
         return None
+    from scipy import stats  # here, as in `welch_t_test`: the API starts without scipy.stats
+
     n = paper.PAPER_SEEDS
     res = stats.ttest_ind_from_stats(a["paper_mean"], a["paper_se"] * math.sqrt(n), n,
                                      b["paper_mean"], b["paper_se"] * math.sqrt(n), n,

@@ -172,3 +172,13 @@ def test_the_scheduler_process_lowers_its_sessions_autogroup_and_a_session_start
     # group: a runner never started with setsid, e.g. in a container)
     with open("/proc/self/autogroup") as f:
         assert f.read().split()[:1] != out[1].split()[:1]
+
+
+def test_the_api_starts_without_torch_or_scipy_stats():
+    # `condt serve`'s API and its scheduler process: torch (1.4 s to import here) is for the
+    # trials, and scipy.stats (1.6 s) for a table's p-values, imported where they are computed
+    code = ("import sys, lab.app, service.scheduler_process, worker.ray_backend, worker.trial; "
+            "heavy = [m for m in ('torch', 'scipy.stats', 'mlflow') if m in sys.modules]; "
+            "assert not heavy, heavy")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
