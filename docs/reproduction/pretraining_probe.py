@@ -22,7 +22,7 @@ import torch
 
 from condt.config import RunConfig
 from condt.data.registry import load_dataset
-from condt.experiment import resolve_config
+from condt.presets import resolve_config
 from condt.train import Trainer
 
 RECIPES = {
