@@ -199,11 +199,9 @@ class SweepParents:
         self.done.add(sweep.id)
         log.info("sweep %s: MLflow parent run %s ended %s", sweep.id, run_id, END_STATUS[detail["status"]])
 
-
     def _adopt(self, runs: list[dict[str, Any]], parent_id: str) -> None:
-        """Tag as `parent_id`'s children the sweep's trials that were submitted without it (MLflow
-        was unreachable when the sweep's first tick tried to make the parent): one read each of
-        the runs not tagged yet, in one search."""
+        """Tag as `parent_id`'s children the sweep's trial runs that lack the tag (made while the
+        parent could not be): one search per 100 runs, a write only for those missing it."""
         ids = [r["mlflow_run_id"] for r in runs if r.get("mlflow_run_id")]
         exp = tracking.experiment_id(self.client)
         for i in range(0, len(ids), 100):
