@@ -26,7 +26,8 @@ WORKDIR /app
 RUN if [ -n "$TORCH_INDEX_URL" ]; then \
       pip install "torch==${TORCH_VERSION}" --index-url "$TORCH_INDEX_URL"; \
     else pip install "torch==${TORCH_VERSION}"; fi
-# every other package at the version of the lock that `make` installs (requirements.lock)
+# every other package at the version of the lock that `make` installs (requirements.lock), compiled
+# to bytecode here so that no container start compiles mlflow, Ray and the rest from source
 RUN pip install "uv==0.13.15"
 COPY pyproject.toml README.md requirements.lock ./
 COPY condt ./condt
@@ -34,7 +35,7 @@ COPY service ./service
 COPY worker ./worker
 COPY dashboard ./dashboard
 COPY lab ./lab
-RUN uv pip install --system --no-cache -c requirements.lock ".[postgres,atari,adroit]"
+RUN uv pip install --system --no-cache --compile-bytecode -c requirements.lock ".[postgres,atari,adroit]"
 
 VOLUME ["/data"]
 EXPOSE 8000

@@ -22,14 +22,17 @@ export UV_NO_PROGRESS := 1
 .PHONY: setup demo test test-all test-latest bench lock lint clean
 
 # uv installs the lock (no resolution, every hash checked); pip, which reads this machine's pip
-# configuration, installs torch and uv itself.
+# configuration, installs torch and uv itself. uv writes no bytecode unless told: without it every
+# new process (each trial, each of Ray's workers and agents) compiles mlflow, pandas, sympy and the
+# rest from source, where PYTHONDONTWRITEBYTECODE is set (as on this machine kind), every time
+# (`import mlflow`: 3.8-4.3 s without, 1.1 s with; README, "How long the tests take").
 $(VENV)/.installed: pyproject.toml $(LOCK)
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -c 'import sys; v = "%d.%d" % sys.version_info[:2]; v == "$(LOCK_PYTHON)" or print( \
 	  f"make: warning: $(LOCK) was made for Python $(LOCK_PYTHON), this is {v}; if the install " \
 	  "fails, run `make lock` with this Python", file=sys.stderr)'
 	$(PY) -m pip install -q "uv==$(UV_VERSION)"
-	$(UV) pip install -q --python $(PY) --no-deps --require-hashes -r $(LOCK)
+	$(UV) pip install -q --python $(PY) --no-deps --require-hashes --compile-bytecode -r $(LOCK)
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q "$(TORCH)"
 	$(UV) pip install -q --python $(PY) --no-deps --no-build-isolation -e .
 	$(UV) pip check --python $(PY)
@@ -80,7 +83,8 @@ test-latest: setup
 	rm -rf $(LATEST)
 	$(PYTHON) -m venv $(LATEST)
 	$(LATEST)/bin/python -m pip install -q "$(TORCH)"
-	$(UV) pip install -q --python $(LATEST)/bin/python -e ".[$(subst $(space),$(comma),$(LOCK_EXTRAS))]"
+	$(UV) pip install -q --python $(LATEST)/bin/python --compile-bytecode \
+	  -e ".[$(subst $(space),$(comma),$(LOCK_EXTRAS))]"
 	$(UV) pip check --python $(LATEST)/bin/python
 	@echo "test-latest: newest versions that differ from $(LOCK) (< lock, > newest):"
 	@diff <(sed -n 's/^\([A-Za-z0-9._-]*==[^ ]*\).*/\1/p' $(LOCK) | tr 'A-Z_' 'a-z-' | sort) \

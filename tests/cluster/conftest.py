@@ -6,6 +6,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -35,11 +36,15 @@ def cluster(tmp_path_factory, request):
         database_url = f"sqlite:///{home / 'service.db'}"
     c = Cluster(home, temp, database_url)
     try:
-        _store_dataset(c.env)
-        c.start_head()
-        c.start_node("a")
-        c.start_node("b")
-        c.start_mlflow()
+        # the dataset and MLflow start beside Ray's nodes (two `ray start` of one host at once
+        # time out: each waits for its raylet by the host's address)
+        with ThreadPoolExecutor(2) as pool:
+            beside = [pool.submit(_store_dataset, c.env), pool.submit(c.start_mlflow)]
+            c.start_head()
+            c.start_node("a")
+            c.start_node("b")
+            for f in beside:
+                f.result()
         c.start_controller()
         yield c
     finally:
