@@ -25,7 +25,7 @@ export UV_NO_PROGRESS := 1
 # configuration, installs torch and uv itself. uv writes no bytecode unless told: without it every
 # new process (each trial, each of Ray's workers and agents) compiles mlflow, pandas, sympy and the
 # rest from source, where PYTHONDONTWRITEBYTECODE is set (as on this machine kind), every time
-# (`import mlflow`: 3.8-4.3 s without, 1.1 s with; README, "How long the tests take").
+# (`import mlflow`: about 4 s without, 1.4 s with; benchmarks/import_cost.py).
 $(VENV)/.installed: pyproject.toml $(LOCK)
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -c 'import sys; v = "%d.%d" % sys.version_info[:2]; v == "$(LOCK_PYTHON)" or print( \

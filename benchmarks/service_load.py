@@ -74,10 +74,11 @@ def _get(url: str, body: dict | None = None) -> dict:
         return json.loads(resp.read())
 
 
-def start_server(home: Path, busy: bool, scheduler: str = "process",
-                 source: Path | None = None) -> tuple[subprocess.Popen, str]:
+def start_server(home: Path, busy: bool, scheduler: str = "process", source: Path | None = None,
+                 python: str | None = None) -> tuple[subprocess.Popen, str]:
     """`condt serve` on a free loopback port; from the source tree `source` when given (e.g. an
-    older commit's `git archive`, to compare against), else from this one."""
+    older commit's `git archive`, to compare against), else from this one; run by `python` (another
+    environment's interpreter) when given, else by this one."""
     port = _free_port()
     env = {**os.environ, "CONDT_HOME": str(home), "CONDT_SCHEDULER": "1" if busy else "0",
            "CONDT_SCHEDULER_PROCESS": "1" if scheduler == "process" else "0",
@@ -90,7 +91,7 @@ def start_server(home: Path, busy: bool, scheduler: str = "process",
         env["PYTHONPATH"] = os.pathsep.join([str(source.resolve()), env.get("PYTHONPATH", "")])
     # `condt serve` lives in lab/ (the top floor); an older source tree has it in condt.cli
     entry = "lab" if (source is None or (source / "lab").is_dir()) else "condt.cli"
-    proc = subprocess.Popen([sys.executable, "-m", entry, "serve", "--port", str(port)], env=env,
+    proc = subprocess.Popen([python or sys.executable, "-m", entry, "serve", "--port", str(port)], env=env,
                             stdout=open(home / "server.log", "wb"), stderr=subprocess.STDOUT,
                             start_new_session=True, cwd=source)  # `-m` looks in the cwd first
     url = f"http://127.0.0.1:{port}"
