@@ -39,9 +39,18 @@ $(VENV)/.installed: pyproject.toml $(LOCK)
 	# the fused CPU kernels (condt/models/fast/cpu_kernels.cpp), built once here rather than in the
 	# first train step; without a compiler this says so and training uses the PyTorch path
 	$(PY) -c "from condt.models.fast import kernels; kernels.main()"
+	touch $(VENV)/.bytecode
 	touch $@
 
-setup: $(VENV)/.installed
+# A venv made before the lock's install compiled bytecode has none (uv compiles only what it
+# installs): compile what is there, once. compileall's exit status is not checked: a few packages
+# ship files that are not Python 3 (templates, test data), which it reports and skips.
+$(VENV)/.bytecode:
+	$(PY) -m compileall -q -j 0 "$$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')" \
+	  > /dev/null || true
+	touch $@
+
+setup: $(VENV)/.installed $(VENV)/.bytecode
 
 demo: setup
 	$(VENV)/bin/condt demo
