@@ -22,32 +22,32 @@ export UV_NO_PROGRESS := 1
 .PHONY: setup demo test test-all test-latest bench lock lint clean
 
 # uv installs the lock (no resolution, every hash checked); pip, which reads this machine's pip
-# configuration, installs torch and uv itself. uv writes no bytecode unless told: without it every
-# new process (each trial, each of Ray's workers and agents) compiles mlflow, pandas, sympy and the
-# rest from source, where PYTHONDONTWRITEBYTECODE is set (as on this machine kind), every time
-# (`import mlflow`: about 4 s without, 1.4 s with; benchmarks/import_cost.py).
+# configuration, installs torch and uv itself.
 $(VENV)/.installed: pyproject.toml $(LOCK)
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -c 'import sys; v = "%d.%d" % sys.version_info[:2]; v == "$(LOCK_PYTHON)" or print( \
 	  f"make: warning: $(LOCK) was made for Python $(LOCK_PYTHON), this is {v}; if the install " \
 	  "fails, run `make lock` with this Python", file=sys.stderr)'
 	$(PY) -m pip install -q "uv==$(UV_VERSION)"
-	$(UV) pip install -q --python $(PY) --no-deps --require-hashes --compile-bytecode -r $(LOCK)
+	$(UV) pip install -q --python $(PY) --no-deps --require-hashes -r $(LOCK)
 	$(PY) -c "import torch" 2>/dev/null || $(PY) -m pip install -q "$(TORCH)"
 	$(UV) pip install -q --python $(PY) --no-deps --no-build-isolation -e .
 	$(UV) pip check --python $(PY)
 	# the fused CPU kernels (condt/models/fast/cpu_kernels.cpp), built once here rather than in the
 	# first train step; without a compiler this says so and training uses the PyTorch path
 	$(PY) -c "from condt.models.fast import kernels; kernels.main()"
-	touch $(VENV)/.bytecode
 	touch $@
 
-# A venv made before the lock's install compiled bytecode has none (uv compiles only what it
-# installs): compile what is there, once. compileall's exit status is not checked: a few packages
-# ship files that are not Python 3 (templates, test data), which it reports and skips.
-$(VENV)/.bytecode:
-	$(PY) -m compileall -q -j 0 "$$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')" \
+# The installed packages' bytecode, after every install (what is compiled already is skipped).
+# uv writes none, and where PYTHONDONTWRITEBYTECODE is set (as on this machine kind) Python keeps
+# none either: every new process (each trial, each of Ray's workers and agents) would compile
+# mlflow, pandas, sympy and the rest from source, every time (`import mlflow`: about 4 s without,
+# 1.4 s with; benchmarks/import_cost.py). The exit status is not checked: torch ships a file for
+# Python 3.12 only (torch/testing/_internal/py312_intrinsics.py), which compileall reports.
+compile_bytecode = $(1) -m compileall -q -j 0 "$$($(1) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')" \
 	  > /dev/null || true
+$(VENV)/.bytecode: $(VENV)/.installed
+	$(call compile_bytecode,$(PY))
 	touch $@
 
 setup: $(VENV)/.installed $(VENV)/.bytecode
@@ -92,8 +92,8 @@ test-latest: setup
 	rm -rf $(LATEST)
 	$(PYTHON) -m venv $(LATEST)
 	$(LATEST)/bin/python -m pip install -q "$(TORCH)"
-	$(UV) pip install -q --python $(LATEST)/bin/python --compile-bytecode \
-	  -e ".[$(subst $(space),$(comma),$(LOCK_EXTRAS))]"
+	$(UV) pip install -q --python $(LATEST)/bin/python -e ".[$(subst $(space),$(comma),$(LOCK_EXTRAS))]"
+	$(call compile_bytecode,$(LATEST)/bin/python)
 	$(UV) pip check --python $(LATEST)/bin/python
 	@echo "test-latest: newest versions that differ from $(LOCK) (< lock, > newest):"
 	@diff <(sed -n 's/^\([A-Za-z0-9._-]*==[^ ]*\).*/\1/p' $(LOCK) | tr 'A-Z_' 'a-z-' | sort) \

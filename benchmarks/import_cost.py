@@ -4,8 +4,8 @@ one (`--against`, e.g. a venv installed without bytecode), alternating, in fresh
 
 Every trial is a new Ray actor process, and every `ray.init` starts seven Python processes of
 Ray's own; where PYTHONDONTWRITEBYTECODE is set, a package installed without its bytecode is
-compiled from source by each of them, every time. `make setup` installs with uv's
-`--compile-bytecode`; the share of compiled modules is printed for each environment.
+compiled from source by each of them, every time. `make setup` compiles the venv's packages
+after every install; the share of compiled modules is printed for each environment.
 
     .venv/bin/python benchmarks/import_cost.py [--reps 5] [--against /path/to/other/bin/python]
 

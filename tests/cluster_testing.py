@@ -28,19 +28,9 @@ BIN = Path(sys.executable).parent
 
 
 def free_port() -> int:
-    return free_ports(1)[0]
-
-
-def free_ports(n: int) -> list[int]:
-    """`n` distinct free loopback ports (all bound at once, so never the same one twice)."""
-    socks = [socket.socket() for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def _cmdline(pid: int) -> list[str]:
@@ -100,7 +90,7 @@ class Cluster:
     def __init__(self, home: Path, temp: Path, database_url: str) -> None:
         self.home, self.temp = home, temp
         self.head_port = free_port()
-        self.mlflow_port, self.api_port = free_ports(2)
+        self.mlflow_port, self.api_port = free_port(), free_port()
         self.env = {k: v for k, v in os.environ.items()
                     if not k.startswith(("CONDT_", "MLFLOW_TRACKING", "RAY_"))}
         self.env.update(
@@ -135,9 +125,9 @@ class Cluster:
                   f"--ray-client-server-port={free_port()}")
 
     def start_node(self, name: str) -> None:
-        port, objects = free_ports(2)
+        port = free_port()
         self._ray(f"--address=127.0.0.1:{self.head_port}", "--node-ip-address=127.0.0.1",
-                  "--num-cpus=1", f"--node-manager-port={port}", f"--object-manager-port={objects}")
+                  "--num-cpus=1", f"--node-manager-port={port}", f"--object-manager-port={free_port()}")
         self.nodes[name] = port
 
     def raylets(self) -> dict[str, int]:

@@ -19,7 +19,7 @@ def test_the_share_of_compiled_modules_reads_as_a_fraction():
                     reason="not an environment made by `make setup` (.venv/.installed)")
 def test_make_setup_installs_the_packages_with_their_bytecode():
     have, total = map(int, import_cost.compiled_share(sys.executable).split("/"))
-    assert have >= 0.95 * total, f"only {have} of {total} source files have bytecode: uv --compile-bytecode?"
+    assert have >= 0.95 * total, f"{have} of {total} source files have bytecode (the Makefile's compileall)"
 
 
 def test_an_import_is_timed_in_a_new_process():
