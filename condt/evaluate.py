@@ -29,8 +29,12 @@ the same returns for the same seeds (tests/condt/test_evaluate.py).
 Batch invariance: CPU BLAS picks other kernels for tiny row counts (GEMV for one row, other
 blockings below ~20 rows), whose results differ in the last bits, and MuJoCo amplifies such bits
 into different episodes. The forward therefore runs on at least `min_rows` rows (live episodes,
-padded by repeating one of them); measured here, GEMMs of 20+ rows agree to the bit. `min_rows=1`
-gives the plain one-row loop (the benchmark's peer).
+padded by repeating one of them); measured here, GEMMs of 20+ rows agree to the bit. A row's
+place in the batch also picks the thread that computes it: on an AMD EPYC (Zen 4) SDPA's CPU
+kernel gave the last layer's one-row query other bits on the second thread, so inference
+attention takes baddbmm + softmax + bmm (`condt.models.fast.blocks.attention`), which agree on
+both (tests/condt/test_fast_paths.py). `min_rows=1` gives the plain one-row loop (the
+benchmark's peer).
 """
 
 from __future__ import annotations

@@ -450,3 +450,38 @@ def test_the_first_blocks_projections_passed_in_give_the_same_output_bit_for_bit
     one = GPT(GPTConfig(n_embd=32, n_layer=1, n_head=2, fast=fast)).eval()
     with pytest.raises(ValueError, match="at least 2 blocks"):
         one(x, last_only=True, first_qkv=qkv)
+
+
+def test_probing_the_cpu_leaves_the_seeded_generator_alone():
+    """The probe runs on a process's first run: had it drawn from torch's default generator,
+    the same seed would train another model when it is not the first (it did, by 5e-3 in the
+    parameters' sum)."""
+    capability.reset()
+    try:
+        torch.manual_seed(3)
+        before = torch.get_rng_state()
+        capability.probe()
+        assert torch.equal(torch.get_rng_state(), before)
+    finally:
+        capability.reset()
+
+
+@pytest.mark.parametrize("layers", [1, 2])
+def test_a_row_of_an_inference_forward_has_the_same_bits_wherever_it_sits_in_the_batch(layers):
+    """Batched evaluation against one episode at a time (padded to 32 rows): each row goes to
+    whichever of the 2 threads its place gives it. SDPA's CPU kernel gave the one-row query of
+    the last layer other bits on the second thread (AMD EPYC); inference takes baddbmm +
+    softmax + bmm instead."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        torch.manual_seed(0)
+        gpt = GPT(GPTConfig(n_embd=32, n_layer=layers, n_head=1)).eval()
+        x = torch.randn(40, 11, 32)
+        with torch.inference_mode():
+            batched = gpt(x, last_only=True)
+            for r in range(40):
+                alone = gpt(x[r:r + 1].expand(32, -1, -1).contiguous(), last_only=True)[0]
+                assert torch.equal(batched[r], alone), f"row {r} of 40"
+    finally:
+        torch.set_num_threads(threads)

@@ -134,9 +134,9 @@ def _try_linear(dtype: torch.dtype) -> str | None:
     op = getattr(torch.ops.mkldnn, "_linear_pointwise", None)
     if op is None:
         return "this torch has no mkldnn._linear_pointwise"
-    x = torch.randn(3, 8).to(dtype)
-    w = torch.randn(4, 8).to(dtype)
-    b = torch.randn(4).to(dtype)
+    # its own generator: probing on a run's first step must not move the seeded default one
+    gen = torch.Generator().manual_seed(0)
+    x, w, b = (torch.randn(*shape, generator=gen).to(dtype) for shape in ((3, 8), (4, 8), (4,)))
     try:
         y = op(x, w, b, "relu", [], "")
     except RuntimeError as e:
