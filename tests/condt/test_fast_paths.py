@@ -5,6 +5,8 @@ action token, and the bf16 loss curve against fp32 (bf16 counts as a speed-up on
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -485,3 +487,11 @@ def test_a_row_of_an_inference_forward_has_the_same_bits_wherever_it_sits_in_the
                 assert torch.equal(batched[r], alone), f"row {r} of 40"
     finally:
         torch.set_num_threads(threads)
+
+
+def test_python_m_condt_models_fast_prints_this_cpus_capability_without_a_warning():
+    out = subprocess.run([sys.executable, "-W", "error::RuntimeWarning", "-m", "condt.models.fast"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("CPU ") and "oneDNN linear: float32" in out.stdout
+    assert "RuntimeWarning" not in out.stderr

@@ -199,6 +199,3 @@ def main() -> int:
     print(probe().describe())
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())
