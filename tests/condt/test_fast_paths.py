@@ -169,6 +169,40 @@ def test_fused_linear_matches_f_linear_forward_and_backward(relu, autocast):
         assert torch.allclose(fused_t, ref_t, atol=tol, rtol=tol)
 
 
+@pytest.mark.parametrize("choice", ["1", "0"])
+def test_the_fp32_input_gradient_from_onednn_or_atens_matmul_is_g_times_w(monkeypatch, choice):
+    """`CONDT_ONEDNN_INPUT_GRAD`: g·W from oneDNN's linear (AMD CPUs' default) or ATen's matmul
+    (elsewhere); either is F.linear's input gradient to fp32 rounding, and the weight's and
+    bias's gradients do not change at all."""
+    monkeypatch.setenv(capability.ENV_ONEDNN_INPUT_GRAD, choice)
+    capability.reset()
+    try:
+        if not capability.probe().fused_linear["float32"]:
+            pytest.skip("no oneDNN fp32 linear on this CPU")
+        assert capability.probe().onednn_input_grad == (choice == "1")
+        assert capability.probe().facts("fp32")["input_grad_kernel"] == (
+            "onednn" if choice == "1" else "aten_mm")
+        torch.manual_seed(5)
+        x = torch.randn(64, 20, 128, requires_grad=True)
+        w = torch.randn(512, 128, requires_grad=True)
+        b = torch.randn(512, requires_grad=True)
+        g = torch.randn(64, 20, 512)
+        linear(x, w, b, relu=True).backward(g)
+        got = [t.grad.clone() for t in (x, w, b)]
+        for t in (x, w, b):
+            t.grad = None
+        F.relu(F.linear(x, w, b)).backward(g)
+        want = [t.grad for t in (x, w, b)]
+        assert torch.allclose(got[0], want[0], rtol=1e-5, atol=1e-4)
+        assert torch.allclose(got[1], want[1], rtol=1e-5, atol=1e-3)
+        assert torch.allclose(got[2], want[2], rtol=1e-5, atol=1e-4)
+        if choice == "0":  # ATen's matmul, exactly
+            gx = (torch.relu(F.linear(x, w, b)) > 0) * g
+            assert torch.equal(got[0], (gx.reshape(-1, 512) @ w).view(x.shape))
+    finally:
+        capability.reset()
+
+
 def _missing_bf16_linear() -> str:
     cap = capability.probe()
     return (f"this CPU ({cap.model}, {cap.isa}) has no oneDNN bf16 linear (on x86 it needs "

@@ -24,10 +24,17 @@ kernels) runs on every CPU in both dtypes.
 (oneDNN's own cap, e.g. ``AVX2``) lowers it, and then also ``bf16_native``; that variable makes
 this machine behave, for oneDNN, like the smaller CPU.
 
+The fp32 linear's input gradient, g·W, is a GEMM of its own in the backward. ATen takes it from
+MKL, whose sgemm runs its AVX2 code on AMD CPUs even where they have AVX-512 (Zen 4: 5.3 ms
+against oneDNN's 2.9 ms for 3776 x 384 -> 128, 2 threads); on Intel's Xeon MKL was the faster.
+So on an AMD x86 CPU the fused linear takes g·W from oneDNN's linear, with W transposed
+(`onednn_input_grad`, MLflow tag `runtime.input_grad_kernel`).
+
 Overrides (tests, or to compare the paths): ``CONDT_FAST_BF16_LINEAR=0`` forces the plain bf16
-path on any CPU; ``CONDT_FAST_BF16_LINEAR=1`` leaves it to the probe (the default). Both are read
-at the first probe; `reset()` forgets the cached probe (and the notice), so a test that changes
-the variable in-process calls it.
+path on any CPU; ``CONDT_FAST_BF16_LINEAR=1`` leaves it to the probe (the default).
+``CONDT_ONEDNN_INPUT_GRAD=1`` / ``=0`` takes g·W from oneDNN / from ATen's matmul on any CPU
+(unset: the probe's choice). They are read at the first probe; `reset()` forgets the cached
+probe (and the notice), so a test that changes a variable in-process calls it.
 """
 
 from __future__ import annotations
@@ -42,6 +49,7 @@ from pathlib import Path
 import torch
 
 ENV_BF16_LINEAR = "CONDT_FAST_BF16_LINEAR"
+ENV_ONEDNN_INPUT_GRAD = "CONDT_ONEDNN_INPUT_GRAD"
 
 # x86 ISA classes, narrowest first; `cpu_isa` is one of these, or "aarch64" / the machine name
 _X86_CLASSES = ("x86_64", "avx2", "avx512", "avx512_bf16", "avx512_amx")
@@ -65,6 +73,7 @@ class CpuCapability:
     onednn_cap: str | None          # ONEDNN_MAX_CPU_ISA where set
     fused_linear: dict[str, bool] = field(default_factory=dict)  # "float32"/"bfloat16"/"float16"
     why_not: dict[str, str] = field(default_factory=dict)        # dtype -> why it does not run
+    onednn_input_grad: bool = False  # the fp32 linear's g·W from oneDNN (AMD), not ATen's MKL matmul
 
     @property
     def isa_flags(self) -> list[str]:
@@ -77,7 +86,8 @@ class CpuCapability:
         return (f"CPU {self.model}; ISA {self.isa}{cap}; flags {' '.join(self.isa_flags) or '-'}; "
                 f"native bf16 {'yes' if self.bf16_native else 'no'}, AMX "
                 f"{'yes' if 'amx_bf16' in self.flags and self.isa == 'avx512_amx' else 'no'}; "
-                f"oneDNN linear: {linear or 'unavailable'}")
+                f"oneDNN linear: {linear or 'unavailable'}; fp32 input gradient "
+                f"{'oneDNN' if self.onednn_input_grad else 'ATen matmul'}")
 
     def facts(self, precision: str, fast: bool = True) -> dict[str, object]:
         """`Trainer.runtime`'s CPU facts for a run in `precision` ("fp32" | "bf16"), with the
@@ -86,6 +96,8 @@ class CpuCapability:
         out: dict[str, object] = {
             "linear_kernel": "onednn_fused" if fast and self.fused_linear.get(dtype) else "plain",
             "cpu": self.model, "cpu_isa": self.isa, "bf16_native": self.bf16_native}
+        if out["linear_kernel"] == "onednn_fused" and dtype == "float32":
+            out["input_grad_kernel"] = "onednn" if self.onednn_input_grad else "aten_mm"
         if self.onednn_cap:
             out["onednn_max_cpu_isa"] = self.onednn_cap
         return out
@@ -169,7 +181,10 @@ def probe() -> CpuCapability:
         fused[name] = reason is None
         if reason is not None:
             why[name] = reason
-    return CpuCapability(model, machine, flags, isa, native, cap, fused, why)
+    choice = os.environ.get(ENV_ONEDNN_INPUT_GRAD, "")
+    input_grad = fused["float32"] and (choice == "1" if choice in ("0", "1") else (
+        isa in _X86_CLASSES and model.upper().startswith("AMD")))
+    return CpuCapability(model, machine, flags, isa, native, cap, fused, why, input_grad)
 
 
 @functools.lru_cache(maxsize=None)

@@ -6,7 +6,8 @@ tensor. Both are memory-bound passes over the largest activations of the block (
 oneDNN's linear applies bias and ReLU inside the GEMM's write-out. Measured here, one thread,
 3840 x 128 -> 512: fp32 8.4 -> 3.7 ms, bf16 1.3 -> 0.5 ms for linear + ReLU.
 
-The backward is the usual one (ReLU's mask from the saved output), written with plain matmuls;
+The backward is the usual one (ReLU's mask from the saved output), written with plain matmuls
+(on AMD CPUs the fp32 input gradient g·W with oneDNN's linear: `capability`'s docstring);
 with the fused CPU kernels (`condt.models.fast.kernels`) ReLU's backward and the bias gradient
 are one pass.
 Under CPU autocast the input is cast to the autocast dtype first, as autocast's own linear does;
@@ -46,6 +47,7 @@ class _FusedLinear(torch.autograd.Function):
         ctx.relu = relu
         ctx.kernels = relu and b is not None and kernels.usable(x)
         ctx.has_bias = b is not None
+        ctx.onednn_gx = x.dtype == torch.float32 and capability.probe().onednn_input_grad
         ctx.save_for_backward(x, w, y if relu else None)
         return y
 
@@ -59,7 +61,9 @@ class _FusedLinear(torch.autograd.Function):
             g = torch.ops.aten.threshold_backward(g, y, 0)
         g2 = g.reshape(-1, g.shape[-1])
         gx = gw = None
-        if ctx.needs_input_grad[0]:
+        if ctx.needs_input_grad[0] and ctx.onednn_gx:  # g·W as oneDNN's linear with weight Wᵀ
+            gx = _POINTWISE(g2, w.t().contiguous(), None, "none", [], "").view(x.shape)
+        elif ctx.needs_input_grad[0]:
             gx = (g2 @ w).view(x.shape)
         if ctx.needs_input_grad[1]:
             gw = g2.t() @ x.reshape(-1, x.shape[-1])
