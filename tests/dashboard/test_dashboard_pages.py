@@ -190,3 +190,8 @@ def test_run_page_shows_the_runtime_facts_the_worker_reported():
     runtime = re.search(r'<div id="run-runtime">(.*?)</div>', html, re.S).group(1)
     assert "CPU kernels on" in runtime and "linear plain" in runtime
     assert "AMD EPYC 7763 64-Core Processor, avx2, no native bf16" in runtime
+    assert "input gradient" not in runtime  # a plain linear has no such fact
+    fake.runs[4]["worker"]["runtime"].update(linear_kernel="onednn_fused", input_grad_kernel="onednn")
+    with _client(fake) as c:
+        runtime = re.search(r'<div id="run-runtime">(.*?)</div>', c.get("/runs/4").text, re.S).group(1)
+    assert "linear oneDNN fused, its input gradient oneDNN" in runtime
