@@ -32,7 +32,7 @@ into different episodes. The forward therefore runs on at least `min_rows` rows 
 padded by repeating one of them); measured here, GEMMs of 20+ rows agree to the bit. A row's
 place in the batch also picks the thread that computes it: on an AMD EPYC (Zen 4) SDPA's CPU
 kernel gave the last layer's one-row query other bits on the second thread, so inference
-attention takes baddbmm + softmax + bmm (`condt.models.fast.blocks.attention`), which agree on
+attention takes baddbmm + softmax + bmm (`condt.models.fast.attention.manual_attention`), which agree on
 both (tests/condt/test_fast_paths.py). `min_rows=1` gives the plain one-row loop (the
 benchmark's peer).
 """

@@ -19,8 +19,11 @@ from condt.models.fast.dropout import scale_mask
 
 
 def manual_attention(training: bool, p: float) -> bool:
-    """Whether attention runs `attention_with_dropout` rather than SDPA: training with dropout."""
-    return training and p > 0
+    """Whether attention runs `attention_with_dropout` rather than SDPA: training with dropout,
+    and inference (grad off: evaluation, probes). SDPA's CPU kernel gives a one-row query other
+    bits on the second thread than on the first (AMD EPYC, torch 2.13), so a batched evaluation
+    would differ from one episode at a time; these products agree on both."""
+    return (training and p > 0) or not torch.is_grad_enabled()
 
 
 def additive_mask(allowed: torch.Tensor) -> torch.Tensor:

@@ -118,12 +118,7 @@ def attention(attn: CausalSelfAttention, x: torch.Tensor | None, attn_mask: torc
     q, k, v, mask, is_causal = attn.heads(x, attn_mask, queries, linear=linear, qkv=qkv)
     B, Tq, C = q.shape[0], q.shape[2], q.shape[1] * q.shape[3]
     if manual_attention(attn.training, attn.dropout):
-        y = attention_with_dropout(q, k, v, mask, attn.dropout)
-    elif not torch.is_grad_enabled():
-        # inference (evaluation, probes) takes the same products: SDPA's CPU kernel gives a
-        # one-row query other bits on the second thread than on the first (AMD EPYC, torch
-        # 2.13), so a batched evaluation would differ from one episode at a time
-        y = attention_with_dropout(q, k, v, mask, 0.0)
+        y = attention_with_dropout(q, k, v, mask, attn.dropout if attn.training else 0.0)
     else:
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
                                            dropout_p=attn.dropout if attn.training else 0.0)
