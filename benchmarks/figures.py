@@ -44,6 +44,7 @@ import torch
 from common import bf16_supported, cpu_header, cpu_info, cpu_short, interleaved, rollout_dataset
 
 from condt.config import RunConfig
+from condt.models.fast.linear import linear  # oneDNN's linear where this CPU runs it
 
 
 @dataclass
@@ -112,19 +113,12 @@ def _paired(name: str, unit: str, ours: list[float], peer: list[float], target: 
 @functools.lru_cache(maxsize=None)
 def matmul_peak(dtype: torch.dtype, n: int = 1024, reps: int = 5) -> float:
     """Plain matmul GFLOP/s on this machine (the roofline the train step is measured against):
-    the faster of ATen's `mm` and oneDNN's linear, alternating. On an AMD CPU with AVX-512 ATen's
+    the faster of ATen's `mm` and the fast path's `linear` (oneDNN's where this CPU runs it in
+    `dtype`), alternating. On an AMD CPU with AVX-512 ATen's
     fp32 `mm` is MKL's AVX2 code and oneDNN's linear the faster (Zen 4: 110-183 against
     63-126 GFLOP/s), so `mm` alone would make the bound and the evaluation's limit too easy."""
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    fns = {"mm": lambda: a @ b}
-    op = torch.backends.mkldnn.is_available() and getattr(torch.ops.mkldnn, "_linear_pointwise", None)
-    if op:
-        try:
-            op(a, b, None, "none", [], "")
-            fns["onednn"] = lambda: op(a, b, None, "none", [], "")
-        except RuntimeError:  # no oneDNN linear in this dtype on this CPU (bf16 below AVX-512)
-            pass
-    res = interleaved(fns, reps, 10)
+    res = interleaved({"mm": lambda: a @ b, "linear": lambda: linear(a, b)}, reps, 10)
     return max(2 * n ** 3 / statistics.median(ts) / 1e9 for ts in res.values())
 
 

@@ -2,7 +2,7 @@
 
 First the backward's products alone, per shape of the gym config's step (3,776 rows: B 64 x 59
 tokens), then the whole fp32 DT step of `benchmarks/figures.py train-step` with
-`CONDT_ONEDNN_INPUT_GRAD` set to 0 and 1 in turn (blocks of 5 steps, alternating, one process).
+`CONDT_ONEDNN_INPUT_GRAD` set to 0 and 1 in turn (blocks of 5 steps, taking turns, one process).
 The ratio is ATen's time over oneDNN's: above 1, oneDNN is the faster (the default on AMD CPUs).
 
     .venv/bin/python benchmarks/input_grad_kernel.py [--pairs 21]
@@ -13,11 +13,10 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import time
 
 import figures
 import torch
-from common import cpu_header
+from common import cpu_header, interleaved
 
 from condt.models.fast import capability
 
@@ -26,47 +25,29 @@ ROWS = 3776
 SHAPES = ((128, 384), (128, 128), (128, 512), (512, 128))
 
 
-def _ms(fn, reps: int = 15, inner: int = 10) -> float:
-    for _ in range(3):
-        fn()
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        for _ in range(inner):
-            fn()
-        times.append((time.perf_counter() - t0) / inner * 1e3)
-    return statistics.median(times)
-
-
 def products() -> None:
     op = torch.ops.mkldnn._linear_pointwise
     for k, n in SHAPES:
         g, w = torch.randn(ROWS, n), torch.randn(n, k)
         wt = w.t().contiguous()
-        aten = _ms(lambda g=g, w=w: g @ w)
-        onednn = _ms(lambda g=g, wt=wt: op(g, wt, None, "none", [], ""))
+        res = interleaved({"aten": lambda g=g, w=w: g @ w,
+                           "onednn": lambda g=g, wt=wt: op(g, wt, None, "none", [], "")}, 15, 10)
+        aten, onednn = (statistics.median(res[key]) * 1e3 for key in ("aten", "onednn"))
         print(f"  g.W for {k}->{n}: ATen mm {aten:.2f} ms, oneDNN {onednn:.2f} ms ({aten / onednn:.2f}x)")
 
 
 def whole_step(pairs: int) -> None:
     tr = figures.make_trainer(figures.gym_config("dt"), figures.bench_dataset())
 
-    def block(choice: str) -> float:
+    def block(choice: str) -> None:  # 5 steps with g·W from ATen's mm ("0") or oneDNN ("1")
         os.environ[capability.ENV_ONEDNN_INPUT_GRAD] = choice
         capability.reset()
-        t0 = time.perf_counter()
         for _ in range(5):
             tr.step()
-        return (time.perf_counter() - t0) / 5 * 1e3
 
-    for _ in range(2):
-        block("0"), block("1")
-    res: dict[str, list[float]] = {"0": [], "1": []}
-    for i in range(pairs):
-        for choice in ("0", "1") if i % 2 == 0 else ("1", "0"):
-            res[choice].append(block(choice))
+    res = interleaved({"0": lambda: block("0"), "1": lambda: block("1")}, pairs, 1, warmup=2)
     ratios = sorted(a / b for a, b in zip(res["0"], res["1"], strict=True))
-    aten, onednn = statistics.median(res["0"]), statistics.median(res["1"])
+    aten, onednn = (statistics.median(res[key]) / 5 * 1e3 for key in ("0", "1"))
     spread = " / ".join(f"{r:.2f}" for r in (ratios[0], statistics.median(ratios), ratios[-1]))
     print(f"  fp32 DT step: ATen mm {aten:.1f} ms, oneDNN {onednn:.1f} ms, {aten / onednn:.3f}x "
           f"(per pair min / median / max {spread})")
