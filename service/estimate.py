@@ -159,6 +159,11 @@ class RateBook:
             left.append(max(sum(each) - (time.monotonic() - start if each else 0.0), 0.0))
         return round(max(left), 1)
 
+    def busy(self) -> bool:
+        """A measurement of any kind is running now (its children share the cores)."""
+        with self._lock:
+            return bool(self._pending or self._procs or any(self._queues))
+
     def stop(self) -> None:
         """End the measurement children running now (their kinds are measured again next time)."""
         with self._lock:
@@ -549,6 +554,10 @@ def estimate_sweep(session: Session, payload: SweepCreate,
     if calib["runs"]:
         problems.append(f"run times are multiplied by {calib['factor']:g}, the median of this "
                         f"machine's last {calib['runs']} finished runs' wall time over their estimate")
+    busy = rate_book().busy()
+    if busy and not measuring:
+        problems.append("another dry run's kinds are being measured on this machine now: trials "
+                        "started before that ends share the cores with it and run slower than priced")
     ahead = session.scalar(select(func.count()).select_from(Run).where(Run.status.in_(ACTIVE_STATUSES)))
     cpu_seconds = sum(d * p.threads for d, p in zip(durations, planned, strict=True)) if known else 0.0
     book = rate_book()
@@ -562,6 +571,7 @@ def estimate_sweep(session: Session, payload: SweepCreate,
             r is None for r in rates.values()),
         "kinds_provisional": len(provisional), "provisional": bool(provisional),
         "measure_seconds_left": book.seconds_left() if measuring else None,
+        "measuring_any": busy,
         "wall_seconds": round(_makespan(durations, slots), 1) if known else None,
         "cpu_hours": round(cpu_seconds / 3600, 2) if known else None,
         "calibration": calib,

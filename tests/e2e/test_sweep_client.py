@@ -33,17 +33,25 @@ def test_submit_waits_to_the_end_and_the_estimate_is_within_2x_of_the_wall_time(
     file = tmp_path / "sweep.json"
     file.write_text(json.dumps(SWEEP))
     stored = httpx.get(f"{live_service}/api/sweeps", timeout=10).json()  # the browser tests' sweeps
-    deadline = time.monotonic() + 180
+    deadline = time.monotonic() + 300
     while True:  # the first dry run starts measuring this machine's rates
         dry = _cli("submit", str(file), "--url", live_service, "--dry-run")
         assert dry.returncode == 0, dry.stderr
-        if "estimated wall time" in dry.stdout:
+        assert "measuring" in dry.stdout or "estimated wall time" in dry.stdout, dry.stdout
+        if "estimated wall time: " in dry.stdout:  # its own kinds measured, not "(provisional)"
             break
-        assert "measuring" in dry.stdout, dry.stdout
-        assert time.monotonic() < deadline, "the rates were not measured in 180 s"
+        assert time.monotonic() < deadline, f"the rates were not measured in 300 s:\n{dry.stdout}"
         time.sleep(2)
     assert "4 runs (4 can start), 1,000 gradient steps" in dry.stdout
-    estimate = httpx.post(f"{live_service}/api/sweeps?dry_run=true", json=SWEEP, timeout=30).json()
+    # timed on a quiet service: the browser tests' last sweep cancelled and its trials gone, and no
+    # other kind's measurement still running beside the trials (it would share their cores)
+    while True:
+        estimate = httpx.post(f"{live_service}/api/sweeps?dry_run=true", json=SWEEP, timeout=30).json()
+        if estimate["queued_ahead"] == 0 and not estimate["measuring_any"]:
+            break
+        assert time.monotonic() < deadline, f"the service did not go quiet in 300 s: {estimate}"
+        time.sleep(2)
+    assert not estimate["provisional"] and estimate["kinds_measured"] == 2, estimate
     assert httpx.get(f"{live_service}/api/sweeps", timeout=10).json() == stored  # dry runs store nothing
 
     t0 = time.monotonic()
@@ -54,7 +62,9 @@ def test_submit_waits_to_the_end_and_the_estimate_is_within_2x_of_the_wall_time(
     assert f"sweep {sweep_id} succeeded 100% (4 succeeded)" in done.stdout
     ratio = estimate["wall_seconds"] / wall
     print(f"\nestimate {estimate['wall_seconds']:.0f} s, measured {wall:.0f} s, ratio {ratio:.2f}")
-    assert 0.5 <= ratio <= 2.0, (estimate, wall)
+    runs = httpx.get(f"{live_service}/api/sweeps/{sweep_id}", timeout=10).json()["runs"]
+    took = [(r["variant"], r["seed"], r.get("started_at"), r.get("finished_at")) for r in runs]
+    assert 0.5 <= ratio <= 2.0, (wall, took, estimate)
 
     status = _cli("status", str(sweep_id), "--url", live_service)
     assert status.returncode == 0 and status.stdout.count("succeeded") >= 4, status.stdout

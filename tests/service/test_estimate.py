@@ -40,7 +40,9 @@ def test_a_dry_run_counts_the_grid_measures_once_and_stores_nothing(api, condt_h
     assert first["total_steps"] == 4 * 60 + 2 * 20
     assert first["eval_episodes"] == 4 * 2 * 2  # 2 episodes at main steps 30 and 60
     assert first["measuring"] and (first["kinds"], first["kinds_measured"]) == (2, 0)
+    assert first["measuring_any"]  # what a sweep's trials started now would share the cores with
     est = _measured(api)
+    wait_for(lambda: not _estimate(api)["measuring_any"], 30, "the measurement's children to exit")
     assert (est["kinds"], est["kinds_measured"]) == (2, 2)
     assert est["wall_seconds"] > 0 and est["cpu_hours"] > 0 and est["slots"] >= 1
     assert [r["variant"] for r in est["per_run"]] == ["dt", "dt", "condt", "condt"]
@@ -61,7 +63,12 @@ def test_a_longer_budget_costs_more_and_a_missing_dataset_is_priced_with_a_warni
     base = _measured(api)
     longer = _estimate(api, {**GOOD, "config": {**TINY, "train": {**TINY["train"], "steps": 600}}})
     assert longer["wall_seconds"] > base["wall_seconds"]
-    est = _measured(api, {**GOOD, "datasets": ["hopper-medium", "walker2d-medium"]})
+    walker = {**GOOD, "datasets": ["hopper-medium", "walker2d-medium"]}
+    assert _estimate(api, walker)["measuring"]  # walker2d's kinds are new: they are being measured
+    meanwhile = _estimate(api)  # hopper's are stored: priced at once, and warned about the sharing
+    assert not meanwhile["measuring"] and meanwhile["measuring_any"]
+    assert any("another dry run's kinds are being measured" in p for p in meanwhile["problems"])
+    est = _measured(api, walker)
     assert est["runs"] == 8 and est["runnable"] == 4
     assert any("walker2d-medium is not on this machine" in p and "condt data info" in p
                for p in est["problems"])

@@ -62,6 +62,9 @@ class SweepEstimate(BaseModel):
     provisional: bool = Field(False, description="some runs are priced provisionally")
     measure_seconds_left: float | None = Field(None, description="while `measuring`: the expected "
                                                "seconds until every kind is measured")
+    measuring_any: bool = Field(False, description="a measurement of any kind (this sweep's or "
+                                "another dry run's) is running on this machine now: trials started "
+                                "meanwhile share the cores with it and run slower than priced")
     wall_seconds: float | None = Field(description="the sweep alone on this cluster (null until "
                                        "one kind of each group is measured)")
     cpu_hours: float | None
