@@ -67,7 +67,7 @@ def cpu_short() -> str:
 
 def bf16_supported() -> bool:
     """Whether this CPU runs bf16 figures: oneDNN's fused bf16 linear and native bf16
-    instructions (elsewhere bf16 trains on the plain path, slower than fp32: no speed figure)."""
+    instructions (elsewhere bf16 is slower than fp32: no speed figure)."""
     from condt.models.fast import capability
 
     cap = capability.probe()

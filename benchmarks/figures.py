@@ -282,7 +282,7 @@ def _no_bf16() -> str:
     info = cpu_info()
     return (f"{info['model']} ({info['isa']}) has "
             + ("no native bf16" if info["fused_linear"].get("bfloat16") else "no oneDNN bf16 linear")
-            + ": bf16 trains there on the plain path, slower than fp32")
+            + ": bf16 trains there on fp32 GEMMs or the plain path, slower than fp32")
 
 
 def _peer_step_flops(peer: ReferencePipeline, batch) -> float:

@@ -3,7 +3,8 @@
 First the backward's products alone, per shape of the gym config's step (3,776 rows: B 64 x 59
 tokens), then the whole fp32 DT step of `benchmarks/figures.py train-step` with
 `CONDT_ONEDNN_INPUT_GRAD` set to 0 and 1 in turn (blocks of 5 steps, taking turns, one process).
-The ratio is ATen's time over oneDNN's: above 1, oneDNN is the faster (the default on AMD CPUs).
+The ratio is ATen's time over oneDNN's: above 1, oneDNN is the faster (the default on AMD CPUs
+with AVX-512).
 
     .venv/bin/python benchmarks/input_grad_kernel.py [--pairs 21]
 """

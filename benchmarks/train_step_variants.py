@@ -31,7 +31,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.precision == "bf16" and not bf16_supported():
         print(f"{cpu_header()}\nbf16: not supported on this CPU (no oneDNN bf16 linear or no native "
-              "bf16: bf16 trains on the plain path, slower than fp32)")
+              "bf16: bf16 trains on fp32 GEMMs or the plain path, slower than fp32)")
         return
     ds = rollout_dataset(episodes=60, max_steps=300)
     trainers = {}

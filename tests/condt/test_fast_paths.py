@@ -169,9 +169,19 @@ def test_fused_linear_matches_f_linear_forward_and_backward(relu, autocast):
         assert torch.allclose(fused_t, ref_t, atol=tol, rtol=tol)
 
 
+def test_the_input_gradient_comes_from_onednn_by_default_only_on_amd_with_avx512():
+    """MKL runs AVX2 code on AMD (Zen 4: oneDNN's g·W 1.05-1.10x the whole step); on an AVX2-only
+    AMD (Zen 3) both libraries run AVX2 and MKL's was the faster, as it is on Intel."""
+    by_default = capability.onednn_input_grad_by_default
+    assert by_default("avx512_bf16", "AMD EPYC 9R14") and by_default("avx512", "AMD EPYC")
+    assert not by_default("avx2", "AMD EPYC")  # Zen 3, or Zen 4 under ONEDNN_MAX_CPU_ISA=AVX2
+    assert not by_default("avx512_amx", "Intel(R) Xeon(R) Platinum 8480+")
+    assert not by_default("aarch64", "Neoverse-V1")
+
+
 @pytest.mark.parametrize("choice", ["1", "0"])
 def test_the_fp32_input_gradient_from_onednn_or_atens_matmul_is_g_times_w(monkeypatch, choice):
-    """`CONDT_ONEDNN_INPUT_GRAD`: g·W from oneDNN's linear (AMD CPUs' default) or ATen's matmul
+    """`CONDT_ONEDNN_INPUT_GRAD`: g·W from oneDNN's linear (the default on AMD with AVX-512) or ATen's matmul
     (elsewhere); either is F.linear's input gradient to fp32 rounding, and the weight's and
     bias's gradients do not change at all."""
     monkeypatch.setenv(capability.ENV_ONEDNN_INPUT_GRAD, choice)
@@ -206,7 +216,8 @@ def test_the_fp32_input_gradient_from_onednn_or_atens_matmul_is_g_times_w(monkey
 def _missing_bf16_linear() -> str:
     cap = capability.probe()
     return (f"this CPU ({cap.model}, {cap.isa}) has no oneDNN bf16 linear (on x86 it needs "
-            f"AVX-512; {cap.why_not.get('bfloat16', '')}): bf16 runs the plain path, tested above")
+            f"AVX-512; {cap.why_not.get('bfloat16', '')}): bf16 takes the fp32 or the plain path, "
+            "tested above")
 
 
 @pytest.mark.skipif(not capability.probe().fused_linear["bfloat16"], reason=_missing_bf16_linear())
@@ -218,9 +229,10 @@ def test_bf16_runs_the_fused_onednn_linear_where_the_cpu_has_it():
     assert capability.probe().facts("bf16")["linear_kernel"] == "onednn_fused"
 
 
-def test_the_capability_of_an_avx2_only_cpu_is_the_plain_bf16_path(monkeypatch):
+def test_the_capability_of_an_avx2_only_cpu_has_no_native_bf16_and_computes_bf16_in_fp32(monkeypatch):
     """The ISA class and bf16 support from an AVX2-only CPU's flags (an AMD EPYC 7763), and
-    from this CPU's under oneDNN's cap."""
+    from this CPU's under oneDNN's cap; bf16 computes in fp32 where oneDNN's bf16 kernel is
+    missing too (on this machine's oneDNN)."""
     flags = frozenset("fpu sse2 avx avx2 fma bmi2 sha_ni".split())
     assert capability._isa_class("x86_64", flags) == "avx2"
     assert capability._isa_class("x86_64", flags | {"avx512f", "avx512_bf16"}) == "avx512_bf16"
@@ -238,7 +250,13 @@ def test_the_capability_of_an_avx2_only_cpu_is_the_plain_bf16_path(monkeypatch):
         assert (cap.model, cap.isa, cap.bf16_native, cap.isa_flags) == (
             "AMD EPYC 7763 64-Core Processor", "avx2", False, ["avx2"])
         assert "AMD EPYC 7763" in cap.describe() and "native bf16 no" in cap.describe()
-        assert capability.probe() is cap  # probed once
+        assert cap.computes_bf16_in_fp32 == (not cap.fused_linear["bfloat16"] and cap.fused_linear["float32"])
+        monkeypatch.setenv(capability.ENV_BF16_LINEAR, "0")  # PyTorch's own bf16 path, on request
+        capability.reset()
+        assert not capability.probe().computes_bf16_in_fp32
+        monkeypatch.delenv(capability.ENV_BF16_LINEAR)
+        capability.reset()
+        assert capability.probe() is capability.probe()  # probed once
     finally:
         capability.reset()
 
@@ -293,6 +311,16 @@ with torch.autocast("cpu", dtype=torch.bfloat16):
     y = linear(x, w, b, relu=True)
     out["linear_node"] = type(y.grad_fn).__name__
     out["linear_equal"] = bool(torch.equal(y, F.relu(F.linear(x, w, b))))
+# a bf16 GEMM's arithmetic: bf16-rounded operands, products summed exactly (float64 here), one
+# rounding of the result; forward and backward within one bf16 unit in the last place of it
+gy = torch.randn(3, 9, 24).bfloat16()
+grads = torch.autograd.grad(y, (x, w, b), gy)
+x64, w64, b64 = (t.detach().bfloat16().double().requires_grad_() for t in (x, w, b))
+ref = F.relu(F.linear(x64, w64, b64))
+ref_grads = torch.autograd.grad(ref, (x64, w64, b64), gy.double())
+def ulps(a, exact):
+    return float(((a.double() - exact).abs() / (exact.abs() * 2 ** -7 + 1e-30)).max())
+out["linear_ulps"] = max(ulps(a, e.detach()) for a, e in zip((y, *grads), (ref, *ref_grads)))
 # the GPT through the fast path (bf16 stream) and the plain PyTorch GPT, both under autocast
 kw = dict(n_embd=32, n_layer=2, n_head=2, dropout=0.0)
 fast = GPT(GPTConfig(**kw)).train()
@@ -324,8 +352,10 @@ print("RESULT " + json.dumps(out))
 def test_without_the_bf16_linear_the_plain_path_runs_and_matches_f_linear(tmp_path):
     """A CPU without oneDNN's bf16 linear, made of this one: ``ONEDNN_MAX_CPU_ISA=AVX2`` on x86
     (oneDNN then behaves as on an AVX2-only CPU and has no bf16 inner product), the override
-    elsewhere. The probe picks the plain path, says so once, and bf16 forward and backward of
-    the GPT and a 20-step bf16 train step run on it."""
+    elsewhere. The probe says so once; without native bf16 (x86 under the cap) the linears
+    compute in fp32 on bf16-rounded operands, elsewhere they take the plain F.linear, and either
+    keeps a bf16 GEMM's arithmetic; bf16 forward and backward of the GPT and a 20-step bf16
+    train step run on it."""
     import json
     import os
     import platform
@@ -345,12 +375,18 @@ def test_without_the_bf16_linear_the_plain_path_runs_and_matches_f_linear(tmp_pa
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout.split("RESULT ", 1)[1])
     assert out["fused"]["bfloat16"] is False and out["fused"]["float32"] is True
-    assert r.stderr.count("bf16 runs the plain F.linear path") == 1, r.stderr[-2000:]
-    if x86:
+    assert r.stderr.count("condt: ") == 1, r.stderr[-2000:]  # one notice
+    assert out["linear_ulps"] <= 1.0, out["linear_ulps"]  # a bf16 GEMM's arithmetic, either path
+    if x86:  # no native bf16 under the cap: the products run as fp32 GEMMs
         assert out["isa"] == "avx2" and "has no oneDNN bf16 linear" in r.stderr
-    assert out["linear_node"] != "_FusedLinearBackward" and out["linear_equal"]
+        assert "bf16 takes its products as fp32 GEMMs" in r.stderr
+        assert out["linear_node"] == "_Fp32ComputedLinearBackward"
+        assert out["runtime_bf16"]["linear_kernel"] == "fp32_compute"
+    else:  # native bf16 with the fused kernel switched off: the plain F.linear
+        assert "bf16 runs the plain F.linear path" in r.stderr
+        assert out["linear_node"] != "_FusedLinearBackward" and out["linear_equal"]
+        assert out["runtime_bf16"]["linear_kernel"] == "plain"
     assert out["gpt_rel_err"] < 0.1, out["gpt_rel_err"]  # the bf16 stream against autocast's fp32 one
-    assert out["runtime_bf16"]["linear_kernel"] == "plain"
     assert out["runtime_fp32"]["linear_kernel"] == "onednn_fused"
     assert out["runtime_bf16"]["bf16_native"] is False or not x86
     bf16, fp32 = (np.asarray(out["losses"][p]) for p in ("bf16", "fp32"))
@@ -397,7 +433,7 @@ def _curve(precision: str, seed: int, ds) -> np.ndarray:
     return np.asarray(losses).reshape(-1, 50).mean(1)  # 8 windows of 50 steps
 
 
-@pytest.mark.slow(reason="trains 6 x 400 steps; without native bf16 (AVX2) the plain path takes minutes")
+@pytest.mark.slow(reason="trains 6 x 400 steps (about 40 s on 2 cores)")
 def test_bf16_dt_loss_curve_matches_fp32_within_seed_noise(hopper_small):
     """Same seeds, data order and dropout masks; only the precision differs. At every window the
     bf16 mean curve is within one seed-to-seed standard deviation of the fp32 mean curve, and

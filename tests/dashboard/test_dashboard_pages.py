@@ -195,3 +195,8 @@ def test_run_page_shows_the_runtime_facts_the_worker_reported():
     with _client(fake) as c:
         runtime = re.search(r'<div id="run-runtime">(.*?)</div>', c.get("/runs/4").text, re.S).group(1)
     assert "linear oneDNN fused, its input gradient oneDNN" in runtime
+    fake.runs[4]["worker"]["runtime"].update(linear_kernel="fp32_compute")  # bf16 on an AVX2-only CPU
+    fake.runs[4]["worker"]["runtime"].pop("input_grad_kernel")
+    with _client(fake) as c:
+        runtime = re.search(r'<div id="run-runtime">(.*?)</div>', c.get("/runs/4").text, re.S).group(1)
+    assert "linear bf16 on fp32 GEMMs" in runtime and "input gradient" not in runtime

@@ -5,7 +5,8 @@ This is what SDPA's math path computes on CPU whenever dropout is on, with three
 dropout mask is `condt.models.fast.dropout`'s (or, where the fused CPU kernels run, their hashed
 mask, recomputed in the backward instead of stored); the scaling and the mask are folded into
 one `baddbmm`; and the backward takes every product with contiguous operands (`_Attention`).
-With dropout off (evaluation, p = 0) the fast path keeps SDPA.
+With dropout off (evaluation, p = 0) the fast path keeps SDPA. On a CPU without native bf16,
+bf16 attention computes in fp32 and rounds its output to bf16 (`capability.computes_bf16_in_fp32`).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import math
 
 import torch
 
-from condt.models.fast import kernels
+from condt.models.fast import capability, kernels
 from condt.models.fast.dropout import scale_mask
 
 
@@ -39,6 +40,11 @@ def attention_with_dropout(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
     broadcastable to (B, H, Tq, T); None = causal. The fused CPU kernels' mask where they run."""
     B, H, Tq, hd = q.shape
     T = k.shape[-2]
+    low = None
+    if q.dtype == torch.bfloat16 and q.device.type == "cpu" and capability.probe().computes_bf16_in_fp32:
+        # no native bf16 (an AVX2-only CPU): PyTorch's bf16 bmm is a slow fallback there, so the
+        # products and the softmax run in fp32 on the bf16 inputs and the output is rounded to bf16
+        low, q, k, v = q.dtype, q.float(), k.float(), v.float()
     if mask is None:  # plain causal over square scores
         idx = torch.arange(T, device=q.device)
         mask = idx[None, :] <= idx[:, None]
@@ -49,7 +55,8 @@ def attention_with_dropout(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
         mask = mask.expand(B, H, Tq, T).reshape(B * H, Tq, T)
     q3, k3, v3 = (t.reshape(B * H, t.shape[2], hd) for t in (q, k, v))
     use_kernels = p > 0 and kernels.usable(q3)
-    return _Attention.apply(q3, k3, v3, mask, p, use_kernels).view(B, H, Tq, hd)
+    y = _Attention.apply(q3, k3, v3, mask, p, use_kernels).view(B, H, Tq, hd)
+    return y if low is None else y.to(low)
 
 
 class _Attention(torch.autograd.Function):

@@ -12,13 +12,16 @@ Which CPU runs which kernel (docs/performance.md, "Which CPU runs which kernel")
     CPU (cpu_isa)                    fp32 linear      bf16 linear       C++ kernels
     x86 AVX-512 + AMX (avx512_amx)   oneDNN fused     oneDNN fused      -march=native, 512-bit
     x86 AVX-512 (avx512[_bf16])      oneDNN fused     oneDNN fused      -march=native, 512-bit
-    x86 AVX2 only (avx2)             oneDNN fused     plain F.linear    -march=native
+    x86 AVX2 only (avx2)             oneDNN fused     fp32 GEMMs        -march=native
     aarch64                          as probed        as probed         -mcpu=native
 
-Where the bf16 fused linear does not run, bf16 takes the plain path (`F.linear` on bf16
-operands, then ReLU: what autocast's own linear computes) and one line on stderr, once per
-process, says so. Everything else of the fast path (attention, the residual joints, the C++
-kernels) runs on every CPU in both dtypes.
+Where the bf16 fused linear does not run, one line on stderr, once per process, says so. Without
+native bf16 (an AVX2-only x86 CPU) bf16 then takes its products as fp32 GEMMs on the
+bf16-rounded operands, each result rounded to bf16 (`linear._Fp32ComputedLinear`; the run's
+`linear_kernel` is `fp32_compute`), and so does its attention; with native bf16, or under
+``CONDT_FAST_BF16_LINEAR=0``, it takes the plain path, `F.linear` on bf16 operands, then ReLU:
+what autocast's own linear computes. Everything else of the fast path (attention, the residual
+joints, the C++ kernels) runs on every CPU in both dtypes.
 
 `cpu_isa` is the widest class of the CPU's flags that oneDNN may use: ``ONEDNN_MAX_CPU_ISA``
 (oneDNN's own cap, e.g. ``AVX2``) lowers it, and then also ``bf16_native``; that variable makes
@@ -27,11 +30,14 @@ this machine behave, for oneDNN, like the smaller CPU.
 The fp32 linear's input gradient, g·W, is a GEMM of its own in the backward. ATen takes it from
 MKL, whose sgemm runs its AVX2 code on AMD CPUs even where they have AVX-512 (Zen 4: 5.3 ms
 against oneDNN's 2.9 ms for 3776 x 384 -> 128, 2 threads); on Intel's Xeon MKL was the faster.
-So on an AMD x86 CPU the fused linear takes g·W from oneDNN's linear, with W transposed
-(`onednn_input_grad`, MLflow tag `runtime.input_grad_kernel`).
+So on an AMD x86 CPU with AVX-512 the fused linear takes g·W from oneDNN's linear, with W
+transposed (`onednn_input_grad`, MLflow tag `runtime.input_grad_kernel`). On an AVX2-only AMD
+CPU (Zen 3) both libraries run AVX2 code and MKL's was the faster (the whole fp32 step 0.977x
+with oneDNN's), so it keeps ATen's matmul, as under ``ONEDNN_MAX_CPU_ISA=AVX2``.
 
 Overrides (tests, or to compare the paths): ``CONDT_FAST_BF16_LINEAR=0`` forces the plain bf16
-path on any CPU; ``CONDT_FAST_BF16_LINEAR=1`` leaves it to the probe (the default).
+path (PyTorch's own bf16 `F.linear`) on any CPU; ``CONDT_FAST_BF16_LINEAR=1`` leaves it to the
+probe (the default).
 ``CONDT_ONEDNN_INPUT_GRAD=1`` / ``=0`` takes g·W from oneDNN / from ATen's matmul on any CPU
 (unset: the probe's choice). They are read at the first probe; `reset()` forgets the cached
 probe (and the notice), so a test that changes a variable in-process calls it.
@@ -53,6 +59,7 @@ ENV_ONEDNN_INPUT_GRAD = "CONDT_ONEDNN_INPUT_GRAD"
 
 # x86 ISA classes, narrowest first; `cpu_isa` is one of these, or "aarch64" / the machine name
 _X86_CLASSES = ("x86_64", "avx2", "avx512", "avx512_bf16", "avx512_amx")
+_AVX512_CLASSES = ("avx512", "avx512_bf16", "avx512_amx")
 # oneDNN's ONEDNN_MAX_CPU_ISA values -> the widest class they allow (prefix match, longest first)
 _ONEDNN_CAPS = (("AVX512_CORE_AMX", "avx512_amx"), ("AVX10_1_512_AMX", "avx512_amx"),
                 ("AVX512_CORE_FP16", "avx512_bf16"), ("AVX10_1_512", "avx512_bf16"),
@@ -74,6 +81,9 @@ class CpuCapability:
     fused_linear: dict[str, bool] = field(default_factory=dict)  # "float32"/"bfloat16"/"float16"
     why_not: dict[str, str] = field(default_factory=dict)        # dtype -> why it does not run
     onednn_input_grad: bool = False  # the fp32 linear's g·W from oneDNN (AMD), not ATen's MKL matmul
+    # bf16 linears and attention as fp32 GEMMs on bf16-rounded operands (`linear._Fp32ComputedLinear`):
+    # no native bf16, no fused bf16 kernel, the fused fp32 one, and no CONDT_FAST_BF16_LINEAR=0
+    computes_bf16_in_fp32: bool = False
 
     @property
     def isa_flags(self) -> list[str]:
@@ -93,8 +103,13 @@ class CpuCapability:
         """`Trainer.runtime`'s CPU facts for a run in `precision` ("fp32" | "bf16"), with the
         fast path on (`GPTConfig.fast`) or off (then every linear is the plain one)."""
         dtype = "bfloat16" if precision == "bf16" else "float32"
+        kernel = "plain"
+        if fast and self.fused_linear.get(dtype):
+            kernel = "onednn_fused"
+        elif fast and self.computes_bf16_in_fp32 and dtype == "bfloat16":
+            kernel = "fp32_compute"
         out: dict[str, object] = {
-            "linear_kernel": "onednn_fused" if fast and self.fused_linear.get(dtype) else "plain",
+            "linear_kernel": kernel,
             "cpu": self.model, "cpu_isa": self.isa, "bf16_native": self.bf16_native}
         if out["linear_kernel"] == "onednn_fused" and dtype == "float32":
             out["input_grad_kernel"] = "onednn" if self.onednn_input_grad else "aten_mm"
@@ -182,9 +197,17 @@ def probe() -> CpuCapability:
         if reason is not None:
             why[name] = reason
     choice = os.environ.get(ENV_ONEDNN_INPUT_GRAD, "")
-    input_grad = fused["float32"] and (choice == "1" if choice in ("0", "1") else (
-        isa in _X86_CLASSES and model.upper().startswith("AMD")))
-    return CpuCapability(model, machine, flags, isa, native, cap, fused, why, input_grad)
+    input_grad = fused["float32"] and (choice == "1" if choice in ("0", "1") else
+                                       onednn_input_grad_by_default(isa, model))
+    in_fp32 = (not native and not fused["bfloat16"] and fused["float32"]
+               and os.environ.get(ENV_BF16_LINEAR, "1") != "0")
+    return CpuCapability(model, machine, flags, isa, native, cap, fused, why, input_grad, in_fp32)
+
+
+def onednn_input_grad_by_default(isa: str, model: str) -> bool:
+    """Whether the fp32 g·W comes from oneDNN without an override: on AMD CPUs with AVX-512,
+    where MKL's sgemm would run its AVX2 code."""
+    return isa in _AVX512_CLASSES and model.upper().startswith("AMD")
 
 
 @functools.lru_cache(maxsize=None)
@@ -199,8 +222,13 @@ def fused_linear(dtype: torch.dtype) -> bool:
         capped = f", oneDNN capped at {cap.onednn_cap}" if cap.onednn_cap else ""
         what = (f"{ENV_BF16_LINEAR}=0 is set" if cap.why_not.get(name, "").startswith(ENV_BF16_LINEAR)
                 else f"this CPU ({cap.model}, {cap.isa.upper()}{capped}) has no oneDNN {short} linear")
-        slow = "" if cap.bf16_native else " (no native bf16 here: expect it slower than fp32)"
-        print(f"condt: {what}: {short} runs the plain F.linear path{slow}", file=sys.stderr, flush=True)
+        if short == "bf16" and cap.computes_bf16_in_fp32:
+            how = ("bf16 takes its products as fp32 GEMMs on bf16-rounded operands (no native bf16 "
+                   "here: expect it slower than fp32)")
+        else:
+            slow = "" if cap.bf16_native else " (no native bf16 here: expect it slower than fp32)"
+            how = f"{short} runs the plain F.linear path{slow}"
+        print(f"condt: {what}: {how}", file=sys.stderr, flush=True)
     return ok
 
 

@@ -7,8 +7,8 @@ oneDNN's linear applies bias and ReLU inside the GEMM's write-out. Measured here
 3840 x 128 -> 512: fp32 8.4 -> 3.7 ms, bf16 1.3 -> 0.5 ms for linear + ReLU.
 
 The backward is the usual one (ReLU's mask from the saved output), written with plain matmuls
-(on AMD CPUs the fp32 input gradient g·W with oneDNN's linear: `capability`'s docstring);
-with the fused CPU kernels (`condt.models.fast.kernels`) ReLU's backward and the bias gradient
+(on AMD CPUs with AVX-512 the fp32 input gradient g·W with oneDNN's linear: `capability`'s
+docstring); with the fused CPU kernels (`condt.models.fast.kernels`) ReLU's backward and the bias gradient
 are one pass.
 Under CPU autocast the input is cast to the autocast dtype first, as autocast's own linear does;
 parameters in another dtype than the input (fp32 under autocast or the bf16 stream) are cast
@@ -18,9 +18,15 @@ the kernel is unavailable (another device, a torch without oneDNN) this is exact
 
 Which dtypes the kernel runs in is decided once per CPU by `condt.models.fast.capability`: oneDNN
 has no bf16 inner product on an AVX2-only x86 CPU (it raises "could not create a primitive
-descriptor"), so there bf16 takes the plain path, `F.linear` on bf16 operands (the parameters
-cast to the input's dtype, as autocast casts them) + `F.relu`, and one line on stderr says so.
-``CONDT_FAST_BF16_LINEAR=0`` forces that path on any CPU.
+descriptor"), and one line on stderr says so. There bf16 takes its products in fp32
+(`_Fp32ComputedLinear`): the operands rounded to bf16 as autocast rounds them, upcast, one fp32
+oneDNN GEMM (+ bias, + ReLU), and the result rounded to bf16; the backward's three products
+likewise. That is the arithmetic of a bf16 GEMM (bf16 operands, fp32 accumulation, a bf16
+result), up to the order of the sums, at fp32 GEMM speed: PyTorch's own bf16 GEMM on such a CPU
+is a fallback several times slower than fp32 (docs/performance.md). With native bf16 but no
+fused kernel, and on any CPU under ``CONDT_FAST_BF16_LINEAR=0``, bf16 takes the plain path,
+`F.linear` on bf16 operands (the parameters cast to the input's dtype, as autocast casts them)
++ `F.relu`.
 """
 
 from __future__ import annotations
@@ -74,6 +80,45 @@ class _FusedLinear(torch.autograd.Function):
         return gx, gw, gb, None
 
 
+class _Fp32ComputedLinear(torch.autograd.Function):
+    """A bf16 linear (+ ReLU) whose products run as fp32 GEMMs on the bf16-rounded operands, each
+    result rounded to bf16: for CPUs without native bf16 (module docstring)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None, relu: bool) -> torch.Tensor:
+        ctx.w_dtype = w.dtype
+        ctx.b_dtype = None if b is None else b.dtype
+        w32 = w.to(x.dtype).float()  # rounded to bf16 as autocast's cast rounds it, then exact
+        b32 = None if b is None else b.to(x.dtype).float()
+        y = _POINTWISE(x.float(), w32, b32, "relu" if relu else "none", [], "").to(x.dtype)
+        ctx.relu, ctx.has_bias = relu, b is not None
+        ctx.save_for_backward(x, w32, y if relu else None)
+        return y
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        x, w32, y = ctx.saved_tensors
+        if ctx.relu:
+            g = torch.ops.aten.threshold_backward(g, y, 0)
+        g32 = g.reshape(-1, g.shape[-1]).float()
+        low = x.dtype
+        gx = gw = gb = None
+        if ctx.needs_input_grad[0]:
+            gx = (g32 @ w32).to(low).view(x.shape)
+        if ctx.needs_input_grad[1]:  # a bf16 GEMM's result, then the parameter's dtype
+            gw = (g32.t() @ x.reshape(-1, x.shape[-1]).float()).to(low).to(ctx.w_dtype)
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            gb = g32.sum(0).to(low).to(ctx.b_dtype)
+        return gx, gw, gb, None
+
+
+def computes_in_fp32(dtype: torch.dtype) -> bool:
+    """Whether a `dtype` linear takes `_Fp32ComputedLinear` on this CPU: bf16 without oneDNN's
+    fused bf16 kernel and without native bf16, where the fp32 kernel runs."""
+    return (dtype == torch.bfloat16 and capability.probe().computes_bf16_in_fp32
+            and capability.fused_linear(dtype) is False)  # the call prints the CPU's one notice
+
+
 def fused_available(x: torch.Tensor) -> bool:
     return _POINTWISE is not None and x.device.type == "cpu"
 
@@ -94,6 +139,9 @@ def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None,
                 with torch.autocast("cpu", enabled=False):
                     return _FusedLinear.apply(x.contiguous(), w.contiguous(), b, relu)
             return _FusedLinear.apply(x.contiguous(), w.contiguous(), b, relu)
+        if ok and computes_in_fp32(x.dtype):
+            with torch.autocast("cpu", enabled=False):
+                return _Fp32ComputedLinear.apply(x.contiguous(), w, b, relu)
         if ok and w.dtype != x.dtype:  # the plain path of this CPU: a low-precision stream
             w = w.to(x.dtype)  # (autocast off) with fp32 parameters, cast as autocast would
             b = None if b is None else b.to(x.dtype)
