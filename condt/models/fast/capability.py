@@ -92,7 +92,11 @@ class CpuCapability:
     def describe(self) -> str:
         """One line for benchmark headers and logs."""
         cap = f" (oneDNN capped at {self.onednn_cap})" if self.onednn_cap else ""
-        linear = ", ".join(f"{d} {'fused' if ok else 'plain'}" for d, ok in self.fused_linear.items())
+        def how(dtype: str, ok: bool) -> str:
+            if ok:
+                return "fused"
+            return "on fp32 GEMMs" if dtype == "bfloat16" and self.computes_bf16_in_fp32 else "plain"
+        linear = ", ".join(f"{d} {how(d, ok)}" for d, ok in self.fused_linear.items())
         return (f"CPU {self.model}; ISA {self.isa}{cap}; flags {' '.join(self.isa_flags) or '-'}; "
                 f"native bf16 {'yes' if self.bf16_native else 'no'}, AMX "
                 f"{'yes' if 'amx_bf16' in self.flags and self.isa == 'avx512_amx' else 'no'}; "
