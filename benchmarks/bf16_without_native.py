@@ -49,18 +49,14 @@ def main(argv: list[str] | None = None) -> int:
     kernel = capability.probe().facts("bf16")["linear_kernel"]
     plain = figures.make_trainer(figures.gym_config("dt", **{"train.precision": "bf16"}), ds)
 
-    def plain_step():  # PyTorch's bf16 path for this step only; the probe back as it was after
-        _with_bf16_linear("0")
+    def plain_step():  # PyTorch's bf16 path for this step only (its row carries the two
+        _with_bf16_linear("0")  # re-probes), the probe back as it was after
         try:
             plain.step()
         finally:
             _with_bf16_linear(None)
 
-    def bf16_step():  # the same probe resets as the plain row pays, so both rows carry them
-        _with_bf16_linear(None)
-        trainers["bf16"].step()
-
-    times = interleaved({"fp32": trainers["fp32"].step, f"bf16 ({kernel})": bf16_step,
+    times = interleaved({"fp32": trainers["fp32"].step, f"bf16 ({kernel})": trainers["bf16"].step,
                          "bf16 (plain, CONDT_FAST_BF16_LINEAR=0)": plain_step},
                         reps=args.reps, inner=args.inner, warmup=2)
     medians = {k: statistics.median(v) for k, v in times.items()}

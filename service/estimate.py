@@ -554,13 +554,13 @@ def estimate_sweep(session: Session, payload: SweepCreate,
     if calib["runs"]:
         problems.append(f"run times are multiplied by {calib['factor']:g}, the median of this "
                         f"machine's last {calib['runs']} finished runs' wall time over their estimate")
-    busy = rate_book().busy()
+    book = rate_book()
+    busy = book.busy()
     if busy and not measuring:
         problems.append("another dry run's kinds are being measured on this machine now: trials "
                         "started before that ends share the cores with it and run slower than priced")
     ahead = session.scalar(select(func.count()).select_from(Run).where(Run.status.in_(ACTIVE_STATUSES)))
     cpu_seconds = sum(d * p.threads for d, p in zip(durations, planned, strict=True)) if known else 0.0
-    book = rate_book()
     return {
         "runs": len(planned), "runnable": sum(p.runnable for p in planned),
         "total_steps": sum(p.config.train.total_steps for p in planned),

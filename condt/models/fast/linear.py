@@ -112,13 +112,6 @@ class _Fp32ComputedLinear(torch.autograd.Function):
         return gx, gw, gb, None
 
 
-def computes_in_fp32(dtype: torch.dtype) -> bool:
-    """Whether a `dtype` linear takes `_Fp32ComputedLinear` on this CPU: bf16 without oneDNN's
-    fused bf16 kernel and without native bf16, where the fp32 kernel runs."""
-    return (dtype == torch.bfloat16 and capability.probe().computes_bf16_in_fp32
-            and capability.fused_linear(dtype) is False)  # the call prints the CPU's one notice
-
-
 def fused_available(x: torch.Tensor) -> bool:
     return _POINTWISE is not None and x.device.type == "cpu"
 
@@ -139,7 +132,7 @@ def linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None,
                 with torch.autocast("cpu", enabled=False):
                     return _FusedLinear.apply(x.contiguous(), w.contiguous(), b, relu)
             return _FusedLinear.apply(x.contiguous(), w.contiguous(), b, relu)
-        if ok and computes_in_fp32(x.dtype):
+        if ok and x.dtype == torch.bfloat16 and capability.probe().computes_bf16_in_fp32:
             with torch.autocast("cpu", enabled=False):
                 return _Fp32ComputedLinear.apply(x.contiguous(), w, b, relu)
         if ok and w.dtype != x.dtype:  # the plain path of this CPU: a low-precision stream
