@@ -326,8 +326,10 @@ def bench_eval(episodes: int = 100, max_steps: int = 100, reps: int = 5) -> list
     every window), same model and seeds. Hopper's unhealthy termination is off so every episode
     runs `max_steps` steps in both modes (same work). The repetitions alternate (ours, peer,
     ours, ...) so a slow spell of the machine hits both. The limit is that of an evaluation that
-    recomputes every window: physics + the full forwards' FLOPs at the fp32 matmul peak."""
-    from condt.evaluate import evaluate
+    recomputes every window: physics + the full forwards' FLOPs at the fp32 matmul peak. Ours
+    takes the evaluation's default lanes (one forked process per thread, each with its share of
+    the episodes); a context row prints one group on all threads beside it."""
+    from condt.evaluate import evaluate, lane_count
 
     ds = bench_dataset()
     tr = _eval_model(ds)
@@ -335,15 +337,18 @@ def bench_eval(episodes: int = 100, max_steps: int = 100, reps: int = 5) -> list
     inputs = _policy_inputs(tr)
     # ours: batched, with the caches; the peer: one episode at a time, every window recomputed
     # (context: batched without the caches)
-    run = lambda batched, min_rows, cache: evaluate(  # noqa: E731
+    run = lambda batched, min_rows, cache, lanes=None: evaluate(  # noqa: E731
         tr.model, spec, inputs, episodes, 3600.0, batched=batched, max_steps=max_steps,
-        min_rows=min_rows, cache=cache).seconds
+        min_rows=min_rows, cache=cache, lanes=lanes).seconds
     run(True, 32, True)  # warm-up
-    ours, peer, uncached = [], [], []
+    lanes = lane_count(None, episodes, 32)
+    ours, peer, uncached, one_group = [], [], [], []
     for _ in range(reps):
         ours.append(run(True, 32, True))
         peer.append(run(False, 1, False))
         uncached.append(run(True, 32, False))
+        if lanes > 1:
+            one_group.append(run(True, 32, True, 1))
     o = statistics.median(ours)
     physics = _physics_seconds(spec, episodes * max_steps)
     flops = _eval_forward_flops(tr, episodes) * max_steps
@@ -355,7 +360,11 @@ def bench_eval(episodes: int = 100, max_steps: int = 100, reps: int = 5) -> list
                     f"forwards at the {peak:.0f} GFLOP/s fp32 peak; batched is {o / limit:.2f}x the limit",
                     limit=limit, limit_factor=1.1),
             _paired("evaluation, the same batched with the caches vs without", "s", ours, uncached, 1.0,
-                    "no target: context (what the token and first-block caches save)")]
+                    "no target: context (what the token and first-block caches save)")] + ([
+            _paired(f"evaluation, the same in {lanes} lanes vs in one group on "
+                    f"{torch.get_num_threads()} threads", "s", ours, one_group, 1.0,
+                    "no target: context (what the lanes' processes save: one core's physics beside "
+                    "the other's forward)")] if one_group else [])
 
 
 def _eval_forward_flops(tr, rows: int) -> float:

@@ -92,6 +92,9 @@ class TrialRunner:
             import torch
 
             torch.set_num_threads(self.spec.num_cpus)  # oversubscribed threads cost dearly
+            # a Ray worker runs threads of its own (the core worker's, gRPC's): its evaluation
+            # stays in this process rather than forking lanes (condt.evaluate)
+            os.environ.setdefault("CONDT_EVAL_LANES", "1")
             self._update(torch_threads=torch.get_num_threads(), phase="preparing")
             prepared = prepare(self.spec.config, mlflow_run_id=self.spec.mlflow_run_id,
                                run_key=self.spec.key, tags=self.spec.tags)

@@ -77,3 +77,68 @@ def test_the_token_and_first_block_caches_give_the_returns_of_recomputing_every_
     assert (cached.lengths == 40).all()
     np.testing.assert_array_equal(cached.returns, full.returns)
     assert len(set(cached.returns.tolist())) == 6  # six different episodes
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_lanes_give_the_returns_of_one_group(deterministic, hopper_small):
+    """Episodes split over forked processes (lanes) return the episodes of one batched group, bit
+    for bit, in seed order: greedy and sampled actions, Hopper's termination on (episodes of
+    different lengths), an uneven split (7 episodes over 3 lanes, each padded to `min_rows`)."""
+    from condt.evaluate import PolicyInputs, evaluate
+
+    cfg = RunConfig(variant="dt", dataset="hopper-medium").with_overrides({**SMALL, "eval.episodes": 0})
+    trainer = Trainer(resolve_config(cfg, hopper_small), hopper_small)
+    trainer.run()
+    m, t = trainer.cfg.model, trainer.cfg.train
+    inputs = PolicyInputs(hopper_small.state_mean, hopper_small.state_std, t.state_norm_eps, t.rtg_scale,
+                          m.context_length, m.max_ep_len)
+    run = lambda lanes: evaluate(trainer.model, trainer.spec, inputs, 7, 3600.0, seed=2,  # noqa: E731
+                                 max_steps=60, deterministic=deterministic, lanes=lanes)
+    one, three = run(1), run(3)
+    assert one.seeds == three.seeds
+    np.testing.assert_array_equal(one.lengths, three.lengths)
+    np.testing.assert_array_equal(one.returns, three.returns)
+    assert len(set(one.returns.tolist())) == 7
+
+
+def test_lanes_run_in_their_own_processes_and_report_their_errors():
+    import os
+
+    import torch
+
+    from condt.evaluate import _in_lanes
+
+    threads = torch.get_num_threads()
+    pids = _in_lanes([os.getpid, os.getpid, lambda: (os.getpid(), torch.get_num_threads())])
+    assert pids[0] == os.getpid() and len({pids[0], pids[1], pids[2][0]}) == 3
+    assert pids[2][1] == max(1, threads // 3)  # each lane on its share of the threads
+    assert torch.get_num_threads() == threads  # restored here
+
+    def fails():
+        raise ValueError("no such env")
+
+    with pytest.raises(RuntimeError, match=r"lane 1 \(process \d+\) failed: ValueError: no such env"):
+        _in_lanes([lambda: 0, fails])
+    with pytest.raises(RuntimeError, match="ended without a result.*CONDT_EVAL_LANES=1"):
+        _in_lanes([lambda: 0, lambda: os._exit(3)])
+    assert torch.get_num_threads() == threads
+
+
+def test_lane_count_follows_the_threads_the_episodes_and_the_override(monkeypatch):
+    import torch
+
+    from condt.evaluate import lane_count
+
+    monkeypatch.delenv("CONDT_EVAL_LANES", raising=False)
+    threads = torch.get_num_threads()
+    assert lane_count(None, 100, 32) == max(1, min(threads, 3))
+    assert lane_count(None, 40, 32) == 1  # a second lane would run padded rows
+    assert lane_count(4, 3, 32) == 3  # never more lanes than episodes
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="lanes must be a whole number"):
+            lane_count(bad, 100)
+    monkeypatch.setenv("CONDT_EVAL_LANES", "1")
+    assert lane_count(None, 100, 32) == lane_count(4, 100, 32) == 1
+    monkeypatch.setenv("CONDT_EVAL_LANES", "two")
+    with pytest.raises(ValueError, match="CONDT_EVAL_LANES must be a whole number"):
+        lane_count(None, 100)

@@ -329,3 +329,101 @@ def test_a_compiler_that_refuses_the_native_flags_gets_a_generic_build(monkeypat
     monkeypatch.setattr(kernels, "_build", build)
     assert kernels._load.__wrapped__() is True  # the kernels of this process stay loaded
     assert tried == [kernels._CFLAGS, kernels._COMMON]
+
+
+# -- inference attention ---------------------------------------------------------------------------
+def _causal_reference(q, k, v, offset):
+    """float64 softmax(q kᵀ/√d + causal) v, query i at position offset + i."""
+    T = k.shape[-2]
+    pos = torch.arange(q.shape[-2])[:, None] + offset
+    allowed = torch.arange(T)[None, :] <= pos
+    s = (q.double() @ k.double().transpose(-1, -2)) / q.shape[-1] ** 0.5
+    return torch.softmax(s.masked_fill(~allowed, float("-inf")), -1) @ v.double()
+
+
+@needs_kernels
+@pytest.mark.parametrize("B, H, T, d", [(33, 1, 59, 128), (5, 2, 90, 64), (7, 3, 17, 40), (4, 1, 1, 16)])
+def test_causal_attention_matches_float64_and_a_row_has_the_same_bits_in_any_call(B, H, T, d):
+    """The kernel against float64 on strided q, k, v (split from one projection, as the model's);
+    query rows computed in a call of their own (a window's last rows, the last alone) give the
+    bits of the full call, on one thread and on two (each row on its own, in one fixed order)."""
+    torch.manual_seed(T)
+    qkv = torch.randn(B, T, 3 * H * d) * 2
+    q, k, v = (t.view(B, T, H, d).transpose(1, 2) for t in qkv.split(H * d, dim=2))
+    full = kernels.causal_attention(q, k, v, 0)
+    ref = _causal_reference(q, k, v, 0)
+    err = (full.double() - ref).abs().max().item()
+    sdpa = (F.scaled_dot_product_attention(q, k, v, is_causal=True).double() - ref).abs().max().item()
+    assert err < 2 * sdpa + 1e-6, (err, sdpa)  # as close as PyTorch's own fp32 attention
+    tail = max(1, T // 3)
+    for start in (T - tail, T - 1):
+        part = kernels.causal_attention(q[:, :, start:], k, v, start)
+        assert torch.equal(part, full[:, :, start:])
+        # a shorter window (keys past the queries left out) gives the same rows too
+        assert torch.equal(kernels.causal_attention(q[:, :, :start + 1], k[:, :, :start + 1],
+                                                    v[:, :, :start + 1], 0), full[:, :, :start + 1])
+    one = _threads(1, lambda: kernels.causal_attention(q, k, v, 0))
+    two = _threads(2, lambda: kernels.causal_attention(q, k, v, 0))
+    assert torch.equal(one, two) and torch.equal(one, full)
+
+
+@needs_kernels
+def test_causal_attention_refuses_queries_past_the_keys_and_other_dtypes():
+    q = torch.randn(2, 1, 4, 8)
+    with pytest.raises(RuntimeError, match="query positions past the keys"):
+        kernels.causal_attention(q, q, q, 1)
+    with pytest.raises(RuntimeError, match="float32 only"):
+        kernels.causal_attention(q.double(), q.double(), q.double(), 0)
+
+
+@needs_kernels
+def test_the_inference_forward_takes_the_attention_kernel_and_matches_sdpa():
+    """Grad off (evaluation, probes): the fast GPT's attention is the kernel, and its output is
+    the plain GPT's (SDPA) to float rounding; in training it is not called."""
+    torch.manual_seed(3)
+    gpt = GPT(GPTConfig(n_embd=64, n_layer=2, n_head=2, dropout=0.0)).eval()
+    x = torch.randn(6, 23, 64)
+    calls = []
+    real = kernels.causal_attention
+    try:
+        kernels.causal_attention = lambda *a: calls.append(1) or real(*a)
+        with torch.no_grad():
+            fast_out = gpt(x)
+            last = gpt(x, last_only=True)
+        assert len(calls) == 4
+        gpt.train()
+        gpt(x).sum().backward()
+        assert len(calls) == 4
+    finally:
+        kernels.causal_attention = real
+    plain = GPT(GPTConfig(n_embd=64, n_layer=2, n_head=2, dropout=0.0, fast=False))
+    plain.load_state_dict(gpt.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(fast_out, plain.eval()(x), atol=2e-5, rtol=0)
+    assert torch.equal(last, fast_out[:, -1])
+
+
+GENERIC_BUILD = r"""
+import sys, torch
+from condt.models.fast import kernels
+kernels._CFLAGS = list(kernels._COMMON)  # no -march: the portable loops, not the AVX2 ones
+assert kernels.available()
+sys.path.insert(0, sys.argv[1])
+from test_kernels import _causal_reference
+torch.manual_seed(0)
+q, k, v = torch.randn(9, 40, 3 * 24).split(24, dim=2)
+y = torch.ops.condt_cpu.causal_attention(q, k, v, 0)
+err = (y.double() - _causal_reference(q, k, v, 0)).abs().max().item()
+part = torch.ops.condt_cpu.causal_attention(q[:, 30:], k, v, 30)
+print(err, torch.equal(part, y[:, 30:]))
+"""
+
+
+@pytest.mark.slow("compiles the kernels once more, without -march (about 30 s)")
+@needs_kernels
+def test_the_portable_build_of_the_attention_kernel_matches_float64_and_keeps_rows_apart():
+    out = subprocess.run([sys.executable, "-c", GENERIC_BUILD, os.path.dirname(__file__)],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    err, same = out.stdout.split()[-2:]
+    assert float(err) < 5e-6 and same == "True", out.stdout

@@ -117,7 +117,11 @@ def attention(attn: CausalSelfAttention, x: torch.Tensor | None, attn_mask: torc
     the caller (the fused residual joint). `qkv`: c_attn(x), already computed."""
     q, k, v, mask, is_causal = attn.heads(x, attn_mask, queries, linear=linear, qkv=qkv)
     B, Tq, C = q.shape[0], q.shape[2], q.shape[1] * q.shape[3]
-    if manual_attention(attn.training, attn.dropout):
+    offset = _causal_offset(queries, k.shape[2], Tq) if attn_mask is None else None
+    if offset is not None and not torch.is_grad_enabled() and kernels.inference_attention_usable(q):
+        # inference, causal, fp32: each query row on its own (`kernels.causal_attention`)
+        y = kernels.causal_attention(q, k, v, offset)
+    elif manual_attention(attn.training, attn.dropout):
         y = attention_with_dropout(q, k, v, mask, attn.dropout if attn.training else 0.0)
     else:
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
@@ -125,6 +129,15 @@ def attention(attn: CausalSelfAttention, x: torch.Tensor | None, attn_mask: torc
     y = y.transpose(1, 2).reshape(B, Tq, C)
     y = linear(y, attn.c_proj.weight, attn.c_proj.bias)
     return dropout(y, attn.resid_drop.p, attn.resid_drop.training) if resid_dropout else y
+
+
+def _causal_offset(queries: slice | None, T: int, Tq: int) -> int | None:
+    """The position of the first query when the queries are consecutive positions (all of them,
+    or a slice such as the last one): query i then sees keys 0..offset + i. None otherwise."""
+    if queries is None:
+        return 0 if Tq == T else None
+    start, stop, step = queries.indices(T)
+    return start if step == 1 and stop - start == Tq else None
 
 
 def mlp(m: MLP, x: torch.Tensor, resid_dropout: bool = True) -> torch.Tensor:

@@ -12,6 +12,12 @@
 //                                    h = LayerNorm(x_new) in one pass over each row, and its
 //                                    backward in one more (LayerNorm's, the residual's and the
 //                                    dropout's gradients together).
+//   causal_attention(q, k, v, offset)
+//                                    inference attention, softmax(q kᵀ/√d) v with query i at
+//                                    position offset + i seeing keys 0..offset + i, fp32: each
+//                                    query row on its own, in one fixed order, so a row's bits do
+//                                    not depend on how many rows, keys past its own or threads
+//                                    share the call (the evaluation's caches rely on that).
 //
 // The mask: element i is kept when the top 16 bits of SplitMix64's output function applied to
 // seed + (i + 1) * golden-ratio constant (Steele, Lea & Flood, OOPSLA 2014) are >= thr, i.e.
@@ -29,6 +35,10 @@
 #include <c10/util/BFloat16.h>
 #include <torch/library.h>
 
+#if defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
+#endif
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <optional>
@@ -302,6 +312,206 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> add_dropout_ln_backwa
   return {gx, gy, sums[0], sums[1]};
 }
 
+// -- inference attention ---------------------------------------------------------------------
+// Per query row (n, i), L = offset + i + 1 keys: s_j = (q_i . k_j) / sqrt(D) as D fused
+// multiply-adds in order d = 0..D-1 (over kT, the keys transposed, so that the inner loop runs
+// along j), p = softmax(s) (max, exp, sum in order j = 0..L-1), y_i = sum_j p_j v_j as fused
+// multiply-adds in order j. Nothing a row computes depends on L' > L or on the other rows.
+
+#if defined(__AVX2__) && defined(__FMA__)
+// exp(x) for x <= 0 (softmax's shifted scores): x = n ln2 + r, |r| <= ln2 / 2, e^r by its degree-6
+// Taylor polynomial (Horner, fused multiply-adds; relative error under 2e-7), times 2^n built in
+// the exponent bits. Inputs below -87 give 0 (their weight is below float's smallest normal).
+inline __m256 exp_neg(__m256 x) {
+  const __m256 lo = _mm256_set1_ps(-87.0f);
+  const __m256 under = _mm256_cmp_ps(x, lo, _CMP_LT_OQ);
+  x = _mm256_max_ps(x, lo);
+  const __m256 n = _mm256_round_ps(_mm256_mul_ps(x, _mm256_set1_ps(1.44269504088896341f)),
+                                   _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  // r = x - n ln2, ln2 in two parts (Cody-Waite) so that r keeps its bits
+  __m256 r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693359375f), x);
+  r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.12194440e-4f), r);
+  __m256 y = _mm256_set1_ps(1.0f / 720.0f);
+  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(1.0f / 120.0f));
+  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(1.0f / 24.0f));
+  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(1.0f / 6.0f));
+  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(0.5f));
+  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(1.0f));
+  y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(1.0f));
+  const __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23);
+  return _mm256_andnot_ps(under, _mm256_mul_ps(y, _mm256_castsi256_ps(e)));
+}
+
+// Up to 4 query rows r0..r0+nr-1 of one item (their key counts L_r = L0 + r, kt: D x ldk,
+// ldk a multiple of 16, zero past the keys): y_r = softmax(s_r) v. Scores in tiles of the rows x
+// 16 keys, s_rj = sum_d q_rd kT_dj in order d; a row's keys past its own are -inf, so its
+// weights there are 0 and the mix adds exact zeros: nothing depends on the tile's other rows.
+void attn_rows(const float* __restrict__ q, int64_t sq, const float* __restrict__ kt, int64_t ldk,
+               const float* __restrict__ v, int64_t sv, int64_t D, int64_t L0, int nr, float alpha,
+               float* __restrict__ s, int64_t lds, float* __restrict__ y, int64_t sy) {
+  const int64_t Lmax = L0 + nr - 1, nk = (Lmax + 15) / 16 * 16;
+  const float* qr[4];
+  for (int r = 0; r < 4; ++r) qr[r] = q + std::min(r, nr - 1) * sq;  // a short tile repeats its last row
+  for (int64_t j0 = 0; j0 < nk; j0 += 16) {
+    // eight named accumulators (an array of them is kept on the stack by gcc)
+    __m256 a00 = _mm256_setzero_ps(), a01 = a00, a10 = a00, a11 = a00, a20 = a00, a21 = a00, a30 = a00, a31 = a00;
+    const float* kr = kt + j0;
+    const float *q0 = qr[0], *q1 = qr[1], *q2 = qr[2], *q3 = qr[3];
+    for (int64_t d = 0; d < D; ++d, kr += ldk) {
+      const __m256 k0 = _mm256_loadu_ps(kr), k1 = _mm256_loadu_ps(kr + 8);
+      __m256 b = _mm256_broadcast_ss(q0 + d);
+      a00 = _mm256_fmadd_ps(b, k0, a00);
+      a01 = _mm256_fmadd_ps(b, k1, a01);
+      b = _mm256_broadcast_ss(q1 + d);
+      a10 = _mm256_fmadd_ps(b, k0, a10);
+      a11 = _mm256_fmadd_ps(b, k1, a11);
+      b = _mm256_broadcast_ss(q2 + d);
+      a20 = _mm256_fmadd_ps(b, k0, a20);
+      a21 = _mm256_fmadd_ps(b, k1, a21);
+      b = _mm256_broadcast_ss(q3 + d);
+      a30 = _mm256_fmadd_ps(b, k0, a30);
+      a31 = _mm256_fmadd_ps(b, k1, a31);
+    }
+    const __m256 al = _mm256_set1_ps(alpha);
+    const __m256 acc[4][2] = {{a00, a01}, {a10, a11}, {a20, a21}, {a30, a31}};
+    for (int r = 0; r < nr; ++r) {
+      _mm256_storeu_ps(s + r * lds + j0, _mm256_mul_ps(acc[r][0], al));
+      _mm256_storeu_ps(s + r * lds + j0 + 8, _mm256_mul_ps(acc[r][1], al));
+    }
+  }
+  for (int r = 0; r < 4; ++r) {  // softmax per row over its own keys; weights past them 0
+    float* sr = s + std::min(r, nr - 1) * lds;
+    if (r >= nr) continue;
+    const int64_t L = L0 + r, nv = (L + 7) / 8;
+    for (int64_t j = L; j < nk; ++j) sr[j] = -INFINITY;
+    __m256 mv = _mm256_set1_ps(-INFINITY);
+    for (int64_t b = 0; b < nv; ++b) mv = _mm256_max_ps(mv, _mm256_loadu_ps(sr + b * 8));
+    float mx[8];
+    _mm256_storeu_ps(mx, mv);
+    float m = mx[0];
+    for (int i = 1; i < 8; ++i) m = std::max(m, mx[i]);
+    const __m256 mb = _mm256_set1_ps(m);
+    __m256 sumv = _mm256_setzero_ps();
+    for (int64_t b = 0; b < nv; ++b) {
+      const __m256 e = exp_neg(_mm256_sub_ps(_mm256_loadu_ps(sr + b * 8), mb));
+      _mm256_storeu_ps(sr + b * 8, e);
+      sumv = _mm256_add_ps(sumv, e);
+    }
+    float sm[8];
+    _mm256_storeu_ps(sm, sumv);
+    const __m256 inv = _mm256_set1_ps(1.0f / (((sm[0] + sm[1]) + (sm[2] + sm[3])) + ((sm[4] + sm[5]) + (sm[6] + sm[7]))));
+    for (int64_t b = 0; b < nv; ++b) _mm256_storeu_ps(sr + b * 8, _mm256_mul_ps(_mm256_loadu_ps(sr + b * 8), inv));
+    for (int64_t j = nv * 8; j < nk; ++j) sr[j] = 0.0f;
+    for (int64_t j = L; j < nv * 8; ++j) sr[j] = 0.0f;
+  }
+  // y_r = sum_j p_rj v_j in order j, 16 columns at a time for the 4 rows
+  const float* pr[4];
+  for (int r = 0; r < 4; ++r) pr[r] = s + std::min(r, nr - 1) * lds;
+  int64_t d0 = 0;
+  for (; d0 + 16 <= D; d0 += 16) {
+    __m256 o00 = _mm256_setzero_ps(), o01 = o00, o10 = o00, o11 = o00, o20 = o00, o21 = o00, o30 = o00, o31 = o00;
+    const float* vr = v + d0;
+    const float *p0 = pr[0], *p1 = pr[1], *p2 = pr[2], *p3 = pr[3];
+    for (int64_t j = 0; j < Lmax; ++j, vr += sv) {
+      const __m256 v0 = _mm256_loadu_ps(vr), v1 = _mm256_loadu_ps(vr + 8);
+      __m256 w = _mm256_broadcast_ss(p0 + j);
+      o00 = _mm256_fmadd_ps(w, v0, o00);
+      o01 = _mm256_fmadd_ps(w, v1, o01);
+      w = _mm256_broadcast_ss(p1 + j);
+      o10 = _mm256_fmadd_ps(w, v0, o10);
+      o11 = _mm256_fmadd_ps(w, v1, o11);
+      w = _mm256_broadcast_ss(p2 + j);
+      o20 = _mm256_fmadd_ps(w, v0, o20);
+      o21 = _mm256_fmadd_ps(w, v1, o21);
+      w = _mm256_broadcast_ss(p3 + j);
+      o30 = _mm256_fmadd_ps(w, v0, o30);
+      o31 = _mm256_fmadd_ps(w, v1, o31);
+    }
+    const __m256 out[4][2] = {{o00, o01}, {o10, o11}, {o20, o21}, {o30, o31}};
+    for (int r = 0; r < nr; ++r) {
+      _mm256_storeu_ps(y + r * sy + d0, out[r][0]);
+      _mm256_storeu_ps(y + r * sy + d0 + 8, out[r][1]);
+    }
+  }
+  for (; d0 < D; ++d0) {  // a head width that is not a multiple of 16
+    for (int r = 0; r < nr; ++r) {
+      float o = 0.0f;
+      for (int64_t j = 0; j < Lmax; ++j) o = std::fma(pr[r][j], v[j * sv + d0], o);
+      y[r * sy + d0] = o;
+    }
+  }
+}
+#else
+void attn_rows(const float* __restrict__ q, int64_t sq, const float* __restrict__ kt, int64_t ldk,
+               const float* __restrict__ v, int64_t sv, int64_t D, int64_t L0, int nr, float alpha,
+               float* __restrict__ s, int64_t lds, float* __restrict__ y, int64_t sy) {
+  for (int r = 0; r < nr; ++r) {
+    const float* qr = q + r * sq;
+    float* sr = s + r * lds;
+    float* yr = y + r * sy;
+    const int64_t L = L0 + r;
+    for (int64_t j = 0; j < L; ++j) sr[j] = 0.0f;
+    for (int64_t d = 0; d < D; ++d) {
+      const float qd = qr[d];
+      const float* __restrict__ kr = kt + d * ldk;
+      for (int64_t j = 0; j < L; ++j) sr[j] = std::fma(qd, kr[j], sr[j]);
+    }
+    float m = -INFINITY;
+    for (int64_t j = 0; j < L; ++j) {
+      sr[j] *= alpha;
+      m = std::max(m, sr[j]);
+    }
+    float sum = 0.0f;
+    for (int64_t j = 0; j < L; ++j) {
+      sr[j] = std::exp(sr[j] - m);
+      sum += sr[j];
+    }
+    const float inv = 1.0f / sum;
+    for (int64_t d = 0; d < D; ++d) yr[d] = 0.0f;
+    for (int64_t j = 0; j < L; ++j) {
+      const float w = sr[j] * inv;
+      const float* __restrict__ vr = v + j * sv;
+      for (int64_t d = 0; d < D; ++d) yr[d] = std::fma(w, vr[d], yr[d]);
+    }
+  }
+}
+#endif
+
+at::Tensor causal_attention(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, int64_t offset) {
+  TORCH_CHECK(q.dim() == 3 && k.dim() == 3 && v.dim() == 3, "condt causal_attention: q, k, v must be (N, T, D)");
+  TORCH_CHECK(q.scalar_type() == at::kFloat && k.scalar_type() == at::kFloat && v.scalar_type() == at::kFloat,
+              "condt causal_attention: float32 only");
+  const int64_t N = q.size(0), Tq = q.size(1), D = q.size(2), T = k.size(1);
+  TORCH_CHECK(k.size(0) == N && v.size(0) == N && k.size(2) == D && v.size(2) == D && v.size(1) == T,
+              "condt causal_attention: q (N, Tq, D), k and v (N, T, D)");
+  TORCH_CHECK(q.stride(2) == 1 && k.stride(2) == 1 && v.stride(2) == 1,
+              "condt causal_attention: the last dim of q, k, v must be contiguous");
+  TORCH_CHECK(offset >= 0 && offset + Tq <= T, "condt causal_attention: query positions past the keys");
+  auto y = at::empty({N, Tq, D}, q.options());
+  const float* qp = cptr<float>(q);
+  const float* kp = cptr<float>(k);
+  const float* vp = cptr<float>(v);
+  float* yp = mptr<float>(y);
+  const int64_t sq0 = q.stride(0), sq1 = q.stride(1), sk0 = k.stride(0), sk1 = k.stride(1);
+  const int64_t sv0 = v.stride(0), sv1 = v.stride(1);
+  const int64_t keys = offset + Tq;  // the last query sees keys 0..keys-1
+  const int64_t ldk = (keys + 15) / 16 * 16;
+  const float alpha = 1.0f / std::sqrt(static_cast<float>(D));
+  at::parallel_for(0, N, 1, [&](int64_t n0, int64_t n1) {
+    std::vector<float> kt(static_cast<size_t>(D * ldk), 0.0f), s(static_cast<size_t>(4 * ldk));
+    for (int64_t n = n0; n < n1; ++n) {
+      const float* kn = kp + n * sk0;
+      for (int64_t j = 0; j < keys; ++j)
+        for (int64_t d = 0; d < D; ++d) kt[d * ldk + j] = kn[j * sk1 + d];
+      for (int64_t i = 0; i < Tq; i += 4)
+        attn_rows(qp + n * sq0 + i * sq1, sq1, kt.data(), ldk, vp + n * sv0, sv1, D, offset + i + 1,
+                  static_cast<int>(std::min<int64_t>(4, Tq - i)), alpha, s.data(), ldk,
+                  yp + (n * Tq + i) * D, D);
+    }
+  });
+  return y;
+}
+
 }  // namespace
 
 TORCH_LIBRARY(condt_cpu, m) {
@@ -311,6 +521,7 @@ TORCH_LIBRARY(condt_cpu, m) {
         "float eps) -> (Tensor, Tensor, Tensor, Tensor)");
   m.def("add_dropout_ln_backward(Tensor? g_x_new, Tensor g_h, Tensor x_new, Tensor mean, Tensor rstd, "
         "Tensor gamma, int seed, int thr, float scale, bool need_gx) -> (Tensor, Tensor, Tensor, Tensor)");
+  m.def("causal_attention(Tensor q, Tensor k, Tensor v, int offset) -> Tensor");
 }
 
 TORCH_LIBRARY_IMPL(condt_cpu, CPU, m) {
@@ -318,4 +529,5 @@ TORCH_LIBRARY_IMPL(condt_cpu, CPU, m) {
   m.impl("relu_grad_bias", &relu_grad_bias);
   m.impl("add_dropout_ln", &add_dropout_ln);
   m.impl("add_dropout_ln_backward", &add_dropout_ln_backward);
+  m.impl("causal_attention", &causal_attention);
 }

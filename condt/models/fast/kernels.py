@@ -226,6 +226,24 @@ def relu_grad_bias(g: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torc
     return torch.ops.condt_cpu.relu_grad_bias(g.contiguous(), y.contiguous())
 
 
+def inference_attention_usable(q: torch.Tensor) -> bool:
+    """`causal_attention` takes CPU float32 (inference: no autograd through it)."""
+    return q.device.type == "cpu" and q.dtype == torch.float32 and available()
+
+
+def causal_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, offset: int) -> torch.Tensor:
+    """softmax(q kᵀ/√d) v for q (B, H, Tq, d), k and v (B, H, T, d), query i at position
+    offset + i seeing keys 0..offset + i (causal). Each query row is computed on its own in one
+    fixed order, so its bits do not depend on the other rows, the keys past its own, or the
+    threads: a row computed alone, or in a call of other rows, is the same (the evaluation's
+    caches rely on that). Inference only (no backward)."""
+    B, H, Tq, d = q.shape
+    T = k.shape[2]
+    flat = lambda t, n: t.reshape(B * H, n, d) if t.stride(-1) == 1 else t.contiguous().view(B * H, n, d)  # noqa: E731
+    y = torch.ops.condt_cpu.causal_attention(flat(q, Tq), flat(k, T), flat(v, T), offset)
+    return y.view(B, H, Tq, d)
+
+
 def main() -> int:
     """`make setup`: build ahead, so that the first train step does not wait for the compiler."""
     ok = available()
