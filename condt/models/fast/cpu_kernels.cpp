@@ -342,6 +342,33 @@ inline __m256 exp_neg(__m256 x) {
   return _mm256_andnot_ps(under, _mm256_mul_ps(y, _mm256_castsi256_ps(e)));
 }
 
+// acc[r][h] = sum_t a[r][t] * b[t * ldb + 8h .. 8h + 7] for t = 0..n-1 in order, 4 rows x 16
+// columns: the scores (a: query rows over the head's width, b: the keys transposed) and the mix
+// (a: weight rows over the keys, b: the values). Eight named accumulators: gcc keeps an array of
+// them on the stack at every step.
+inline void tile4x16(const float* const a[4], const float* __restrict__ b, int64_t ldb, int64_t n,
+                     __m256 acc[4][2]) {
+  __m256 c00 = _mm256_setzero_ps(), c01 = c00, c10 = c00, c11 = c00, c20 = c00, c21 = c00, c30 = c00, c31 = c00;
+  const float *a0 = a[0], *a1 = a[1], *a2 = a[2], *a3 = a[3];
+  for (int64_t t = 0; t < n; ++t, b += ldb) {
+    const __m256 b0 = _mm256_loadu_ps(b), b1 = _mm256_loadu_ps(b + 8);
+    __m256 w = _mm256_broadcast_ss(a0 + t);
+    c00 = _mm256_fmadd_ps(w, b0, c00);
+    c01 = _mm256_fmadd_ps(w, b1, c01);
+    w = _mm256_broadcast_ss(a1 + t);
+    c10 = _mm256_fmadd_ps(w, b0, c10);
+    c11 = _mm256_fmadd_ps(w, b1, c11);
+    w = _mm256_broadcast_ss(a2 + t);
+    c20 = _mm256_fmadd_ps(w, b0, c20);
+    c21 = _mm256_fmadd_ps(w, b1, c21);
+    w = _mm256_broadcast_ss(a3 + t);
+    c30 = _mm256_fmadd_ps(w, b0, c30);
+    c31 = _mm256_fmadd_ps(w, b1, c31);
+  }
+  acc[0][0] = c00, acc[0][1] = c01, acc[1][0] = c10, acc[1][1] = c11;
+  acc[2][0] = c20, acc[2][1] = c21, acc[3][0] = c30, acc[3][1] = c31;
+}
+
 // Up to 4 query rows r0..r0+nr-1 of one item (their key counts L_r = L0 + r, kt: D x ldk,
 // ldk a multiple of 16, zero past the keys): y_r = softmax(s_r) v. Scores in tiles of the rows x
 // 16 keys, s_rj = sum_d q_rd kT_dj in order d; a row's keys past its own are -inf, so its
@@ -353,27 +380,9 @@ void attn_rows(const float* __restrict__ q, int64_t sq, const float* __restrict_
   const float* qr[4];
   for (int r = 0; r < 4; ++r) qr[r] = q + std::min(r, nr - 1) * sq;  // a short tile repeats its last row
   for (int64_t j0 = 0; j0 < nk; j0 += 16) {
-    // eight named accumulators (an array of them is kept on the stack by gcc)
-    __m256 a00 = _mm256_setzero_ps(), a01 = a00, a10 = a00, a11 = a00, a20 = a00, a21 = a00, a30 = a00, a31 = a00;
-    const float* kr = kt + j0;
-    const float *q0 = qr[0], *q1 = qr[1], *q2 = qr[2], *q3 = qr[3];
-    for (int64_t d = 0; d < D; ++d, kr += ldk) {
-      const __m256 k0 = _mm256_loadu_ps(kr), k1 = _mm256_loadu_ps(kr + 8);
-      __m256 b = _mm256_broadcast_ss(q0 + d);
-      a00 = _mm256_fmadd_ps(b, k0, a00);
-      a01 = _mm256_fmadd_ps(b, k1, a01);
-      b = _mm256_broadcast_ss(q1 + d);
-      a10 = _mm256_fmadd_ps(b, k0, a10);
-      a11 = _mm256_fmadd_ps(b, k1, a11);
-      b = _mm256_broadcast_ss(q2 + d);
-      a20 = _mm256_fmadd_ps(b, k0, a20);
-      a21 = _mm256_fmadd_ps(b, k1, a21);
-      b = _mm256_broadcast_ss(q3 + d);
-      a30 = _mm256_fmadd_ps(b, k0, a30);
-      a31 = _mm256_fmadd_ps(b, k1, a31);
-    }
+    __m256 acc[4][2];
+    tile4x16(qr, kt + j0, ldk, D, acc);
     const __m256 al = _mm256_set1_ps(alpha);
-    const __m256 acc[4][2] = {{a00, a01}, {a10, a11}, {a20, a21}, {a30, a31}};
     for (int r = 0; r < nr; ++r) {
       _mm256_storeu_ps(s + r * lds + j0, _mm256_mul_ps(acc[r][0], al));
       _mm256_storeu_ps(s + r * lds + j0 + 8, _mm256_mul_ps(acc[r][1], al));
@@ -409,25 +418,8 @@ void attn_rows(const float* __restrict__ q, int64_t sq, const float* __restrict_
   for (int r = 0; r < 4; ++r) pr[r] = s + std::min(r, nr - 1) * lds;
   int64_t d0 = 0;
   for (; d0 + 16 <= D; d0 += 16) {
-    __m256 o00 = _mm256_setzero_ps(), o01 = o00, o10 = o00, o11 = o00, o20 = o00, o21 = o00, o30 = o00, o31 = o00;
-    const float* vr = v + d0;
-    const float *p0 = pr[0], *p1 = pr[1], *p2 = pr[2], *p3 = pr[3];
-    for (int64_t j = 0; j < Lmax; ++j, vr += sv) {
-      const __m256 v0 = _mm256_loadu_ps(vr), v1 = _mm256_loadu_ps(vr + 8);
-      __m256 w = _mm256_broadcast_ss(p0 + j);
-      o00 = _mm256_fmadd_ps(w, v0, o00);
-      o01 = _mm256_fmadd_ps(w, v1, o01);
-      w = _mm256_broadcast_ss(p1 + j);
-      o10 = _mm256_fmadd_ps(w, v0, o10);
-      o11 = _mm256_fmadd_ps(w, v1, o11);
-      w = _mm256_broadcast_ss(p2 + j);
-      o20 = _mm256_fmadd_ps(w, v0, o20);
-      o21 = _mm256_fmadd_ps(w, v1, o21);
-      w = _mm256_broadcast_ss(p3 + j);
-      o30 = _mm256_fmadd_ps(w, v0, o30);
-      o31 = _mm256_fmadd_ps(w, v1, o31);
-    }
-    const __m256 out[4][2] = {{o00, o01}, {o10, o11}, {o20, o21}, {o30, o31}};
+    __m256 out[4][2];
+    tile4x16(pr, v + d0, sv, Lmax, out);
     for (int r = 0; r < nr; ++r) {
       _mm256_storeu_ps(y + r * sy + d0, out[r][0]);
       _mm256_storeu_ps(y + r * sy + d0 + 8, out[r][1]);
