@@ -18,9 +18,13 @@ Caches (`cache=True`, the default): what does not change as the window rolls is 
 per step, when its step arrives, and kept in a buffer beside the window (rolled with it). Layout
 dt (gym): each step's GPT input tokens, and the first block's q, k, v of them (with 2+ blocks);
 both are per token, as the tokens carry their own timestep and no position in the window.
-Atari's minGPT layout places tokens by window position, so there it is the state embedding of
-each frame stack (the Nature CNN's output): the CNN sees one new frame stack per episode and
-step instead of the window's K. The same returns as recomputing every window
+While the window grows (its first K steps, before any step leaves it), an older token's
+outputs in every block are final (causal attention, per-token layers), so each step runs only its
+new tokens through the blocks against the keys and values kept from earlier steps
+(`condt.models.fast.blocks.extend`, on the CPU fast path with the C++ kernels: their attention
+keeps a row's bits in any call). Atari's minGPT layout places tokens by window position, so there
+it is the state embedding of each frame stack (the Nature CNN's output): the CNN sees one new
+frame stack per episode and step instead of the window's K. The same returns as recomputing every window
 (tests/condt/test_evaluate.py, test_atari.py); `cache=False` recomputes (the benchmarks' peer).
 
 `batched=False` runs the same code one episode at a time; for a deterministic policy both give
@@ -64,6 +68,7 @@ import torch
 from condt.buckets import assign_buckets
 from condt.data.catalog import DatasetSpec
 from condt.envs import make_env
+from condt.models.fast.blocks import extend, extend_usable
 
 
 @dataclass
@@ -277,6 +282,7 @@ class _Rollout:
         # of them where tokens are per step (layout dt); else (Atari's minGPT layout) each step's
         # state embedding (the Nature CNN's output), computed once, when the step arrives
         self.tokens = self.qkv = self.state_emb = None
+        self.grown: list[torch.Tensor] | None = None
         cache = cache and not torch.is_autocast_enabled(device.type)
         if cache and getattr(model, "tokens_are_per_step", False):
             m = model.tokens_per_step
@@ -285,6 +291,14 @@ class _Rollout:
             if len(model.transformer.blocks) > 1:
                 self.qkv = torch.zeros((n, cap, m, 3 * model.hidden), device=device)
                 self.buffers.append(self.qkv)
+            # while the window grows (its first K steps), each step runs its new tokens alone
+            # through the blocks (`blocks.extend`: exact, every older token's outputs are final);
+            # blocks 1.. keep every token's keys and values here meanwhile (not rolled: the
+            # phase ends before the buffers fill)
+            probe = self.tokens[:1, :1, 0]
+            if self.qkv is not None and extend_usable(model.transformer, probe):
+                self.grown = [torch.zeros((n, K * m, 2 * model.hidden), device=device)
+                              for _ in model.transformer.blocks[1:]]
         elif cache and frames and hasattr(model, "embed_states"):
             self.state_emb = torch.zeros((n, cap, model.hidden), device=device)
             self.buffers.append(self.state_emb)
@@ -330,10 +344,13 @@ class _Rollout:
         if self.qkv is not None:
             self.qkv[li, row] = self.model.first_qkv(x)[: len(idx)]
 
-    def _forward(self, live_idx: np.ndarray, row: int) -> torch.Tensor:
-        """The model's action output for step `row` of the live episodes, (n_live, act_dim)."""
+    def _forward(self, live_idx: np.ndarray, row: int, t: int) -> torch.Tensor:
+        """The model's action output for step t (at buffer row `row`) of the live episodes,
+        (n_live, act_dim)."""
         rows = self._padded(live_idx)
         K = self.inp.context_length
+        if self.grown is not None and t < K:  # the window still grows: its new tokens alone
+            return self._forward_new_tokens(live_idx, rows, t)
         # the real steps only: before step K-1 the window is shorter instead of left-padded, so
         # no padding mask is needed (SDPA's causal path) and the first steps cost less
         window = slice(max(0, row - K + 1), row + 1)
@@ -348,6 +365,19 @@ class _Rollout:
                          last_only=True,
                          **({"state_embeddings": self.state_emb[rows, window]} if cached else {}))
         return out[: len(live_idx)].float()
+
+    def _forward_new_tokens(self, live_idx: np.ndarray, rows: torch.Tensor, t: int) -> torch.Tensor:
+        """Step t < K: the window is steps 0..t (row = t), T = m(t+1) - 1 tokens (the last action
+        dropped); step t-1's forward took the first P = m·t - 1 of them through the blocks."""
+        m = self.model.tokens_per_step
+        T, P = m * (t + 1) - 1, max(0, m * t - 1)
+        x = self.tokens[rows, : t + 1].flatten(1, 2)[:, P:T]
+        qkv = self.qkv[rows, : t + 1].flatten(1, 2)[:, :T]
+        h, new_kv = extend(self.model.transformer, x, qkv, [g[rows, :P] for g in self.grown])
+        li = torch.from_numpy(live_idx).to(self.device)
+        for g, kv in zip(self.grown, new_kv, strict=True):
+            g[li, P:T] = kv[: len(live_idx)]
+        return self.model.predict_action(h)[: len(live_idx)].float()
 
     def _choose(self, out: torch.Tensor, live_idx: np.ndarray, deterministic: bool,
                 rngs: list[np.random.Generator]) -> np.ndarray:
@@ -396,7 +426,7 @@ class _Rollout:
         for t in range(self.horizon):
             live_idx = np.flatnonzero(live)
             n_live = len(live_idx)
-            act = self._choose(self._forward(live_idx, row), live_idx, deterministic, rngs)
+            act = self._choose(self._forward(live_idx, row, t), live_idx, deterministic, rngs)
             done = self._physics(live_idx, act, obs_next, rewards)  # all bookkeeping: one op a step
             r = rewards[:n_live]
             ep_return[live_idx] += r

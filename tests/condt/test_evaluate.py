@@ -47,12 +47,15 @@ def test_batch_invariance_holds_above_the_padding_threshold(hopper_small):
 def test_the_token_and_first_block_caches_give_the_returns_of_recomputing_every_window(
         variant, layers, hopper_small):
     """Layout dt: each step's tokens (and, with 2+ blocks, the first block's q, k, v of them) are
-    computed once, when the step arrives, instead of for every window that holds it. The same
-    returns as the evaluation that recomputes every window, through several rolls of the buffers
-    (40 steps, K 5), and the full forward never runs."""
+    computed once, when the step arrives, instead of for every window that holds it; with 2+
+    blocks, the first K steps (the window grows) run their new tokens alone through the blocks
+    (`blocks.extend`). The same returns as the evaluation that recomputes every window, through
+    several rolls of the buffers (40 steps, K 5), and the full forward never runs."""
     from dataclasses import replace
 
+    import condt.evaluate as ev
     from condt.evaluate import PolicyInputs, evaluate
+    from condt.models.fast import kernels
 
     cfg = RunConfig(variant=variant, dataset="hopper-medium").with_overrides(
         {**SMALL, "model.n_layer": layers, "eval.episodes": 0})
@@ -64,15 +67,23 @@ def test_the_token_and_first_block_caches_give_the_returns_of_recomputing_every_
                           m.context_length, m.max_ep_len,
                           bucket_edges=trainer.bucket_edges if variant == "dt_rot" else None)
     spec = replace(trainer.spec, env_kwargs={"terminate_when_unhealthy": False})  # 40 steps each
-    calls = []
+    calls, grown = [], []
     hook = model.register_forward_pre_hook(lambda mod, args: calls.append(1))
+    real_extend = ev.extend
+    ev.extend = lambda *a: grown.append(a[1].shape[1]) or real_extend(*a)
     try:
         cached = evaluate(model, spec, inputs, 6, 3600.0, seed=1, max_steps=40, cache=True)
         assert not calls  # every action came from the cached tokens
+        if layers > 1 and kernels.available():  # steps 0..K-1 from their new tokens alone
+            n = model.tokens_per_step
+            assert grown == [n - 1] + [n] * (m.context_length - 1)
+        else:
+            assert not grown
         full = evaluate(model, spec, inputs, 6, 3600.0, seed=1, max_steps=40, cache=False)
         assert len(calls) == 40
     finally:
         hook.remove()
+        ev.extend = real_extend
     np.testing.assert_array_equal(cached.lengths, full.lengths)
     assert (cached.lengths == 40).all()
     np.testing.assert_array_equal(cached.returns, full.returns)

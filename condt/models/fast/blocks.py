@@ -131,6 +131,61 @@ def attention(attn: CausalSelfAttention, x: torch.Tensor | None, attn_mask: torc
     return dropout(y, attn.resid_drop.p, attn.resid_drop.training) if resid_dropout else y
 
 
+def extend_usable(gpt: GPT, x: torch.Tensor) -> bool:
+    """Whether `extend` runs for `gpt` on tokens like `x`: the CPU fast path, 2+ blocks, the C++
+    kernels built (their attention keeps a row's bits in any call), fp32, no autocast."""
+    return (gpt.cfg.fast and x.device.type == "cpu" and x.dtype == torch.float32
+            and len(gpt.blocks) >= 2 and not torch.is_autocast_enabled("cpu")
+            and all(p.dtype == torch.float32 for p in gpt.parameters())
+            and kernels.inference_attention_usable(x))
+
+
+def extend(gpt: GPT, x_new: torch.Tensor, first_qkv: torch.Tensor,
+           past: list[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """The forward of a causal window from its new tokens alone, inference only.
+
+    The window's first P tokens went through the blocks before; `past[i - 1]` (B, P, 2C) holds
+    block i's keys and values of them (i = 1 .. L-1), `first_qkv` (B, T, 3C) the first block's
+    q, k, v of all T tokens, `x_new` (B, T - P, C) the new tokens. Returns ln_f's output at
+    position T-1, (B, C), as `GPT.forward(x, last_only=True, first_qkv=)` gives it, and each
+    block's keys and values of the new tokens, [(B, T - P, 2C)] for blocks 1 .. L-1.
+
+    Exact, bit for bit, while no token leaves the window (causal attention, per-token layers: an
+    older token's outputs never change): every op acts per row and keeps a row's bits whatever
+    the other rows (`kernels.causal_attention`; the GEMMs of 20+ rows; LayerNorm per row), so
+    the new rows come out as in the full forward (tests/condt/test_evaluate.py). Requires
+    `extend_usable`."""
+    B, Tn, C = x_new.shape
+    T = first_qkv.shape[1]
+    P = T - Tn
+    H = gpt.cfg.n_head
+    heads = lambda t: t.reshape(B, t.shape[1], H, C // H).transpose(1, 2)  # noqa: E731
+    last = len(gpt.blocks) - 1
+    new_kv: list[torch.Tensor] = []
+    x = x_new
+    for i, block in enumerate(gpt.blocks):
+        attn = block.attn
+        if i == 0:  # the first block's q, k, v of every token are given
+            q, k, v, offset = first_qkv[:, P:, :C], first_qkv[:, :, C:2 * C], first_qkv[:, :, 2 * C:], P
+        else:
+            h = block.ln_1(x)
+            w, b = attn.c_attn.weight, attn.c_attn.bias
+            if i == last:  # as `heads(queries=)`: the keys and values of all, the last query alone
+                kv = linear(h, w[C:], b[C:])
+                q, offset = linear(h[:, -1:], w[:C], b[:C]), T - 1
+            else:
+                qkv = linear(h, w, b)
+                q, kv, offset = qkv[..., :C], qkv[..., C:], P
+            new_kv.append(kv)
+            k = torch.cat([past[i - 1][..., :C], kv[..., :C]], 1)
+            v = torch.cat([past[i - 1][..., C:], kv[..., C:]], 1)
+        y = kernels.causal_attention(heads(q), heads(k), heads(v), offset)
+        y = linear(y.transpose(1, 2).reshape(B, y.shape[2], C), attn.c_proj.weight, attn.c_proj.bias)
+        x = (x[:, -1:] if i == last else x) + y
+        x = x + mlp(block.mlp, block.ln_2(x))
+    return gpt.ln_f(x)[:, -1], new_kv
+
+
 def _causal_offset(queries: slice | None, T: int, Tq: int) -> int | None:
     """The position of the first query when the queries are consecutive positions (all of them,
     or a slice such as the last one): query i then sees keys 0..offset + i. None otherwise."""
