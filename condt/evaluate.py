@@ -24,8 +24,9 @@ new tokens through the blocks against the keys and values kept from earlier step
 (`condt.models.fast.blocks.extend`, on the CPU fast path with the C++ kernels: their attention
 keeps a row's bits in any call). Atari's minGPT layout places tokens by window position, so there
 it is the state embedding of each frame stack (the Nature CNN's output): the CNN sees one new
-frame stack per episode and step instead of the window's K. The same returns as recomputing every window
-(tests/condt/test_evaluate.py, test_atari.py); `cache=False` recomputes (the benchmarks' peer).
+frame stack per episode and step instead of the window's K. The same returns as recomputing
+every window (tests/condt/test_evaluate.py, test_atari.py); `cache=False` recomputes (the
+benchmarks' peer).
 
 `batched=False` runs the same code one episode at a time; for a deterministic policy both give
 the same returns for the same seeds (tests/condt/test_evaluate.py).
@@ -133,21 +134,14 @@ def evaluate(model: torch.nn.Module, spec: DatasetSpec, inputs: PolicyInputs, ep
         from tqdm import tqdm
 
         bar = tqdm(total=episodes, desc="eval", unit="ep", leave=False)
-    rollout = lambda group: _rollout_group(model, spec, inputs, group, target_return,  # noqa: E731
-                                           horizon, deterministic, device, min_rows, cache)
-    try:
-        if n_lanes > 1:
-            for r, n in _in_lanes([lambda g=g: rollout(g) for g in groups]):
-                returns.append(r)
-                lengths.append(n)
-                if bar is not None:
-                    bar.update(len(r))
-        for group in groups if n_lanes == 1 else []:
-            r, n = rollout(group)
+    jobs = [lambda g=g: _rollout_group(model, spec, inputs, g, target_return, horizon, deterministic,
+                                       device, min_rows, cache) for g in groups]
+    try:  # lanes: all groups at once, in forked processes; else one group after the other, here
+        for r, n in _in_lanes(jobs) if n_lanes > 1 else (job() for job in jobs):
             returns.append(r)
             lengths.append(n)
             if bar is not None:
-                bar.update(len(group))
+                bar.update(len(r))
     finally:
         model.train(was_training)
         if bar is not None:
@@ -208,11 +202,12 @@ def _in_lanes(jobs: list[Callable[[], tuple[np.ndarray, np.ndarray]]]) -> list[t
             children.append((pid, r))
         torch.set_num_threads(per)
         results = [jobs[0]()]
-        for i, (pid, r) in enumerate(children, start=1):
+        for i in range(1, len(jobs)):
+            pid, r = children[0]
             with os.fdopen(r, "rb") as f:
                 data = f.read()
             _, status = os.waitpid(pid, 0)
-            children[i - 1] = (0, -1)
+            children.pop(0)  # reaped: the clean-up below leaves it alone
             if not data:
                 raise RuntimeError(f"evaluation lane {i} (process {pid}) ended without a result "
                                    f"(wait status {status}); rerun with CONDT_EVAL_LANES=1 to "
@@ -224,17 +219,16 @@ def _in_lanes(jobs: list[Callable[[], tuple[np.ndarray, np.ndarray]]]) -> list[t
         return results
     finally:
         torch.set_num_threads(threads)
-        for pid, r in children:
-            if pid:
-                try:
-                    os.close(r)
-                except OSError:
-                    pass
-                try:
-                    os.kill(pid, 9)
-                    os.waitpid(pid, 0)
-                except (ProcessLookupError, ChildProcessError):
-                    pass
+        for pid, r in children:  # an error here or in a lane: the lanes not yet reaped
+            try:
+                os.close(r)
+            except OSError:  # closed by the read that failed
+                pass
+            try:
+                os.kill(pid, 9)
+                os.waitpid(pid, 0)
+            except (ProcessLookupError, ChildProcessError):
+                pass
 
 
 @torch.inference_mode()
@@ -295,8 +289,7 @@ class _Rollout:
             # through the blocks (`blocks.extend`: exact, every older token's outputs are final);
             # blocks 1.. keep every token's keys and values here meanwhile (not rolled: the
             # phase ends before the buffers fill)
-            probe = self.tokens[:1, :1, 0]
-            if self.qkv is not None and extend_usable(model.transformer, probe):
+            if self.qkv is not None and extend_usable(model.transformer, self.tokens):
                 self.grown = [torch.zeros((n, K * m, 2 * model.hidden), device=device)
                               for _ in model.transformer.blocks[1:]]
         elif cache and frames and hasattr(model, "embed_states"):

@@ -134,10 +134,9 @@ def attention(attn: CausalSelfAttention, x: torch.Tensor | None, attn_mask: torc
 def extend_usable(gpt: GPT, x: torch.Tensor) -> bool:
     """Whether `extend` runs for `gpt` on tokens like `x`: the CPU fast path, 2+ blocks, the C++
     kernels built (their attention keeps a row's bits in any call), fp32, no autocast."""
-    return (gpt.cfg.fast and x.device.type == "cpu" and x.dtype == torch.float32
-            and len(gpt.blocks) >= 2 and not torch.is_autocast_enabled("cpu")
+    return (gpt.cfg.fast and len(gpt.blocks) >= 2 and not torch.is_autocast_enabled("cpu")
             and all(p.dtype == torch.float32 for p in gpt.parameters())
-            and kernels.inference_attention_usable(x))
+            and kernels.inference_attention_usable(x))  # CPU, fp32, built
 
 
 def extend(gpt: GPT, x_new: torch.Tensor, first_qkv: torch.Tensor,

@@ -388,9 +388,8 @@ void attn_rows(const float* __restrict__ q, int64_t sq, const float* __restrict_
       _mm256_storeu_ps(s + r * lds + j0 + 8, _mm256_mul_ps(acc[r][1], al));
     }
   }
-  for (int r = 0; r < 4; ++r) {  // softmax per row over its own keys; weights past them 0
-    float* sr = s + std::min(r, nr - 1) * lds;
-    if (r >= nr) continue;
+  for (int r = 0; r < nr; ++r) {  // softmax per row over its own keys; weights past them 0
+    float* sr = s + r * lds;
     const int64_t L = L0 + r, nv = (L + 7) / 8;
     for (int64_t j = L; j < nk; ++j) sr[j] = -INFINITY;
     __m256 mv = _mm256_set1_ps(-INFINITY);
@@ -410,8 +409,7 @@ void attn_rows(const float* __restrict__ q, int64_t sq, const float* __restrict_
     _mm256_storeu_ps(sm, sumv);
     const __m256 inv = _mm256_set1_ps(1.0f / (((sm[0] + sm[1]) + (sm[2] + sm[3])) + ((sm[4] + sm[5]) + (sm[6] + sm[7]))));
     for (int64_t b = 0; b < nv; ++b) _mm256_storeu_ps(sr + b * 8, _mm256_mul_ps(_mm256_loadu_ps(sr + b * 8), inv));
-    for (int64_t j = nv * 8; j < nk; ++j) sr[j] = 0.0f;
-    for (int64_t j = L; j < nv * 8; ++j) sr[j] = 0.0f;
+    for (int64_t j = L; j < nk; ++j) sr[j] = 0.0f;  // the mix reads the tile's Lmax keys
   }
   // y_r = sum_j p_rj v_j in order j, 16 columns at a time for the 4 rows
   const float* pr[4];
