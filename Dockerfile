@@ -35,7 +35,8 @@ COPY service ./service
 COPY worker ./worker
 COPY dashboard ./dashboard
 COPY lab ./lab
-RUN uv pip install --system --no-cache --compile-bytecode -c requirements.lock ".[postgres,atari,adroit]"
+# gpu: nvidia-ml-py, for MLflow's GPU system metrics on the GPU workers (inert elsewhere)
+RUN uv pip install --system --no-cache --compile-bytecode -c requirements.lock ".[postgres,atari,adroit,gpu]"
 
 VOLUME ["/data"]
 EXPOSE 8000

@@ -7,7 +7,7 @@ UV := $(VENV)/bin/uv
 # Everything `make` installs comes from this lock (exact versions and hashes), made by `make lock`
 # from pyproject.toml. torch is the one package outside it (see TORCH).
 LOCK := requirements.lock
-LOCK_EXTRAS := dev atari adroit bench postgres policies
+LOCK_EXTRAS := dev atari adroit bench postgres policies gpu
 LOCK_PYTHON := 3.11
 UV_VERSION := 0.13.15
 # torch==2.13.0 is the CPU build on this machine kind's disk (pip's find-links); any other spec

@@ -21,6 +21,9 @@ x-env: &env
   RAY_AUTH_TOKEN: "${RAY_AUTH_TOKEN:?set RAY_AUTH_TOKEN, a shared secret for the Ray cluster}"
   RAY_USAGE_STATS_ENABLED: "0"
   MLFLOW_DISABLE_TELEMETRY: "true"
+  # a trial that reserves no GPU is shown none (CUDA_VISIBLE_DEVICES=""), whatever Ray's default;
+  # every trial's actor sets it too (worker/ray_backend.py)
+  RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO: "1"
 
 x-ray-node: &ray-node
   <<: *image
@@ -64,6 +67,13 @@ services:
       - condt-data:/data
     ports:
       - "127.0.0.1:5000:5000"
+    # up once it answers: its store migrated and its routes served (the controller waits for it)
+    healthcheck:
+      test: ["CMD", "curl", "-fsS", "http://127.0.0.1:5000/health"]
+      interval: 10s
+      timeout: 5s
+      retries: 12
+      start_period: 60s
     depends_on:
       postgres:
         condition: service_healthy
@@ -115,7 +125,7 @@ services:
       postgres:
         condition: service_healthy
       mlflow:
-        condition: service_started
+        condition: service_healthy
       ray-head:
         condition: service_started
     restart: unless-stopped

@@ -125,7 +125,11 @@ class TrainConfig(_Strict):
         None, gt=0, description="sigma = std + eps for state normalisation (code: 1.1e-5 in training)")
     log_every: int = Field(100, ge=1)
     checkpoint_every: int = Field(0, ge=0, description="0: only at the end")
-    precision: Literal["fp32", "bf16"] = Field("fp32", description="autocast dtype for the train step")
+    precision: Literal["fp32", "bf16"] = Field(
+        "fp32", description="autocast dtype for the train step (bf16: CPU or CUDA autocast; the "
+        "contrastive loss stays fp32)")
+    compile: bool = Field(False, description="torch.compile the model's training forward (for CUDA; "
+                          "the first steps pay for the compilation)")
     threads: int | None = Field(None, ge=1, description="torch threads (None: leave as is)")
 
     @property
@@ -186,8 +190,8 @@ class RunConfig(_Strict):
     seed: int = Field(0, ge=0)
     fidelity: Fidelity = "paper"
     device: str = Field("cpu", description="torch device: 'cpu', 'cuda', 'cuda:N', or 'auto' (CUDA "
-                        "where the training process sees a GPU, else CPU; resolved when training "
-                        "starts, `resolve_device`)")
+                        "where the trial holds a GPU that torch sees, else CPU; resolved when "
+                        "training starts and recorded with its reason, `condt.devices`)")
     model: ModelConfig = Field(default_factory=ModelConfig)
     train: TrainConfig = Field(default_factory=TrainConfig)
     contrastive: ContrastiveConfig = Field(default_factory=ContrastiveConfig)
@@ -305,10 +309,9 @@ def load_config_file(path: str) -> dict[str, Any]:
 
 
 def resolve_device(device: str) -> str:
-    """The torch device a run's `device` means in this process: 'auto' is 'cuda' where torch
-    sees a CUDA device (under Ray: one the trial reserved), else 'cpu'; any other as given."""
-    if device != "auto":
-        return device
-    import torch
+    """The torch device a run's `device` means in this process, reserving nothing: 'auto' is
+    'cuda' where torch sees a CUDA device, else 'cpu' (`condt.devices.choose_device` says why,
+    and takes a scheduler's GPU reservation into account)."""
+    from condt.devices import choose_device
 
-    return "cuda" if torch.cuda.is_available() else "cpu"
+    return choose_device(device).device

@@ -7,8 +7,9 @@ Every way of running a trial goes through here: the CLI's `condt train` and the 
 * `resolve_config(config, facts)` (in `condt.presets`, which imports no torch, so the service
   resolves without it) is the one place where the presets meet the dataset (Atari's epoch length
   and the timestep table's rows depend on it); `condt.presets.resolve` is called nowhere else.
-* `prepare(config)` loads the dataset, resolves the config if it is not resolved yet, and opens
-  the trial's MLflow run (a new one, the one given, or the one carrying the trial's key).
+* `prepare(config)` loads the dataset, resolves the config if it is not resolved yet, chooses the
+  device (`condt.devices`: 'auto' against the GPUs the trial reserved, if a scheduler says) and
+  opens the trial's MLflow run (a new one, the one given, or the one carrying the trial's key).
 * `run(prepared)` trains with the MLflow hooks plus the caller's, resumes from a checkpoint in
   `checkpoint_dir`, and closes the MLflow run as finished, killed (cancelled) or failed.
 """
@@ -22,6 +23,7 @@ from typing import TYPE_CHECKING
 from condt.config import RunConfig
 from condt.data.registry import load_dataset
 from condt.data.trajectories import OfflineDataset
+from condt.devices import DeviceChoice, choose_device
 from condt.paths import runs_dir
 from condt.presets import resolve_config
 from condt.train import Trainer, TrainHooks, TrainingCancelled, TrainResult
@@ -32,11 +34,13 @@ if TYPE_CHECKING:
 
 @dataclass
 class Prepared:
-    """A trial ready to train: its resolved config, its dataset and its MLflow run (if tracked)."""
+    """A trial ready to train: its resolved config, its dataset, its device and its MLflow run
+    (if tracked)."""
 
     config: RunConfig
     dataset: OfflineDataset
     tracker: MLflowRun | None = None
+    device: DeviceChoice | None = None  # None: the trainer chooses from config.device
 
     @property
     def run_id(self) -> str | None:
@@ -45,20 +49,23 @@ class Prepared:
 
 def prepare(config: RunConfig, *, dataset: OfflineDataset | None = None, track: bool = True,
             mlflow_run_id: str | None = None, run_key: str | None = None,
-            tags: dict[str, str] | None = None) -> Prepared:
-    """Load the dataset (unless given), resolve `config` unless it already is, and open the
+            tags: dict[str, str] | None = None, gpus_reserved: float | None = None) -> Prepared:
+    """Load the dataset (unless given), resolve `config` unless it already is, choose the device
+    (`gpus_reserved`: what the trial's scheduler reserved for it, None outside one; a device that
+    is not there raises `condt.devices.DeviceUnavailable` before any run is opened) and open the
     MLflow run: `mlflow_run_id` re-attaches to that run; else `run_key` finds the run an earlier
     attempt made with that key, or makes one tagged with it (plus `tags`)."""
     dataset = dataset if dataset is not None else load_dataset(config.dataset)
     if config.unresolved():
         config = resolve_config(config, dataset)
+    device = choose_device(config.device, gpus_reserved)
     tracker = None
     if track:
         from condt.tracking import MLflowRun
 
         tracker = MLflowRun(config, dataset.summary(), run_id=mlflow_run_id, key=run_key, tags=tags,
                             dataset=dataset)
-    return Prepared(config, dataset, tracker)
+    return Prepared(config, dataset, tracker, device)
 
 
 def run(prepared: Prepared, *, checkpoint_dir: Path | None = None, hooks: TrainHooks | None = None,
@@ -66,7 +73,7 @@ def run(prepared: Prepared, *, checkpoint_dir: Path | None = None, hooks: TrainH
     """Train the prepared trial. A checkpoint in `checkpoint_dir` (default: the MLflow run's
     directory under `$CONDT_HOME/runs`) is resumed from; the MLflow run then skips the metric
     steps it already holds, so no point is logged twice."""
-    trainer = Trainer(prepared.config, prepared.dataset)
+    trainer = Trainer(prepared.config, prepared.dataset, prepared.device)
     tracker = prepared.tracker
     if checkpoint_dir is None and tracker is not None:
         checkpoint_dir = runs_dir() / tracker.run_id

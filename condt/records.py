@@ -119,6 +119,7 @@ class RunRecord:
     target_return: float | None = None  # the g_1 the evaluations were conditioned on
     state_r2_history: Sequence[tuple[int, float]] = ()  # probe/state_r2 as (step, value)
     run_id: int | None = None
+    origin: str | None = None  # a run that ran elsewhere: the name of the bundle it came in; None: here
 
 
 # -- a trial between the controller and its worker ------------------------------------------------

@@ -1,7 +1,9 @@
 """MLflow, the core's one room for it: the client, the experiment, and one trial's run as hooks.
 
 One MLflow run per trial: params = the flattened resolved RunConfig; tags variant, dataset, seed,
-fidelity, dataset_source, git_sha (and ``condt.run_key`` when a controller runs the trial);
+fidelity, dataset_source, git_sha and MLflow's own ``mlflow.source.git.commit`` (the same commit),
+``runtime.*`` (the device it trained on and why, the CPU kernels) and ``condt.run_key`` when a
+controller runs the trial;
 metrics loss/*, similarity/*, eval/*, time/*, and MLflow's system/* (`condt.system_metrics`);
 the dataset as the run's training input (`condt.mlflow_dataset`); artifacts: the run config,
 the final checkpoint, the per-episode eval returns and the embedding export; the final policy as
@@ -9,9 +11,12 @@ a logged model (`condt.mlflow_model`). The experiment opens in MLflow's model-tr
 training loop itself knows no MLflow: `MLflowRun.wrap` adds the logging to its `TrainHooks`.
 
 Tracking URI: ``MLFLOW_TRACKING_URI``, default ``sqlite:///$CONDT_HOME/mlflow.db`` with artifacts
-under ``$CONDT_HOME/mlartifacts``. An MLflow server that goes away does not stop training: a
-trial keeps its metrics and tags in memory and writes them when the server answers again (it
-tries again after 5 s, doubling up to a minute), and at the end it waits up to
+under ``$CONDT_HOME/mlartifacts``. With an MLflow server (``http(s)://``) the experiment takes the
+server's artifact root, ``mlflow-artifacts:/...`` under ``mlflow server --serve-artifacts`` (its
+default): artifacts go through the server, so a trial on any node, whatever its
+``$CONDT_HOME``, writes them and any client reads them back. An MLflow server that goes away
+does not stop training: a trial keeps its metrics and tags in memory and writes them when the
+server answers again (it tries again after 5 s, doubling up to a minute), and at the end it waits up to
 ``CONDT_MLFLOW_WAIT_S`` (default 600 s) for the server before it gives up; creating or
 re-attaching the run at the start waits the same way. Nothing is lost or written
 twice. Uses `MlflowClient` with explicit run ids (no global active
@@ -55,6 +60,15 @@ def git_sha() -> str:
         return "unknown"
 
 
+def commit_tags() -> dict[str, str]:
+    """The code's commit, as our tag (``git_sha``) and as MLflow's own (``mlflow.source.git.commit``,
+    which its UI shows on the run page); MLflow's is left out where the commit is unknown."""
+    from mlflow.utils.mlflow_tags import MLFLOW_GIT_COMMIT
+
+    sha = git_sha()
+    return {names.GIT_SHA: sha, **({MLFLOW_GIT_COMMIT: sha} if sha != "unknown" else {})}
+
+
 def mlflow_wait_s() -> float:
     return float(os.environ.get("CONDT_MLFLOW_WAIT_S", "600"))
 
@@ -62,7 +76,7 @@ def mlflow_wait_s() -> float:
 def client():
     """An `MlflowClient` for `tracking_uri()` (made under the store lock: see `_store_lock`)."""
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
-    if tracking_uri().startswith(("http://", "https://")):
+    if is_server(tracking_uri()):
         # fail fast and let the caller decide: MLflow's own retries (7, with growing sleeps)
         # would stall a training step for minutes while a server is down
         os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "1")
@@ -74,22 +88,23 @@ def client():
         return MlflowClient(tracking_uri=tracking_uri())
 
 
+def is_server(uri: str) -> bool:
+    """Whether `uri` is an MLflow tracking server (rather than a store this process opens)."""
+    return uri.startswith(("http://", "https://"))
+
+
 @contextlib.contextmanager
 def _store_lock():
     """Serialise the first touch of a SQLite store across processes: MLflow creates the schema
     on first use, and two trials starting together on a new store otherwise race (one fails
-    with 'duplicate column name')."""
+    with 'duplicate column name'). A lock file beside the store (`filelock`: any OS)."""
     if not tracking_uri().startswith("sqlite:"):
         yield
         return
-    import fcntl
+    from filelock import FileLock
 
-    with open(condt_home() / ".mlflow-store.lock", "w") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+    with FileLock(condt_home() / ".mlflow-store.lock"):
+        yield
 
 
 def experiment_id(client, name: str = EXPERIMENT) -> str:
@@ -97,16 +112,35 @@ def experiment_id(client, name: str = EXPERIMENT) -> str:
         return _experiment_id(client, name)
 
 
+def artifact_location(uri: str) -> str | None:
+    """Where a new experiment keeps its artifacts: a server's own root (None: the server
+    decides; ``mlflow-artifacts:/`` when it serves artifacts), else ``$CONDT_HOME/mlartifacts``."""
+    if is_server(uri):
+        return None
+    artifacts = condt_home() / "mlartifacts"
+    artifacts.mkdir(parents=True, exist_ok=True)
+    return artifacts.as_uri()
+
+
+_warned_locations: set[str] = set()
+
+
 def _experiment_id(client, name: str) -> str:
     exp = client.get_experiment_by_name(name)
     if exp is not None:
         if EXPERIMENT_KIND_TAG not in exp.tags:  # made before the tag was set: set it once
             client.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
+        location = exp.artifact_location or ""
+        if is_server(tracking_uri()) and location.startswith("file:") and location not in _warned_locations:
+            _warned_locations.add(location)
+            log.warning("MLflow experiment '%s' at %s keeps its artifacts at %s, a path on the "
+                        "machine that made it, not on the server: a node that does not share that "
+                        "path cannot write or read them. Rename the experiment in MLflow's UI so "
+                        "that the next trial makes a new one through the server (mlflow-artifacts:/)",
+                        name, tracking_uri(), location)
         return exp.experiment_id
-    artifacts = condt_home() / "mlartifacts"
-    artifacts.mkdir(parents=True, exist_ok=True)
     try:
-        return client.create_experiment(name, artifact_location=artifacts.as_uri(),
+        return client.create_experiment(name, artifact_location=artifact_location(tracking_uri()),
                                         tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND})
     except Exception:  # created concurrently by another trial
         exp = client.get_experiment_by_name(name)
@@ -200,7 +234,7 @@ class MLflowRun:
             all_tags = {names.VARIANT: config.variant, names.DATASET: config.dataset,
                         names.SEED: str(config.seed), names.FIDELITY: config.fidelity,
                         names.DATASET_SOURCE: dataset_summary.get("source", "unknown"),
-                        names.GIT_SHA: git_sha(), "mlflow.runName": run_name or
+                        **commit_tags(), "mlflow.runName": run_name or
                         f"{config.variant}-{config.dataset}-s{config.seed}", **(tags or {})}
             if key is not None:
                 all_tags[RUN_KEY_TAG] = key

@@ -8,6 +8,12 @@ the core imports no tracking, web or Ray code.
 
 A checkpoint carries model, optimizer, step, torch and sampler RNG states and the pending log
 accumulators: a resumed run continues bit-identically on CPU (tests/condt/test_train.py).
+
+On a GPU the step keeps the device busy: the dataset lives in its memory and batches are drawn
+there (`condt.data.device_samplers`), the step reads nothing back (the losses stay tensors,
+summed on the device and read at each ``train.log_every``), ``train.precision: bf16`` runs it
+under CUDA's bf16 autocast, and ``train.compile`` compiles the model's forward. The CPU keeps its
+own path (numpy samplers, the fused kernels), unchanged.
 """
 
 from __future__ import annotations
@@ -24,8 +30,9 @@ import torch
 
 from condt import mlflow_names as names
 from condt.buckets import bucket_midpoints
-from condt.config import RunConfig, TrainConfig, is_contrastive, resolve_device, uses_rotation
+from condt.config import RunConfig, TrainConfig, is_contrastive, uses_rotation
 from condt.data.catalog import get_spec, normalized_score
+from condt.data.device_samplers import DeviceTables, on_device
 from condt.data.samplers import (
     DTBatchSampler,
     ReturnBucketSampler,
@@ -34,6 +41,7 @@ from condt.data.samplers import (
     dataset_buckets,
 )
 from condt.data.trajectories import OfflineDataset
+from condt.devices import DeviceChoice, choose_device
 from condt.evaluate import EvalResult, PolicyInputs, evaluate
 from condt.losses import dt_loss, ntxent, rcrl, sim_rcrl
 from condt.models import DecisionTransformer
@@ -141,14 +149,25 @@ def _set_cuda_rng_states(states: list[torch.Tensor] | None) -> None:
         torch.cuda.set_rng_state(state.cpu(), device=index)
 
 
+def _generator_seed(seed: np.random.SeedSequence) -> int:
+    """A torch generator's seed from a sampler's seed sequence."""
+    return int(seed.generate_state(1, dtype=np.uint64)[0])
+
+
 class Trainer:
-    def __init__(self, config: RunConfig, dataset: OfflineDataset) -> None:
-        """`config` must be resolved (`condt.experiment.resolve_config` or `prepare`)."""
+    def __init__(self, config: RunConfig, dataset: OfflineDataset, device: DeviceChoice | None = None,
+                 *, device_samplers: bool | None = None) -> None:
+        """`config` must be resolved (`condt.experiment.resolve_config` or `prepare`). `device`:
+        where to train and why (`condt.devices.choose_device`; by default chosen here from
+        ``config.device``, in the trial's process). `device_samplers`: draw the batches on the
+        device with torch (`condt.data.device_samplers`); default: off the CPU (True on the CPU
+        runs that path there, for tests)."""
         self.spec = get_spec(config.dataset)
         self.cfg = cfg = config
         self._validate(cfg, dataset)
         self.ds = dataset
-        self.device = torch.device(resolve_device(cfg.device))  # 'auto' chosen here, in the trial's process
+        self.device_choice = device or choose_device(cfg.device)
+        self.device = torch.device(self.device_choice.device)
         if cfg.train.threads:
             torch.set_num_threads(cfg.train.threads)
         torch.manual_seed(cfg.seed)
@@ -187,6 +206,16 @@ class Trainer:
                     dataset, c.window, c.batch_size, t.rtg_scale, c.samples_per_class,
                     c.include_padding, t.state_norm_eps, seed=seeds[1], states=states)
         self.states = states
+        if device_samplers is None:
+            device_samplers = self.device.type != "cpu"
+        if device_samplers:  # the dataset on the device, its batches drawn there
+            tables = DeviceTables(dataset, states, t.rtg_scale, m.max_ep_len, self.device,
+                                  self.bucket_ids if uses_rotation(cfg.variant) else None)
+            self.dt_sampler = on_device(self.dt_sampler, tables, _generator_seed(seeds[0]))
+            if self.con_sampler is not None:
+                self.con_sampler = on_device(self.con_sampler, tables, _generator_seed(seeds[1]))
+        # the training forward: the model, or its torch.compile'd self (the same parameters)
+        self.forward = torch.compile(self.model) if t.compile else self.model
         self.runtime = self._runtime_facts()
 
         self.optimizer = _adamw(
@@ -215,16 +244,19 @@ class Trainer:
 
     def _runtime_facts(self) -> dict[str, Any]:
         """What this run really does where the config cannot say: the device it trains on ('auto'
-        resolved), whether the fused CPU kernels
-        run (the same seed draws other dropout masks without them); on CPU, which linear kernel
-        its precision runs on this CPU and the CPU itself (`condt.models.fast.capability`:
-        linear_kernel, cpu, cpu_isa, bf16_native); and the contrastive batch
-        size B_C the data allows (a return-bucket batch holds at most one class per eligible
+        resolved), why (`condt.devices`), the GPUs it reserved and the GPU's name, whether the
+        fused CPU kernels run (the same seed draws other dropout masks without them); on CPU,
+        which linear kernel its precision runs on this CPU and the CPU itself
+        (`condt.models.fast.capability`: linear_kernel, cpu, cpu_isa, bf16_native); and the
+        contrastive batch size B_C the data allows (a return-bucket batch holds at most one class per eligible
         bucket: Pong's ~43 distinct returns give fewer than Table 5's 64)."""
         from condt.models import fast
 
-        facts: dict[str, Any] = {"device": str(self.device), "cpu_kernels": bool(
-            self.cfg.model.dropout > 0 and fast.uses_cpu_kernels(self.model.transformer, self.device))}
+        facts: dict[str, Any] = {**self.device_choice.facts(), "device": str(self.device)}
+        facts["cpu_kernels"] = bool(self.cfg.model.dropout > 0
+                                    and fast.uses_cpu_kernels(self.model.transformer, self.device))
+        if self.device.type == "cuda":
+            facts["gpu"] = torch.cuda.get_device_name(self.device)
         if self.device.type == "cpu":  # which linear this precision runs, on which CPU
             from condt.models.fast import capability
 
@@ -295,7 +327,7 @@ class Trainer:
             if not pretrain:
                 b = self.dt_sampler.sample()
                 dev = self.device
-                pred = self.model(b.states.to(dev), b.actions.to(dev), b.returns_to_go.to(dev),
+                pred = self.forward(b.states.to(dev), b.actions.to(dev), b.returns_to_go.to(dev),
                                   b.timesteps.to(dev), mask=b.mask.to(dev),
                                   buckets=None if b.buckets is None else b.buckets.to(dev))
                 l_dt = dt_loss(pred.float(), b.actions.to(dev), b.mask.to(dev), self.ds.discrete)
@@ -370,21 +402,23 @@ class Trainer:
     def embedding_export(self) -> dict[str, Any]:
         return {"variant": self.cfg.variant, **self.probes.export()}
 
+    def policy_inputs(self) -> PolicyInputs:
+        """How the evaluation turns raw observations and returns into this model's inputs."""
+        m, t = self.cfg.model, self.cfg.train
+        return PolicyInputs(self.ds.state_mean, self.ds.state_std, t.state_norm_eps, t.rtg_scale,
+                            m.context_length, m.max_ep_len, frames=self.ds.frame_stack > 1,
+                            bucket_edges=self.bucket_edges if uses_rotation(self.cfg.variant) else None)
+
     def evaluate(self, progress: bool = False) -> EvalResult:
-        e, m, t = self.cfg.eval, self.cfg.model, self.cfg.train
-        inputs = PolicyInputs(self.ds.state_mean, self.ds.state_std, t.state_norm_eps, t.rtg_scale,
-                              m.context_length, m.max_ep_len, frames=self.ds.frame_stack > 1,
-                              bucket_edges=self.bucket_edges if uses_rotation(self.cfg.variant) else None)
-        return evaluate(self.model, self.spec, inputs, e.episodes, e.target_return, seed=e.seed,
+        e = self.cfg.eval
+        return evaluate(self.model, self.spec, self.policy_inputs(), e.episodes, e.target_return, seed=e.seed,
                         batched=e.batched, deterministic=e.deterministic, max_steps=e.max_steps,
                         normalize=lambda r: normalized_score(self.cfg.dataset, r), device=self.device,
                         progress=progress)
 
     # -- checkpoints -------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
-        samplers = {"dt": self.dt_sampler.rng.bit_generator.state}
-        if self.con_sampler is not None:
-            samplers["contrastive"] = self.con_sampler.rng.bit_generator.state
+        samplers = {name: sampler.rng_state() for name, sampler in self._samplers()}
         return {
             "format": 1, "config": self.cfg.model_dump(mode="json"), "step": self.step_count,
             "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
@@ -394,6 +428,10 @@ class Trainer:
             "total_seconds": self.total_seconds(),
         }
 
+    def _samplers(self) -> list[tuple[str, Any]]:
+        return [("dt", self.dt_sampler)] + ([("contrastive", self.con_sampler)]
+                                            if self.con_sampler is not None else [])
+
     def total_seconds(self) -> float:
         return self._prior_total + time.perf_counter() - self._session_start
 
@@ -401,17 +439,22 @@ class Trainer:
         if state.get("format") != 1:
             raise ValueError("not a ConDT Lab checkpoint (unknown format)")
         saved = RunConfig.model_validate(state["config"])
-        # the device is where the run trains, not what it is: a checkpoint resumes on either
-        if saved.model_dump(exclude={"device"}) != self.cfg.model_dump(exclude={"device"}):
+        # the device and compilation are how the run trains, not what it is: a checkpoint resumes
+        # on either
+        how = {"device": True, "train": {"compile"}}
+        if saved.model_dump(exclude=how) != self.cfg.model_dump(exclude=how):
             raise ValueError("checkpoint was written by a different run config; resume with the "
                              "config stored in the checkpoint")
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         torch.set_rng_state(state["torch_rng"].cpu())
         _set_cuda_rng_states(state.get("cuda_rng"))
-        self.dt_sampler.rng.bit_generator.state = state["samplers"]["dt"]
-        if self.con_sampler is not None:
-            self.con_sampler.rng.bit_generator.state = state["samplers"]["contrastive"]
+        for name, sampler in self._samplers():
+            if not sampler.set_rng_state(state["samplers"][name]):
+                log.warning("the checkpoint's %s batches were drawn by the other kind of sampler "
+                            "(numpy's on the CPU, torch's on a GPU: it was written on another kind "
+                            "of device than %s): from here on the batches differ from an "
+                            "uninterrupted run's", name, self.device)
         self.step_count = int(state["step"])
         self._accum, self._accum_n = dict(state["accum"]), dict(state["accum_n"])
         self.evals = list(state["evals"])

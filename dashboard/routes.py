@@ -1,9 +1,12 @@
 """The dashboard's pages. `service/app.py` mounts `router`; every page reads its data through
-`service.sweeps` and `service.results` (docs/service-contract.md), never the database or MLflow directly.
+`service.sweeps` and `service.results` (docs/service-contract.md), never the database or MLflow
+directly.
 
 Pages are server-rendered Jinja2; `static/dashboard.js` draws the plotly figures (plotly.min.js
 served from the plotly package, never a CDN), polls the API for live progress and submits the
-sweep form to ``POST /api/sweeps`` so its errors are the API's own 422 messages.
+sweep form to ``POST /api/sweeps`` so its errors are the API's own 422 messages; the results
+pages' and the sweeps page's upload control posts a bundle file to ``POST /api/bundles`` the same
+way, with the same token.
 """
 
 from __future__ import annotations
@@ -89,7 +92,8 @@ def static_file(name: str) -> FileResponse:
 # -- sweeps ---------------------------------------------------------------------------------------
 @router.get("/", response_class=HTMLResponse)
 def sweeps_page(request: Request, session=Session) -> HTMLResponse:
-    return _page(request, "sweeps.html", sweeps=sweeps.list_sweeps(session), nav="sweeps")
+    return _page(request, "sweeps.html", sweeps=sweeps.list_sweeps(session), nav="sweeps",
+                 bundles=results.imported_bundles(session))
 
 
 @router.get("/sweeps/rows", response_class=HTMLResponse)
@@ -230,7 +234,7 @@ def overhead_page(request: Request, budget: str = "auto", session=Session) -> HT
     return _page(request, "overhead.html", result=result, grid=tables.pivot(result),
                  nav="overhead", title=result.get("title") or paper.TABLE_TITLES["overhead"],
                  average=paper.OVERHEAD_AVERAGE, budget=result.get("budget", "auto"),
-                 budgets=result.get("budgets") or [], query="")
+                 budgets=result.get("budgets") or [], query="", bundles=results.imported_bundles(session))
 
 
 PresetView = Literal["auto", "paper", "reference", "both", "difference"]
@@ -271,7 +275,8 @@ def results_page(request: Request, table: Literal["gym", "atari", "adroit"],
                  query=f"view={view}&score={score}&" + (f"preset={preset}&" if preset != "auto" else ""),
                  figures=curves,
                  probe_figures=probes, preset=preset, preset_labels=PRESET_LABELS,
-                 comparisons=result.get("preset_comparisons") or [])
+                 comparisons=result.get("preset_comparisons") or [],
+                 bundles=results.imported_bundles(session))
 
 
 # -- Fig. 3 and Fig. 4 --------------------------------------------------------------------------

@@ -1,6 +1,7 @@
-"""The `condt` command: the core's commands (`condt.cli`: train, presets, data, sweep) plus the
-two that start the service, `serve` and `demo`. The service is imported only when one of them
-runs, so `condt --help` stays instant."""
+"""The `condt` command: the core's commands (`condt.cli`: train, presets, data, sweep) plus those
+that use the service's code: `serve` and `demo` (which start it), `db upgrade` and `results`
+(bundles: `service.bundles.commands`). The service is imported only when one of them runs, so
+`condt --help` stays instant."""
 
 from __future__ import annotations
 
@@ -16,8 +17,32 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return serve(args.host, args.port, insecure=args.insecure)
 
 
+def add_results_commands(sub) -> None:
+    """`condt results export|import|list|remove`: results bundles on $CONDT_HOME's own database and
+    MLflow store (docs/results.md)."""
+    here = "service.bundles.commands"
+    p = sub.add_parser("results", help="results bundles: carry finished sweeps to another instance")
+    results = p.add_subparsers(dest="results_command", required=True)
+    p = results.add_parser("export", help="write finished sweeps, their runs and curves to one file")
+    p.add_argument("--sweep", type=int, action="append", required=True, metavar="N",
+                   help="a finished sweep's id (repeatable)")
+    p.add_argument("-o", "--output", required=True, metavar="FILE", help="e.g. results.condt.zip")
+    p.add_argument("--name", help="the bundle's name (default: the sweeps and this instance)")
+    p.set_defaults(func=lazy_command(here, "cmd_export"))
+    p = results.add_parser("import", help="import a bundle as read-only sweeps")
+    p.add_argument("file", metavar="FILE")
+    p.set_defaults(func=lazy_command(here, "cmd_import"))
+    p = results.add_parser("list", help="the imported bundles")
+    p.add_argument("--json", action="store_true", help="as GET /api/bundles answers")
+    p.set_defaults(func=lazy_command(here, "cmd_list"))
+    p = results.add_parser("remove", help="remove an imported bundle with its sweeps and runs")
+    p.add_argument("id", type=int, metavar="ID")
+    p.set_defaults(func=lazy_command(here, "cmd_remove"))
+
+
 def add_service_commands(sub) -> None:
-    """`condt serve`, `condt db upgrade` and `condt demo` on the `condt` command's subparsers."""
+    """`condt serve`, `condt db upgrade`, `condt results` and `condt demo` on the `condt`
+    command's subparsers."""
     p = sub.add_parser("serve", help="the API, the dashboard and the scheduler in one process "
                        "(an embedded Ray unless RAY_ADDRESS is set)")
     p.add_argument("--host", default="127.0.0.1",
@@ -32,6 +57,8 @@ def add_service_commands(sub) -> None:
     p = db.add_parser("upgrade", help="migrate it to this version's tables, keeping every sweep and "
                       "run (`condt serve` does this at start)")
     p.set_defaults(func=lazy_command("service.db", "cmd_upgrade"))
+
+    add_results_commands(sub)
 
     p = sub.add_parser("demo", help="the README's demo: the service and a sweep of the five variants")
     p.add_argument("--steps", type=int, default=300, help="main-phase steps per run")

@@ -114,23 +114,16 @@ def unversioned_revision(connection: Connection) -> str | None:
 
 @contextmanager
 def _file_lock(engine: Engine) -> Iterator[None]:
-    """For a SQLite file, an exclusive lock on a file beside it (where the OS has flock), held
-    until the migration's transaction has committed; nothing for other databases."""
+    """For a SQLite file, an exclusive lock on a file beside it (`filelock`: any OS), held until
+    the migration's transaction has committed; nothing for other databases."""
     database = engine.url.database
     if engine.dialect.name != "sqlite" or not database or database == ":memory:":
         yield
         return
-    try:
-        import fcntl
-    except ImportError:  # Windows: no flock; one process at a time is then the user's to keep
+    from filelock import FileLock
+
+    with FileLock(f"{Path(database).expanduser()}.migrate-lock"):
         yield
-        return
-    with open(f"{Path(database).expanduser()}.migrate-lock", "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 # pg_advisory_xact_lock's key: any constant the service's migrations alone use

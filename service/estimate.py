@@ -502,7 +502,8 @@ def calibration(session: Session, cpus_per_run: int) -> dict[str, Any]:
     rows = session.execute(
         select(Run.id, Run.dataset, Run.started_at, Run.finished_at, Run.resolved_config)
         .where(Run.status == "succeeded", Run.attempts <= 1, Run.started_at.is_not(None),
-               Run.finished_at.is_not(None), Run.resolved_config.is_not(None))
+               Run.finished_at.is_not(None), Run.resolved_config.is_not(None),
+               Run.origin.is_(None))  # an imported run ran on another machine
         .order_by(Run.finished_at.desc()).limit(CALIBRATION_RUNS)).all()
     facts: dict[str, DatasetFacts | str] = {}
     recent: dict[str, float] = {}

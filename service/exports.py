@@ -4,9 +4,10 @@
 `render` takes what `service.results.results_table` returns and writes one line per cell, in the
 rows' order: dataset, variant, our mean, SE, n, p vs DT, the paper's mean and SE (Table 7 adds our
 and the paper's % over DT), then the cell's budget (main steps, pre-training steps, evaluation
-episodes, fraction of the paper's protocol, fidelity) and the dataset sources of its runs. Every
-file ends with its provenance: the table, the view / score / budget selection, the commit that
-exported it, each dataset's sources, and the UTC time of the export.
+episodes, fraction of the paper's protocol, fidelity), the dataset sources of its runs and how
+many of them were imported from results bundles (and which). Every file ends with its
+provenance: the table, the view / score / budget selection, the commit that exported it, each
+dataset's sources, and the UTC time of the export.
 
 No numbers are computed here: every mean, SE, p-value and verdict arrives from `condt.tables`.
 """
@@ -32,6 +33,7 @@ VIEW_TEXT = {"last": "each seed's last evaluation", "best": "each seed's best ev
              "avg_last_3": "the mean of each seed's last 3 evaluations"}
 SCORE_TEXT = {"return": "raw return", "normalized": "D4RL-normalised score (x100)"}
 EMPTY = {"md": "–", "tex": "--"}
+TEXT_COLUMNS = ("dataset", "variant", "fidelity", "sources", "imported")  # left-aligned in Markdown
 
 Row = Mapping[str, Any]
 
@@ -67,7 +69,15 @@ _TAIL = [("steps", _budget("steps"), "Main steps"),
          ("state_r2_initial", _state("initial"), "State R² at init"),
          ("state_r2_after_pretrain", _state("after_pretrain"), "State R² after pre-training"),
          ("state_r2_last", _state("last"), "State R² last"),
-         ("sources", lambda row: "; ".join(row.get("sources") or []), "Data sources")]
+         ("sources", lambda row: "; ".join(row.get("sources") or []), "Data sources"),
+         ("imported", lambda row: _imported(row.get("imported")), "Imported runs")]
+
+
+def _imported(info: Mapping[str, Any] | None) -> str:
+    """'2 of 3 from bundle-a; bundle-b': the cell's runs that came in results bundles."""
+    if not info:
+        return ""
+    return f"{info['n']} of {info['of']} from " + "; ".join(info.get("bundles") or [])
 
 
 def columns(table: str) -> list[tuple[str, Callable[[Row], Any], str]]:
@@ -204,7 +214,7 @@ def _markdown(result: Mapping[str, Any], prov: Mapping[str, Any]) -> str:
     cols = columns(str(result.get("table")))
     text = [f"## {_one_line(str(result.get('title') or result.get('table')))}", "",
             "| " + " | ".join(head for _, _, head in cols) + " |",
-            "|" + "|".join("---" if key in ("dataset", "variant", "fidelity", "sources") else "---:"
+            "|" + "|".join("---" if key in TEXT_COLUMNS else "---:"
                            for key, _, _ in cols) + "|"]
     for row in result.get("rows") or []:
         text.append("| " + " | ".join(_md_cell(_readable(key, value(row))) for key, value, _ in cols) + " |")

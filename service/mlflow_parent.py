@@ -124,12 +124,12 @@ class SweepParents:
         self._loaded = True
 
     def _tick(self, cluster: dict[str, Any] | None) -> None:
-        from service.sweeps import get_sweep
+        from service.sweeps import get_sweep, is_imported
 
         if not self._loaded:
             self._load()
         with self.db.session() as s:
-            ids = s.scalars(select(Sweep.id)).all()
+            ids = s.scalars(select(Sweep.id).where(~is_imported(Sweep.id))).all()  # imported: ran elsewhere
             active = set(s.scalars(select(Run.sweep_id).where(Run.status.in_(ACTIVE_STATUSES)).distinct()))
             for sweep_id in ids:
                 if sweep_id in self.done:
@@ -156,7 +156,7 @@ class SweepParents:
     def _create(self, session, sweep: Sweep, cluster: dict[str, Any] | None) -> None:
         exp = tracking.experiment_id(self.client)
         tags = {ROLE_TAG: ROLE, SWEEP_KEY_TAG: self.key(sweep.id), "condt.sweep_name": sweep.name,
-                "mlflow.runName": f"sweep {sweep.id}: {sweep.name}"[:250], "git_sha": tracking.git_sha(),
+                "mlflow.runName": f"sweep {sweep.id}: {sweep.name}"[:250], **tracking.commit_tags(),
                 "mlflow.source.type": "LOCAL"}
         if sweep.search:
             tags["condt.search_algorithm"] = str(sweep.search.get("algorithm"))

@@ -74,6 +74,28 @@ def read_record(run_id: str) -> Recorded:
     return Recorded(run.info.status, run.data.tags.get(names.ERROR), metrics, outcome)
 
 
+def full_record(run_id: str) -> dict[str, Any]:
+    """Everything a results bundle keeps of an MLflow run (`service.bundles.export`): status and
+    times, tags, params, every metric's whole history as [step, value, timestamp ms] in step order
+    (a value that is not finite as None), and its dataset inputs. Raises if MLflow is unreachable
+    or has no such run: a bundle never leaves a curve out unsaid."""
+    c = client()
+    run = c.get_run(run_id)
+    metrics = {}
+    for name in sorted(run.data.metrics):
+        points = sorted(c.get_metric_history(run_id, name), key=lambda m: (m.step, m.timestamp))
+        metrics[name] = [[int(m.step), clean(float(m.value)), int(m.timestamp)] for m in points]
+    datasets = []
+    for entry in (run.inputs.dataset_inputs if run.inputs else None) or []:
+        d = entry.dataset
+        context = next((t.value for t in entry.tags or [] if t.key == "mlflow.data.context"), None)
+        datasets.append({"name": d.name, "digest": d.digest, "source_type": d.source_type,
+                         "source": d.source, "schema": d.schema, "profile": d.profile, "context": context})
+    return {"run_id": run_id, "status": run.info.status, "start_time": run.info.start_time,
+            "end_time": run.info.end_time, "tags": dict(run.data.tags), "params": dict(run.data.params),
+            "metrics": metrics, "datasets": datasets}
+
+
 def experiment_id(run_id: str) -> str:
     return client().get_run(run_id).info.experiment_id
 

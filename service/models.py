@@ -1,4 +1,5 @@
-"""The service's tables (SQLAlchemy 2): sweeps, their runs, and a key-value meta table.
+"""The service's tables (SQLAlchemy 2): sweeps, their runs, a key-value meta table, and the
+results bundles imported from other instances (`service.bundles`).
 
 Every change to them comes with a migration in service/migrations/versions (`service.db.upgrade`).
 
@@ -6,6 +7,10 @@ The database is the desired state: the scheduler makes Ray match it. A run row h
 needed to resume it on any controller — its config, checkpoint directory and MLflow run id — and
 what the dashboard shows (progress, latest metrics) plus, once finished, the numbers the paper
 tables aggregate (eval histories, run time), so results pages never wait on MLflow.
+
+An imported sweep (`BundleSweep`) and its runs (`Run.origin` set) are read-only copies of another
+instance's finished work: their metric histories are `BundleMetric` rows, not MLflow runs of this
+store, and removing their bundle deletes them all.
 """
 
 from __future__ import annotations
@@ -13,7 +18,7 @@ from __future__ import annotations
 from datetime import datetime, timezone
 from typing import Any
 
-from sqlalchemy import JSON, DateTime, Float, ForeignKey, Integer, LargeBinary, String, Text
+from sqlalchemy import JSON, DateTime, Float, ForeignKey, Integer, LargeBinary, String, Text, UniqueConstraint
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from condt.config import RunConfig
@@ -120,6 +125,8 @@ class Run(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     started_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
     finished_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
+    # an imported run: where it ran (bundle, source instance and ids, commit, machine); None: here
+    origin: Mapped[dict[str, Any] | None] = mapped_column(JSON(none_as_null=True), nullable=True)
 
     # optimistic locking: the API and the scheduler both write runs; a write based on a stale
     # read fails (StaleDataError) and is redone on fresh data instead of undoing the other one
@@ -133,3 +140,49 @@ class Run(Base):
         """The run's config: resolved (at submission), or as submitted where its dataset was
         missing then."""
         return RunConfig.model_validate(self.resolved_config or self.config)
+
+
+class Bundle(Base):
+    """A results bundle imported from another instance (`service.bundles`): its sweeps are
+    `BundleSweep` rows."""
+
+    __tablename__ = "bundles"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    sha256: Mapped[str] = mapped_column(String(64))  # of the bundle's payload
+    format_version: Mapped[int] = mapped_column(Integer)
+    source_instance: Mapped[str] = mapped_column(String(64))
+    exported_at: Mapped[datetime] = mapped_column(DateTime)
+    imported_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    size: Mapped[int] = mapped_column(Integer)  # bytes of the file
+    # what the listing shows: the exporter, the commits, machines and budgets of the runs
+    summary: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+
+
+class BundleSweep(Base):
+    """An imported sweep: which bundle brought it and which sweep of which instance it was (a
+    sweep is imported once: remove its bundle to import it again)."""
+
+    __tablename__ = "bundle_sweeps"
+    __table_args__ = (UniqueConstraint("source_instance", "source_sweep_id",
+                                       name="uq_bundle_sweeps_source"),)
+
+    sweep_id: Mapped[int] = mapped_column(ForeignKey("sweeps.id"), primary_key=True)
+    bundle_id: Mapped[int] = mapped_column(ForeignKey("bundles.id"), index=True)
+    source_instance: Mapped[str] = mapped_column(String(64))
+    source_sweep_id: Mapped[int] = mapped_column(Integer)
+    origin: Mapped[dict[str, Any]] = mapped_column(JSON)  # what the sweep's pages say of it
+
+
+class BundleMetric(Base):
+    """One metric's history of an imported run, as its MLflow run held it: [[step, value,
+    timestamp ms], ...] in step order."""
+
+    __tablename__ = "bundle_metrics"
+    __table_args__ = (UniqueConstraint("run_id", "name", name="uq_bundle_metrics_run_name"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"))
+    name: Mapped[str] = mapped_column(String(250))
+    points: Mapped[list[Any]] = mapped_column(JSON, deferred=True)

@@ -5,15 +5,19 @@ Ray starts a trial's actor only where its reservation fits, so the reservation b
 trials share a node: ``gpus_per_trial: 0.25`` puts four trials on each GPU. The default
 reservations:
 
-* GPUs: one whole GPU for ``device: 'cuda'`` (or ``'cuda:N'``); none for ``'cpu'`` and for
-  ``'auto'`` (the service's default), which trains on CUDA where the trial's process sees a GPU
-  (a trial that reserves none still sees its node's GPUs: Ray leaves CUDA_VISIBLE_DEVICES alone
-  then), so on a GPU cluster set ``gpus_per_trial`` to have Ray count them.
+* GPUs: ``gpus_per_trial``, else the service's ``CONDT_GPUS_PER_RUN`` (default 1, a whole GPU),
+  for ``device: 'cuda'`` (or ``'cuda:N'``; a whole GPU where ``CONDT_GPUS_PER_RUN`` is 0) and for
+  ``'auto'`` (the service's default) on a cluster that has GPUs; none for ``'cpu'`` and for
+  ``'auto'`` on a cluster without GPUs (its Ray totals when the run is submitted). The trial
+  sees exactly the GPUs it reserved (none if none: `worker.ray_backend`) and ``'auto'`` trains
+  on CUDA only where it reserved a GPU that torch sees (`condt.devices`; the run records which
+  device and why).
 * CPUs: ``train.threads``, else the service's ``CONDT_CPUS_PER_RUN``.
 * Memory: none for gym and Adroit; ``ATARI_MEMORY_GB`` for Atari, whose frames dominate.
 
 ``gpus_per_trial > 0`` with ``device: 'cpu'`` is refused at submission: the GPU would be held and
-never used. Set ``device`` to ``'auto'`` (or ``'cuda'``), or leave ``gpus_per_trial`` out.
+never used. Set ``device`` to ``'auto'`` (or ``'cuda'``), or leave ``gpus_per_trial`` out. So is
+``gpus_per_trial: 0`` with ``device: 'cuda'``: the trial would be shown no GPU.
 """
 
 from __future__ import annotations
@@ -36,6 +40,17 @@ ATARI_MEMORY_GB = 6.0
 RAY_RESOURCE_PRECISION = 4
 
 
+def ray_gpus(v: float, name: str = "gpus_per_trial") -> float:
+    """`v` GPUs as Ray can reserve them (a fraction of one, or whole GPUs), else ValueError."""
+    if v > 1 and v != int(v):
+        raise ValueError(f"{name} {v:g}: above 1 it must be a whole number of GPUs (Ray "
+                         "shares one GPU by fractions, not several), e.g. 1 or 2")
+    if round(v, RAY_RESOURCE_PRECISION) != v:
+        raise ValueError(f"{name} {v!r}: Ray counts GPUs in steps of 0.0001; round it, "
+                         "e.g. 0.3333")
+    return v
+
+
 class Resources(BaseModel):
     """A sweep's ``resources`` block: what each of its trials reserves on Ray."""
 
@@ -44,7 +59,8 @@ class Resources(BaseModel):
 
     gpus_per_trial: float | None = Field(
         None, ge=0, description="GPUs each trial reserves: a fraction of one to share a GPU (0.25: "
-        "four trials per GPU), or a whole number; default 1 for device 'cuda', 0 otherwise")
+        "four trials per GPU), or a whole number; default CONDT_GPUS_PER_RUN (1) for device 'cuda' "
+        "and for 'auto' on a cluster with GPUs, 0 otherwise")
     cpus_per_trial: int | None = Field(
         None, ge=1, description="CPUs each trial reserves (and its torch threads, unless "
         "train.threads is set); default train.threads, else CONDT_CPUS_PER_RUN")
@@ -55,24 +71,21 @@ class Resources(BaseModel):
     @field_validator("gpus_per_trial")
     @classmethod
     def _ray_gpus(cls, v: float | None) -> float | None:
-        if v is None:
-            return v
-        if v > 1 and v != int(v):
-            raise ValueError(f"gpus_per_trial {v:g}: above 1 it must be a whole number of GPUs (Ray "
-                             "shares one GPU by fractions, not several), e.g. 1 or 2")
-        if round(v, RAY_RESOURCE_PRECISION) != v:
-            raise ValueError(f"gpus_per_trial {v!r}: Ray counts GPUs in steps of 0.0001; round it, "
-                             "e.g. 0.3333")
-        return v
+        return v if v is None else ray_gpus(v)
 
     def device_problem(self, config: dict[str, Any]) -> str | None:
         """Why these resources do not fit the sweep's config overrides (`config`), if they do
-        not: GPUs reserved for runs that are told to train on the CPU."""
+        not: GPUs reserved for runs that are told to train on the CPU, or none for runs told to
+        train on CUDA."""
         device = flatten(config).get("device")
         if self.gpus_per_trial and device == "cpu":
             return (f"resources.gpus_per_trial is {self.gpus_per_trial:g} but config.device is 'cpu': "
                     "the GPU would be reserved and never used; set device to 'auto' or 'cuda', or "
                     "leave gpus_per_trial out")
+        if self.gpus_per_trial == 0 and isinstance(device, str) and device.startswith("cuda"):
+            return (f"resources.gpus_per_trial is 0 but config.device is {device!r}: the trial would "
+                    "be shown no GPU; set gpus_per_trial above 0 (0.25 shares a GPU four ways), or "
+                    "device to 'auto' or 'cpu'")
         return None
 
 
@@ -84,14 +97,19 @@ class Ask(NamedTuple):
     memory: int | None  # bytes; None: none reserved
 
 
-def trial_ask(config: RunConfig, cpus_per_run: int, resources: dict[str, Any] | None = None) -> Ask:
+def trial_ask(config: RunConfig, cpus_per_run: int, resources: dict[str, Any] | None = None,
+              cluster_gpus: float = 0.0, gpus_per_run: float = 1.0) -> Ask:
     """The reservation of a run with this (resolved) config under its sweep's `resources`
-    (as stored: `Resources.model_dump()`, or None for the defaults)."""
+    (as stored: `Resources.model_dump()`, or None for the defaults) on a cluster with
+    `cluster_gpus` GPUs in all (Ray's totals), the service's defaults `cpus_per_run` and
+    `gpus_per_run` filling what the sweep leaves out."""
     res = Resources.model_validate(resources or {})
     cpus = res.cpus_per_trial or int(config.train.threads or cpus_per_run)
     gpus = res.gpus_per_trial
-    if gpus is None:
-        gpus = 1 if config.device.startswith("cuda") else 0
+    if gpus is None:  # a run that names CUDA always holds some GPU
+        gpus = (gpus_per_run or 1) if config.device.startswith("cuda") else gpus_per_run
+    if config.device == "cpu" or (config.device == "auto" and cluster_gpus <= 0):
+        gpus = 0
     memory_gb = res.memory_gb
     if memory_gb is None and get_spec(config.dataset).domain == "atari":
         memory_gb = ATARI_MEMORY_GB

@@ -2,14 +2,16 @@
 
 Tables and the t-SNE exports come from the numbers the database keeps for every finished run
 (results pages never wait on MLflow); curves are MLflow metric histories read on demand through
-`service.mlflow_reader`.
+`service.mlflow_reader`, or, for a run imported from another instance, the histories its bundle
+brought (`service.bundles.store`). Every table cell says how many of its runs were imported and
+from which bundles (``imported``).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import or_, select
 from sqlalchemy.orm import Session, undefer
 
 from condt import mlflow_names as names
@@ -17,6 +19,7 @@ from condt import paper, tables
 from condt.data.catalog import DOMAINS
 from condt.records import Budget, RunRecord
 from service import mlflow_reader
+from service.bundles import store as bundles
 from service.jsonsafe import clean
 from service.models import TERMINAL_STATUSES, Run
 from service.sweeps import require_run
@@ -27,17 +30,24 @@ def mlflow_problem() -> str | None:
     return mlflow_reader.mlflow_problem()
 
 
-def metric_history(session: Session, run_id: int, name: str) -> list[dict[str, Any]]:
-    """[{step, value}] of one metric from MLflow (empty before the run logged it)."""
-    run = require_run(session, run_id)
+def _history(session: Session, run: Run, name: str) -> list[dict[str, Any]]:
+    """[{step, value}] of one metric of `run`: from MLflow, or from its bundle if imported."""
+    if run.origin is not None:
+        return bundles.imported_history(session, run.id, name)
     if run.mlflow_run_id is None:
         return []
-    return mlflow_reader.metric_history(run.mlflow_run_id, name,
-                                        final=run.status in TERMINAL_STATUSES)
+    return mlflow_reader.metric_history(run.mlflow_run_id, name, final=run.status in TERMINAL_STATUSES)
+
+
+def metric_history(session: Session, run_id: int, name: str) -> list[dict[str, Any]]:
+    """[{step, value}] of one metric from MLflow (empty before the run logged it)."""
+    return _history(session, require_run(session, run_id), name)
 
 
 def run_metrics(session: Session, run_id: int) -> dict[str, list[dict[str, Any]]]:
     run = require_run(session, run_id)
+    if run.origin is not None:
+        return bundles.imported_metrics(session, run_id)
     if run.mlflow_run_id is None:
         return {}
     final = run.status in TERMINAL_STATUSES
@@ -72,16 +82,24 @@ def run_record(run: Run, state_r2_history: list[tuple[int, float]] | None = None
         eval_steps=cfg.evaluation_steps() if resolved else [],
         budget=Budget.of(cfg) if resolved else None, pretrain_steps=cfg.train.pretrain_steps or 0,
         total_seconds=run.total_seconds, dataset_source=run.dataset_source,
-        target_return=cfg.eval.target_return, state_r2_history=state_r2_history or [], run_id=run.id)
+        target_return=cfg.eval.target_return, state_r2_history=state_r2_history or [], run_id=run.id,
+        origin=run.origin.get("bundle") if run.origin else None)
 
 
 def _records(session: Session, sweep_id: int | None) -> list[RunRecord]:
     """The finished runs as table records, each with its state-information probe history
-    (``probe/state_r2`` from MLflow, cached once a run has ended)."""
+    (``probe/state_r2`` from MLflow, cached once a run has ended, or from an imported run's bundle)."""
+    runs = _finished_runs(session, sweep_id)
+    imported = bundles.imported_histories(session, [r.id for r in runs if r.origin is not None],
+                                          names.PROBE_STATE_R2)
     out = []
-    for run in _finished_runs(session, sweep_id):
-        probe = (mlflow_reader.metric_history(run.mlflow_run_id, names.PROBE_STATE_R2, final=True)
-                 if run.mlflow_run_id else [])
+    for run in runs:
+        if run.origin is not None:
+            probe = imported.get(run.id, [])
+        elif run.mlflow_run_id:
+            probe = mlflow_reader.metric_history(run.mlflow_run_id, names.PROBE_STATE_R2, final=True)
+        else:
+            probe = []
         out.append(run_record(run, [(p["step"], p["value"]) for p in probe]))
     return out
 
@@ -127,7 +145,8 @@ def probe_curves(session: Session, table: str, *, sweep_id: int | None = None,
 
 
 def _figure_runs(session: Session, dataset: str | None) -> list[Run]:
-    query = select(Run).where(Run.status.in_(("succeeded", "running")), Run.mlflow_run_id.is_not(None)
+    query = select(Run).where(Run.status.in_(("succeeded", "running")),
+                              or_(Run.mlflow_run_id.is_not(None), Run.origin.is_not(None))
                               ).options(undefer(Run.config), undefer(Run.resolved_config))
     if dataset is not None:
         query = query.where(Run.dataset == dataset)
@@ -138,14 +157,13 @@ def similarity_curves(session: Session, dataset: str | None = None) -> list[dict
     """Fig. 3: each run's positive/negative cosine similarity over training steps."""
     out = []
     for run in _figure_runs(session, dataset):
-        final = run.status in TERMINAL_STATUSES
-        positive = mlflow_reader.metric_history(run.mlflow_run_id, names.SIMILARITY_POSITIVE, final=final)
-        negative = mlflow_reader.metric_history(run.mlflow_run_id, names.SIMILARITY_NEGATIVE, final=final)
+        positive = _history(session, run, names.SIMILARITY_POSITIVE)
+        negative = _history(session, run, names.SIMILARITY_NEGATIVE)
         if not positive and not negative:
             continue
         out.append({"run_id": run.id, "variant": run.variant, "dataset": run.dataset, "seed": run.seed,
                     "loss": run.run_config.contrastive.loss, "positive": positive,
-                    "negative": negative})
+                    "negative": negative, "imported": run.origin})
     return clean(out)
 
 
@@ -162,8 +180,13 @@ def tsne_exports(session: Session, dataset: str | None = None) -> list[dict[str,
             continue
         out.append({"run_id": run.id, "variant": run.variant, "dataset": run.dataset, "seed": run.seed,
                     "x": e["x"], "y": e["y"], "buckets": e.get("buckets", []),
-                    "quality": e.get("quality")})
+                    "quality": e.get("quality"), "imported": run.origin})
     return clean(out)
+
+
+def imported_bundles(session: Session) -> list[dict[str, Any]]:
+    """The results bundles imported here, newest first (`service.bundles.store.list_bundles`)."""
+    return bundles.list_bundles(session)
 
 
 def dataset_choices() -> list[dict[str, Any]]:

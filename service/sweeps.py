@@ -6,6 +6,9 @@ submission, as `service.plan` lays the runs out (`condt.experiment.resolve_confi
 dataset's facts): the run page shows the exact config and total steps before the run starts, and
 the worker receives a config that needs nothing more. A run whose dataset is not available fails
 at once with the ways to get it; a retry resolves it again.
+
+An imported sweep (`service.bundles`) and its runs are read-only: every row says where they came
+from (``imported``), and cancel and retry refuse them (409).
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from service.models import (
     ACTIVE_STATUSES,
     RUN_STATUSES,
     TERMINAL_STATUSES,
+    BundleSweep,
     Run,
     Sweep,
     run_progress,
@@ -59,7 +63,7 @@ def _iso(dt: datetime | None) -> str | None:
 RUN_ROW_COLUMNS = (Run.id, Run.sweep_id, Run.variant, Run.dataset, Run.seed, Run.status, Run.step,
                    Run.total_steps, Run.latest_metrics, Run.mlflow_run_id, Run.error, Run.attempts,
                    Run.dataset_source, Run.created_at, Run.started_at, Run.finished_at,
-                   Run.config_index, Run.params, Run.stop_reason, Run.stop_step)
+                   Run.config_index, Run.params, Run.stop_reason, Run.stop_step, Run.origin)
 
 
 def run_row(run: Any) -> dict[str, Any]:
@@ -74,6 +78,7 @@ def run_row(run: Any) -> dict[str, Any]:
         "started_at": _iso(run.started_at), "finished_at": _iso(run.finished_at),
         "config_index": run.config_index, "params": clean(run.params) if run.params else None,
         "stop_reason": run.stop_reason, "stop_step": run.stop_step,
+        "imported": run.origin,  # None for a run of this instance
     }
 
 
@@ -93,26 +98,29 @@ def sweep_status(statuses: list[str], cancelled: bool, pending: int = 0) -> str:
     return "cancelled" if cancelled else "failed"
 
 
-def planned_runs(sweep: Sweep, made: int) -> int:
-    """Runs the sweep has in all once its search has made every configuration."""
-    if not suggests_as_it_goes(sweep.search) or sweep.cancelled_at is not None:
+def planned_runs(sweep: Sweep, made: int, imported: bool = False) -> int:
+    """Runs the sweep has in all once its search has made every configuration (an imported
+    sweep makes none)."""
+    if imported or not suggests_as_it_goes(sweep.search) or sweep.cancelled_at is not None:
         return made
     per_config = len(sweep.variants) * len(sweep.datasets) * len(sweep.seeds) * len(fidelities(sweep))
     return max(made, planned_configurations(sweep.search) * per_config)
 
 
-def _sweep_row(sweep: Sweep, runs: list[tuple[str, float]]) -> dict[str, Any]:
+def _sweep_row(sweep: Sweep, runs: list[tuple[str, float]],
+               imported: dict[str, Any] | None = None) -> dict[str, Any]:
     counts = {s: 0 for s in RUN_STATUSES}
     for status, _ in runs:
         counts[status] += 1
     done = sum(1.0 if status in TERMINAL_STATUSES else p for status, p in runs)
-    planned = planned_runs(sweep, len(runs))
+    planned = planned_runs(sweep, len(runs), imported is not None)
     return {
         "id": sweep.id, "name": sweep.name, "created_at": _iso(sweep.created_at),
         "status": sweep_status([s for s, _ in runs], sweep.cancelled_at is not None, planned - len(runs)),
         "fidelity": sweep.fidelity, "variants": list(sweep.variants), "datasets": list(sweep.datasets),
         "seeds": list(sweep.seeds), "counts": counts, "progress": done / planned if planned else 1.0,
         "n_runs": len(runs), "search": sweep.search, "planned_runs": planned,
+        "imported": imported,  # where an imported sweep came from; None for this instance's
     }
 
 
@@ -133,13 +141,35 @@ def _with_retries(session: Session, fn: Callable[[], T], tries: int = 5) -> T:
 
 
 # -- sweeps and runs -----------------------------------------------------------------------------
+def imported_sweeps(session: Session) -> dict[int, dict[str, Any]]:
+    """sweep id -> where it came from, for every imported sweep."""
+    return dict(session.execute(select(BundleSweep.sweep_id, BundleSweep.origin)).all())
+
+
+def is_imported(sweep_id: Any):
+    """A SQL condition on a column of sweep ids: the sweep was imported. The scheduler's queries
+    leave imported sweeps out with it, so it keeps no state about their ids, which a later sweep
+    may reuse once their bundle is removed."""
+    return sweep_id.in_(select(BundleSweep.sweep_id))
+
+
+def _refuse_imported(session: Session, sweep_id: int, what: str) -> None:
+    imported = session.get(BundleSweep, sweep_id)
+    if imported is not None:
+        o = imported.origin
+        raise Conflict(f"{what} is read-only: imported from bundle '{o.get('bundle')}' "
+                       f"(id {o.get('bundle_id')}), it ran on another instance; submit a new sweep to "
+                       "run it here")
+
+
 def list_sweeps(session: Session) -> list[dict[str, Any]]:
     sweeps = session.scalars(select(Sweep).order_by(Sweep.id.desc())).all()
     per_sweep: dict[int, list[tuple[str, float]]] = {s.id: [] for s in sweeps}
     rows = session.execute(select(Run.sweep_id, Run.status, Run.step, Run.total_steps)).all()
     for sweep_id, status, step, total in rows:
         per_sweep.setdefault(sweep_id, []).append((status, run_progress(status, step, total)))
-    return [_sweep_row(s, per_sweep[s.id]) for s in sweeps]
+    imported = imported_sweeps(session)
+    return [_sweep_row(s, per_sweep[s.id], imported.get(s.id)) for s in sweeps]
 
 
 def get_sweep(session: Session, sweep_id: int) -> dict[str, Any] | None:
@@ -147,7 +177,9 @@ def get_sweep(session: Session, sweep_id: int) -> dict[str, Any] | None:
     if sweep is None:
         return None
     runs = session.execute(select(*RUN_ROW_COLUMNS).where(Run.sweep_id == sweep_id).order_by(Run.id)).all()
-    row = _sweep_row(sweep, [(r.status, run_progress(r.status, r.step, r.total_steps)) for r in runs])
+    imported = session.get(BundleSweep, sweep_id)
+    row = _sweep_row(sweep, [(r.status, run_progress(r.status, r.step, r.total_steps)) for r in runs],
+                     imported.origin if imported is not None else None)
     return row | {"config": sweep.config, "runs": [run_row(r) for r in runs]}
 
 
@@ -167,6 +199,8 @@ def _mlflow_url(run_id: str | None) -> str | None:
 
 
 def _checkpoint_files(run: Run) -> list[str]:
+    if not run.checkpoint_dir:  # an imported run: its checkpoints stayed where it ran
+        return []
     base = Path(run.checkpoint_dir)
     if not base.is_dir():
         return []
@@ -198,6 +232,9 @@ def run_file(session: Session, run_id: int, relative: str) -> Path:
     $CONDT_HOME or the checkpoint root: `..`, absolute paths and symlinks that lead out are
     NotFound."""
     run = require_run(session, run_id)
+    if not run.checkpoint_dir:
+        raise NotFound(f"run {run_id} has no files here: it was imported, its checkpoints stayed "
+                       "where it ran")
     try:
         roots = [condt_home().resolve(), get_settings().resolved_checkpoint_root().resolve()]
         base = Path(run.checkpoint_dir).resolve()
@@ -243,6 +280,7 @@ def cancel_sweep(session: Session, sweep_id: int) -> dict[str, Any]:
         sweep = session.get(Sweep, sweep_id)
         if sweep is None:
             raise NotFound(f"sweep {sweep_id} does not exist")
+        _refuse_imported(session, sweep_id, f"sweep {sweep_id}")
         now = utcnow()
         sweep.cancelled_at = sweep.cancelled_at or now
         for run in session.scalars(select(Run).where(Run.sweep_id == sweep_id,
@@ -258,6 +296,7 @@ def retry_run(session: Session, run_id: int) -> dict[str, Any]:
     same MLflow run."""
     def retry() -> None:
         run = require_run(session, run_id)
+        _refuse_imported(session, run.sweep_id, f"run {run_id}")
         if run.status not in ("failed", "cancelled", "stopped"):
             raise Conflict(f"run {run_id} is {run.status}; only failed, cancelled or stopped runs "
                            "can be retried" + (" (submit a new sweep to run it again)"

@@ -30,11 +30,13 @@ def set_changed(obj: Any, **values: Any) -> None:
             setattr(obj, key, value)
 
 
-def needs(config: RunConfig, cpus_per_run: int, resources: dict[str, Any] | None = None) -> Ask:
+def needs(config: RunConfig, cpus_per_run: int, resources: dict[str, Any] | None = None,
+          cluster_gpus: float = 0.0, gpus_per_run: float = 1.0) -> Ask:
     """What the run's actor reserves (CPUs, GPUs, memory) under its sweep's `resources`
-    (`service.resources`): by default train.threads (else the service's default) CPUs, one GPU
-    for a CUDA device, and memory for Atari."""
-    return trial_ask(config, cpus_per_run, resources)
+    (`service.resources`) on a cluster with `cluster_gpus` GPUs: by default train.threads (else
+    the service's default) CPUs, `gpus_per_run` GPUs for a CUDA device and for 'auto' where the
+    cluster has GPUs, and memory for Atari."""
+    return trial_ask(config, cpus_per_run, resources, cluster_gpus, gpus_per_run)
 
 
 def resources_problem(num_cpus: int, num_gpus: float, resources: dict[str, float],

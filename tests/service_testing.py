@@ -156,8 +156,11 @@ def live_client(db_path: Path | str, *, scheduler: bool = True, **env: str):
     from lab.app import create_app
 
     url = db_path if isinstance(db_path, str) and "://" in db_path else f"sqlite:///{db_path}"
+    # the tests' shared Ray declares one GPU (`local_ray`) that a CPU-only torch cannot use: its
+    # 'auto' runs reserve none unless a test asks (tests/service/test_resources.py), so they run
+    # side by side as before and train on the CPU on any machine
     values = {"CONDT_DATABASE_URL": url, "CONDT_POLL_INTERVAL_S": "0.2",
-              "CONDT_CANCEL_GRACE_S": "5", "CONDT_WORKER_LINGER_S": "30", **env}
+              "CONDT_CANCEL_GRACE_S": "5", "CONDT_WORKER_LINGER_S": "30", "CONDT_GPUS_PER_RUN": "0", **env}
     with settings_env(**values):
         app = create_app(scheduler=scheduler)
         with TestClient(app) as client:

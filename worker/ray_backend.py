@@ -14,6 +14,13 @@ starts each actor when its resources free up. A finished actor keeps its final s
 
 Ray starts worker processes at niceness 15 (``RAY_worker_niceness``), below the controller's: on
 a laptop, training takes the CPU the controller's API leaves idle.
+
+GPUs: Ray gives an actor that reserves GPUs their ids in ``CUDA_VISIBLE_DEVICES``. What an actor
+that reserves none sees has changed between Ray versions (Ray >= 2.48 leaves the variable alone
+unless ``RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO=1``: the actor then sees every GPU of its node), so
+every trial's actor is started with that variable set (`ACTOR_ENV`) and, in case a Ray ignores
+it, the actor hides the node's GPUs itself when it reserved none. A trial therefore sees exactly
+the GPUs it reserved, and its device is chosen against that reservation (`condt.devices`).
 """
 
 from __future__ import annotations
@@ -29,6 +36,9 @@ from worker.trial import TrialRunner
 
 NAMESPACE = "condt"
 log = logging.getLogger(__name__)
+# Ray's own switch, set for every trial's actor rather than left to its default: an actor that
+# reserves no GPU gets CUDA_VISIBLE_DEVICES="" (none of its node's GPUs)
+ACTOR_ENV = {"RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO": "1"}
 
 
 class WorkerLost(RuntimeError):
@@ -98,16 +108,21 @@ def _kill_new_descendants(before: set[int]) -> int:
 
 class TrialActor:
     """The Ray actor's class (wrapped with `ray.remote` at submission): a `TrialRunner` plus the
-    node it runs on, and an exit `linger_s` seconds after the trial ends."""
+    node it runs on, and an exit `linger_s` seconds after the trial ends. The trial is told the
+    GPUs Ray reserved for it; one that reserved none is shown none."""
 
     def __init__(self, spec: TrialSpec, linger_s: float = 600.0) -> None:
         import socket
 
         import ray
 
-        self.node = f"{socket.gethostname()}/{ray.get_runtime_context().get_node_id()[:12]}"
+        context = ray.get_runtime_context()
+        self.node = f"{socket.gethostname()}/{context.get_node_id()[:12]}"
         self.linger_s = linger_s
-        self.runner = TrialRunner(spec, on_done=self._linger)
+        gpus = float(context.get_assigned_resources().get("GPU", 0.0))
+        if not gpus:  # before torch meets CUDA in this process
+            os.environ["CUDA_VISIBLE_DEVICES"] = ""
+        self.runner = TrialRunner(spec, on_done=self._linger, gpus_reserved=gpus)
 
     def poll(self) -> tuple[TrialState, str]:
         return self.runner.poll(), self.node
@@ -227,7 +242,7 @@ class RayBackend:
             reserve["memory"] = memory
         actor = self._actor_class.options(
             name=name, namespace=self.namespace, lifetime="detached", max_restarts=0,
-            max_concurrency=2, **reserve,
+            max_concurrency=2, runtime_env={"env_vars": dict(ACTOR_ENV)}, **reserve,
         ).remote(spec, self.linger_s)
         return TrialHandle(name, actor)
 

@@ -37,8 +37,12 @@ from condt.records import TrialOutcome, TrialSpec, TrialState
 class TrialRunner:
     """Runs `spec` in a daemon thread from construction on; `poll()` and `cancel()` are cheap."""
 
-    def __init__(self, spec: TrialSpec, on_done: Callable[[TrialState], None] | None = None) -> None:
+    def __init__(self, spec: TrialSpec, on_done: Callable[[TrialState], None] | None = None,
+                 gpus_reserved: float | None = None) -> None:
+        """`gpus_reserved`: the GPUs the trial's scheduler reserved for it (its Ray actor's
+        share), which the device choice of ``device: 'auto'`` follows; None outside a scheduler."""
         self.spec = spec
+        self.gpus_reserved = gpus_reserved
         self._on_done = on_done
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -97,7 +101,8 @@ class TrialRunner:
             os.environ.setdefault("CONDT_EVAL_LANES", "1")
             self._update(torch_threads=torch.get_num_threads(), phase="preparing")
             prepared = prepare(self.spec.config, mlflow_run_id=self.spec.mlflow_run_id,
-                               run_key=self.spec.key, tags=self.spec.tags)
+                               run_key=self.spec.key, tags=self.spec.tags,
+                               gpus_reserved=self.gpus_reserved)
             self._update(mlflow_run_id=prepared.run_id, phase="running",
                          dataset_source=prepared.dataset.source,
                          total_steps=prepared.config.train.total_steps)
@@ -120,8 +125,9 @@ class TrialRunner:
             self._update(phase="cancelled")
         except Exception as exc:  # the trial's own failure: reported, never retried blindly
             from condt.data.registry import DatasetNotAvailable, UnknownDatasetName
+            from condt.devices import DeviceUnavailable
 
-            known = isinstance(exc, (DatasetNotAvailable, UnknownDatasetName))
+            known = isinstance(exc, (DatasetNotAvailable, UnknownDatasetName, DeviceUnavailable))
             self._update(phase="failed", error=str(exc) if known else f"{type(exc).__name__}: {exc}",
                          traceback="".join(traceback.format_exc(limit=-12)))
         finally:

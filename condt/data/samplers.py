@@ -2,11 +2,14 @@
 
 No per-sample Python loop: every batch is a handful of numpy gathers. Each sampler owns a
 `numpy.random.Generator`; its state goes into checkpoints so a resumed run draws the same batches.
+A sampler's `sample()` is `batch(*draw())`: the random part, then the gathers. On a GPU the
+trainer runs the same samplers on the device instead (`condt.data.device_samplers`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -57,6 +60,23 @@ def _model_states(x: torch.Tensor) -> torch.Tensor:
     return x if x.dtype == torch.uint8 else x.float()
 
 
+class _HostDraws:
+    """A sampler's numpy generator, whose state goes into checkpoints."""
+
+    rng: np.random.Generator
+
+    def rng_state(self) -> dict[str, Any]:
+        return self.rng.bit_generator.state
+
+    def set_rng_state(self, state: Any) -> bool:
+        """Restore a state `rng_state` made; False (and nothing changed) for another kind's (a
+        device sampler's, `condt.data.device_samplers`)."""
+        if not isinstance(state, dict) or "bit_generator" not in state:
+            return False
+        self.rng.bit_generator.state = state
+        return True
+
+
 def trajectory_weights(ds: OfflineDataset, keep: np.ndarray, scheme: str) -> np.ndarray:
     """Sampling probability per kept episode: by length (original DT and both reference codes),
     uniformly, or by return (what the paper's §5.3 says DT does, docs/fidelity.md item 14; shifted to
@@ -73,7 +93,7 @@ def trajectory_weights(ds: OfflineDataset, keep: np.ndarray, scheme: str) -> np.
     return w / w.sum()
 
 
-class DTBatchSampler:
+class DTBatchSampler(_HostDraws):
     """(B, K) windows: trajectory by weight, start uniform in [0, T-1], left-padded (as the reference
     code's `get_batch`)."""
 
@@ -94,10 +114,18 @@ class DTBatchSampler:
         self.discrete = ds.discrete
 
     def sample(self) -> Batch:
-        ds, K, B = self.ds, self.K, self.B
-        ep = self.keep[self.rng.choice(len(self.keep), size=B, p=self.p)]
+        return self.batch(*self.draw())
+
+    def draw(self) -> tuple[np.ndarray, np.ndarray]:
+        """The batch's random part: each window's episode (by weight) and its last step's
+        offset in it (uniform in [0, T-1])."""
+        ep = self.keep[self.rng.choice(len(self.keep), size=self.B, p=self.p)]
+        return ep, (self.rng.random(self.B) * self.ds.episode_lengths[ep]).astype(np.int64)
+
+    def batch(self, ep: np.ndarray, si: np.ndarray) -> Batch:
+        """The windows of episodes `ep` ending at offsets `si`, left-padded to K steps."""
+        ds, K, B = self.ds, self.K, len(ep)
         length = ds.episode_lengths[ep]
-        si = (self.rng.random(B) * length).astype(np.int64)  # uniform in [0, T-1]
         real = np.minimum(K, length - si)  # steps in the window
         k = np.arange(K)
         pad = (K - real)[:, None]
@@ -116,7 +144,7 @@ class DTBatchSampler:
                      ts.long(), mask_t, buckets)
 
 
-class ReturnBucketSampler:
+class ReturnBucketSampler(_HostDraws):
     """Alg. 2 (paper): B_C distinct non-empty buckets, `m` distinct (g, s, a) tuples from each.
 
     The first tuple of a class is the anchor, the second its positive; the other classes' tuples
@@ -139,6 +167,11 @@ class ReturnBucketSampler:
         self.rng = np.random.default_rng(seed)
 
     def sample(self) -> ContrastiveBatch:
+        return self.batch(*self.draw())
+
+    def draw(self) -> tuple[np.ndarray, np.ndarray]:
+        """The batch's random part: B_C distinct buckets (positions in `self.bucket`) and `m`
+        distinct member positions in each."""
         choice = self.rng.choice(len(self.bucket), size=self.B, replace=False)
         count = self.count[choice][:, None]
         # m distinct positions per bucket, vectorised over buckets: the j-th pick is uniform over
@@ -150,12 +183,15 @@ class ReturnBucketSampler:
             for q in range(j):
                 r += (r >= prev[:, q]).astype(np.int64)
             picks[:, j] = r
+        return choice, picks
+
+    def batch(self, choice: np.ndarray, picks: np.ndarray) -> ContrastiveBatch:
         idx = self.order[self.start[choice][:, None] + picks]
         return _contrastive_batch(self.ds, self.states, idx, self.rtg_scale,
                                   torch.from_numpy(self.bucket[choice]))
 
 
-class TrajectoryWindowSampler:
+class TrajectoryWindowSampler(_HostDraws):
     """Reference code (docs/fidelity.md items 1 and 18): classes are windows of one trajectory.
 
     B_C trajectories uniformly with replacement; a start uniform in [0, T-1-m]; a window of
@@ -178,31 +214,45 @@ class TrajectoryWindowSampler:
         self.rng = np.random.default_rng(seed)
 
     def sample(self) -> ContrastiveBatch:
+        return self.batch(*self.draw())
+
+    def draw(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The batch's random part: each class's trajectory, its window's start and the `m`
+        positions drawn in the window."""
         ds, W, B, m = self.ds, self.window, self.B, self.m
         ep = self.keep[self.rng.integers(len(self.keep), size=B)]
         length = ds.episode_lengths[ep]
         si = (self.rng.random(B) * (length - m)).astype(np.int64)  # [0, T-1-m]
-        real = np.minimum(W, length - si)
-        pad = W - real
+        pad = W - np.minimum(W, length - si)
         if self.include_padding:
             pos = self.rng.integers(W, size=(B, m))
         else:
-            pos = pad[:, None] + (self.rng.random((B, m)) * real[:, None]).astype(np.int64)
+            pos = pad[:, None] + (self.rng.random((B, m)) * (W - pad)[:, None]).astype(np.int64)
+        return ep, si, pos
+
+    def batch(self, ep: np.ndarray, si: np.ndarray, pos: np.ndarray) -> ContrastiveBatch:
+        ds, W, B = self.ds, self.window, len(ep)
+        pad = W - np.minimum(W, ds.episode_lengths[ep] - si)
         padded = pos < pad[:, None]
         idx = ds.episode_starts[ep][:, None] + si[:, None] + (pos - pad[:, None])
         idx = np.where(padded, ds.episode_starts[ep][:, None], idx)
         batch = _contrastive_batch(ds, self.states, idx, self.rtg_scale,
                                    torch.arange(B, dtype=torch.int64))
         if padded.any():
-            keep = torch.from_numpy(~padded)
-            batch.states = batch.states * keep.reshape(B, m, *([1] * len(ds.state_shape)))
-            batch.returns_to_go = batch.returns_to_go * keep
-            if ds.discrete:
-                batch.actions = batch.actions * keep
-            else:
-                batch.actions = torch.where(keep[..., None], batch.actions,
-                                            torch.full_like(batch.actions, self.PAD_ACTION))
+            pad_positions(batch, torch.from_numpy(~padded), ds.discrete, self.PAD_ACTION)
         return batch
+
+
+def pad_positions(batch: ContrastiveBatch, keep: torch.Tensor, discrete: bool, pad_action: float) -> None:
+    """The reference code's padding where `keep` (B_C, m) is False: state 0, rtg 0, action
+    `pad_action` (discrete: id 0)."""
+    batch.states = batch.states * keep.reshape(*keep.shape, *([1] * (batch.states.dim() - keep.dim())))
+    batch.returns_to_go = batch.returns_to_go * keep
+    if discrete:
+        batch.actions = batch.actions * keep
+    else:
+        pad = torch.full_like(batch.actions, pad_action)
+        batch.actions = torch.where(keep[..., None], batch.actions, pad)
 
 
 def _contrastive_batch(ds: OfflineDataset, states: _StateSource, idx: np.ndarray, rtg_scale: float,

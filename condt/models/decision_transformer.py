@@ -47,7 +47,11 @@ INPUT_GROUP = ("embed_state", "embed_action", "embed_return", "compress", "discr
 def rotate_by_bucket(z: torch.Tensor, buckets: torch.Tensor, rotations: torch.Tensor) -> torch.Tensor:
     """z (B, K, m, h) with each step's m vectors multiplied by R_b (b = buckets (B, K)), i.e.
     z @ rotations[buckets]ᵀ, without gathering a (B, K, h, h) matrix per step (about 1 GB, kept
-    for backward, at Atari's B = 512, K = 30): steps are grouped by bucket, one product each."""
+    for backward, at Atari's B = 512, K = 30): steps are grouped by bucket, one product each.
+    Off the CPU the grouping's sizes would be read back from the device every step, so there
+    each step's matrix is gathered instead (`rotate_by_gathered_bucket`)."""
+    if z.device.type != "cpu":
+        return rotate_by_gathered_bucket(z, buckets, rotations)
     B, K, m, h = z.shape
     flat_b, flat_z = buckets.reshape(-1), z.reshape(B * K, m, h)
     order = torch.argsort(flat_b, stable=True)
@@ -58,6 +62,15 @@ def rotate_by_bucket(z: torch.Tensor, buckets: torch.Tensor, rotations: torch.Te
     inverse = torch.empty_like(order)
     inverse[order] = torch.arange(order.numel(), device=order.device)
     return rotated[inverse].reshape(B, K, m, h)
+
+
+def rotate_by_gathered_bucket(z: torch.Tensor, buckets: torch.Tensor,
+                              rotations: torch.Tensor) -> torch.Tensor:
+    """`rotate_by_bucket` as one batched product with each step's R_b gathered: no value read
+    back to the host, B·K·h² floats of memory (84 MB at gym's B 64, K 20, h 128)."""
+    B, K, m, h = z.shape
+    per_step = rotations[buckets.reshape(-1)].transpose(1, 2).to(z.dtype)
+    return torch.bmm(z.reshape(B * K, m, h), per_step).reshape(B, K, m, h)
 
 
 class DecisionTransformer(nn.Module):

@@ -117,7 +117,16 @@ def row(table: str, dataset: str, variant: str, cell: Cell, selector: Selector,
             "fidelity": fidelity_of(chosen),
             "target_returns": sorted({float(r.target_return) for r in records
                                       if r.target_return is not None}),
-            "state_information": state_information(records)}
+            "state_information": state_information(records), "imported": imported(records)}
+
+
+def imported(runs: Sequence[RunRecord]) -> dict[str, Any] | None:
+    """How many of a cell's runs ran elsewhere (imported from a results bundle), and from which
+    bundles: a cell that averages them with this instance's runs says so. None: all ran here."""
+    bundles = [str(r.origin) for r in runs if r.origin]
+    if not bundles:
+        return None
+    return {"n": len(bundles), "of": len(runs), "bundles": sorted(set(bundles))}
 
 
 def state_information(runs: Sequence[RunRecord]) -> dict[str, Any] | None:

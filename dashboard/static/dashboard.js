@@ -1,6 +1,7 @@
 /* ConDT Lab dashboard: draws the plotly figures, keeps live pages up to date by polling the
- * API, and submits the sweep form to POST /api/sweeps (the API validates; its 422 messages are
- * shown next to the fields). No framework, no build step. */
+ * API, submits the sweep form to POST /api/sweeps (the API validates; its 422 messages are
+ * shown next to the fields) and a results bundle file to POST /api/bundles. No framework, no
+ * build step. */
 (function () {
   "use strict";
 
@@ -63,7 +64,7 @@
     el.hidden = false;
   }
 
-  // Cancel / retry buttons (delegated: live regions are re-rendered).
+  // Cancel / retry / remove-bundle buttons (delegated: live regions are re-rendered).
   document.addEventListener("click", function (ev) {
     var button = ev.target.closest("button[data-action]");
     if (!button) return;
@@ -71,8 +72,9 @@
     button.disabled = true;
     var errorBox = document.getElementById("action-error");
     if (errorBox) errorBox.hidden = true;
-    apiFetch(button.dataset.action, { method: "POST" }).then(function (res) {
+    apiFetch(button.dataset.action, { method: button.dataset.method || "POST" }).then(function (res) {
       return res.json().catch(function () { return null; }).then(function (body) {
+        if (res.ok && button.dataset.reload) { window.location.reload(); return; }
         if (res.ok) { pollNow(); return; }
         var msg = detailText(body, res.status);
         showActionError(res.status === 401 || res.status === 403 ? askForToken(msg) : msg);
@@ -103,6 +105,43 @@
         button.disabled = false;
       });
     }).catch(function (err) { showActionError("Could not submit the best configuration: " + err.message); button.disabled = false; });
+  });
+
+  // A results bundle: the file itself is the body of POST /api/bundles, with the token of the
+  // other writes; the API's message (damaged, truncated, unknown version, ...) is shown as is.
+  document.addEventListener("submit", function (ev) {
+    var form = ev.target.closest("#bundle-form");
+    if (!form) return;
+    ev.preventDefault();
+    var input = form.querySelector("#bundle-file");
+    var button = form.querySelector("#bundle-submit");
+    var status = document.getElementById("bundle-status");
+    if (!input.files || !input.files.length) return;
+    var tokenInput = document.getElementById("api-token");
+    if (tokenInput && tokenInput.value) sessionStorage.setItem("condt-api-token", tokenInput.value.trim());
+    button.disabled = true;
+    status.hidden = false;
+    status.classList.remove("bad-text");
+    status.textContent = "Importing " + input.files[0].name + "…";
+    apiFetch(form.dataset.api, { method: "POST", headers: { "Content-Type": "application/zip" }, body: input.files[0] })
+      .then(function (res) {
+        return res.json().catch(function () { return null; }).then(function (body) {
+          if (res.status === 201 && body) {
+            status.textContent = "Imported bundle “" + body.name + "”: " + body.sweeps.length + " sweep(s), " +
+              body.runs + " runs, read-only. Reloading…";
+            window.location.reload();
+            return;
+          }
+          var msg = detailText(body, res.status);
+          status.textContent = res.status === 401 || res.status === 403 ? askForToken(msg) : msg;
+          status.classList.add("bad-text");
+          button.disabled = false;
+        });
+      }).catch(function (err) {
+        status.textContent = "Could not reach the API: " + err;
+        status.classList.add("bad-text");
+        button.disabled = false;
+      });
   });
 
   // -- live regions: poll the API's JSON; re-render the server's fragment when it changed -----

@@ -10,7 +10,7 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import AliasChoices, Field
+from pydantic import AliasChoices, Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from condt.paths import condt_home
@@ -31,6 +31,9 @@ class Settings(BaseSettings):
     max_retries: int = Field(2, ge=0, description="resubmissions of a run whose worker died")
     cpus_per_run: int = Field(1, ge=1, description="Ray CPUs (and torch threads) per run when the "
                               "run config leaves train.threads unset")
+    gpus_per_run: float = Field(1.0, ge=0, description="Ray GPUs per run of device 'cuda', and of "
+                                "'auto' on a cluster with GPUs, when the sweep leaves "
+                                "resources.gpus_per_trial unset (0.25: four runs share a GPU)")
     checkpoint_every: int = Field(500, ge=1, description="train.checkpoint_every for runs whose "
                                   "config does not set it, so a lost worker resumes from somewhere")
     checkpoint_root: Path | None = Field(
@@ -60,6 +63,13 @@ class Settings(BaseSettings):
     sweeps_dir: Path | None = Field(None, description="the sweep files the form offers "
                                     "(default: the repo's sweeps/ folder, where it exists)")
     mlflow_ui_url: str | None = Field(None, description="base URL of an MLflow UI for run links")
+
+    @field_validator("gpus_per_run")
+    @classmethod
+    def _ray_gpus(cls, v: float) -> float:
+        from service.resources import ray_gpus
+
+        return ray_gpus(v, "CONDT_GPUS_PER_RUN")
 
     def resolved_checkpoint_root(self) -> Path:
         from condt.paths import runs_dir

@@ -15,6 +15,7 @@ from condt.records import TrialState
 from service.db import Database
 from service.models import Run, Sweep
 from service.search.runs import advance, early_stop, needs_advance, search_finished, stop_configuration
+from service.sweeps import is_imported
 
 log = logging.getLogger("condt.service.scheduler")
 
@@ -34,9 +35,9 @@ class SearchDriver:
 
     def advance_all(self) -> None:
         """Optuna searches whose runs changed: tell the searcher what ended, make new configurations
-        (their runs are submitted by the next tick)."""
+        (their runs are submitted by the next tick). Imported searches are read-only: never."""
         with self.db.session() as s:
-            ids = s.scalars(select(Sweep.id).where(Sweep.search.is_not(None))).all()
+            ids = s.scalars(select(Sweep.id).where(Sweep.search.is_not(None), ~is_imported(Sweep.id))).all()
         for sweep_id in ids:
             if sweep_id in self._searches_done or self.stop.is_set():
                 continue

@@ -148,7 +148,8 @@ class Reconciler:
     # -- transitions -------------------------------------------------------------------------------
     def _submit(self, s: Session, run: Run) -> None:
         cfg = run.run_config
-        ask = needs(cfg, self.settings.cpus_per_run, run.sweep.resources)
+        ask = needs(cfg, self.settings.cpus_per_run, run.sweep.resources,
+                    cluster_gpus=self.resources.get("GPU", 0.0), gpus_per_run=self.settings.gpus_per_run)
         problem = resources_problem(ask.num_cpus, ask.num_gpus, self.resources, ask.memory)
         if problem:
             set_changed(run, error=problem)

@@ -54,8 +54,12 @@ def _assert_one_mlflow_run_each_without_duplicate_points(cluster, sweep):
                               max_results=100)
     assert len(runs) == len(sweep["runs"])  # one MLflow run per trial, whatever happened
     assert {r.info.run_id for r in runs} == {x["mlflow_run_id"] for x in sweep["runs"]}
+    # the artifacts went through the server (its proxy), none beside the nodes' data home
+    assert exp.artifact_location.startswith("mlflow-artifacts:/")
+    assert not (cluster.home / "mlartifacts").exists()
     for run in runs:
         assert run.info.status == "FINISHED"
+        assert "checkpoint" in {a.path for a in client.list_artifacts(run.info.run_id)}
         for key in run.data.metrics:
             steps = [m.step for m in client.get_metric_history(run.info.run_id, key)]
             assert len(steps) == len(set(steps)), f"{key}: duplicated steps {sorted(steps)}"

@@ -119,8 +119,10 @@ def test_a_contrastive_batch_cut_by_the_data_is_warned_about_and_recorded(breako
     assert f"contrastive.batch_size 64 cut to {got}" in caplog.text
     seen = []
     trainer.run(__import__("condt.train", fromlist=["TrainHooks"]).TrainHooks(on_start=seen.append))
-    facts = {"device", "cpu_kernels", "contrastive_batch_size", "linear_kernel", "cpu", "cpu_isa",
-             "bf16_native"} | ({"input_grad_kernel"} if seen[0]["linear_kernel"] == "onednn_fused" else set())
+    facts = {"device", "device_reason", "cpu_kernels", "contrastive_batch_size", "linear_kernel", "cpu",
+             "cpu_isa", "bf16_native"}
+    if seen[0]["linear_kernel"] == "onednn_fused":
+        facts.add("input_grad_kernel")
     assert seen == [trainer.runtime] and set(seen[0]) - {"onednn_max_cpu_isa"} == facts
 
 

@@ -59,7 +59,8 @@ def test_a_trial_is_one_finished_mlflow_run_with_the_named_metrics(stored_hopper
     from condt.models.fast import kernels
 
     assert tags["runtime.cpu_kernels"] == str(kernels.available()).lower()
-    assert tags["runtime.device"] == "cpu"  # where it trained ('auto' is resolved to this)
+    # where it trained and why (the config's default device is the CPU, on any machine)
+    assert (tags["runtime.device"], tags["runtime.device_reason"]) == ("cpu", "device is 'cpu'")
     assert tags["runtime.contrastive_batch_size"] == "8"
     # and which linear kernel its precision ran on which CPU (`condt.models.fast.capability`)
     from condt.models.fast import capability

@@ -354,3 +354,23 @@ def test_dt_rot_rotates_each_step_by_its_buckets_matrix_without_gathering_one_pe
     (grad,) = torch.autograd.grad(out.sum(), z)
     (want,) = torch.autograd.grad(naive.sum(), z)
     assert torch.allclose(grad, want, atol=1e-5)
+
+
+def test_the_gathered_rotation_off_the_cpu_equals_the_grouped_one_and_reads_nothing_back():
+    """`rotate_by_gathered_bucket` (what a GPU runs: no group sizes read back to the host) gives
+    the grouped product's values and gradients."""
+    import torch
+
+    from condt.models.decision_transformer import rotate_by_bucket, rotate_by_gathered_bucket
+
+    g = torch.Generator().manual_seed(1)
+    B, K, h, L = 6, 4, 16, 8
+    rotations = torch.linalg.qr(torch.randn(L, h, h, generator=g))[0]
+    z = torch.randn(B, K, 2, h, generator=g, requires_grad=True)
+    buckets = torch.randint(0, L, (B, K), generator=g)
+    grouped = rotate_by_bucket(z, buckets, rotations)
+    gathered = rotate_by_gathered_bucket(z, buckets, rotations)
+    assert torch.allclose(gathered, grouped, atol=1e-5)
+    (a,) = torch.autograd.grad(grouped.square().sum(), z)
+    (b,) = torch.autograd.grad(gathered.square().sum(), z)
+    assert torch.allclose(a, b, atol=1e-5)

@@ -100,6 +100,7 @@ def test_device_auto_is_resolved_where_the_run_trains_and_a_bad_device_is_refuse
     t = Trainer(resolve_config(tiny("dt", 2).with_overrides({"device": "auto"}), hopper_small), hopper_small)
     assert t.device.type == ("cuda" if torch.cuda.is_available() else "cpu")
     assert t.runtime["device"] == str(t.device) and t.cfg.device == "auto"  # the config keeps 'auto'
+    assert t.runtime["device_reason"].startswith("auto: torch sees")  # and why, in the run's record
     with pytest.raises(ValueError, match="device 'gpu' is not a torch device: use 'cpu', 'cuda'"):
         RunConfig(device="gpu")
 
@@ -241,3 +242,66 @@ def test_the_state_probe_reads_the_state_token_and_sees_a_state_erased(hopper_sm
         torch.from_numpy(ds.returns_to_go[idx] / np.float32(cfg.train.rtg_scale))[:, None],
         torch.from_numpy(ds.timesteps[idx])[:, None])
     assert torch.allclose(tok["state"], x[:, trainer.model.state_token_index].float())
+
+
+def _device_sampled(variant: str, steps: int, data, **extra) -> Trainer:
+    """A trainer whose batches are drawn by the device samplers (what a GPU runs), here on the CPU."""
+    return Trainer(resolve_config(tiny(variant, steps, **extra), data), data, device_samplers=True)
+
+
+def test_batches_drawn_by_the_device_samplers_train_as_well(hopper_small):
+    from condt.data.device_samplers import DeviceDTBatchSampler, DeviceReturnBucketSampler
+
+    rec = Recorder()
+    trainer = _device_sampled("condt", 150, hopper_small, **{"eval.similarity_every": 1000})
+    assert isinstance(trainer.dt_sampler, DeviceDTBatchSampler)
+    assert isinstance(trainer.con_sampler, DeviceReturnBucketSampler)
+    trainer.run(TrainHooks(on_metrics=rec))
+    losses = [v for _, v in rec.series("loss/dt")]
+    assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:3]), losses
+    assert rec.series("loss/contrastive")
+
+
+def test_a_run_on_the_device_samplers_resumes_bit_identically(hopper_small, tmp_path):
+    """Their generator states go into the checkpoint (what a GPU run resumes from)."""
+    from condt.train import TrainingCancelled
+
+    extra = {"train.log_every": 1, "train.checkpoint_every": 10, "model.dropout": 0.1,
+             "eval.similarity_every": 1000}
+    straight = Recorder()
+    _device_sampled("dt_rot", 20, hopper_small, **extra).run(TrainHooks(on_metrics=straight))
+    t1 = _device_sampled("dt_rot", 20, hopper_small, **extra)
+    with pytest.raises(TrainingCancelled):
+        t1.run(TrainHooks(should_stop=lambda: t1.step_count >= 10), checkpoint_dir=tmp_path)
+    resumed = Recorder()
+    t2 = _device_sampled("dt_rot", 20, hopper_small, **extra)
+    t2.load_checkpoint(tmp_path / "checkpoint.pt")
+    t2.run(TrainHooks(on_metrics=resumed))
+    want = {s: m["loss/dt"] for s, m in straight.rows if s > 10 and "loss/dt" in m}
+    got = {s: m["loss/dt"] for s, m in resumed.rows if s > 10 and "loss/dt" in m}
+    assert len(got) == 10 and got == want
+
+
+def test_a_checkpoint_of_the_other_sampler_kind_resumes_and_says_its_batches_differ(hopper_small, tmp_path,
+                                                                                caplog):
+    import logging
+
+    host = Trainer(resolve_config(tiny("condt", 4), hopper_small), hopper_small)
+    host.run(TrainHooks(), checkpoint_dir=tmp_path)
+    device = _device_sampled("condt", 4, hopper_small)
+    with caplog.at_level(logging.WARNING, logger="condt.train"):
+        device.load_checkpoint(tmp_path / "checkpoint.pt")
+    assert device.step_count == 4 and "drawn by the other kind of sampler" in caplog.text
+    assert torch.equal(device.model.embed_state.weight, host.model.embed_state.weight)
+
+
+def test_compile_is_off_by_default_and_a_checkpoint_resumes_with_it_either_way(hopper_small, tmp_path):
+    cfg = resolve_config(tiny("dt", 2), hopper_small)
+    assert cfg.train.compile is False
+    t1 = Trainer(cfg, hopper_small)
+    assert t1.forward is t1.model
+    t1.run(TrainHooks(), checkpoint_dir=tmp_path)
+    compiled = Trainer(cfg.with_overrides({"train.compile": True}), hopper_small)
+    assert compiled.forward is not compiled.model  # compiled lazily, at its first call
+    compiled.load_checkpoint(tmp_path / "checkpoint.pt")  # how it runs, not what: it resumes
+    assert compiled.step_count == 2

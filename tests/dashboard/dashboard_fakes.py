@@ -184,6 +184,9 @@ class FakeQueries:
                  "seed": self.runs[r]["seed"], **{k: e[k] for k in ("x", "y", "buckets", "quality")}}
                 for r, e in self.exports.items() if not dataset or self.runs[r]["dataset"] == dataset]
 
+    def imported_bundles(self, session):
+        return []
+
     def dataset_choices(self):
         return [{"name": n, "domain": s.domain, "available": n == "hopper-medium",
                  "source": "generated:ars-seed0" if n == "hopper-medium" else "",

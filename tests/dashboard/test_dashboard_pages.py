@@ -200,3 +200,15 @@ def test_run_page_shows_the_runtime_facts_the_worker_reported():
     with _client(fake) as c:
         runtime = re.search(r'<div id="run-runtime">(.*?)</div>', c.get("/runs/4").text, re.S).group(1)
     assert "linear bf16 on fp32 GEMMs" in runtime and "input gradient" not in runtime
+
+
+def test_run_page_says_which_device_the_run_trained_on_and_why():
+    fake = FakeQueries()
+    reason = "auto: the trial reserved 0.5 GPU; torch sees it (CUDA_VISIBLE_DEVICES '0')"
+    fake.runs[4] = {**fake.runs[4], "worker": {"runtime": {
+        "device": "cuda", "device_reason": reason, "gpus_reserved": 0.5, "cpu_kernels": False}}}
+    with _client(fake) as c:
+        html = c.get("/runs/4").text
+    runtime = re.search(r'<div id="run-runtime">(.*?)</div>', html, re.S).group(1)
+    assert '<span id="run-device">cuda</span>' in runtime
+    assert "(auto: the trial reserved 0.5 GPU; torch sees it (CUDA_VISIBLE_DEVICES &#39;0&#39;))" in runtime

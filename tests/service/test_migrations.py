@@ -28,17 +28,23 @@ COMMITS = {"75ce841": "0001", "2ffc80d": "0002", "a24b337": "0003", "df188b1": "
 ADDED = {"0003": {"sweeps": ("search", "searcher_state", "stopper_state"),
                   "runs": ("config_index", "params", "stop_reason")},
          "0004": {"runs": ("stop_step",)},
-         "0005": {"sweeps": ("resources",)}}
+         "0005": {"sweeps": ("resources",)},
+         "0006": {"runs": ("origin",)}}
+# the tables each later revision made: a database at revision r has none of those of revisions after r
+MADE = {"0006": ("bundles", "bundle_sweeps", "bundle_metrics")}
 CREATED = datetime(2026, 12, 12, 7, 30, 0)
 RUN_CONFIG = {"variant": "dt", "dataset": "hopper-medium", "seed": 0, "train": {"steps": 40}}
 
 
 def landed_tables(revision: str) -> MetaData:
-    """The tables as the version at `revision` made them: today's, less the columns later
-    revisions added, plus runs.cancel_requested (NOT NULL, no default) that 0002 dropped."""
+    """The tables as the version at `revision` made them: today's, less the tables and columns
+    later revisions added, plus runs.cancel_requested (NOT NULL, no default) that 0002 dropped."""
     later = {(t, c) for r, tables in ADDED.items() if r > revision for t, cs in tables.items() for c in cs}
+    newer = {t for r, tables in MADE.items() if r > revision for t in tables}
     metadata = MetaData()
     for table in Base.metadata.sorted_tables:
+        if table.name in newer:
+            continue
         # Column._copy: what Table.to_metadata copies columns with (Column.copy is deprecated)
         columns = [c._copy() for c in table.columns if (table.name, c.name) not in later]
         if table.name == "runs" and revision == "0001":

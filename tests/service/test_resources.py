@@ -1,13 +1,16 @@
 """A sweep's `resources` on a real Ray (the session's, declared with one GPU: Ray counts it
 without a device): fractions of the GPU let trials share it, a whole GPU each makes them take
-turns; `device: auto` (the service's default) is resolved in the trial and recorded; bad
-resources are refused at submission."""
+turns; `device: auto` (the service's default) is resolved in the trial against the GPUs it
+reserved and recorded with its reason, in the run and in MLflow (where torch cannot use the
+declared GPU, as here, the trial trains on the CPU and says why); bad resources are refused at
+submission."""
 
 from __future__ import annotations
 
 from datetime import datetime
 
 import pytest
+import torch
 from service_testing import LONG, live_client, wait_for
 
 from service.db import Database
@@ -40,7 +43,7 @@ def _finished(client, sweep_id: int) -> dict:
     return sweep
 
 
-@pytest.mark.slow(reason="trains two sweeps on Ray, one of them a trial at a time")
+@pytest.mark.slow(reason="trains three sweeps on Ray, one of them a trial at a time")
 def test_half_a_gpu_each_runs_two_trials_at_once_and_a_whole_one_each_runs_them_in_turn(
         tmp_path, local_ray, stored_hopper):
     assert local_ray.cluster_resources().get("GPU") == 1.0
@@ -57,9 +60,38 @@ def test_half_a_gpu_each_runs_two_trials_at_once_and_a_whole_one_each_runs_them_
         (a0, a1), (b0, b1) = shared
         assert max(a0, b0) < min(a1, b1), shared  # both trained at the same time
         assert turns[0][1] <= turns[1][0], turns  # the second started after the first ended
-        run = client.get(f"/api/runs/{_finished(client, ids[0.5])['runs'][0]['id']}").json()
-        assert run["config"]["device"] == "auto"  # the service's default
-        assert run["worker"]["runtime"]["device"] == "cpu"  # resolved in the trial: no CUDA here
+        # each trial records what it reserved and where that left it: CUDA where torch sees the
+        # GPU Ray gave it, else the CPU, saying why
+        cuda = torch.cuda.is_available()
+        for summary in _finished(client, ids[0.5])["runs"]:
+            run = client.get(f"/api/runs/{summary['id']}").json()
+            assert run["config"]["device"] == "auto"  # the service's default
+            facts = run["worker"]["runtime"]
+            assert facts["gpus_reserved"] == 0.5 and facts["device"] == ("cuda" if cuda else "cpu")
+            assert "the trial reserved 0.5 GPU" in facts["device_reason"]
+            assert "CUDA_VISIBLE_DEVICES '0'" in facts["device_reason"]  # Ray's id for its GPU
+            if not cuda:
+                assert "the GPU stays idle" in facts["device_reason"]
+            tags = _mlflow_tags(run["mlflow_run_id"])
+            assert tags["runtime.device"] == facts["device"]
+            assert tags["runtime.device_reason"] == facts["device_reason"]
+            assert tags["runtime.gpus_reserved"] == "0.5"
+        # no GPU reserved: 'auto' trains on the CPU on any machine, shown no GPU by Ray's own
+        # switch, which the trial's actor sets rather than leave to Ray's version
+        r = client.post("/api/sweeps", json={**GRID, "seeds": [0], "config": STEPS,
+                                             "resources": {"gpus_per_trial": 0, "cpus_per_trial": 1}})
+        assert r.status_code == 201, r.text
+        (summary,) = _finished(client, r.json()["id"])["runs"]
+        facts = client.get(f"/api/runs/{summary['id']}").json()["worker"]["runtime"]
+        assert facts["gpus_reserved"] == 0 and facts["device"] == "cpu"
+        assert "reserved no GPU" in facts["device_reason"]
+        assert facts["device_reason"].endswith("(CUDA_VISIBLE_DEVICES '')")
+
+
+def _mlflow_tags(run_id: str) -> dict[str, str]:
+    from condt.tracking import client
+
+    return client().get_run(run_id).data.tags
 
 
 def test_bad_resources_are_refused_at_submission_saying_what_to_change(tmp_path):

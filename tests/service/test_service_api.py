@@ -253,7 +253,7 @@ def test_the_contract_functions_exist_with_their_names():
     for name in ("list_sweeps", "get_sweep", "get_run", "submit_sweep", "cancel_sweep", "retry_run"):
         assert callable(getattr(sweeps, name)), name
     for name in ("metric_history", "run_metrics", "run_embedding_export", "results_table",
-                 "similarity_curves", "tsne_exports", "dataset_choices"):
+                 "similarity_curves", "tsne_exports", "imported_bundles", "dataset_choices"):
         assert callable(getattr(results, name)), name
 
 

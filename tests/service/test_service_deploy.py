@@ -58,3 +58,18 @@ def test_the_controller_uses_postgres_the_mlflow_server_and_the_ray_head():
     raw = yaml.safe_load((ROOT / "docker-compose.yml").read_text())["services"]
     published = [p for s in raw.values() for p in s.get("ports", [])]
     assert published and all(p.startswith("127.0.0.1:") for p in published)  # loopback only
+
+
+def test_the_controller_starts_once_the_mlflow_server_answers_its_health_check():
+    import yaml
+
+    services = yaml.safe_load(_compose("config", env=SECRETS).stdout)["services"]
+    check = services["mlflow"]["healthcheck"]
+    assert check["test"][-1] == "http://127.0.0.1:5000/health"  # MLflow's own, not the image's
+    assert services["controller"]["depends_on"]["mlflow"] == {"condition": "service_healthy"}
+    for role in ("ray-head", "ray-worker", "controller"):  # a trial reserving no GPU sees none
+        assert services[role]["environment"]["RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO"] == "1"
+
+
+def test_the_image_installs_the_gpu_extra_for_the_gpu_metrics():
+    assert '".[postgres,atari,adroit,gpu]"' in (ROOT / "Dockerfile").read_text()

@@ -101,8 +101,15 @@ def test_a_sweeps_resources_set_what_its_trials_reserve():
     from service.resources import ATARI_MEMORY_GB, GB
 
     auto = RunConfig().with_overrides({"device": "auto"})
-    assert needs(auto, 1) == (1, 0, None)  # auto reserves no GPU unless the sweep says so
-    assert needs(auto, 1, {"gpus_per_trial": 0.25}) == (1, 0.25, None)
+    assert needs(auto, 1) == (1, 0, None)  # auto on a cluster without GPUs: none, it trains on the CPU
+    assert needs(auto, 1, {"gpus_per_trial": 0.25}) == (1, 0, None)
+    # ... on a cluster with GPUs: the sweep's gpus_per_trial, else the service's CONDT_GPUS_PER_RUN
+    assert needs(auto, 1, {"gpus_per_trial": 0.25}, cluster_gpus=2) == (1, 0.25, None)
+    assert needs(auto, 1, cluster_gpus=2) == (1, 1, None)
+    assert needs(auto, 1, cluster_gpus=2, gpus_per_run=0.5) == (1, 0.5, None)
+    assert needs(auto, 1, {"gpus_per_trial": 0}, cluster_gpus=2) == (1, 0, None)  # 0: kept on CPUs
+    assert needs(RunConfig(), 1, {"gpus_per_trial": 0.5}, cluster_gpus=2).num_gpus == 0  # device cpu
+    assert needs(RunConfig(device="cuda"), 1, gpus_per_run=0).num_gpus == 1  # cuda holds a GPU
     cuda = RunConfig().with_overrides({"device": "cuda", "train.threads": 2})
     assert needs(cuda, 1, {"gpus_per_trial": 0.5, "cpus_per_trial": 3}) == (3, 0.5, None)
     assert needs(cuda, 1, {"memory_gb": 1.5}) == (2, 1, int(1.5 * GB))
@@ -139,6 +146,20 @@ def test_gpus_for_runs_told_to_train_on_the_cpu_are_refused():
     assert "config.device is 'cpu'" in share.device_problem({"device": "cpu"})
     assert share.device_problem({}) is None and share.device_problem({"device": "auto"}) is None
     assert Resources(gpus_per_trial=0).device_problem({"device": "cpu"}) is None
+    none = Resources(gpus_per_trial=0).device_problem({"device": "cuda:1"})
+    assert "config.device is 'cuda:1': the trial would be shown no GPU" in none
+
+
+def test_the_services_gpus_per_run_is_checked_as_ray_counts_gpus(monkeypatch):
+    from pydantic import ValidationError
+
+    from service.core.config import Settings
+
+    monkeypatch.setenv("CONDT_GPUS_PER_RUN", "0.25")
+    assert Settings().gpus_per_run == 0.25
+    monkeypatch.setenv("CONDT_GPUS_PER_RUN", "1.5")
+    with pytest.raises(ValidationError, match="CONDT_GPUS_PER_RUN 1.5: above 1 it must be a whole"):
+        Settings()
 
 
 def test_the_transitions_import_no_ray_and_no_web_framework():

@@ -98,3 +98,50 @@ def test_a_ray_actor_runs_the_trial_pinned_to_its_cpus_and_can_be_found_by_name(
     wait_for(lambda: backend.attach(name) is None, 30, "the dead actor to be unnamed")
     backend.shutdown()
     assert local_ray.is_initialized()  # not ours to stop
+
+
+@pytest.mark.slow(reason="starts three trial actors on the tests' shared Ray, one after the other")
+def test_trials_sharing_a_gpu_start_together_and_record_the_device_their_reservation_gave(
+        local_ray, stored_hopper, tmp_path):
+    """Half of the shared Ray's GPU each (Ray counts it; whether torch can use it is this machine's
+    business): both trials run at once, each records its reservation, the GPU id Ray gave it
+    and the device 'auto' chose with its reason, against what torch reports. A trial that
+    reserves none is shown no GPU, by Ray's switch the actor sets, and trains on the CPU."""
+    import torch
+    from service_testing import lean
+
+    backend = RayBackend()
+    backend.connect()
+    auto = {**lean(LONG), "device": "auto"}
+    names = [f"test-gpu-{i}-{time.time_ns()}" for i in range(2)]
+    handles = [backend.submit(n, _spec(tmp_path, n, overrides=auto), num_cpus=1, num_gpus=0.5) for n in names]
+
+    def both_started():
+        states = [backend.poll(h) for h in handles]
+        return all(s is not None and s.runtime for s in states) and states
+
+    shared = wait_for(both_started, 600, "both trials to start")
+    assert all(s.phase == "running" and not s.done for s in shared)  # at the same time
+    cuda = torch.cuda.is_available()
+    for state in shared:
+        facts = state.runtime
+        assert facts["gpus_reserved"] == 0.5 and facts["device"].startswith("cuda" if cuda else "cpu")
+        assert facts["device_reason"].startswith("auto: the trial reserved 0.5 GPU; torch sees")
+        assert "CUDA_VISIBLE_DEVICES '0'" in facts["device_reason"]
+        assert ("the GPU stays idle" in facts["device_reason"]) is not cuda
+    for h in handles:
+        backend.cancel(h)
+    for h in handles:
+        wait_for(lambda h=h: (s := backend.poll(h)) is not None and s.done, 120, "the trial to stop")
+        backend.kill(h)  # a finished actor lingers with its reservation: free its CPU now
+
+    name = f"test-no-gpu-{time.time_ns()}"
+    handle = backend.submit(name, _spec(tmp_path, name, overrides=auto), num_cpus=1, num_gpus=0)
+    state = wait_for(lambda: (s := backend.poll(handle)) and s.runtime and s, 600, "the trial to start")
+    assert state.runtime["gpus_reserved"] == 0 and state.runtime["device"] == "cpu"
+    assert state.runtime["device_reason"] == ("auto: the trial reserved no GPU (the cluster has none, or "
+                                              "resources.gpus_per_trial is 0) (CUDA_VISIBLE_DEVICES '')")
+    backend.cancel(handle)
+    wait_for(lambda: (s := backend.poll(handle)) is not None and s.done, 120, "the trial to stop")
+    backend.kill(handle)
+    backend.shutdown()

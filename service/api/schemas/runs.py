@@ -6,6 +6,7 @@ from typing import Any
 
 from pydantic import BaseModel, Field
 
+from service.api.schemas.bundles import RunOrigin
 from service.api.schemas.common import RunStatus
 
 
@@ -31,6 +32,9 @@ class RunRow(BaseModel):
     params: dict[str, Any] | None = Field(None, description="the configuration's search-axis values")
     stop_reason: str | None = Field(None, description="why early stopping ended the run")
     stop_step: int | None = Field(None, description="the main step early stopping judged it at")
+    imported: RunOrigin | None = Field(None, description="a read-only run imported from another "
+                                       "instance: its bundle, source ids, commit and machine; None: it "
+                                       "ran here")
 
 
 class RunDetail(RunRow):

@@ -7,6 +7,7 @@ from typing import Any
 
 from pydantic import BaseModel, Field
 
+from service.api.schemas.bundles import SweepOrigin
 from service.api.schemas.common import RunStatus
 from service.api.schemas.runs import RunRow
 
@@ -99,6 +100,8 @@ class SweepRow(BaseModel):
     search: dict[str, Any] | None = Field(None, description="the search block as submitted")
     planned_runs: int = Field(description="runs in all once every configuration is made (an Optuna "
                               "search adds configurations as earlier ones finish)")
+    imported: SweepOrigin | None = Field(None, description="a read-only sweep imported from another "
+                                         "instance (its bundle, commits, machines); None: it ran here")
 
 
 class SweepDetail(SweepRow):
