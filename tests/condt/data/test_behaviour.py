@@ -255,17 +255,20 @@ def test_training_stops_on_sigterm_with_its_state_and_goes_on_from_there(tmp_pat
                                  if behaviour.has_policies(e)])
 def test_the_committed_policies_act_at_their_recorded_levels(env, tmp_path, monkeypatch):
     """The policy files in the repository give what their provenance says: the medium policy's
-    episodes average its recorded return (10 % of it), within 10 % of D4RL's medium level."""
+    episodes average its recorded return (within 10 % of it, or 3 standard errors where
+    episodes that fall vary more), within 10 % of D4RL's medium level."""
     from condt.data.catalog import D4RL_MEAN_RETURN
 
     monkeypatch.setenv("CONDT_HOME", str(tmp_path))
     monkeypatch.delenv("MINARI_DATASETS_PATH", raising=False)
     store.invalidate_cache()
     spec = get_spec(f"{env}-medium")
-    ds = behaviour.to_generated(spec, 3000, seed=0, progress=False)
-    whole = ds.episode_returns[ds.episode_lengths == spec.max_ep_len]
-    rets = whole if len(whole) else ds.episode_returns
+    ds = behaviour.to_generated(spec, 3000 if env == "halfcheetah" else 10_000, seed=0, progress=False)
+    # the episodes that ended (fell or reached the horizon); the last one is cut by the budget
+    ended = ds.terminals[ds.episode_starts + ds.episode_lengths - 1] | (ds.episode_lengths == spec.max_ep_len)
+    rets = ds.episode_returns[ended]
     recorded = ds.metadata["policy_returns"]["medium"]
-    assert abs(rets.mean() - recorded) <= 0.1 * recorded, (rets, recorded)
+    se = rets.std(ddof=1) / np.sqrt(len(rets)) if len(rets) > 1 else 0.0
+    assert len(rets) and abs(rets.mean() - recorded) <= max(0.1 * recorded, 3 * se), (rets, recorded)
     assert abs(recorded - D4RL_MEAN_RETURN[spec.name]) <= 0.1 * D4RL_MEAN_RETURN[spec.name]
     store.invalidate_cache()
