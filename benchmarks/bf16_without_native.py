@@ -1,6 +1,6 @@
 """bf16 on a CPU without native bf16: the gym config's DT step in fp32, in bf16 as the fast path
-runs it, and in bf16 on PyTorch's own path (``CONDT_FAST_BF16_LINEAR=0``), taking turns in one
-process (blocks of `--inner` steps, `--reps` repetitions; min / median / max per step).
+runs it, and in bf16 on PyTorch's own path (`capability.FAST_BF16_LINEAR` off for its steps), taking
+turns in one process (blocks of `--inner` steps, `--reps` repetitions; min / median / max per step).
 
 Where the CPU has no native bf16 and oneDNN no bf16 linear (an AVX2-only x86 CPU), the fast path
 takes bf16's products as fp32 GEMMs on bf16-rounded operands (`condt.models.fast.linear`,
@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import os
 import statistics
 
 import figures
@@ -25,13 +24,10 @@ from common import cpu_header, interleaved
 from condt.models.fast import capability
 
 
-def _with_bf16_linear(value: str | None):
-    """The process's CONDT_FAST_BF16_LINEAR set to `value` (None: unset), the probe redone (its
-    once-per-process notice on stderr is dropped: it would print at every reset)."""
-    if value is None:
-        os.environ.pop(capability.ENV_BF16_LINEAR, None)
-    else:
-        os.environ[capability.ENV_BF16_LINEAR] = value
+def _with_bf16_linear(on: bool) -> None:
+    """The fast path's fused bf16 linear on or off, the probe redone (its once-per-process notice
+    on stderr is dropped: it would print at every reset)."""
+    capability.FAST_BF16_LINEAR = on
     capability.reset()
     with contextlib.redirect_stderr(io.StringIO()):
         capability.fused_linear(torch.bfloat16)
@@ -50,14 +46,14 @@ def main(argv: list[str] | None = None) -> int:
     plain = figures.make_trainer(figures.gym_config("dt", **{"train.precision": "bf16"}), ds)
 
     def plain_step():  # PyTorch's bf16 path for this step only (its row carries the two
-        _with_bf16_linear("0")  # re-probes), the probe back as it was after
+        _with_bf16_linear(False)  # re-probes), the probe back as it was after
         try:
             plain.step()
         finally:
-            _with_bf16_linear(None)
+            _with_bf16_linear(True)
 
     times = interleaved({"fp32": trainers["fp32"].step, f"bf16 ({kernel})": trainers["bf16"].step,
-                         "bf16 (plain, CONDT_FAST_BF16_LINEAR=0)": plain_step},
+                         "bf16 (plain, FAST_BF16_LINEAR off)": plain_step},
                         reps=args.reps, inner=args.inner, warmup=2)
     medians = {k: statistics.median(v) for k, v in times.items()}
     for name, v in times.items():

@@ -13,6 +13,7 @@ named like the packages (tests/condt, tests/service, ...), which would shadow th
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import sys
 import time
@@ -63,6 +64,26 @@ def cpu_short() -> str:
 
     cap = capability.probe()
     return f"{cap.model} ({cap.isa}" + (f", oneDNN capped at {cap.onednn_cap})" if cap.onednn_cap else ")")
+
+
+def add_fast_path_overrides(parser: argparse.ArgumentParser) -> None:
+    """The fast path's overrides (`condt.models.fast.capability`) as options: to compare a figure
+    with the path this CPU would not take by itself."""
+    parser.add_argument("--bf16-linear", choices=("fast", "plain"), default="fast",
+                        help="plain: PyTorch's own bf16 F.linear on any CPU (default: the fast "
+                             "path's choice for this CPU)")
+    parser.add_argument("--input-grad", choices=("auto", "onednn", "aten"), default="auto",
+                        help="the fp32 linear's input gradient g.W from oneDNN or ATen's matmul "
+                             "on any CPU (default: the CPU probe's choice)")
+
+
+def apply_fast_path_overrides(args: argparse.Namespace) -> None:
+    """What `add_fast_path_overrides`'s options ask for, before anything is timed."""
+    from condt.models.fast import capability
+
+    capability.FAST_BF16_LINEAR = args.bf16_linear == "fast"
+    capability.ONEDNN_INPUT_GRAD = {"auto": None, "onednn": True, "aten": False}[args.input_grad]
+    capability.reset()
 
 
 def bf16_supported() -> bool:

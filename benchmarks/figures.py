@@ -1,6 +1,10 @@
 """Speed measurements as ratios against a peer measured in the same run (what `make bench` runs).
 
     .venv/bin/python benchmarks/figures.py train-step|overhead|eval|sweep|atari-eval|all [--json] [--reps N]
+        [--bf16-linear fast|plain] [--input-grad auto|onednn|aten]
+
+`--bf16-linear plain` and `--input-grad` take the fast path's other kernels on any CPU, for
+comparison (`condt.models.fast.capability`'s overrides).
 
 Every figure is the median of `--reps` repetitions, with min and max; `ratio` is a speed-up
 (higher is better): the peer's median over ours, printed with the min / median / max of the
@@ -41,7 +45,16 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
-from common import bf16_supported, cpu_header, cpu_info, cpu_short, interleaved, rollout_dataset
+from common import (
+    add_fast_path_overrides,
+    apply_fast_path_overrides,
+    bf16_supported,
+    cpu_header,
+    cpu_info,
+    cpu_short,
+    interleaved,
+    rollout_dataset,
+)
 
 from condt.config import RunConfig
 from condt.models.fast.linear import linear  # oneDNN's linear where this CPU runs it
@@ -329,7 +342,8 @@ def bench_eval(episodes: int = 100, max_steps: int = 100, reps: int = 5) -> list
     recomputes every window: physics + the full forwards' FLOPs at the fp32 matmul peak. Ours
     takes the evaluation's default lanes (one forked process per thread, each with its share of
     the episodes); a context row prints one group on all threads beside it."""
-    from condt.evaluate import evaluate, lane_count
+    from condt.eval_lanes import lane_count
+    from condt.evaluate import evaluate
 
     ds = bench_dataset()
     tr = _eval_model(ds)
@@ -337,11 +351,11 @@ def bench_eval(episodes: int = 100, max_steps: int = 100, reps: int = 5) -> list
     inputs = _policy_inputs(tr)
     # ours: batched, with the caches; the peer: one episode at a time, every window recomputed
     # (context: batched without the caches)
-    run = lambda batched, min_rows, cache, lanes=None: evaluate(  # noqa: E731
+    run = lambda batched, min_rows, cache, lanes="auto": evaluate(  # noqa: E731
         tr.model, spec, inputs, episodes, 3600.0, batched=batched, max_steps=max_steps,
         min_rows=min_rows, cache=cache, lanes=lanes).seconds
     run(True, 32, True)  # warm-up
-    lanes = lane_count(None, episodes, 32)
+    lanes = lane_count("auto", episodes, 32)
     ours, peer, uncached, one_group = [], [], [], []
     for _ in range(reps):
         ours.append(run(True, 32, True))
@@ -598,7 +612,9 @@ def main(argv: list[str] | None = None) -> int:
                              "train-step figures, 5 for evaluation and the sweep, 3 for the "
                              "Atari evaluation")
     parser.add_argument("--json", action="store_true")
+    add_fast_path_overrides(parser)
     args = parser.parse_args(argv)
+    apply_fast_path_overrides(args)
     return report(args.which, args.json, args.reps)
 
 

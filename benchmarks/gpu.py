@@ -75,7 +75,7 @@ def trainer_for(variant: str, ds, device: str, args) -> Trainer:
 def step_seconds(trainer: Trainer, at: int, steps: int, warmup: int) -> float:
     """Mean seconds of a step from step `at` on (before the pre-training's end: a pre-training
     step; after it: a main step)."""
-    trainer.step_count = at
+    trainer.jump_to(at)
     for _ in range(warmup):
         trainer.step()
     _sync(trainer.device)

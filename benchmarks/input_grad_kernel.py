@@ -2,7 +2,7 @@
 
 First the backward's products alone, per shape of the gym config's step (3,776 rows: B 64 x 59
 tokens), then the whole fp32 DT step of `benchmarks/figures.py train-step` with
-`CONDT_ONEDNN_INPUT_GRAD` set to 0 and 1 in turn (blocks of 5 steps, taking turns, one process).
+`capability.ONEDNN_INPUT_GRAD` off and on in turn (blocks of 5 steps, taking turns, one process).
 The ratio is ATen's time over oneDNN's: above 1, oneDNN is the faster (the default on AMD CPUs
 with AVX-512).
 
@@ -12,7 +12,6 @@ with AVX-512).
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 
 import figures
@@ -41,7 +40,7 @@ def whole_step(pairs: int) -> None:
     tr = figures.make_trainer(figures.gym_config("dt"), figures.bench_dataset())
 
     def block(choice: str) -> None:  # 5 steps with g·W from ATen's mm ("0") or oneDNN ("1")
-        os.environ[capability.ENV_ONEDNN_INPUT_GRAD] = choice
+        capability.ONEDNN_INPUT_GRAD = choice == "1"
         capability.reset()
         for _ in range(5):
             tr.step()

@@ -10,7 +10,7 @@ depends on the fidelity preset or the dataset; `condt.presets.resolve` fills the
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -171,6 +171,12 @@ class EvalConfig(_Strict):
     target_return: float | None = Field(None, description="g_1 at evaluation (paper: per environment)")
     seed: int = Field(0, description="environment seeds are seed*10_000 + episode index")
     batched: bool = True
+    lanes: Annotated[int, Field(ge=1)] | Literal["auto"] = Field(
+        "auto", description="processes a batched CPU evaluation's episodes are split over, each "
+        "on its share of torch's threads (forked, Linux only; the same returns whatever the "
+        "number): 'auto' takes as many as torch has threads while each gets 32 episodes (a "
+        "service trial, in a Ray worker, takes 1); N: N, at most one per episode; 1: the "
+        "evaluation runs in the trial's own process (condt.eval_lanes)")
     deterministic: bool | None = Field(None, description="greedy actions (gym) or sampled (Atari)")
     max_steps: int | None = Field(None, ge=1, description="cap on episode length (None: env default)")
     similarity_every: int = Field(

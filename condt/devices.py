@@ -26,9 +26,10 @@ so there it is an error that says what is missing. `DeviceChoice.facts` is what 
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import dataclass
 from typing import Any
+
+from condt.settings import get_settings
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +54,7 @@ class CudaFacts:
 
         available = torch.cuda.is_available()
         return cls(available, torch.cuda.device_count() if available else 0, torch.__version__,
-                   torch.version.cuda, os.environ.get("CUDA_VISIBLE_DEVICES"))
+                   torch.version.cuda, get_settings().cuda_visible_devices)
 
     def why_none(self) -> str:
         """Why torch sees no CUDA device, in words a user can act on."""

@@ -31,15 +31,15 @@ benchmarks' peer).
 `batched=False` runs the same code one episode at a time; for a deterministic policy both give
 the same returns for the same seeds (tests/condt/test_evaluate.py).
 
-Lanes (`lanes`, on Linux): a batched evaluation given several intra-op threads splits its episodes
-into that many groups, each rolled out by its own process (forked, so it shares the model's
-memory) on one thread. A group's forward then runs on one core while another group steps its
-envs on the other: gymnasium's `env.step` is mostly Python and a lone process, one thread, has
-nothing else to hide it behind (docs/performance.md, "Lanes"). Each group is a batched rollout of
-its own episodes, with their own seeds, so the returns are the bits of one group's
-(tests/condt/test_evaluate.py). The default takes as many lanes as torch has threads, as long as
-each lane gets `min_rows` episodes; trials pinned to one thread run one group, as before.
-`CONDT_EVAL_LANES=1` turns lanes off.
+Lanes (`lanes`, the run's ``eval.lanes``, on Linux): a batched evaluation given several intra-op
+threads splits its episodes into that many groups, each rolled out by its own process (forked, so
+it shares the model's memory) on one thread (`condt.eval_lanes`). A group's forward then runs on
+one core while another group steps its envs on the other: gymnasium's `env.step` is mostly Python
+and a lone process, one thread, has nothing else to hide it behind (docs/performance.md, "Lanes").
+Each group is a batched rollout of its own episodes, with their own seeds, so the returns are the
+bits of one group's (tests/condt/test_evaluate.py). ``"auto"`` takes as many lanes as torch has
+threads, as long as each lane gets `min_rows` episodes; trials pinned to one thread run one group,
+as before. ``lanes=1`` evaluates in this process alone; `EvalResult.lanes` says how many ran.
 
 Batch invariance: CPU BLAS picks other kernels for tiny row counts (GEMV for one row, other
 blockings below ~20 rows), whose results differ in the last bits, and MuJoCo amplifies such bits
@@ -54,21 +54,17 @@ benchmark's peer).
 
 from __future__ import annotations
 
-import os
-import pickle
-import sys
 import time
-import traceback
-import warnings
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
+from condt import mlflow_names as names
 from condt.buckets import assign_buckets
 from condt.data.catalog import DatasetSpec
 from condt.envs import make_env
+from condt.eval_lanes import Lanes, lane_count, run_in_lanes, split
 from condt.models.fast.blocks import extend, extend_usable
 
 
@@ -93,13 +89,14 @@ class EvalResult:
     normalized: np.ndarray
     seconds: float
     seeds: list[int] = field(default_factory=list)
+    lanes: int = 1  # the processes the episodes were rolled out in (`condt.eval_lanes`)
 
     def summary(self) -> dict[str, float]:
         return {
-            "eval/return_mean": float(self.returns.mean()),
-            "eval/return_std": float(self.returns.std()),
-            "eval/normalized_mean": float(self.normalized.mean()),
-            "eval/length_mean": float(self.lengths.mean()),
+            names.EVAL_RETURN: float(self.returns.mean()),
+            names.EVAL_RETURN_STD: float(self.returns.std()),
+            names.EVAL_NORMALIZED: float(self.normalized.mean()),
+            names.EVAL_LENGTH: float(self.lengths.mean()),
         }
 
 
@@ -107,13 +104,13 @@ def evaluate(model: torch.nn.Module, spec: DatasetSpec, inputs: PolicyInputs, ep
              target_return: float, seed: int = 0, batched: bool = True, deterministic: bool = True,
              max_steps: int | None = None, normalize=None, device: str | torch.device = "cpu",
              progress: bool = False, min_rows: int = 32, cache: bool = True,
-             lanes: int | None = None) -> EvalResult:
+             lanes: Lanes = "auto") -> EvalResult:
     """Roll out `episodes` episodes with env seeds ``seed * 10_000 + i``.
 
     `cache`: compute what does not change as the window rolls once per step instead of once per
     window (see the module docstring); the same returns either way. False recomputes every
     window in full (the benchmarks' peer). `lanes`: processes a batched evaluation's episodes are
-    split over (module docstring); None picks them from torch's threads, 1 runs one group."""
+    split over (module docstring); "auto" picks them from torch's threads, 1 runs one group."""
     if episodes < 1:
         raise ValueError("evaluate needs at least one episode")
     seeds = [seed * 10_000 + i for i in range(episodes)]
@@ -122,9 +119,8 @@ def evaluate(model: torch.nn.Module, spec: DatasetSpec, inputs: PolicyInputs, ep
     n_lanes = lane_count(lanes, episodes, min_rows) if batched and device.type == "cpu" else 1
     if not batched:
         groups = [[s] for s in seeds]
-    else:  # contiguous, in order, sizes differing by at most one
-        cuts = [episodes * i // n_lanes for i in range(n_lanes + 1)]
-        groups = [seeds[a:b] for a, b in zip(cuts, cuts[1:], strict=False)]
+    else:
+        groups = split(seeds, n_lanes)
     was_training = model.training
     model.eval()
     t0 = time.perf_counter()
@@ -137,7 +133,7 @@ def evaluate(model: torch.nn.Module, spec: DatasetSpec, inputs: PolicyInputs, ep
     jobs = [lambda g=g: _rollout_group(model, spec, inputs, g, target_return, horizon, deterministic,
                                        device, min_rows, cache) for g in groups]
     try:  # lanes: all groups at once, in forked processes; else one group after the other, here
-        for r, n in _in_lanes(jobs) if n_lanes > 1 else (job() for job in jobs):
+        for r, n in run_in_lanes(jobs) if n_lanes > 1 else (job() for job in jobs):
             returns.append(r)
             lengths.append(n)
             if bar is not None:
@@ -148,87 +144,7 @@ def evaluate(model: torch.nn.Module, spec: DatasetSpec, inputs: PolicyInputs, ep
             bar.close()
     ret = np.concatenate(returns)
     norm = np.asarray([normalize(x) for x in ret]) if normalize else np.full_like(ret, np.nan)
-    return EvalResult(ret, np.concatenate(lengths), norm, time.perf_counter() - t0, seeds)
-
-
-def lane_count(lanes: int | None, episodes: int, min_rows: int = 32) -> int:
-    """How many processes a batched CPU evaluation of `episodes` episodes takes (module docstring):
-    `lanes` if given (at most one per episode), else torch's intra-op threads as long as each lane
-    gets `min_rows` episodes; 1 where the platform cannot fork or ``CONDT_EVAL_LANES=1``."""
-    if lanes is not None and (isinstance(lanes, bool) or not isinstance(lanes, int) or lanes < 1):
-        raise ValueError(f"lanes must be a whole number >= 1 or None (automatic), got {lanes!r}")
-    forced = os.environ.get("CONDT_EVAL_LANES", "").strip()
-    if forced:
-        if not forced.isdigit() or int(forced) < 1:
-            raise ValueError(f"CONDT_EVAL_LANES must be a whole number >= 1, got {forced!r}: "
-                             "1 turns evaluation lanes off, N asks for N")
-        lanes = int(forced)
-    if not sys.platform.startswith("linux") or not hasattr(os, "fork"):
-        return 1  # fork is what makes a lane cheap: the model's memory is shared, nothing to load
-    if lanes is None:
-        lanes = min(torch.get_num_threads(), episodes // max(1, min_rows))
-    return max(1, min(lanes, episodes))
-
-
-def _in_lanes(jobs: list[Callable[[], tuple[np.ndarray, np.ndarray]]]) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Run `jobs[1:]` each in a forked child and `jobs[0]` here, every one on its share of torch's
-    threads (at least one); their results in order. A child's error is raised here with its
-    traceback; a child that dies is an error that says so."""
-    threads = torch.get_num_threads()
-    per = max(1, threads // len(jobs))
-    children: list[tuple[int, int]] = []  # (pid, read end)
-    try:
-        for job in jobs[1:]:
-            r, w = os.pipe()
-            with warnings.catch_warnings():  # Python >= 3.12 warns of fork in a threaded process:
-                warnings.simplefilter("ignore", DeprecationWarning)  # the child runs torch and the
-                pid = os.fork()  # envs on one thread of its own and exits without cleanup
-            if pid == 0:  # the child: never returns
-                os.close(r)
-                code = 0
-                try:
-                    torch.set_num_threads(per)
-                    try:
-                        out = ("ok", job())
-                    except BaseException as e:  # noqa: BLE001 - every error goes to the parent
-                        out = ("error", f"{type(e).__name__}: {e}\n{traceback.format_exc()}")
-                    data = pickle.dumps(out)
-                    with os.fdopen(w, "wb") as f:
-                        f.write(data)
-                except BaseException:  # noqa: BLE001
-                    code = 1
-                os._exit(code)
-            os.close(w)
-            children.append((pid, r))
-        torch.set_num_threads(per)
-        results = [jobs[0]()]
-        for i in range(1, len(jobs)):
-            pid, r = children[0]
-            with os.fdopen(r, "rb") as f:
-                data = f.read()
-            _, status = os.waitpid(pid, 0)
-            children.pop(0)  # reaped: the clean-up below leaves it alone
-            if not data:
-                raise RuntimeError(f"evaluation lane {i} (process {pid}) ended without a result "
-                                   f"(wait status {status}); rerun with CONDT_EVAL_LANES=1 to "
-                                   "evaluate in this process alone")
-            kind, value = pickle.loads(data)
-            if kind == "error":
-                raise RuntimeError(f"evaluation lane {i} (process {pid}) failed: {value}")
-            results.append(value)
-        return results
-    finally:
-        torch.set_num_threads(threads)
-        for pid, r in children:  # an error here or in a lane: the lanes not yet reaped
-            try:
-                os.close(r)
-            except OSError:  # closed by the read that failed
-                pass
-            try:
-                os.kill(pid, 9)
-                os.waitpid(pid, 0)
-            except (ProcessLookupError, ChildProcessError):
-                pass
+    return EvalResult(ret, np.concatenate(lengths), norm, time.perf_counter() - t0, seeds, n_lanes)
 
 
 @torch.inference_mode()

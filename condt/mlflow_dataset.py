@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from condt import mlflow_names as names
 from condt.data.trajectories import OfflineDataset
 from condt.paths import datasets_dir
 
@@ -122,12 +123,11 @@ def mlflow_dataset(ds: OfflineDataset):
 def log_dataset(client, run_id: str, ds: OfflineDataset) -> None:
     """Log `ds` as the run's training input (what `mlflow.log_input(..., context="training")` does)."""
     from mlflow.entities import Dataset, DatasetInput, InputTag
-    from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
 
     # the entity from the dataset's public dict (name, digest, source, source_type, schema,
     # profile), as `mlflow.log_input` makes it
     fields = mlflow_dataset(ds).to_dict()
     entity = Dataset(name=fields["name"], digest=fields["digest"], source_type=fields["source_type"],
                      source=fields["source"], schema=fields.get("schema"), profile=fields.get("profile"))
-    tags = [InputTag(MLFLOW_DATASET_CONTEXT, CONTEXT)]
+    tags = [InputTag(names.MLFLOW_DATASET_CONTEXT, CONTEXT)]
     client.log_inputs(run_id, datasets=[DatasetInput(entity, tags=tags)])

@@ -40,8 +40,9 @@ from typing import Any
 
 import numpy as np
 
+from condt import mlflow_names as names
+
 log = logging.getLogger(__name__)
-MODEL_NAME = "policy"
 REQUIREMENTS = ("torch", "cloudpickle", "numpy", "gymnasium", "mujoco")
 INPUTS = ("states", "actions", "returns_to_go", "timesteps")
 
@@ -152,11 +153,11 @@ def log_policy(client, run_id: str, trainer, step: int, tracking_uri: str) -> st
     # made here, not by `Model.log`, so that it lands in the run's experiment: without an active
     # run it would go to the default experiment
     model = client.create_logged_model(
-        run.info.experiment_id, name=MODEL_NAME, source_run_id=run_id, model_type="policy",
-        params={"variant": cfg.variant, "dataset": cfg.dataset, "seed": str(cfg.seed),
-                "fidelity": cfg.fidelity},
-        tags={"mlflow.source.type": "LOCAL"})
-    info = Model.log(artifact_path=None, name=MODEL_NAME, flavor=_Flavour,
+        run.info.experiment_id, name=names.POLICY_MODEL, source_run_id=run_id, model_type="policy",
+        params={names.VARIANT: cfg.variant, names.DATASET: cfg.dataset, names.SEED: str(cfg.seed),
+                names.FIDELITY: cfg.fidelity},
+        tags={names.MLFLOW_SOURCE_TYPE: "LOCAL"})
+    info = Model.log(artifact_path=None, name=names.POLICY_MODEL, flavor=_Flavour,
                      policy=Policy.from_trainer(trainer), requirements=pip_requirements(),
                      model_id=model.model_id, run_id=run_id, step=step)
     return info.model_uri

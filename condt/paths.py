@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
+
+from condt.settings import get_settings, set_environment
 
 
 def condt_home() -> Path:
-    home = Path(os.environ.get("CONDT_HOME") or Path.home() / ".condt").expanduser()
+    home = (get_settings().home or Path.home() / ".condt").expanduser()
     home.mkdir(parents=True, exist_ok=True)
     return home
 
@@ -16,7 +17,7 @@ def datasets_dir() -> Path:
     """The Minari store (``MINARI_DATASETS_PATH`` is pointed here before minari is used)."""
     d = condt_home() / "datasets"
     d.mkdir(parents=True, exist_ok=True)
-    os.environ["MINARI_DATASETS_PATH"] = str(d)
+    set_environment({"MINARI_DATASETS_PATH": str(d)})
     return d
 
 

@@ -2,7 +2,7 @@
 
 `resolve(config)` fills every field left ``None`` from (fidelity, domain, dataset, variant);
 values a user set are never overwritten. Sources: paper Tables 4, 5, 6 and App. 3, and what the
-authors' code does. Where the two differ, docs/fidelity.md records the decision (items 1-37).
+authors' code does. Where the two differ, docs/fidelity.md records the decision (items 1-41).
 
 How to read the presets. `PRESETS` holds rows keyed by (fidelity, domain, variant); in a key,
 ``"*"`` matches anything and a tuple matches its members. A trial takes each field from the one

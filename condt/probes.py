@@ -2,7 +2,8 @@
 similarities within and across return buckets, a 2-D t-SNE and how well the points cluster.
 
 Pure numpy / torch / scikit-learn; the trainer hands in latents and bucket ids. `RunProbes` holds
-one run's probe set and makes its ``similarity/*`` metrics and its embedding export.
+one run's probe set and makes its ``similarity/*`` metrics and its embedding export. How much of
+the state the tokens carry is `condt.state_probe`.
 """
 
 from __future__ import annotations
@@ -12,6 +13,8 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from condt import mlflow_names as names
 
 
 def _rng(rng: np.random.Generator | int | None) -> np.random.Generator:
@@ -162,7 +165,7 @@ class RunProbes:
 
     def similarity(self) -> dict[str, float]:
         pos, neg = similarity_stats(self._latents(self.idx), self.buckets)
-        return {"similarity/positive": float(pos), "similarity/negative": float(neg)}
+        return {names.SIMILARITY_POSITIVE: float(pos), names.SIMILARITY_NEGATIVE: float(neg)}
 
     def export(self) -> dict[str, Any]:
         """Fig. 4: 10 buckets x 30 state-action latents, their bucket ids and a 2-D t-SNE."""
@@ -172,145 +175,3 @@ class RunProbes:
         xy = tsne_2d(z, seed=self._tsne_seed)
         return {"buckets": ids[idx].tolist(), "x": xy[:, 0].tolist(), "y": xy[:, 1].tolist(),
                 "latent_dim": int(z.shape[1]), "quality": cluster_quality(z, ids[idx], metric="cosine")}
-
-
-# -- how much of the state the tokens carry ---------------------------------------------------
-
-def _ridge_fit(x_fit: torch.Tensor, y_fit: torch.Tensor, alpha: float
-               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(weights, feature means, target means) of a ridge regression on centred data; the penalty
-    is `alpha` times the mean eigenvalue of the feature Gram matrix (scale-free). In torch, float64:
-    numpy's OpenBLAS took 50x as long for the same 128 x 128 solve on a busy 2-core machine."""
-    mx, my = x_fit.mean(0), y_fit.mean(0)
-    xf = x_fit - mx
-    gram = xf.T @ xf
-    lam = alpha * max(float(torch.trace(gram)) / max(gram.shape[0], 1), 1e-12)
-    eye = torch.eye(gram.shape[0], dtype=gram.dtype)
-    return torch.linalg.solve(gram + lam * eye, xf.T @ (y_fit - my)), mx, my
-
-
-def _f64(a: Any) -> torch.Tensor:
-    return torch.as_tensor(np.asarray(a, dtype=np.float64))
-
-
-def ridge_r2(x_fit: np.ndarray, y_fit: np.ndarray, x_test: np.ndarray, y_test: np.ndarray,
-             alpha: float = 1e-3) -> float:
-    """Held-out R² of a ridge regression from features x to targets y (both (N, d)).
-
-    The features and targets are centred with the fit half's means; the penalty is `alpha` times
-    the mean eigenvalue of the fit half's feature covariance (scale-free). R² is scikit-learn's
-    uniform average over target columns (1 - SSE / SST of the held-out half about its own mean),
-    over the columns that vary in the held-out half; ``nan`` when none does. A constant or random
-    feature set scores about 0, a perfect linear code 1; it can go below 0.
-    """
-    y_fit, y_test = _f64(y_fit), _f64(y_test)
-    if y_fit.ndim == 1:
-        y_fit, y_test = y_fit[:, None], y_test[:, None]
-    w, mx, my = _ridge_fit(_f64(x_fit), y_fit, alpha)
-    pred = (_f64(x_test) - mx) @ w + my
-    sst = ((y_test - y_test.mean(0)) ** 2).sum(0)
-    keep = sst > 1e-12 * max(1.0, float(sst.max()))
-    if not bool(keep.any()):
-        return float("nan")
-    sse = ((y_test - pred) ** 2).sum(0)
-    return float((1.0 - sse[keep] / sst[keep]).mean())
-
-
-def probe_accuracy(x_fit: np.ndarray, labels_fit: np.ndarray, x_test: np.ndarray,
-                   labels_test: np.ndarray, num_classes: int, alpha: float = 1e-3) -> float:
-    """Held-out accuracy of a ridge classifier (one-hot targets, argmax): discrete actions."""
-    onehot = torch.eye(num_classes, dtype=torch.float64)[torch.as_tensor(np.asarray(labels_fit))]
-    w, mx, my = _ridge_fit(_f64(x_fit), onehot, alpha)
-    pred = ((_f64(x_test) - mx) @ w + my).argmax(1).numpy()
-    return float((pred == np.asarray(labels_test)).mean())
-
-
-def pooled_frames(frames: np.ndarray, cell: int = 12) -> np.ndarray:
-    """(N, C, H, W) uint8 frames -> (N, C·(H/cell)·(W/cell)) means in [0, 1]: what a state probe
-    decodes for image states (84×84 → 7×7 per frame), not every pixel."""
-    n, c, h, w = frames.shape
-    hh, ww = h // cell, w // cell
-    x = frames[:, :, : hh * cell, : ww * cell].astype(np.float32) / 255.0
-    return x.reshape(n, c, hh, cell, ww, cell).mean(axis=(3, 5)).reshape(n, -1)
-
-
-# a run "lost" its state information where the probe's R² fell below this share of its value at
-# initialisation (the random embedding, which carries the state linearly)
-LOST_SHARE = 0.5
-
-
-class StateProbe:
-    """The state-information probe: how much of the state (and of the action, where a token
-    carries it) a linear read-out recovers from the tokens the transformer sees.
-
-    A fixed sample of dataset steps (drawn once from `seed`) is split 3:1 into a fit and a
-    held-out part. `tokens(idx)` gives each step's input tokens as the GPT sees them
-    ({"state": (N, h), "action": (N, h)}: `Trainer.step_tokens`); `measure()` fits a ridge
-    regression on the fit part and reports, on the held-out part:
-
-    - ``probe/state_r2``: the normalised state decoded from the state token (image states: the
-      frames pooled to 7×7 cells);
-    - ``probe/return_r2``: the scaled return-to-go decoded from the state token (what the product
-      variants write into it instead);
-    - ``probe/action_r2`` (continuous) or ``probe/action_acc`` (discrete): the action from the
-      action token.
-    """
-
-    def __init__(self, targets: Callable[[np.ndarray], dict[str, np.ndarray]],
-                 tokens: Callable[[np.ndarray], dict[str, torch.Tensor]], num_steps: int,
-                 size: int, seed: Any, num_actions: int | None = None) -> None:
-        gen = np.random.default_rng(seed)
-        n = min(int(size), int(num_steps))
-        self.idx = np.sort(gen.choice(num_steps, size=n, replace=False))
-        order = gen.permutation(n)
-        cut = max(1, (3 * n) // 4)
-        self.fit, self.test = order[:cut], order[cut:]
-        self._targets = targets(self.idx)
-        self._tokens = tokens
-        self.num_actions = num_actions
-
-    def _r2(self, x: np.ndarray, y: np.ndarray) -> float:
-        return ridge_r2(x[self.fit], y[self.fit], x[self.test], y[self.test])
-
-    def measure(self) -> dict[str, float]:
-        if len(self.test) < 2:
-            return {}
-        tok = {k: v.detach().to("cpu", torch.float64) for k, v in self._tokens(self.idx).items()}
-        t = self._targets
-        out = {"probe/state_r2": self._r2(tok["state"], t["state"]),
-               "probe/return_r2": self._r2(tok["state"], t["return"][:, None])}
-        if self.num_actions:
-            a = t["action"].astype(np.int64)
-            out["probe/action_acc"] = probe_accuracy(tok["action"][self.fit], a[self.fit],
-                                                     tok["action"][self.test], a[self.test],
-                                                     self.num_actions)
-        else:
-            out["probe/action_r2"] = self._r2(tok["action"], t["action"])
-        return out
-
-
-def state_information_summary(history: list[tuple[int, float]], pretrain_steps: int) -> dict[str, Any]:
-    """A run's ``probe/state_r2`` history [(step, r2)] in words: the value at initialisation,
-    after pre-training (when the run pre-trained) and last, and a flag where the run lost most of
-    its initial state information (below `LOST_SHARE` of it), and in which phase."""
-    pts = sorted((int(s), float(v)) for s, v in history if v is not None and np.isfinite(v))
-    out: dict[str, Any] = {"initial": None, "after_pretrain": None, "last": None, "lost": None,
-                           "message": None}
-    if not pts:
-        return out
-    init = pts[0][1] if pts[0][0] == 0 else None
-    after = next((v for s, v in pts if s == pretrain_steps), None) if pretrain_steps else None
-    last = pts[-1][1]
-    out.update(initial=init, after_pretrain=after, last=last)
-    if init is None or init <= 0:
-        return out
-    floor = LOST_SHARE * init
-    if after is not None and after < floor:
-        out["lost"] = "pretrain"
-        out["message"] = (f"state information lost in pre-training (state R² {init:.2f} at "
-                          f"initialisation → {after:.2f} after pre-training, last {last:.2f})")
-    elif last < floor:
-        out["lost"] = "training"
-        out["message"] = (f"state information lost in training (state R² {init:.2f} at "
-                          f"initialisation → {last:.2f})")
-    return out

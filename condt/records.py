@@ -117,9 +117,15 @@ class RunRecord:
     dataset_source: str | None = None
     domain: str | None = None  # for a dataset outside the catalog
     target_return: float | None = None  # the g_1 the evaluations were conditioned on
-    state_r2_history: Sequence[tuple[int, float]] = ()  # probe/state_r2 as (step, value)
+    # the state probe's summary metrics (`mlflow_names.PROBE_SUMMARY_METRICS`): name -> (step, value)
+    probe_history: Mapping[str, Sequence[tuple[int, float]]] = field(default_factory=dict)
     run_id: int | None = None
     origin: str | None = None  # a run that ran elsewhere: the name of the bundle it came in; None: here
+
+    @property
+    def state_r2_history(self) -> Sequence[tuple[int, float]]:
+        """The classic probe's course: the GPT's input token read linearly (`PROBE_STATE_R2`)."""
+        return self.probe_history.get(names.PROBE_STATE_R2, ())
 
 
 # -- a trial between the controller and its worker ------------------------------------------------

@@ -15,10 +15,10 @@ one interval has its point. A resumed attempt continues the steps of the attempt
 from __future__ import annotations
 
 import logging
-import os
+
+from condt.settings import get_settings
 
 log = logging.getLogger(__name__)
-SAMPLING_INTERVAL_S = 5.0
 _said_off: list[bool] = []
 _said_no_gpu: list[bool] = []
 
@@ -34,7 +34,7 @@ def _cuda() -> bool:
 
 def enabled() -> bool:
     """Off where ``MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING`` says false, or psutil is missing."""
-    if os.environ.get("MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING", "").strip().lower() in ("false", "0", "no"):
+    if not get_settings().system_metrics:
         return False
     try:
         import psutil  # noqa: F401  (MLflow's CPU, memory, disk and network monitors read it)
@@ -75,7 +75,7 @@ class Monitor:
     def __init__(self, run_id: str, tracking_uri: str) -> None:
         # its "started", "stopping", "terminated" and "skip GPU" lines, at INFO, on every trial
         logging.getLogger("mlflow.system_metrics").setLevel(logging.WARNING)
-        interval = float(os.environ.get("MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL") or SAMPLING_INTERVAL_S)
+        interval = get_settings().system_metrics_interval_s
         self._monitor = _counting_monitor()(run_id, sampling_interval=interval, resume_logging=True,
                                             tracking_uri=tracking_uri)
         gpu = has_gpu_monitor(self._monitor)

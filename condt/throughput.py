@@ -7,7 +7,8 @@ capped at `EVAL_PROBE_STEPS` steps each), one similarity probe and one embedding
 result is per unit (seconds per step, per episode step, per probe) so that `predict` can price a
 run of any length. Rates depend on the model's shape, the batch sizes, the variant, the domain, the
 precision and the threads, not on the run's length or seed: `rate_key` names what they depend on,
-and the service keeps one measurement per key and machine in ``$CONDT_HOME/step_rates.json``.
+and the service keeps one measurement per key and machine in its rate book
+(``$CONDT_HOME/step_rates.json`` by default: `service.estimate.rates`).
 
 `python -m condt.throughput CONFIG.json ...` measures each resolved config given and prints one
 JSON line per config (the service runs it as a child process, so the measurement's threads and
@@ -22,9 +23,12 @@ import platform
 import sys
 import time
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from condt.config import RunConfig
+
+if TYPE_CHECKING:
+    from condt.data.catalog import DatasetSpec
 
 EVAL_PROBE_STEPS = 60  # steps per episode of the timed evaluation
 TIMED_STEPS = 12  # at most this many timed train steps per phase, after WARMUP_STEPS untimed ones
@@ -129,12 +133,19 @@ _SHAPES = {"hopper": ((11,), 3), "halfcheetah": ((17,), 6), "walker2d": ((17,), 
            "pen": ((45,), 24), "hammer": ((46,), 26), "relocate": ((39,), 30)}
 
 
-def kind_shapes(dataset: str) -> tuple[tuple[int, ...], int]:
-    """The dataset's state shape and action dimension (number of actions for Atari)."""
+def _spec(dataset: str, spec: DatasetSpec | None) -> DatasetSpec:
+    """`spec` where the caller has looked it up already, else the catalog's entry of `dataset`."""
     from condt.data.catalog import get_spec
+
+    return spec if spec is not None else get_spec(dataset)
+
+
+def kind_shapes(dataset: str, spec: DatasetSpec | None = None) -> tuple[tuple[int, ...], int]:
+    """The dataset's state shape and action dimension (number of actions for Atari); `spec`:
+    its catalog entry, where the caller has it."""
     from condt.data.generators.atari import NUM_ACTIONS
 
-    spec = get_spec(dataset)
+    spec = _spec(dataset, spec)
     if spec.domain == "atari":
         return (4, 84, 84), NUM_ACTIONS[spec.env_name]
     return _SHAPES[spec.env_name]
@@ -161,19 +172,20 @@ def _embed_flops(state_shape: tuple[int, ...], act_dim: int, discrete: bool, h: 
 
 
 def step_flops(cfg: RunConfig, state_shape: tuple[int, ...] | None = None,
-               act_dim: int | None = None) -> dict[str, float]:
+               act_dim: int | None = None, spec: DatasetSpec | None = None) -> dict[str, float]:
     """FLOPs of the pieces a rate prices, for a run of `cfg` (resolved): one pre-training step,
     one main-phase step (backward counted as twice the forward), one evaluation step of one
     episode (a forward of its window), one latent (the similarity probe's unit). Matrix products
-    only: the embeddings, the GPT's blocks and attention, the head and DTSA's compression."""
+    only: the embeddings, the GPT's blocks and attention, the head and DTSA's compression. `spec`:
+    the dataset's catalog entry, where the caller has it."""
     from condt.config import is_contrastive, uses_product, uses_rotation
-    from condt.data.catalog import get_spec
 
+    spec = _spec(cfg.dataset, spec)
     if state_shape is None or act_dim is None:
-        state_shape, act_dim = kind_shapes(cfg.dataset)
+        state_shape, act_dim = kind_shapes(cfg.dataset, spec)
     m, t, c = cfg.model, cfg.train, cfg.contrastive
     h, K, layers = m.embed_dim, m.context_length, m.n_layer
-    discrete = get_spec(cfg.dataset).discrete
+    discrete = spec.discrete
     contrastive = is_contrastive(cfg.variant)
     state, action = _embed_flops(state_shape, act_dim, discrete, h, contrastive and m.embedding == "mlp")
     return_token = not uses_product(cfg.variant) and (
@@ -189,12 +201,10 @@ def step_flops(cfg: RunConfig, state_shape: tuple[int, ...] | None = None,
             "eval": window, "latent": latent}
 
 
-def rate_group(cfg: RunConfig, threads: int) -> str:
+def rate_group(cfg: RunConfig, threads: int, spec: DatasetSpec | None = None) -> str:
     """The kinds whose rates one another's can be scaled from by FLOPs: same domain, device,
-    precision and threads."""
-    from condt.data.catalog import get_spec
-
-    return f"{get_spec(cfg.dataset).domain}|{cfg.device}|{cfg.train.precision}|threads={threads}"
+    precision and threads (`spec`: the dataset's catalog entry, where the caller has it)."""
+    return f"{_spec(cfg.dataset, spec).domain}|{cfg.device}|{cfg.train.precision}|threads={threads}"
 
 
 def scaled_rates(source: Rates, source_flops: dict[str, float], flops: dict[str, float]) -> Rates:
@@ -229,14 +239,13 @@ def machine_id() -> str:
     return f"{platform.node()}/{os.cpu_count()}cpu/{platform.machine()}/torch-{torch}"
 
 
-def rate_key(cfg: RunConfig, threads: int) -> str:
-    """Everything a resolved run's speed depends on (not its length, seed or dataset quality)."""
-    from condt.data.catalog import get_spec
-
+def rate_key(cfg: RunConfig, threads: int, spec: DatasetSpec | None = None) -> str:
+    """Everything a resolved run's speed depends on (not its length, seed or dataset quality);
+    `spec`: the dataset's catalog entry, where the caller has it."""
     m, t, c = cfg.model, cfg.train, cfg.contrastive
     main_contrastive = (t.beta_after_pretrain if t.pretrain_steps else t.beta) or 0.0
     return "|".join(str(x) for x in (
-        get_spec(cfg.dataset).env_name, cfg.variant, cfg.device, t.precision, f"threads={threads}",
+        _spec(cfg.dataset, spec).env_name, cfg.variant, cfg.device, t.precision, f"threads={threads}",
         f"d={m.embed_dim}x{m.n_layer}x{m.n_head}", f"K={m.context_length}", f"emb={m.embedding}",
         f"cd={m.compress_dim}", f"B={t.batch_size}", f"BC={c.batch_size}", f"loss={c.loss}",
         f"classes={c.classes}", f"main_con={main_contrastive > 0}/{t.contrastive_every}",
@@ -280,17 +289,13 @@ def measure(cfg: RunConfig, threads: int = 1, dataset=None, load_seconds: float 
     pretrain = cfg.train.pretrain_steps
     warmup = FIRST_WARMUP_STEPS if first else WARMUP_STEPS
     pre_s = _timed(tr.step, warmup=warmup) if pretrain else 0.0
-    tr.step_count = pretrain  # the main phase from here
-    main_s = _timed(lambda: (tr.step(), setattr(tr, "step_count", pretrain)), warmup=warmup)
+    tr.jump_to(pretrain)  # the main phase from here
+    main_s = _timed(lambda: (tr.step(), tr.jump_to(pretrain)), warmup=warmup)
     eval_s = 0.0
     if cfg.eval.episodes:
         try:
             if first:  # untimed: one episode of at most 10 steps
-                timed_cfg, tr.cfg = tr.cfg, tr.cfg.with_overrides({"eval.episodes": 1, "eval.max_steps": 10})
-                try:
-                    tr.evaluate()
-                finally:
-                    tr.cfg = timed_cfg
+                tr.evaluate(episodes=1, max_steps=10)
             res = tr.evaluate()
             eval_s = res.seconds / max(int(res.lengths.sum()), 1)
         except Exception as exc:  # no environment (no ROMs, no MuJoCo): the forward alone

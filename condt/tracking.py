@@ -29,7 +29,6 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import os
 import subprocess
 import tempfile
 import time
@@ -38,17 +37,16 @@ from typing import Any
 
 from condt import mlflow_names as names
 from condt.paths import condt_home
+from condt.settings import get_settings, set_environment
 
 log = logging.getLogger(__name__)
 EXPERIMENT = "condt"
-RUN_KEY_TAG = names.RUN_KEY  # a controller's unique key for a trial, shared by all its attempts
 # which of MLflow 3's experiment views the UI opens: the classic one for training runs (not GenAI)
-EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
 EXPERIMENT_KIND = "custom_model_development"
 
 
 def tracking_uri() -> str:
-    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{condt_home() / 'mlflow.db'}"
+    return get_settings().tracking_uri or f"sqlite:///{condt_home() / 'mlflow.db'}"
 
 
 def git_sha() -> str:
@@ -63,25 +61,22 @@ def git_sha() -> str:
 def commit_tags() -> dict[str, str]:
     """The code's commit, as our tag (``git_sha``) and as MLflow's own (``mlflow.source.git.commit``,
     which its UI shows on the run page); MLflow's is left out where the commit is unknown."""
-    from mlflow.utils.mlflow_tags import MLFLOW_GIT_COMMIT
-
     sha = git_sha()
-    return {names.GIT_SHA: sha, **({MLFLOW_GIT_COMMIT: sha} if sha != "unknown" else {})}
+    return {names.GIT_SHA: sha, **({names.MLFLOW_GIT_COMMIT: sha} if sha != "unknown" else {})}
 
 
 def mlflow_wait_s() -> float:
-    return float(os.environ.get("CONDT_MLFLOW_WAIT_S", "600"))
+    return get_settings().mlflow_wait_s
 
 
 def client():
     """An `MlflowClient` for `tracking_uri()` (made under the store lock: see `_store_lock`)."""
-    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    set_environment({"MLFLOW_DISABLE_TELEMETRY": "true"}, keep_set=True)
     if is_server(tracking_uri()):
         # fail fast and let the caller decide: MLflow's own retries (7, with growing sleeps)
         # would stall a training step for minutes while a server is down
-        os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "1")
-        os.environ.setdefault("MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR", "1")
-        os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "20")
+        set_environment({"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "1", "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1",
+                         "MLFLOW_HTTP_REQUEST_TIMEOUT": "20"}, keep_set=True)
     from mlflow.tracking import MlflowClient
 
     with _store_lock():  # the client creates (migrates) the SQLite schema on construction
@@ -128,8 +123,8 @@ _warned_locations: set[str] = set()
 def _experiment_id(client, name: str) -> str:
     exp = client.get_experiment_by_name(name)
     if exp is not None:
-        if EXPERIMENT_KIND_TAG not in exp.tags:  # made before the tag was set: set it once
-            client.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, EXPERIMENT_KIND)
+        if names.EXPERIMENT_KIND not in exp.tags:  # made before the tag was set: set it once
+            client.set_experiment_tag(exp.experiment_id, names.EXPERIMENT_KIND, EXPERIMENT_KIND)
         location = exp.artifact_location or ""
         if is_server(tracking_uri()) and location.startswith("file:") and location not in _warned_locations:
             _warned_locations.add(location)
@@ -141,7 +136,7 @@ def _experiment_id(client, name: str) -> str:
         return exp.experiment_id
     try:
         return client.create_experiment(name, artifact_location=artifact_location(tracking_uri()),
-                                        tags={EXPERIMENT_KIND_TAG: EXPERIMENT_KIND})
+                                        tags={names.EXPERIMENT_KIND: EXPERIMENT_KIND})
     except Exception:  # created concurrently by another trial
         exp = client.get_experiment_by_name(name)
         if exp is None:
@@ -154,7 +149,7 @@ def find_run(mlflow, key: str) -> str | None:
     exp = mlflow.get_experiment_by_name(EXPERIMENT)
     if exp is None:
         return None
-    runs = mlflow.search_runs([exp.experiment_id], filter_string=f"tags.`{RUN_KEY_TAG}` = '{key}'",
+    runs = mlflow.search_runs([exp.experiment_id], filter_string=f"tags.`{names.RUN_KEY}` = '{key}'",
                               max_results=1)
     return runs[0].info.run_id if runs else None
 
@@ -234,14 +229,14 @@ class MLflowRun:
             all_tags = {names.VARIANT: config.variant, names.DATASET: config.dataset,
                         names.SEED: str(config.seed), names.FIDELITY: config.fidelity,
                         names.DATASET_SOURCE: dataset_summary.get("source", "unknown"),
-                        **commit_tags(), "mlflow.runName": run_name or
+                        **commit_tags(), names.MLFLOW_RUN_NAME: run_name or
                         f"{config.variant}-{config.dataset}-s{config.seed}", **(tags or {})}
             if key is not None:
-                all_tags[RUN_KEY_TAG] = key
+                all_tags[names.RUN_KEY] = key
             run = self.client.create_run(exp, tags=all_tags)
             self.run_id = run.info.run_id
             self._log_params(config, dataset_summary)
-            self.client.log_batch(self.run_id, tags=[RunTag("mlflow.source.type", "LOCAL")])
+            self.client.log_batch(self.run_id, tags=[RunTag(names.MLFLOW_SOURCE_TYPE, "LOCAL")])
             self._log_dataset(logged=False)
             self.last_step: dict[str, int] = {}
         else:
@@ -331,7 +326,7 @@ class MLflowRun:
         another machine may differ, e.g. without a compiler for the CPU kernels)."""
         from mlflow.entities import RunTag
 
-        self._pending_tags.extend(RunTag(f"{names.RUNTIME_PREFIX}{k}", str(v).lower() if isinstance(v, bool)
+        self._pending_tags.extend(RunTag(names.runtime_tag(k), str(v).lower() if isinstance(v, bool)
                                          else str(v)) for k, v in facts.items())
         self.flush()
 
@@ -378,7 +373,7 @@ class MLflowRun:
             log.warning("could not log the policy of MLflow run %s as a model (%s: %s)", self.run_id,
                         type(exc).__name__, str(exc)[:300])
             with contextlib.suppress(Exception):
-                self.client.set_tag(self.run_id, "condt.model_error", f"{type(exc).__name__}: {exc}"[:5000])
+                self.client.set_tag(self.run_id, names.MODEL_ERROR, f"{type(exc).__name__}: {exc}"[:5000])
 
     def _stop_system_metrics(self, wait: bool = True) -> None:
         if self._system_metrics is not None:
@@ -388,14 +383,15 @@ class MLflowRun:
     def _write_results(self, result) -> None:
         with tempfile.TemporaryDirectory() as tmp:
             d = Path(tmp)
-            (d / "run_config.json").write_text(json.dumps(result.config.model_dump(mode="json"), indent=2))
-            (d / "eval_returns.json").write_text(json.dumps(result.evals, indent=1))
+            config = result.config.model_dump(mode="json")
+            (d / names.RUN_CONFIG_ARTIFACT).write_text(json.dumps(config, indent=2))
+            (d / names.EVAL_RETURNS_ARTIFACT).write_text(json.dumps(result.evals, indent=1))
             if result.embeddings is not None:
-                (d / "embeddings.json").write_text(json.dumps(result.embeddings))
-            (d / "summary.json").write_text(json.dumps(result.summary(), indent=2))
+                (d / names.EMBEDDINGS_ARTIFACT).write_text(json.dumps(result.embeddings))
+            (d / names.SUMMARY_ARTIFACT).write_text(json.dumps(result.summary(), indent=2))
             self.client.log_artifacts(self.run_id, str(d))
         if result.checkpoint and Path(result.checkpoint).exists():
-            self.client.log_artifact(self.run_id, str(result.checkpoint), "checkpoint")
+            self.client.log_artifact(self.run_id, str(result.checkpoint), names.CHECKPOINT_ARTIFACTS)
 
     def cancel(self) -> None:
         """Stopped on request: KILLED in MLflow; a resume re-attaches with `run_id`. At once:

@@ -2,7 +2,10 @@
 L_DT + beta * L_SimRCRL (Eq. 5; beta = 0 is plain DT training).
 
 Reads top to bottom: `Trainer.__init__` builds everything from one resolved RunConfig, `step()`
-is one gradient step, `run()` is the loop with evaluation, probes, checkpoints and hooks. Metrics
+is one gradient step, `run()` trains Alg. 2's two phases (`_pretraining_phase`, `_main_phase`),
+each step followed by what is due at its end (`_advance`: the state probe, the metrics, the
+evaluation, the checkpoint, progress, a requested stop). A trainer's config is fixed and its step
+moves only by training or a loaded checkpoint (`jump_to` is for timing one phase). Metrics
 leave through `TrainHooks` (MLflow, the Ray worker and the CLI's progress bar plug in there), so
 the core imports no tracking, web or Ray code.
 
@@ -30,7 +33,7 @@ import torch
 
 from condt import mlflow_names as names
 from condt.buckets import bucket_midpoints
-from condt.config import RunConfig, TrainConfig, is_contrastive, uses_rotation
+from condt.config import EvalConfig, RunConfig, TrainConfig, is_contrastive, uses_rotation
 from condt.data.catalog import get_spec, normalized_score
 from condt.data.device_samplers import DeviceTables, on_device
 from condt.data.samplers import (
@@ -45,7 +48,8 @@ from condt.devices import DeviceChoice, choose_device
 from condt.evaluate import EvalResult, PolicyInputs, evaluate
 from condt.losses import dt_loss, ntxent, rcrl, sim_rcrl
 from condt.models import DecisionTransformer
-from condt.probes import RunProbes, StateProbe, pooled_frames
+from condt.probes import RunProbes
+from condt.state_probe import StateProbe, pooled_frames
 
 log = logging.getLogger("condt.train")
 
@@ -81,8 +85,8 @@ class TrainResult:
         return {
             "variant": self.config.variant, "dataset": self.config.dataset, "seed": self.config.seed,
             "fidelity": self.config.fidelity, "steps": self.steps,
-            "eval_return_mean": last.get("eval/return_mean"),
-            "eval_normalized_mean": last.get("eval/normalized_mean"),
+            "eval_return_mean": last.get(names.EVAL_RETURN),
+            "eval_normalized_mean": last.get(names.EVAL_NORMALIZED),
             "train_seconds": round(self.train_seconds, 3), "eval_seconds": round(self.eval_seconds, 3),
             "total_seconds": round(self.total_seconds, 3),
             "checkpoint": str(self.checkpoint) if self.checkpoint else None,
@@ -93,6 +97,38 @@ class TrainResult:
         """The ``time/*`` metrics of the finished run (logged once, at its final step)."""
         return {names.TIME_TRAIN: self.train_seconds, names.TIME_EVAL: self.eval_seconds,
                 names.TIME_TOTAL: self.total_seconds}
+
+
+@dataclass
+class _Loop:
+    """What one `Trainer.run` carries from step to step: its hooks, the checkpoint file, the
+    progress bar and the latest value of each metric it reported (`TrainResult.last_metrics`)."""
+
+    hooks: TrainHooks
+    checkpoint: Path | None = None
+    bar: Any = None  # a tqdm bar, with `progress`
+    last_metrics: dict[str, float] = field(default_factory=dict)
+
+    def report(self, step: int, metrics: dict[str, float]) -> None:
+        self.last_metrics.update(metrics)
+        if self.hooks.on_metrics:
+            self.hooks.on_metrics(step, metrics)
+
+    def show(self, metrics: dict[str, float]) -> None:
+        """The losses of `metrics` beside the progress bar."""
+        if self.bar is not None:
+            self.bar.set_postfix({k.split("/")[-1]: f"{v:.3g}" for k, v in metrics.items()
+                                  if k.startswith(names.LOSS_PREFIX)})
+
+    def progressed(self, step: int, total: int) -> None:
+        if self.bar is not None:
+            self.bar.update(1)
+        if self.hooks.on_progress:
+            self.hooks.on_progress(step, total)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def learning_rates(tc: TrainConfig, step: int) -> tuple[float, float]:
@@ -163,7 +199,7 @@ class Trainer:
         device with torch (`condt.data.device_samplers`); default: off the CPU (True on the CPU
         runs that path there, for tests)."""
         self.spec = get_spec(config.dataset)
-        self.cfg = cfg = config
+        self._cfg = cfg = config
         self._validate(cfg, dataset)
         self.ds = dataset
         self.device_choice = device or choose_device(cfg.device)
@@ -188,32 +224,9 @@ class Trainer:
             cfg.variant, m, dataset.state_shape, dataset.act_dim, dataset.discrete,
             num_buckets=c.num_buckets, seed=cfg.seed, rotation_loc=rotation_loc,
             rotation_std=rotation_std).to(self.device)
-
-        states = _StateSource(dataset, t.state_norm_eps)
-        self.dt_sampler = DTBatchSampler(
-            dataset, m.context_length, t.batch_size, t.rtg_scale, m.max_ep_len,
-            sampling=t.trajectory_sampling, min_trajectory_length=t.min_trajectory_length,
-            bucket_ids=self.bucket_ids if uses_rotation(cfg.variant) else None,
-            state_eps=t.state_norm_eps, seed=seeds[0], states=states)
-        self.con_sampler: ReturnBucketSampler | TrajectoryWindowSampler | None = None
-        if self.contrastive:
-            if c.classes == "return_bucket":
-                self.con_sampler = ReturnBucketSampler(
-                    dataset, self.bucket_ids, c.batch_size, t.rtg_scale, c.samples_per_class,
-                    t.state_norm_eps, seed=seeds[1], states=states)
-            else:
-                self.con_sampler = TrajectoryWindowSampler(
-                    dataset, c.window, c.batch_size, t.rtg_scale, c.samples_per_class,
-                    c.include_padding, t.state_norm_eps, seed=seeds[1], states=states)
-        self.states = states
         if device_samplers is None:
             device_samplers = self.device.type != "cpu"
-        if device_samplers:  # the dataset on the device, its batches drawn there
-            tables = DeviceTables(dataset, states, t.rtg_scale, m.max_ep_len, self.device,
-                                  self.bucket_ids if uses_rotation(cfg.variant) else None)
-            self.dt_sampler = on_device(self.dt_sampler, tables, _generator_seed(seeds[0]))
-            if self.con_sampler is not None:
-                self.con_sampler = on_device(self.con_sampler, tables, _generator_seed(seeds[1]))
+        self._make_samplers(seeds[0], seeds[1], device_samplers)
         # the training forward: the model, or its torch.compile'd self (the same parameters)
         self.forward = torch.compile(self.model) if t.compile else self.model
         self.runtime = self._runtime_facts()
@@ -221,7 +234,7 @@ class Trainer:
         self.optimizer = _adamw(
             [{"params": self.model.embedding_parameters()}, {"params": self.model.other_parameters()}],
             lr=t.lr, betas=tuple(t.betas), weight_decay=t.weight_decay)
-        self.step_count = 0
+        self._step = 0
         self.total_steps = t.total_steps
         self._accum: dict[str, torch.Tensor] = {}
         self._accum_n: dict[str, int] = {}
@@ -238,9 +251,60 @@ class Trainer:
             probe_seed=seeds[2], export_seed=seeds[3], tsne_seed=cfg.seed)
         # the state-information probe: how much of s (and a) the GPT's input tokens still carry
         size = cfg.eval.state_probe_size if dataset.frame_stack == 1 else min(cfg.eval.state_probe_size, 1000)
+        conditions = self.model.uses_rotation or self.model.uses_product  # on the return bucket
         self.state_probe = StateProbe(
-            self._probe_targets, self.step_tokens, dataset.num_transitions, size, seeds[4],
-            num_actions=dataset.act_dim if dataset.discrete else None) if size >= 8 else None
+            self._probe_targets, self.step_tokens, dataset.episode_index, size, seeds[4],
+            num_actions=dataset.act_dim if dataset.discrete else None,
+            buckets=self.bucket_ids if conditions else None) if size >= 8 else None
+
+    def _make_samplers(self, dt_seed: np.random.SeedSequence, con_seed: np.random.SeedSequence,
+                       device_samplers: bool) -> None:
+        """The DT batch sampler, the contrastive one (contrastive variants), their shared states;
+        with `device_samplers`, the batches drawn on the device from the dataset there."""
+        cfg, dataset = self.cfg, self.ds
+        m, t, c = cfg.model, cfg.train, cfg.contrastive
+        states = _StateSource(dataset, t.state_norm_eps)
+        self.dt_sampler = DTBatchSampler(
+            dataset, m.context_length, t.batch_size, t.rtg_scale, m.max_ep_len,
+            sampling=t.trajectory_sampling, min_trajectory_length=t.min_trajectory_length,
+            bucket_ids=self.bucket_ids if uses_rotation(cfg.variant) else None,
+            state_eps=t.state_norm_eps, seed=dt_seed, states=states)
+        self.con_sampler: ReturnBucketSampler | TrajectoryWindowSampler | None = None
+        if self.contrastive:
+            if c.classes == "return_bucket":
+                self.con_sampler = ReturnBucketSampler(
+                    dataset, self.bucket_ids, c.batch_size, t.rtg_scale, c.samples_per_class,
+                    t.state_norm_eps, seed=con_seed, states=states)
+            else:
+                self.con_sampler = TrajectoryWindowSampler(
+                    dataset, c.window, c.batch_size, t.rtg_scale, c.samples_per_class,
+                    c.include_padding, t.state_norm_eps, seed=con_seed, states=states)
+        self.states = states
+        if device_samplers:  # the dataset on the device, its batches drawn there
+            tables = DeviceTables(dataset, states, t.rtg_scale, m.max_ep_len, self.device,
+                                  self.bucket_ids if uses_rotation(cfg.variant) else None)
+            self.dt_sampler = on_device(self.dt_sampler, tables, _generator_seed(dt_seed))
+            if self.con_sampler is not None:
+                self.con_sampler = on_device(self.con_sampler, tables, _generator_seed(con_seed))
+
+    @property
+    def cfg(self) -> RunConfig:
+        """The resolved config the trainer was built for (read-only: it sized the model, the
+        samplers and the probes)."""
+        return self._cfg
+
+    @property
+    def step_count(self) -> int:
+        """Global steps trained so far, pre-training steps first (a loaded checkpoint's step)."""
+        return self._step
+
+    def jump_to(self, step: int) -> None:
+        """Go on from global step `step` without training the steps before it: the learning rates,
+        the phase and the contrastive cadence follow the step, the weights stay. For timing one
+        phase's steps (`condt.throughput`, benchmarks/gpu.py), never within a run."""
+        if not 0 <= step <= self.total_steps:
+            raise ValueError(f"step {step} is outside this run's steps 0..{self.total_steps}")
+        self._step = step
 
     def _runtime_facts(self) -> dict[str, Any]:
         """What this run really does where the config cannot say: the device it trains on ('auto'
@@ -310,7 +374,7 @@ class Trainer:
 
     def step(self) -> dict[str, torch.Tensor]:
         t = self.cfg.train
-        step = self.step_count
+        step = self._step
         pretrain = step < t.pretrain_steps
         lr_emb, lr_other = learning_rates(t, step)
         self.optimizer.param_groups[0]["lr"] = lr_emb
@@ -322,7 +386,7 @@ class Trainer:
             loss = torch.zeros((), device=self.device)
             if self.con_sampler is not None and (pretrain or (beta > 0 and step % t.contrastive_every == 0)):
                 l_con = self.contrastive_loss(self.con_sampler.sample())
-                out["loss/contrastive"] = l_con.detach()
+                out[names.LOSS_CONTRASTIVE] = l_con.detach()
                 loss = l_con if pretrain else loss + beta * l_con
             if not pretrain:
                 b = self.dt_sampler.sample()
@@ -331,13 +395,13 @@ class Trainer:
                                   b.timesteps.to(dev), mask=b.mask.to(dev),
                                   buckets=None if b.buckets is None else b.buckets.to(dev))
                 l_dt = dt_loss(pred.float(), b.actions.to(dev), b.mask.to(dev), self.ds.discrete)
-                out["loss/dt"] = l_dt.detach()
+                out[names.LOSS_DT] = l_dt.detach()
                 loss = loss + l_dt
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip)
         self.optimizer.step()
-        self.step_count += 1
+        self._step += 1
         return out
 
     # -- probes and exports ----------------------------------------------------------------------
@@ -359,11 +423,12 @@ class Trainer:
 
     @torch.no_grad()
     def step_tokens(self, idx: np.ndarray, chunk: int = 1024) -> dict[str, torch.Tensor]:
-        """Dataset steps `idx` as one-step windows through the input layers: each step's state
-        and action token as the GPT sees them (positions added, embed_ln applied), (N, h) each."""
+        """Dataset steps `idx` as one-step windows through the input layers, (N, h) each: each
+        step's state and action token as the GPT sees them (positions added, embed_ln applied),
+        and its state token before them (``pre``: the embeddings' product or rotation only)."""
         was = self.model.training
         self.model.eval()
-        k, parts = self.model.state_token_index, {"state": [], "action": []}
+        k, parts = self.model.state_token_index, {"pre": [], "state": [], "action": []}
         m = self.cfg.model
         for lo in range(0, len(idx), chunk):
             i = idx[lo: lo + chunk]
@@ -371,11 +436,13 @@ class Trainer:
             ts = torch.from_numpy(np.minimum(self.ds.timesteps[i], m.max_ep_len - 1))
             buckets = (torch.from_numpy(np.asarray(self.bucket_ids[i], dtype=np.int64))[:, None]
                        .to(self.device) if self.model.uses_rotation else None)
-            x = self.model.input_tokens(
-                self.states(i)[:, None].to(self.device),
-                (acts.long() if self.ds.discrete else acts.float())[:, None].to(self.device),
-                torch.from_numpy(self.ds.returns_to_go[i] / np.float32(self.cfg.train.rtg_scale))[:, None]
-                .to(self.device), ts[:, None].to(self.device), buckets=buckets)
+            rtg = torch.from_numpy(self.ds.returns_to_go[i] / np.float32(self.cfg.train.rtg_scale))
+            inputs = (self.states(i)[:, None].to(self.device),
+                      (acts.long() if self.ds.discrete else acts.float())[:, None].to(self.device),
+                      rtg[:, None].to(self.device), ts[:, None].to(self.device))
+            x = self.model.input_tokens(*inputs, buckets=buckets)
+            parts["pre"].append(self.model.input_tokens(*inputs, buckets=buckets, before_positions=True)[:, k]
+                                .float().cpu())
             parts["state"].append(x[:, k].float().cpu())
             parts["action"].append(x[:, k + 1].float().cpu())
         self.model.train(was)
@@ -409,12 +476,16 @@ class Trainer:
                             m.context_length, m.max_ep_len, frames=self.ds.frame_stack > 1,
                             bucket_edges=self.bucket_edges if uses_rotation(self.cfg.variant) else None)
 
-    def evaluate(self, progress: bool = False) -> EvalResult:
+    def evaluate(self, progress: bool = False, **settings: Any) -> EvalResult:
+        """Evaluate the policy now with the run's ``eval`` settings, or with `settings` (fields of
+        `EvalConfig`: ``batched=False``, ``episodes=1``) in their place for this evaluation only."""
         e = self.cfg.eval
+        if settings:
+            e = EvalConfig.model_validate({**e.model_dump(), **settings})
         return evaluate(self.model, self.spec, self.policy_inputs(), e.episodes, e.target_return, seed=e.seed,
                         batched=e.batched, deterministic=e.deterministic, max_steps=e.max_steps,
                         normalize=lambda r: normalized_score(self.cfg.dataset, r), device=self.device,
-                        progress=progress)
+                        progress=progress, lanes=e.lanes)
 
     # -- checkpoints -------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -439,9 +510,9 @@ class Trainer:
         if state.get("format") != 1:
             raise ValueError("not a ConDT Lab checkpoint (unknown format)")
         saved = RunConfig.model_validate(state["config"])
-        # the device and compilation are how the run trains, not what it is: a checkpoint resumes
-        # on either
-        how = {"device": True, "train": {"compile"}}
+        # the device, compilation and evaluation lanes are how the run trains and evaluates, not
+        # what it is: a checkpoint resumes on either
+        how = {"device": True, "train": {"compile"}, "eval": {"lanes"}}
         if saved.model_dump(exclude=how) != self.cfg.model_dump(exclude=how):
             raise ValueError("checkpoint was written by a different run config; resume with the "
                              "config stored in the checkpoint")
@@ -455,7 +526,7 @@ class Trainer:
                             "(numpy's on the CPU, torch's on a GPU: it was written on another kind "
                             "of device than %s): from here on the batches differ from an "
                             "uninterrupted run's", name, self.device)
-        self.step_count = int(state["step"])
+        self._step = int(state["step"])
         self._accum, self._accum_n = dict(state["accum"]), dict(state["accum_n"])
         self.evals = list(state["evals"])
         self.train_seconds, self.eval_seconds = state["train_seconds"], state["eval_seconds"]
@@ -473,17 +544,98 @@ class Trainer:
         self.load_state_dict(torch.load(path, map_location=self.device, weights_only=False))
 
     # -- the loop --------------------------------------------------------------------------------
+    def run(self, hooks: TrainHooks | None = None, checkpoint_dir: Path | None = None,
+            progress: bool = False) -> TrainResult:
+        """Train from the current step to the last (Alg. 2): the pre-training phase, then the main
+        phase, each step followed by what is due at its end (`_advance`). `checkpoint_dir` gets
+        ``checkpoint.pt`` every ``train.checkpoint_every`` steps, on a requested stop and at the
+        end; `progress` shows a progress bar. Raises `TrainingCancelled` when `hooks.should_stop`
+        says so."""
+        loop = _Loop(hooks or TrainHooks(), (checkpoint_dir / "checkpoint.pt") if checkpoint_dir else None,
+                     self._progress_bar() if progress else None)
+        try:
+            self._start(loop)
+            self._pretraining_phase(loop)
+            self._main_phase(loop)
+        finally:
+            loop.close()
+        return self._finish(loop)
+
+    def _start(self, loop: _Loop) -> None:
+        """The runtime facts to the hooks and, before the first step, the untrained model's probes."""
+        if loop.hooks.on_start:
+            loop.hooks.on_start(dict(self.runtime))
+        if self._step == 0 and loop.hooks.on_metrics:
+            loop.hooks.on_metrics(0, {**self.similarity(), **self.state_information()})
+
+    def _pretraining_phase(self, loop: _Loop) -> None:
+        """Alg. 2's first loop: ``train.pretrain_steps`` steps of the contrastive loss alone (none
+        left when resumed past them); the state probe measures the last one's model."""
+        end = self.cfg.train.pretrain_steps
+        while self._step < end:
+            self._advance(loop, probe=self._step + 1 == end)
+
+    def _main_phase(self, loop: _Loop) -> None:
+        """Alg. 2's second loop: L_DT (+ beta x the contrastive loss) to the run's last step, with
+        the state probe and an evaluation every ``eval.every`` main steps and at the last."""
+        while self._step < self.total_steps:
+            due = self._evaluation_due(self._step + 1)
+            self._advance(loop, probe=due, evaluate=due)
+
+    def _evaluation_due(self, step: int) -> bool:
+        """Whether main-phase step `step` (global) ends with an evaluation."""
+        every = self.cfg.eval.every or 0
+        return bool(every and (step - self.cfg.train.pretrain_steps) % every == 0) or step == self.total_steps
+
+    def _advance(self, loop: _Loop, *, probe: bool, evaluate: bool = False) -> None:
+        """One training step, then what is due at its end, in this order: the state probe
+        (`probe`: its seconds are evaluation time, not training time), the metrics (`_log`), the
+        evaluation (`evaluate`, where the run has episodes), the periodic checkpoint, progress,
+        and the stop the hooks may ask for."""
+        started = time.perf_counter()
+        self._accumulate(self.step())
+        probe_started = time.perf_counter()
+        measured = self.state_information() if probe else {}
+        started += time.perf_counter() - probe_started
+        step = self._step
+        self._log(loop, step, measured, started)
+        if evaluate and self.cfg.eval.episodes > 0:
+            loop.last_metrics.update(self._evaluate_at(step, loop.hooks))
+        every = self.cfg.train.checkpoint_every
+        if loop.checkpoint and every and step % every == 0:
+            self._checkpoint(loop.checkpoint, loop.hooks)
+        loop.progressed(step, self.total_steps)
+        self._stop_if_asked(loop, step)
+
+    def _accumulate(self, losses: dict[str, torch.Tensor]) -> None:
+        """Add a step's losses to the sums the next logged step averages (`_flush_metrics`)."""
+        for k, v in losses.items():
+            self._accum[k] = self._accum.get(k, 0.0) + v
+            self._accum_n[k] = self._accum_n.get(k, 0) + 1
+
     def _flush_metrics(self) -> dict[str, float]:
         out = {k: float(v) / self._accum_n[k] for k, v in self._accum.items()}
         self._accum.clear()
         self._accum_n.clear()
         return out
 
-    def _progress_bar(self):
-        from tqdm import tqdm
-
-        return tqdm(total=self.total_steps, initial=self.step_count, desc=f"{self.cfg.variant}",
-                    unit="step", dynamic_ncols=True)
+    def _log(self, loop: _Loop, step: int, probe: dict[str, float], started: float) -> None:
+        """The step's metrics to the hooks. At every ``train.log_every`` step and the last: the
+        losses' means since the last such step, the learning rate, the similarity probe (every
+        ``eval.similarity_every`` steps, default log_every, and at the last) and `probe`; at other
+        steps `probe` alone, where it was measured. Training time runs from `started` to here."""
+        t, last = self.cfg.train, step == self.total_steps
+        metrics = probe
+        if step % t.log_every == 0 or last:
+            metrics = self._flush_metrics()
+            metrics[names.LR] = self.optimizer.param_groups[1]["lr"]
+            if step % (self.cfg.eval.similarity_every or t.log_every) == 0 or last:
+                metrics.update(self.similarity())
+            metrics.update(probe)
+            loop.show(metrics)
+        self.train_seconds += time.perf_counter() - started
+        if metrics:
+            loop.report(step, metrics)
 
     def _evaluate_at(self, step: int, hooks: TrainHooks) -> dict[str, float]:
         """Evaluate now (timed as evaluation), keep the record, tell the hooks; its summary."""
@@ -498,76 +650,28 @@ class Trainer:
     def _checkpoint(self, path: Path, hooks: TrainHooks) -> None:
         self.save_checkpoint(path)
         if hooks.on_checkpoint:
-            hooks.on_checkpoint(self.step_count, path)
+            hooks.on_checkpoint(self._step, path)
 
-    def run(self, hooks: TrainHooks | None = None, checkpoint_dir: Path | None = None,
-            progress: bool = False) -> TrainResult:
-        hooks = hooks or TrainHooks()
-        t, e = self.cfg.train, self.cfg.eval
-        sim_every = e.similarity_every if e.similarity_every else t.log_every
-        eval_every = e.every or 0
-        bar = self._progress_bar() if progress else None
-        last_metrics: dict[str, float] = {}
-        ckpt_path = (checkpoint_dir / "checkpoint.pt") if checkpoint_dir else None
-        if hooks.on_start:
-            hooks.on_start(dict(self.runtime))
-        try:
-            if self.step_count == 0 and hooks.on_metrics:
-                hooks.on_metrics(0, {**self.similarity(), **self.state_information()})
-            while self.step_count < self.total_steps:
-                t0 = time.perf_counter()
-                out = self.step()
-                for k, v in out.items():
-                    self._accum[k] = self._accum.get(k, 0.0) + v
-                    self._accum_n[k] = self._accum_n.get(k, 0) + 1
-                step = self.step_count
-                main_step = step - t.pretrain_steps
-                due = main_step > 0 and ((eval_every and main_step % eval_every == 0)
-                                         or step == self.total_steps)
-                # the state probe: at each evaluation and at the end of pre-training; its seconds
-                # are evaluation time (state_information counts them), not training time
-                t_probe = time.perf_counter()
-                probe = (self.state_information() if due or (t.pretrain_steps and main_step == 0)
-                         else {})
-                t0 += time.perf_counter() - t_probe
-                if step % t.log_every == 0 or step == self.total_steps:
-                    metrics = self._flush_metrics()
-                    metrics["lr"] = self.optimizer.param_groups[1]["lr"]
-                    if step % sim_every == 0 or step == self.total_steps:
-                        metrics.update(self.similarity())
-                    metrics.update(probe)
-                    last_metrics.update(metrics)
-                    if bar is not None:
-                        bar.set_postfix({k.split("/")[-1]: f"{v:.3g}" for k, v in metrics.items()
-                                         if k.startswith("loss")})
-                    self.train_seconds += time.perf_counter() - t0
-                    t0 = time.perf_counter()
-                    if hooks.on_metrics:
-                        hooks.on_metrics(step, metrics)
-                else:
-                    self.train_seconds += time.perf_counter() - t0
-                    if probe:
-                        last_metrics.update(probe)
-                        if hooks.on_metrics:
-                            hooks.on_metrics(step, probe)
-                if due and e.episodes > 0:
-                    last_metrics.update(self._evaluate_at(step, hooks))
-                if ckpt_path and t.checkpoint_every and step % t.checkpoint_every == 0:
-                    self._checkpoint(ckpt_path, hooks)
-                if bar is not None:
-                    bar.update(1)
-                if hooks.on_progress:
-                    hooks.on_progress(step, self.total_steps)
-                if hooks.should_stop and step % t.log_every == 0 and hooks.should_stop():
-                    if ckpt_path:
-                        self._checkpoint(ckpt_path, hooks)
-                    raise TrainingCancelled(f"stopped at step {step}")
-        finally:
-            if bar is not None:
-                bar.close()
-        embeddings = self.embedding_export() if e.export_embeddings else None
-        if ckpt_path:
-            self._checkpoint(ckpt_path, hooks)
-        return TrainResult(self.cfg, self.step_count, self.evals, self.train_seconds,
-                           self.eval_seconds, self.total_seconds(), ckpt_path, embeddings,
-                           last_metrics)
+    def _stop_if_asked(self, loop: _Loop, step: int) -> None:
+        """At a ``train.log_every`` step, ask `hooks.should_stop`; on yes, write the checkpoint and
+        raise `TrainingCancelled`."""
+        should_stop = loop.hooks.should_stop
+        if should_stop and step % self.cfg.train.log_every == 0 and should_stop():
+            if loop.checkpoint:
+                self._checkpoint(loop.checkpoint, loop.hooks)
+            raise TrainingCancelled(f"stopped at step {step}")
+
+    def _finish(self, loop: _Loop) -> TrainResult:
+        """After the last step: the embedding export (where asked for), the final checkpoint, the
+        result."""
+        embeddings = self.embedding_export() if self.cfg.eval.export_embeddings else None
+        if loop.checkpoint:
+            self._checkpoint(loop.checkpoint, loop.hooks)
+        return TrainResult(self.cfg, self._step, self.evals, self.train_seconds, self.eval_seconds,
+                           self.total_seconds(), loop.checkpoint, embeddings, loop.last_metrics)
+
+    def _progress_bar(self):
+        from tqdm import tqdm
+
+        return tqdm(total=self.total_steps, initial=self._step, desc=f"{self.cfg.variant}",
+                    unit="step", dynamic_ncols=True)

@@ -171,7 +171,7 @@ def loss_figure(metrics: Mapping[str, Points]) -> go.Figure:
     """Training losses over steps: L_DT (Eq. 1) and the contrastive term, if the run has one."""
     fig = go.Figure()
     labels = {names.LOSS_DT: "L_DT (action loss)", names.LOSS_CONTRASTIVE: "contrastive loss"}
-    extra = sorted(k for k in metrics if k.startswith("loss/") and k not in labels)
+    extra = sorted(k for k in metrics if k.startswith(names.LOSS_PREFIX) and k not in labels)
     for i, key in enumerate([k for k in labels if k in metrics] + extra):
         x, y = _xy(metrics[key])
         if x:
@@ -246,24 +246,47 @@ def run_similarity_curve(run: Mapping[str, Any], metrics: Mapping[str, Points],
             "negative": list(metrics.get(names.SIMILARITY_NEGATIVE) or [])}
 
 
-PROBE_SERIES = {names.PROBE_STATE_R2: "state (from the state token), R²",
-                names.PROBE_ACTION_R2: "action (from the action token), R²",
+# the state readers (condt.state_probe): token x reader, each drawn with its 95 % interval
+STATE_READERS = {("post", "linear"): "state: GPT input, linear",
+                 ("post", "knn"): "state: GPT input, k-NN",
+                 ("post", "bucket"): "state: GPT input, linear per bucket",
+                 ("pre", "linear"): "state: before LayerNorm, linear",
+                 ("pre", "knn"): "state: before LayerNorm, k-NN",
+                 ("pre", "bucket"): "state: before LayerNorm, linear per bucket"}
+PROBE_SERIES = {names.PROBE_ACTION_R2: "action (from the action token), R²",
                 names.PROBE_ACTION_ACC: "action (from the action token), accuracy",
                 names.PROBE_RETURN_R2: "return-to-go (from the state token), R²"}
 
 
 def probe_figure(metrics: Mapping[str, Points]) -> go.Figure:
-    """The state-information probe of a run: held-out R² of a linear read-out of the state (and
-    action, return) from the tokens the GPT sees, over training steps."""
+    """The state-information probe of a run over training steps: the held-out R² of each state
+    reader on each token with its 95 % interval (error bars) and, in the hover, its null; the
+    action and return read linearly from the GPT's input (dotted)."""
     fig = go.Figure()
+    for i, ((token, reader), label) in enumerate(STATE_READERS.items()):
+        key = names.probe_state(token, reader)
+        x, y = _xy(metrics.get(key))
+        if not x:
+            continue
+        lo, hi, null = (dict(zip(*_xy(metrics.get(names.probe_state(token, reader, s))), strict=True))
+                        for s in ("lo", "hi", "null"))
+        err = {"type": "data", "symmetric": False, "visible": True,
+               "array": [hi.get(s, v) - v for s, v in zip(x, y, strict=True)],
+               "arrayminus": [v - lo.get(s, v) for s, v in zip(x, y, strict=True)]}
+        fig.add_trace(go.Scatter(
+            x=x, y=y, mode="lines+markers", name=label, error_y=err,
+            customdata=[null.get(s) for s in x],
+            line={"color": PALETTE[i % len(PALETTE)], "width": 2,
+                  "dash": "solid" if token == "pre" else "dash"},
+            hovertemplate="step %{x}<br>%{y:.3f} (null %{customdata:.3f})<extra>" + key + "</extra>"))
     for i, (key, name) in enumerate(PROBE_SERIES.items()):
         x, y = _xy(metrics.get(key))
         if x:
             fig.add_trace(go.Scatter(x=x, y=y, mode="lines+markers", name=name,
-                                     line={"color": PALETTE[i % len(PALETTE)], "width": 2,
-                                           "dash": "solid" if key == names.PROBE_STATE_R2 else "dot"},
+                                     line={"color": PALETTE[(i + len(STATE_READERS)) % len(PALETTE)],
+                                           "width": 1, "dash": "dot"},
                                      hovertemplate="step %{x}<br>%{y:.3f}<extra>" + key + "</extra>"))
-    _layout(fig, "What the tokens still carry (held-out linear probe)")
+    _layout(fig, "What the tokens still carry (held-out probes, 95 % intervals)")
     fig.update_xaxes(title_text="training step")
     fig.update_yaxes(title_text="R² (accuracy for discrete actions)", range=[-0.1, 1.05])
     return fig

@@ -20,7 +20,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import FileResponse, HTMLResponse, Response
 from fastapi.templating import Jinja2Templates
 
-from condt import paper
+from condt import mlflow_names, paper
 from condt.config import VARIANT_LABELS, RunConfig, is_contrastive
 from condt.data.catalog import DATASETS
 from condt.tables import Score, View
@@ -47,7 +47,8 @@ templates = Jinja2Templates(directory=str(HERE / "templates"), context_processor
 templates.env.filters.update(fmt=tables.fmt, fmt_p=tables.fmt_p, label=figures.variant_label,
                              source=tables.describe_source)
 templates.env.globals.update(VARIANT_LABELS=VARIANT_LABELS, TABLE_TITLES=paper.TABLE_TITLES,
-                             VIEW_LABELS=tables.VIEW_LABELS, SCORE_LABELS=tables.SCORE_LABELS)
+                             VIEW_LABELS=tables.VIEW_LABELS, SCORE_LABELS=tables.SCORE_LABELS,
+                             LIVE_METRICS=tables.LIVE_METRICS)
 
 router = APIRouter(include_in_schema=False)
 BUDGET_KEY = re.compile(r"^(auto|unknown|[a-z]+/\d+/\d+)$")
@@ -184,10 +185,11 @@ def _run_figures(run: dict[str, Any], metrics: dict[str, list[dict]], export: di
 
 
 def _state_information(metrics: dict[str, list[dict]], cfg: RunConfig) -> dict[str, Any]:
-    from condt.probes import state_information_summary
+    from condt.state_probe import state_information_summary
 
-    history = [(p["step"], p["value"]) for p in metrics.get("probe/state_r2") or []]
-    return state_information_summary(history, cfg.train.pretrain_steps or 0)
+    histories = {name: [(p["step"], p["value"]) for p in points] for name, points in metrics.items()
+                 if name.startswith(mlflow_names.PROBE_STATE_PREFIX)}
+    return state_information_summary(histories, cfg.train.pretrain_steps or 0)
 
 
 @router.get("/runs/{run_id}", response_class=HTMLResponse)

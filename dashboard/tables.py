@@ -9,6 +9,7 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
+from condt import mlflow_names as names
 from condt import paper
 from condt.config import VARIANT_LABELS, VARIANTS
 from condt.data.catalog import DATASETS
@@ -18,6 +19,10 @@ VIEW_LABELS = {"last": "last evaluation", "best": "best evaluation",
                "avg_last_3": "average of the last 3 evaluations"}
 SCORE_LABELS = {"return": "return", "normalized": "normalised score (D4RL ×100)"}
 NORMALISABLE = ("gym", "adroit")
+# the latest metrics a sweep's run table shows, and their short labels
+LIVE_METRICS = ((names.EVAL_RETURN, "return"), (names.EVAL_NORMALIZED, "normalised"), (names.LOSS_DT, "L_DT"),
+                (names.LOSS_CONTRASTIVE, "L_con"), (names.SIMILARITY_POSITIVE, "sim+"),
+                (names.SIMILARITY_NEGATIVE, "sim−"))
 
 # What each `dataset_source` prefix means next to the paper's numbers.
 SOURCE_KINDS = {

@@ -1,7 +1,8 @@
-"""The `condt` command: the core's commands (`condt.cli`: train, presets, data, sweep) plus those
-that use the service's code: `serve` and `demo` (which start it), `db upgrade` and `results`
-(bundles: `service.bundles.commands`). The service is imported only when one of them runs, so
-`condt --help` stays instant."""
+"""The `condt` command: the core's commands (`condt.cli`: train, presets, data) plus those
+that use the service's code: `serve` and `demo` (which start it), `db upgrade`, `results`
+(bundles: `service.bundles.commands`) and `sweep` (`lab.sweep`, a client of the REST API that
+reads the estimate through the service's model). The service is imported only when one of them
+runs, so `condt --help` stays instant."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import argparse
 
 from condt.cli import build_parser as core_parser
 from condt.cli import lazy_command
+from lab.sweep import add_sweep_commands
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
@@ -41,8 +43,9 @@ def add_results_commands(sub) -> None:
 
 
 def add_service_commands(sub) -> None:
-    """`condt serve`, `condt db upgrade`, `condt results` and `condt demo` on the `condt`
-    command's subparsers."""
+    """`condt serve`, `condt db upgrade`, `condt results`, `condt sweep` and `condt demo` on the
+    `condt` command's subparsers."""
+    add_sweep_commands(sub)  # beside the core's, where `condt --help` has always listed it
     p = sub.add_parser("serve", help="the API, the dashboard and the scheduler in one process "
                        "(an embedded Ray unless RAY_ADDRESS is set)")
     p.add_argument("--host", default="127.0.0.1",

@@ -40,21 +40,17 @@ from typing import Any
 
 from sqlalchemy import select
 
+from condt import mlflow_names as names
 from condt import tracking
 from condt.config import flatten
 from service.models import ACTIVE_STATUSES, Run, Sweep
 from service.plan import fidelities
 
 log = logging.getLogger("condt.service.mlflow_parent")
-PARENT_TAG = "mlflow.parentRunId"
-ROLE_TAG, ROLE = "condt.role", "sweep"
-SWEEP_KEY_TAG = "condt.sweep_key"
-READY_TAG = "condt.sweep_artifacts"  # "written" once the payload and the estimate are logged
-CONFIG_INDEX_TAG = "condt.config_index"
 END_STATUS = {"succeeded": "FINISHED", "failed": "FAILED", "cancelled": "KILLED"}
 RETRY_S = 30.0
 PARAM_MAX = 6000  # MLflow 3's longest param value
-CSV_METRICS = ("eval/return_mean", "eval/normalized_mean", "time/total_seconds")
+CSV_METRICS = (names.EVAL_RETURN, names.EVAL_NORMALIZED, names.TIME_TOTAL)
 
 
 class SweepParents:
@@ -77,9 +73,9 @@ class SweepParents:
         """The MLflow tags that make `run`'s trial a child of its sweep's parent run."""
         tags = {}
         if (parent := self.parents.get(run.sweep_id)) is not None:
-            tags[PARENT_TAG] = parent
+            tags[names.MLFLOW_PARENT_RUN_ID] = parent
         if run.config_index is not None:
-            tags[CONFIG_INDEX_TAG] = str(run.config_index)
+            tags[names.CONFIG_INDEX] = str(run.config_index)
         return tags
 
     def tick(self, cluster: dict[str, Any] | None = None) -> None:
@@ -106,15 +102,15 @@ class SweepParents:
         prefix = f"{self.db.instance_id}/"
         token = None
         while True:
-            page = self.client.search_runs([exp], f"tags.`{ROLE_TAG}` = '{ROLE}' and "
-                                           f"tags.`{SWEEP_KEY_TAG}` LIKE '{prefix}%'",
+            page = self.client.search_runs([exp], f"tags.`{names.ROLE}` = '{names.ROLE_SWEEP}' and "
+                                           f"tags.`{names.SWEEP_KEY}` LIKE '{prefix}%'",
                                            max_results=1000, page_token=token)
             for run in page:
-                sweep_id = int(run.data.tags[SWEEP_KEY_TAG][len(prefix):])
+                sweep_id = int(run.data.tags[names.SWEEP_KEY][len(prefix):])
                 self.parents[sweep_id] = run.info.run_id
                 if run.info.status == "RUNNING":
                     self.open.add(sweep_id)
-                    if run.data.tags.get(READY_TAG) != "written":
+                    if run.data.tags.get(names.SWEEP_ARTIFACTS) != names.SWEEP_ARTIFACTS_WRITTEN:
                         self._pending_artifacts.add(sweep_id)
                 else:
                     self.done.add(sweep_id)
@@ -155,11 +151,11 @@ class SweepParents:
 
     def _create(self, session, sweep: Sweep, cluster: dict[str, Any] | None) -> None:
         exp = tracking.experiment_id(self.client)
-        tags = {ROLE_TAG: ROLE, SWEEP_KEY_TAG: self.key(sweep.id), "condt.sweep_name": sweep.name,
-                "mlflow.runName": f"sweep {sweep.id}: {sweep.name}"[:250], **tracking.commit_tags(),
-                "mlflow.source.type": "LOCAL"}
+        tags = {names.ROLE: names.ROLE_SWEEP, names.SWEEP_KEY: self.key(sweep.id),
+                names.SWEEP_NAME: sweep.name, names.MLFLOW_RUN_NAME: f"sweep {sweep.id}: {sweep.name}"[:250],
+                **tracking.commit_tags(), names.MLFLOW_SOURCE_TYPE: "LOCAL"}
         if sweep.search:
-            tags["condt.search_algorithm"] = str(sweep.search.get("algorithm"))
+            tags[names.SEARCH_ALGORITHM] = str(sweep.search.get("algorithm"))
         run_id = self.client.create_run(exp, tags=tags).info.run_id
         self.parents[sweep.id] = run_id
         self.open.add(sweep.id)
@@ -179,21 +175,23 @@ class SweepParents:
         batch = [Param(k, _text(v)[:PARAM_MAX]) for k, v in params.items() if k not in existing]
         for i in range(0, len(batch), 100):
             self.client.log_batch(run_id, params=batch[i:i + 100])
-        _log_json(self.client, run_id, "sweep", {"payload.json": body,
-                                                 "estimate.json": sweep_estimate(session, body, cluster)})
-        self.client.set_tag(run_id, READY_TAG, "written")
+        _log_json(self.client, run_id, {
+            names.SWEEP_PAYLOAD_ARTIFACT: body,
+            names.SWEEP_ESTIMATE_ARTIFACT: sweep_estimate(session, body, cluster)})
+        self.client.set_tag(run_id, names.SWEEP_ARTIFACTS, names.SWEEP_ARTIFACTS_WRITTEN)
         self._pending_artifacts.discard(sweep.id)
 
     def _end(self, session, sweep: Sweep, detail: dict[str, Any]) -> None:
         run_id = self.parents[sweep.id]
-        files: dict[str, Any] = {"sweep.json": detail, "runs.csv": runs_csv(detail["runs"])}
+        files: dict[str, Any] = {names.SWEEP_RESULTS_ARTIFACT: detail,
+                                 names.SWEEP_RUNS_ARTIFACT: runs_csv(detail["runs"])}
         if sweep.search:
             from service.search.runs import search_results
 
-            files["search.json"] = search_results(session, sweep.id)
-        _log_json(self.client, run_id, "results", files)
+            files[names.SEARCH_RESULTS_ARTIFACT] = search_results(session, sweep.id)
+        _log_json(self.client, run_id, files)
         self._adopt(detail["runs"], run_id)
-        self.client.set_tag(run_id, "condt.sweep_status", detail["status"])
+        self.client.set_tag(run_id, names.SWEEP_STATUS, detail["status"])
         self.client.set_terminated(run_id, END_STATUS[detail["status"]])
         self.open.discard(sweep.id)
         self.done.add(sweep.id)
@@ -207,8 +205,8 @@ class SweepParents:
         for i in range(0, len(ids), 100):
             quoted = ", ".join(f"'{rid}'" for rid in ids[i:i + 100])
             for run in self.client.search_runs([exp], f"attributes.run_id IN ({quoted})", max_results=100):
-                if run.data.tags.get(PARENT_TAG) != parent_id:
-                    self.client.set_tag(run.info.run_id, PARENT_TAG, parent_id)
+                if run.data.tags.get(names.MLFLOW_PARENT_RUN_ID) != parent_id:
+                    self.client.set_tag(run.info.run_id, names.MLFLOW_PARENT_RUN_ID, parent_id)
                     log.info("MLflow run %s: made a child of sweep parent %s", run.info.run_id, parent_id)
 
 
@@ -233,7 +231,8 @@ def sweep_estimate(session, body: dict[str, Any], cluster: dict[str, Any] | None
         from service import estimate
         from service.api.schemas.requests import SweepCreate
 
-        return estimate.estimate_sweep(session, SweepCreate.model_validate(body), cluster, measure=False)
+        return estimate.estimate_sweep(session, SweepCreate.model_validate(body), cluster,
+                                       measure=False).model_dump(mode="json")
     except Exception as exc:
         return {"error": f"{type(exc).__name__}: {exc}"}
 
@@ -257,11 +256,13 @@ def _text(value: Any) -> str:
     return value if isinstance(value, str) else json.dumps(value)
 
 
-def _log_json(client, run_id: str, folder: str, files: dict[str, Any]) -> None:
+def _log_json(client, run_id: str, files: dict[str, Any]) -> None:
+    """Log `files` (artifact path -> text, or a value written as JSON) as the run's artifacts."""
     from service.jsonsafe import clean
 
     with tempfile.TemporaryDirectory() as tmp:
-        for name, content in files.items():
+        for path, content in files.items():
             text = content if isinstance(content, str) else json.dumps(clean(content), indent=1, default=str)
-            (Path(tmp) / name).write_text(text)
-        client.log_artifacts(run_id, tmp, folder)
+            (Path(tmp) / path).parent.mkdir(parents=True, exist_ok=True)
+            (Path(tmp) / path).write_text(text)
+        client.log_artifacts(run_id, tmp)

@@ -11,7 +11,6 @@ finished meanwhile. The client comes from `condt.tracking.client`.
 from __future__ import annotations
 
 import json
-import os
 import tempfile
 import threading
 from collections import OrderedDict
@@ -22,10 +21,11 @@ from typing import Any
 from condt import mlflow_names as names
 from condt import tracking
 from condt.records import TrialOutcome
+from condt.settings import set_environment
 from service.jsonsafe import clean
 
 # the controller downloads a small JSON artifact per recovered run: no progress bars for that
-os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+set_environment({"MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR": "false"}, keep_set=True)
 
 
 def client():
@@ -88,7 +88,7 @@ def full_record(run_id: str) -> dict[str, Any]:
     datasets = []
     for entry in (run.inputs.dataset_inputs if run.inputs else None) or []:
         d = entry.dataset
-        context = next((t.value for t in entry.tags or [] if t.key == "mlflow.data.context"), None)
+        context = next((t.value for t in entry.tags or [] if t.key == names.MLFLOW_DATASET_CONTEXT), None)
         datasets.append({"name": d.name, "digest": d.digest, "source_type": d.source_type,
                          "source": d.source, "schema": d.schema, "profile": d.profile, "context": context})
     return {"run_id": run_id, "status": run.info.status, "start_time": run.info.start_time,

@@ -72,7 +72,7 @@ def _finished_runs(session: Session, sweep_id: int | None = None) -> list[Run]:
     return list(session.scalars(query.order_by(Run.finished_at, Run.id)))
 
 
-def run_record(run: Run, state_r2_history: list[tuple[int, float]] | None = None) -> RunRecord:
+def run_record(run: Run, probe_history: dict[str, list[tuple[int, float]]] | None = None) -> RunRecord:
     """A run as `condt.tables` reads it, with its budget: built here, once, from the row."""
     cfg = run.run_config
     resolved = not cfg.unresolved()  # a run stored unresolved (by an older version): budget unknown
@@ -82,25 +82,30 @@ def run_record(run: Run, state_r2_history: list[tuple[int, float]] | None = None
         eval_steps=cfg.evaluation_steps() if resolved else [],
         budget=Budget.of(cfg) if resolved else None, pretrain_steps=cfg.train.pretrain_steps or 0,
         total_seconds=run.total_seconds, dataset_source=run.dataset_source,
-        target_return=cfg.eval.target_return, state_r2_history=state_r2_history or [], run_id=run.id,
+        target_return=cfg.eval.target_return, probe_history=probe_history or {}, run_id=run.id,
         origin=run.origin.get("bundle") if run.origin else None)
 
 
 def _records(session: Session, sweep_id: int | None) -> list[RunRecord]:
-    """The finished runs as table records, each with its state-information probe history
-    (``probe/state_r2`` from MLflow, cached once a run has ended, or from an imported run's bundle)."""
+    """The finished runs as table records, each with its state-probe histories (the summary's
+    metrics, `mlflow_names.PROBE_SUMMARY_METRICS`: from MLflow, cached once a run has ended, or
+    from an imported run's bundle)."""
     runs = _finished_runs(session, sweep_id)
-    imported = bundles.imported_histories(session, [r.id for r in runs if r.origin is not None],
-                                          names.PROBE_STATE_R2)
+    origins = [r.id for r in runs if r.origin is not None]
+    imported = {name: bundles.imported_histories(session, origins, name)
+                for name in names.PROBE_SUMMARY_METRICS}
     out = []
     for run in runs:
-        if run.origin is not None:
-            probe = imported.get(run.id, [])
-        elif run.mlflow_run_id:
-            probe = mlflow_reader.metric_history(run.mlflow_run_id, names.PROBE_STATE_R2, final=True)
-        else:
-            probe = []
-        out.append(run_record(run, [(p["step"], p["value"]) for p in probe]))
+        probes: dict[str, list[tuple[int, float]]] = {}
+        for name in names.PROBE_SUMMARY_METRICS:
+            if run.origin is not None:
+                points = imported[name].get(run.id, [])
+            elif run.mlflow_run_id:
+                points = mlflow_reader.metric_history(run.mlflow_run_id, name, final=True)
+            else:
+                points = []
+            probes[name] = [(p["step"], p["value"]) for p in points]
+        out.append(run_record(run, probes))
     return out
 
 

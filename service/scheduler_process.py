@@ -35,7 +35,6 @@ from service.scheduler import Scheduler, problem_of
 STATUS_KEY = "scheduler_status"
 PUBLISH_EVERY_S = 1.0
 STALE_AFTER_S = 30.0  # a status older than this means the scheduler process is stuck
-PARENT_ENV = "CONDT_SCHEDULER_PARENT_PID"
 log = logging.getLogger("condt.service.scheduler")
 
 
@@ -67,10 +66,10 @@ class SchedulerProcess:
 
     def start(self) -> None:
         publish(self.db, {"state": "starting", "last_error": None})  # not a dead one's last words
-        env = {**os.environ, PARENT_ENV: str(os.getpid())}
         # a session of its own: a Ctrl-C in the terminal reaches the API, which then stops it
         self.proc = subprocess.Popen([sys.executable, "-m", "service.scheduler_process",
-                                      "--log-level", self.log_level], env=env, start_new_session=True)
+                                      "--log-level", self.log_level, "--parent-pid", str(os.getpid())],
+                                     start_new_session=True)
         threading.Thread(target=self._watch, name="condt-scheduler-watch", daemon=True).start()
 
     def _watch(self) -> None:
@@ -145,10 +144,11 @@ def lower_autogroup(nice: int | None) -> str | None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m service.scheduler_process")
     parser.add_argument("--log-level", default="info")
+    parser.add_argument("--parent-pid", type=int, default=0, help="end when this process has ended")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    parent = int(os.environ.get(PARENT_ENV, "0"))
+    parent = args.parent_pid
     _die_with_parent()
     from service.core.config import get_settings
 

@@ -32,6 +32,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from condt.records import TrialSpec, TrialState
+from condt.settings import set_environment
+from worker.settings import get_worker_settings
 from worker.trial import TrialRunner
 
 NAMESPACE = "condt"
@@ -121,7 +123,7 @@ class TrialActor:
         self.linger_s = linger_s
         gpus = float(context.get_assigned_resources().get("GPU", 0.0))
         if not gpus:  # before torch meets CUDA in this process
-            os.environ["CUDA_VISIBLE_DEVICES"] = ""
+            set_environment({"CUDA_VISIBLE_DEVICES": ""})
         self.runner = TrialRunner(spec, on_done=self._linger, gpus_reserved=gpus)
 
     def poll(self) -> tuple[TrialState, str]:
@@ -193,7 +195,7 @@ class RayBackend:
 
     @staticmethod
     def _start_failed(exc: Exception) -> None:
-        tmp = os.environ.get("RAY_TMPDIR") or "/tmp"
+        tmp = get_worker_settings().ray_tmpdir
         raise EmbeddedRayFailed(
             f"the embedded Ray did not start ({type(exc).__name__}: {_first_line(exc)}). "
             f"Ray keeps its sockets and logs under RAY_TMPDIR ({tmp}): it must be a "

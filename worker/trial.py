@@ -5,7 +5,8 @@ controller reads `poll()`). It runs the core's one path for a trial, `condt.expe
 then `condt.experiment.run`, with
 
 * the config as the controller resolved it at submission (a `RunConfig`; an unresolved one is
-  resolved by `prepare`, as `condt train` does);
+  resolved by `prepare`, as `condt train` does), with the trial's own evaluation lanes
+  (`trial_config`);
 * a checkpoint directory chosen by the controller, so a new attempt after a crash resumes from
   the last checkpoint (bit-exactly, see `condt.train`);
 * one MLflow run per trial for all its attempts, found by the trial's key (`condt.tracking`);
@@ -23,7 +24,6 @@ controller imports without this implementation.
 from __future__ import annotations
 
 import dataclasses
-import os
 import threading
 import time
 import traceback
@@ -31,7 +31,16 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from condt.config import RunConfig
 from condt.records import TrialOutcome, TrialSpec, TrialState
+from condt.settings import set_environment
+
+
+def trial_config(config: RunConfig) -> RunConfig:
+    """The config a trial trains with: ``eval.lanes: auto`` is one lane. A Ray worker runs
+    threads of its own (the core worker's, gRPC's), so its evaluation stays in its process rather
+    than forking lanes (`condt.eval_lanes`) unless the config asks for them."""
+    return config.with_overrides({"eval.lanes": 1}) if config.eval.lanes == "auto" else config
 
 
 class TrialRunner:
@@ -47,7 +56,7 @@ class TrialRunner:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._state = TrialState(mlflow_run_id=spec.mlflow_run_id)
-        os.environ.update(spec.env)
+        set_environment(spec.env)
         self._thread = threading.Thread(target=self._run, name=f"trial-{spec.key}", daemon=True)
         self._thread.start()
 
@@ -96,11 +105,8 @@ class TrialRunner:
             import torch
 
             torch.set_num_threads(self.spec.num_cpus)  # oversubscribed threads cost dearly
-            # a Ray worker runs threads of its own (the core worker's, gRPC's): its evaluation
-            # stays in this process rather than forking lanes (condt.evaluate)
-            os.environ.setdefault("CONDT_EVAL_LANES", "1")
             self._update(torch_threads=torch.get_num_threads(), phase="preparing")
-            prepared = prepare(self.spec.config, mlflow_run_id=self.spec.mlflow_run_id,
+            prepared = prepare(trial_config(self.spec.config), mlflow_run_id=self.spec.mlflow_run_id,
                                run_key=self.spec.key, tags=self.spec.tags,
                                gpus_reserved=self.gpus_reserved)
             self._update(mlflow_run_id=prepared.run_id, phase="running",

@@ -1,10 +1,11 @@
-"""The core's commands: train, presets, data, sweep.
+"""The core's commands: train, presets, data.
 
 It wires the core's entry points to argparse and imports the heavy modules lazily so
-`condt --help` is instant. `condt data ...` lives in `condt.cli.data`, `condt sweep ...` (a
-client of the REST API over HTTP, through `condt.cli.http`) in `condt.cli.sweep`. The commands
-that start the service, `serve` and `demo`, are the top floor's (`lab.cli`), which the `condt`
-console script runs: this package imports no service, worker or dashboard code.
+`condt --help` is instant. `condt data ...` lives in `condt.cli.data`; `condt.cli.http` is the
+small HTTP client of the REST API that the top floor's commands use. The commands that use the
+service's code, `serve`, `demo` and `sweep` (a client that reads the service's estimate model),
+are the top floor's (`lab.cli`), which the `condt` console script runs: this package imports no
+service, worker or dashboard code.
 """
 
 from __future__ import annotations
@@ -12,14 +13,14 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import os
 import sys
 from collections.abc import Callable
 from typing import Any
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
-os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+from condt.settings import set_environment
+
+set_environment({"HF_HUB_OFFLINE": "1", "MLFLOW_DISABLE_TELEMETRY": "true", "RAY_USAGE_STATS_ENABLED": "0"},
+                keep_set=True)
 
 
 def _build_config(args: argparse.Namespace):
@@ -70,6 +71,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     except (ValueError, ValidationError, FileNotFoundError) as exc:
         print(f"condt train: invalid configuration: {exc}", file=sys.stderr)
         return 2
+    from condt import mlflow_names as names
     from condt.experiment import prepare, run
     from condt.tracking import tracking_uri
 
@@ -87,8 +89,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         last = result.evals[-1] if result.evals else None
         if last:
-            print(f"eval: return {last['eval/return_mean']:.1f} ± {last['eval/return_std']:.1f} "
-                  f"(normalised {last['eval/normalized_mean']:.1f}) over {len(last['returns'])} episodes")
+            print(f"eval: return {last[names.EVAL_RETURN]:.1f} ± {last[names.EVAL_RETURN_STD]:.1f} "
+                  f"(normalised {last[names.EVAL_NORMALIZED]:.1f}) over {len(last['returns'])} episodes")
         print(f"time: train {result.train_seconds:.1f}s, eval {result.eval_seconds:.1f}s")
         if run_id:
             print(f"MLflow run {run_id} in {tracking_uri()} (experiment 'condt')")
@@ -115,7 +117,7 @@ def lazy_command(module: str, name: str) -> Callable[[argparse.Namespace], int]:
 
 def build_parser(*extensions: Callable[[Any], None]) -> argparse.ArgumentParser:
     """The parser of the core's commands; each of `extensions` adds its own to the subparsers
-    (the top floor adds `serve` and `demo`: `lab.cli`)."""
+    (the top floor adds `serve`, `demo` and `sweep`: `lab.cli`)."""
     from condt.config import FIDELITIES, VARIANTS
 
     parser = argparse.ArgumentParser(prog="condt", description="Contrastive Decision Transformers lab")
@@ -145,10 +147,8 @@ def build_parser(*extensions: Callable[[Any], None]) -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_presets)
 
     from condt.cli.data import add_data_commands
-    from condt.cli.sweep import add_sweep_commands
 
     add_data_commands(sub)
-    add_sweep_commands(sub)
     for extend in extensions:
         extend(sub)
     return parser

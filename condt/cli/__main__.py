@@ -1,5 +1,5 @@
-"""``python -m condt.cli ...``: the core's commands (train, presets, data, sweep); the `condt`
-command adds `serve` and `demo` to them (``python -m lab``)."""
+"""``python -m condt.cli ...``: the core's commands (train, presets, data); the `condt`
+command adds `serve`, `demo` and `sweep` to them (``python -m lab``)."""
 
 import sys
 

@@ -8,8 +8,6 @@ import urllib.error
 import urllib.request
 from typing import Any
 
-DEFAULT_URL = "http://127.0.0.1:8000"
-
 
 class ServiceError(RuntimeError):
     """The service answered with an error, or could not be reached; `str()` says which and why."""

@@ -23,7 +23,6 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import os
 import shutil
 import threading
 import urllib.error
@@ -37,6 +36,7 @@ from pathlib import Path
 from condt.data import store
 from condt.data.catalog import get_spec
 from condt.paths import datasets_dir
+from condt.settings import get_settings, scoped_environment
 
 PROBE_TIMEOUT = 10.0  # seconds for the remote to answer one request, name resolution included
 DEFAULT_REMOTE = "hf://farama-minari"  # Minari's own default (minari.storage.remotes)
@@ -91,7 +91,7 @@ def remote() -> str:
         from minari.storage.remotes import DEFAULT_REMOTE as minari_default
     except ImportError:  # a Minari without the constant: the same default
         minari_default = DEFAULT_REMOTE
-    return os.environ.get("MINARI_REMOTE") or minari_default
+    return get_settings().minari_remote or minari_default
 
 
 def probe_url(remote_path: str | None = None) -> str:
@@ -145,7 +145,7 @@ def check_remote(timeout: float = PROBE_TIMEOUT, remote_path: str | None = None)
 
 def _hf_offline() -> bool:
     """Whether huggingface_hub refuses network access (``HF_HUB_OFFLINE``, read when it is imported)."""
-    if os.environ.get("HF_HUB_OFFLINE", "").strip().upper() in ("1", "ON", "YES", "TRUE"):
+    if get_settings().hf_hub_offline:
         return True
     with contextlib.suppress(Exception):
         from huggingface_hub import constants
@@ -160,17 +160,13 @@ def _hf_online() -> Iterator[None]:
     on every request), then back as it was."""
     from huggingface_hub import constants
 
-    saved_env, saved = os.environ.get("HF_HUB_OFFLINE"), getattr(constants, "HF_HUB_OFFLINE", False)
-    os.environ["HF_HUB_OFFLINE"] = "0"
+    saved = getattr(constants, "HF_HUB_OFFLINE", False)
     constants.HF_HUB_OFFLINE = False
     try:
-        yield
+        with scoped_environment(HF_HUB_OFFLINE="0"):
+            yield
     finally:
         constants.HF_HUB_OFFLINE = saved
-        if saved_env is None:
-            os.environ.pop("HF_HUB_OFFLINE", None)
-        else:
-            os.environ["HF_HUB_OFFLINE"] = saved_env
 
 
 # -- downloading -------------------------------------------------------------------------------

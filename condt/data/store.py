@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import shutil
 import uuid
 import warnings
@@ -31,6 +30,7 @@ import numpy as np
 from condt.data.catalog import DATASETS, get_spec
 from condt.data.trajectories import OfflineDataset
 from condt.paths import datasets_dir
+from condt.settings import scoped_environment
 
 CONDT_NAMESPACE = "condt"
 ORIGINS = ("imported", "generated")
@@ -169,17 +169,9 @@ def dataset_metadata(ds: OfflineDataset) -> dict[str, Any]:
     return _jsonable(meta)
 
 
-@contextlib.contextmanager
-def _minari_root(path: Path) -> Iterator[None]:
-    old = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(path)
-    try:
-        yield
-    finally:
-        if old is None:
-            os.environ.pop("MINARI_DATASETS_PATH", None)
-        else:
-            os.environ["MINARI_DATASETS_PATH"] = old
+def _minari_root(path: Path) -> contextlib.AbstractContextManager[None]:
+    """Minari's store at `path` for the duration."""
+    return scoped_environment(MINARI_DATASETS_PATH=str(path))
 
 
 def _ensure_namespaces(root: Path, dataset_id: str) -> None:

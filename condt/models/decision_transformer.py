@@ -207,10 +207,13 @@ class DecisionTransformer(nn.Module):
     def input_tokens(self, states: torch.Tensor | None, actions: torch.Tensor,
                      returns_to_go: torch.Tensor, timesteps: torch.Tensor,
                      mask: torch.Tensor | None = None, buckets: torch.Tensor | None = None,
-                     state_embeddings: torch.Tensor | None = None) -> torch.Tensor:
+                     state_embeddings: torch.Tensor | None = None,
+                     before_positions: bool = False) -> torch.Tensor:
         """(B, K·n, h): the tokens the GPT sees, in the order (g,) s, a per step, after the
         positions and (layout ``dt``) embed_ln. Step t's state token is at
-        ``t * tokens_per_step + state_token_index``. Inputs as in `forward`."""
+        ``t * tokens_per_step + state_token_index``. Inputs as in `forward`.
+        `before_positions`: the same tokens before the positions (τ_t) and embed_ln, as the
+        embeddings (and DT+Rot's rotation) make them: what the state probe reads as "pre"."""
         B, K = self._check_inputs(states, actions, returns_to_go, timesteps, mask, buckets,
                                   state_embeddings)
         if returns_to_go.dim() == 3:
@@ -226,6 +229,8 @@ class DecisionTransformer(nn.Module):
         tokens = (z_g, z_s, z_a) if self.return_token else (z_s, z_a)
         n = self.tokens_per_step
         x = torch.stack(tokens, dim=2)
+        if before_positions:
+            return x.reshape(B, K * n, self.hidden)
         if self.layout == "dt":
             x = x + self.embed_timestep(timesteps).unsqueeze(2)
             return self.embed_ln(x.reshape(B, K * n, self.hidden))

@@ -130,13 +130,14 @@ def imported(runs: Sequence[RunRecord]) -> dict[str, Any] | None:
 
 
 def state_information(runs: Sequence[RunRecord]) -> dict[str, Any] | None:
-    """A cell's state-information probe (``state_r2_history`` of its runs): the mean over seeds of
-    the held-out state R² at initialisation, after pre-training and last, how many seeds lost
-    most of it (`condt.probes.LOST_SHARE`), and in words where most of the seeds did."""
-    from condt.probes import state_information_summary
+    """A cell's state-information probe (``probe_history`` of its runs): the mean over seeds of
+    the linear read-out of the GPT's input at initialisation, after pre-training and last; how
+    many seeds lost the state (the non-linear reader of the pre-LayerNorm token fell beyond its
+    interval) and how many only hid it (the linear read-out fell, that reader did not); and in
+    words what most of the seeds did (`condt.state_probe.state_information_summary`)."""
+    from condt.state_probe import state_information_summary
 
-    per_run = [state_information_summary(list(r.state_r2_history), int(r.pretrain_steps or 0))
-               for r in runs]
+    per_run = [state_information_summary(r.probe_history, int(r.pretrain_steps or 0)) for r in runs]
     per_run = [s for s in per_run if s["initial"] is not None]
     if not per_run:
         return None
@@ -145,11 +146,14 @@ def state_information(runs: Sequence[RunRecord]) -> dict[str, Any] | None:
         return mean_se([s[key] for s in per_run])[0]
 
     lost = [s for s in per_run if s["lost"]]
+    hidden = sum(bool(s["hidden"]) for s in per_run)
     where = "pre-training" if sum(s["lost"] == "pretrain" for s in lost) * 2 >= len(lost) else "training"
     out = {"initial": avg("initial"), "after_pretrain": avg("after_pretrain"), "last": avg("last"),
-           "n": len(per_run), "lost": len(lost), "message": None}
+           "n": len(per_run), "lost": len(lost), "hidden": hidden, "message": None}
     if len(lost) * 2 > len(per_run):
-        after = out["after_pretrain"] if where == "pre-training" else out["last"]
-        out["message"] = (f"state information lost in {where} ({len(lost)} of {len(per_run)} seeds; "
-                          f"state R² {out['initial']:.2f} → {after:.2f})")
+        out["message"] = (f"state information lost in {where} ({len(lost)} of {len(per_run)} seeds: "
+                          "the non-linear reader of the pre-LayerNorm token fell)")
+    elif hidden * 2 > len(per_run):
+        out["message"] = (f"state hidden, not erased ({hidden} of {len(per_run)} seeds: the linear "
+                          "read-out fell, the non-linear reader of the pre-LayerNorm token did not)")
     return out

@@ -118,7 +118,7 @@ def machine(worker: dict[str, Any] | None, tags: dict[str, str]) -> dict[str, An
     node = worker.get("node")
 
     def fact(key: str) -> str | None:
-        value = tags.get(names.RUNTIME_PREFIX + key, runtime.get(key))
+        value = tags.get(names.runtime_tag(key), runtime.get(key))
         return None if value is None else str(value)
 
     return {"host": str(node).split("/")[0] if node else None, "cpu": fact("cpu"),

@@ -63,6 +63,15 @@ class Settings(BaseSettings):
     sweeps_dir: Path | None = Field(None, description="the sweep files the form offers "
                                     "(default: the repo's sweeps/ folder, where it exists)")
     mlflow_ui_url: str | None = Field(None, description="base URL of an MLflow UI for run links")
+    step_rates_file: Path | None = Field(
+        None, description="the rate book the dry run's estimate prices from: this machine's "
+        "measured step rates per kind of run and its calibration; default "
+        "$CONDT_HOME/step_rates.json")
+    ray_worker_niceness: int = Field(
+        15, ge=-20, le=19, validation_alias=AliasChoices("RAY_worker_niceness"),
+        description="the niceness Ray starts its workers, and so the trials, at (Ray's own "
+        "variable); the estimate's step rates are measured at it too, so that on a shared machine "
+        "they are timed with the trials' share of the CPU")
 
     @field_validator("gpus_per_run")
     @classmethod
@@ -81,6 +90,9 @@ class Settings(BaseSettings):
             return self.sweeps_dir
         here = Path(__file__).resolve().parents[2] / "sweeps"
         return here if here.is_dir() else None
+
+    def resolved_step_rates_file(self) -> Path:
+        return self.step_rates_file or condt_home() / "step_rates.json"
 
     def resolved_database_url(self) -> str:
         return self.database_url or f"sqlite:///{condt_home() / 'service.db'}"

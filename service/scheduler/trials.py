@@ -15,6 +15,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 from sqlalchemy.orm.exc import StaleDataError
 
+from condt import mlflow_names as names
 from condt.paths import condt_home
 from condt.records import TrialSpec, TrialState
 from condt.tracking import find_run, mark_killed, tag_stopped, tracking_uri
@@ -161,7 +162,7 @@ class Reconciler:
             key=self.run_key(run), config=cfg, checkpoint_dir=run.checkpoint_dir,
             mlflow_run_id=run.mlflow_run_id, num_cpus=ask.num_cpus,
             env={"CONDT_HOME": str(condt_home()), "MLFLOW_TRACKING_URI": tracking_uri()},
-            tags={"condt.sweep_id": str(run.sweep_id), "condt.service_run_id": str(run.id),
+            tags={names.SWEEP_ID: str(run.sweep_id), names.SERVICE_RUN_ID: str(run.id),
                   **self.child_tags(run)})
         try:
             handle = self.backend.submit(run.actor_name, spec, num_cpus=ask.num_cpus,

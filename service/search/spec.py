@@ -9,9 +9,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from condt import mlflow_names as names
 from service.search.space import axis_kind, axis_problem
 
-METRIC_PREFIXES = ("eval/", "loss/", "similarity/")
+METRIC_PREFIXES = (names.EVAL_PREFIX, names.LOSS_PREFIX, names.SIMILARITY_PREFIX)
 
 
 class AshaOptions(BaseModel):
@@ -38,7 +39,7 @@ class SearchSpec(BaseModel):
         "num_samples times (Tune's BasicVariantGenerator); optuna: Tune's OptunaSearch (TPE)")
     num_samples: int = Field(1, ge=1, le=1000, description="random: repeats of the grid, each freshly "
                              "sampled; optuna: configurations in all; grid: 1")
-    metric: str = Field("eval/normalized_mean", description="what a run reports and the search ranks: "
+    metric: str = Field(names.EVAL_NORMALIZED, description="what a run reports and the search ranks: "
                         "an eval/, loss/ or similarity/ metric; a run's result is its latest value")
     mode: Literal["max", "min"] = "max"
     early_stop: Literal["asha"] | None = Field(None, description="'asha': Tune's ASHA stops runs "

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from condt import mlflow_names as names
 from service.search.tune import import_tune, restored, saved
 
 Rungs = dict[float, dict[str, float]]  # milestone (main steps) -> run id -> value (larger: better)
@@ -121,6 +122,6 @@ def grace_period(search: dict[str, Any], eval_steps: list[int], log_every: int) 
     given = (search.get("asha") or {}).get("grace_period")
     if given:
         return int(given)
-    if search["metric"].startswith("eval/") and eval_steps:
+    if search["metric"].startswith(names.EVAL_PREFIX) and eval_steps:
         return eval_steps[0]
     return max(1, log_every)

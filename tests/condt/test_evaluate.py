@@ -21,8 +21,8 @@ def test_batched_and_sequential_evaluation_give_identical_returns(variant, hoppe
     trainer = Trainer(resolve_config(cfg, hopper_small), hopper_small)
     trainer.run()
     batched = trainer.evaluate()
-    trainer.cfg = trainer.cfg.with_overrides({"eval.batched": False})
-    sequential = trainer.evaluate()
+    sequential = trainer.evaluate(batched=False)
+    assert trainer.cfg.eval.batched  # for that evaluation only
     assert batched.seeds == sequential.seeds
     np.testing.assert_array_equal(batched.lengths, sequential.lengths)
     np.testing.assert_allclose(batched.returns, sequential.returns, rtol=0, atol=1e-9)
@@ -38,8 +38,7 @@ def test_batch_invariance_holds_above_the_padding_threshold(hopper_small):
     trainer = Trainer(resolve_config(cfg, hopper_small), hopper_small)
     trainer.run()
     batched = trainer.evaluate()
-    trainer.cfg = trainer.cfg.with_overrides({"eval.batched": False})
-    sequential = trainer.evaluate()
+    sequential = trainer.evaluate(batched=False)
     np.testing.assert_array_equal(batched.returns, sequential.returns)
 
 
@@ -91,11 +90,21 @@ def test_the_token_and_first_block_caches_give_the_returns_of_recomputing_every_
 
 
 @pytest.mark.parametrize("deterministic", [True, False])
-def test_lanes_give_the_returns_of_one_group(deterministic, hopper_small):
+def test_lanes_give_the_returns_of_one_group(deterministic, hopper_small, monkeypatch):
     """Episodes split over forked processes (lanes) return the episodes of one batched group, bit
     for bit, in seed order: greedy and sampled actions, Hopper's termination on (episodes of
-    different lengths), an uneven split (7 episodes over 3 lanes, each padded to `min_rows`)."""
+    different lengths), an uneven split (7 episodes over 3 lanes, each padded to `min_rows`).
+    The lanes did run: two forks beside this process, and the result says three."""
+    from condt import eval_lanes
     from condt.evaluate import PolicyInputs, evaluate
+
+    forks, real_fork = [], eval_lanes._fork
+
+    def counted_fork(job, threads):
+        forks.append(threads)
+        return real_fork(job, threads)
+
+    monkeypatch.setattr(eval_lanes, "_fork", counted_fork)
 
     cfg = RunConfig(variant="dt", dataset="hopper-medium").with_overrides({**SMALL, "eval.episodes": 0})
     trainer = Trainer(resolve_config(cfg, hopper_small), hopper_small)
@@ -105,7 +114,10 @@ def test_lanes_give_the_returns_of_one_group(deterministic, hopper_small):
                           m.context_length, m.max_ep_len)
     run = lambda lanes: evaluate(trainer.model, trainer.spec, inputs, 7, 3600.0, seed=2,  # noqa: E731
                                  max_steps=60, deterministic=deterministic, lanes=lanes)
-    one, three = run(1), run(3)
+    one = run(1)
+    assert (one.lanes, len(forks)) == (1, 0)
+    three = run(3)
+    assert (three.lanes, len(forks)) == (3, 2)
     assert one.seeds == three.seeds
     np.testing.assert_array_equal(one.lengths, three.lengths)
     np.testing.assert_array_equal(one.returns, three.returns)
@@ -117,10 +129,10 @@ def test_lanes_run_in_their_own_processes_and_report_their_errors():
 
     import torch
 
-    from condt.evaluate import _in_lanes
+    from condt.eval_lanes import run_in_lanes
 
     threads = torch.get_num_threads()
-    pids = _in_lanes([os.getpid, os.getpid, lambda: (os.getpid(), torch.get_num_threads())])
+    pids = run_in_lanes([os.getpid, os.getpid, lambda: (os.getpid(), torch.get_num_threads())])
     assert pids[0] == os.getpid() and len({pids[0], pids[1], pids[2][0]}) == 3
     assert pids[2][1] == max(1, threads // 3)  # each lane on its share of the threads
     assert torch.get_num_threads() == threads  # restored here
@@ -129,27 +141,43 @@ def test_lanes_run_in_their_own_processes_and_report_their_errors():
         raise ValueError("no such env")
 
     with pytest.raises(RuntimeError, match=r"lane 1 \(process \d+\) failed: ValueError: no such env"):
-        _in_lanes([lambda: 0, fails])
-    with pytest.raises(RuntimeError, match="ended without a result.*CONDT_EVAL_LANES=1"):
-        _in_lanes([lambda: 0, lambda: os._exit(3)])
+        run_in_lanes([lambda: 0, fails])
+    with pytest.raises(RuntimeError, match="ended without a result.*eval.lanes=1"):
+        run_in_lanes([lambda: 0, lambda: os._exit(3)])
     assert torch.get_num_threads() == threads
 
 
-def test_lane_count_follows_the_threads_the_episodes_and_the_override(monkeypatch):
+def test_lane_count_follows_the_threads_the_episodes_and_the_config(monkeypatch):
     import torch
 
-    from condt.evaluate import lane_count
+    from condt.eval_lanes import lane_count
 
-    monkeypatch.delenv("CONDT_EVAL_LANES", raising=False)
+    monkeypatch.setenv("CONDT_EVAL_LANES", "1")  # no longer a setting: the config decides
     threads = torch.get_num_threads()
-    assert lane_count(None, 100, 32) == max(1, min(threads, 3))
-    assert lane_count(None, 40, 32) == 1  # a second lane would run padded rows
+    assert lane_count("auto", 100, 32) == max(1, min(threads, 3))
+    assert lane_count("auto", 40, 32) == 1  # a second lane would run padded rows
+    assert lane_count(4, 100, 32) == 4 and lane_count(1, 100, 32) == 1
     assert lane_count(4, 3, 32) == 3  # never more lanes than episodes
-    for bad in (0, -1, 1.5, True):
+    for bad in (0, -1, 1.5, True, None, "two"):
         with pytest.raises(ValueError, match="lanes must be a whole number"):
             lane_count(bad, 100)
-    monkeypatch.setenv("CONDT_EVAL_LANES", "1")
-    assert lane_count(None, 100, 32) == lane_count(4, 100, 32) == 1
-    monkeypatch.setenv("CONDT_EVAL_LANES", "two")
-    with pytest.raises(ValueError, match="CONDT_EVAL_LANES must be a whole number"):
-        lane_count(None, 100)
+
+
+def test_eval_lanes_is_a_config_field_that_is_auto_or_a_whole_number():
+    assert RunConfig().eval.lanes == "auto"
+    assert RunConfig().with_overrides({"eval.lanes": 2}).eval.lanes == 2
+    assert RunConfig().flat()["eval.lanes"] == "auto"
+    for bad in (0, -1, "two", 1.5):
+        with pytest.raises(ValueError):
+            RunConfig().with_overrides({"eval.lanes": bad})
+
+
+def test_a_checkpoint_resumes_whatever_the_lanes_of_either_config(hopper_small, tmp_path):
+    """How many lanes evaluate is how a run evaluates, not what it is (a trial takes 1 for 'auto')."""
+    cfg = RunConfig(variant="dt", dataset="hopper-medium").with_overrides(
+        {**SMALL, "train.steps": 2, "eval.episodes": 0})
+    first = Trainer(resolve_config(cfg, hopper_small), hopper_small)
+    first.run(checkpoint_dir=tmp_path)
+    again = Trainer(first.cfg.with_overrides({"eval.lanes": 1}), hopper_small)
+    again.load_checkpoint(tmp_path / "checkpoint.pt")
+    assert again.step_count == 2

@@ -181,10 +181,10 @@ def test_the_input_gradient_comes_from_onednn_by_default_only_on_amd_with_avx512
 
 @pytest.mark.parametrize("choice", ["1", "0"])
 def test_the_fp32_input_gradient_from_onednn_or_atens_matmul_is_g_times_w(monkeypatch, choice):
-    """`CONDT_ONEDNN_INPUT_GRAD`: g·W from oneDNN's linear (the default on AMD with AVX-512) or ATen's matmul
-    (elsewhere); either is F.linear's input gradient to fp32 rounding, and the weight's and
+    """`capability.ONEDNN_INPUT_GRAD`: g·W from oneDNN's linear (the default on AMD with AVX-512) or
+    ATen's matmul (elsewhere); either is F.linear's input gradient to fp32 rounding, and the weight's and
     bias's gradients do not change at all."""
-    monkeypatch.setenv(capability.ENV_ONEDNN_INPUT_GRAD, choice)
+    monkeypatch.setattr(capability, "ONEDNN_INPUT_GRAD", choice == "1")
     capability.reset()
     try:
         if not capability.probe().fused_linear["float32"]:
@@ -251,10 +251,10 @@ def test_the_capability_of_an_avx2_only_cpu_has_no_native_bf16_and_computes_bf16
             "AMD EPYC 7763 64-Core Processor", "avx2", False, ["avx2"])
         assert "AMD EPYC 7763" in cap.describe() and "native bf16 no" in cap.describe()
         assert cap.computes_bf16_in_fp32 == (not cap.fused_linear["bfloat16"] and cap.fused_linear["float32"])
-        monkeypatch.setenv(capability.ENV_BF16_LINEAR, "0")  # PyTorch's own bf16 path, on request
+        monkeypatch.setattr(capability, "FAST_BF16_LINEAR", False)  # PyTorch's own bf16 path, on request
         capability.reset()
         assert not capability.probe().computes_bf16_in_fp32
-        monkeypatch.delenv(capability.ENV_BF16_LINEAR)
+        monkeypatch.setattr(capability, "FAST_BF16_LINEAR", True)
         capability.reset()
         assert capability.probe() is capability.probe()  # probed once
     finally:
@@ -263,7 +263,7 @@ def test_the_capability_of_an_avx2_only_cpu_has_no_native_bf16_and_computes_bf16
 
 def test_the_override_forces_the_plain_bf16_path_with_one_line_on_stderr(monkeypatch, capfd):
     has_it = capability.probe().fused_linear["bfloat16"]  # without the override
-    monkeypatch.setenv(capability.ENV_BF16_LINEAR, "0")
+    monkeypatch.setattr(capability, "FAST_BF16_LINEAR", False)
     capability.reset()
     try:
         torch.manual_seed(12)
@@ -282,7 +282,7 @@ def test_the_override_forces_the_plain_bf16_path_with_one_line_on_stderr(monkeyp
         err = capfd.readouterr().err
         assert err.count("bf16 runs the plain F.linear path") == 1, err
         # the reason: the override, or (a CPU without the kernel) the CPU
-        assert (f"{capability.ENV_BF16_LINEAR}=0 is set" if has_it else "has no oneDNN bf16 linear") in err
+        assert (capability.BF16_LINEAR_OFF if has_it else "has no oneDNN bf16 linear") in err
         assert capability.probe().facts("bf16")["linear_kernel"] == "plain"
         assert capability.probe().facts("fp32")["linear_kernel"] == (
             "onednn_fused" if fused_available(x) else "plain")
@@ -303,6 +303,9 @@ from condt.models.fast.linear import linear
 from condt.models.transformer import GPT, GPTConfig
 from condt.train import Trainer
 
+if sys.argv[2:] == ["plain-bf16"]:  # the fused bf16 linear off (the test's override)
+    capability.FAST_BF16_LINEAR = False
+    capability.reset()
 out = {"fused": capability.probe().fused_linear, "isa": capability.probe().isa}
 torch.manual_seed(0)
 x = torch.randn(3, 9, 32, requires_grad=True)
@@ -367,10 +370,9 @@ def test_without_the_bf16_linear_the_plain_path_runs_and_matches_f_linear(tmp_pa
     x86 = platform.machine().lower() in ("x86_64", "amd64")
     if x86:
         env["ONEDNN_MAX_CPU_ISA"] = "AVX2"
-    else:
-        env[capability.ENV_BF16_LINEAR] = "0"
     small = Path(__file__).resolve().parents[1] / "small_datasets.py"
-    r = subprocess.run([sys.executable, "-c", FALLBACK_SCRIPT, str(small)], env=env, cwd=tmp_path,
+    r = subprocess.run([sys.executable, "-c", FALLBACK_SCRIPT, str(small), *([] if x86 else ["plain-bf16"])],
+                       env=env, cwd=tmp_path,
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout.split("RESULT ", 1)[1])

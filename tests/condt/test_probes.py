@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from condt import probes as A
+from condt import state_probe
 
 
 def test_similarity_stats_equals_a_loop():
@@ -74,34 +75,10 @@ def test_embedding_export_is_ten_buckets_of_thirty():
     assert np.array_equal(np.unique(bucket_ids[idx], return_counts=True)[1], np.full(10, 30))
 
 
-def test_ridge_r2_is_one_for_a_linear_code_and_zero_for_noise():
-    rng = np.random.default_rng(0)
-    x = rng.normal(size=(800, 12))
-    y = x @ rng.normal(size=(12, 4)) + 0.01 * rng.normal(size=(800, 4))
-    assert A.ridge_r2(x[:600], y[:600], x[600:], y[600:]) > 0.99
-    noise = rng.normal(size=(800, 12))
-    assert abs(A.ridge_r2(noise[:600], y[:600], noise[600:], y[600:])) < 0.1
-    # a constant target column is left out, not divided by zero
-    y2 = np.concatenate([y, np.ones((800, 1))], axis=1)
-    assert A.ridge_r2(x[:600], y2[:600], x[600:], y2[600:]) > 0.99
-    labels = (x[:, 0] > 0).astype(int) + 2 * (x[:, 1] > 0).astype(int)
-    assert A.probe_accuracy(x[:600], labels[:600], x[600:], labels[600:], 4) > 0.7
-
-
 def test_pooled_frames_average_cells():
     frames = np.zeros((2, 4, 84, 84), dtype=np.uint8)
     frames[1, 0, :12, :12] = 255
-    out = A.pooled_frames(frames)
+    out = state_probe.pooled_frames(frames)
     assert out.shape == (2, 4 * 7 * 7) and out[0].max() == 0 and out[1, 0] == pytest.approx(1.0)
     assert out[1, 1:].max() == 0
 
-
-def test_state_information_summary_flags_the_phase_that_lost_it():
-    lost = A.state_information_summary([(0, 0.62), (3000, 0.23), (4000, 0.25)], pretrain_steps=3000)
-    assert lost["lost"] == "pretrain" and "lost in pre-training" in lost["message"]
-    assert (lost["initial"], lost["after_pretrain"], lost["last"]) == (0.62, 0.23, 0.25)
-    kept = A.state_information_summary([(0, 0.62), (3000, 0.62), (4000, 0.64)], pretrain_steps=3000)
-    assert kept["lost"] is None and kept["message"] is None
-    late = A.state_information_summary([(0, 0.6), (500, 0.5), (1000, 0.2)], pretrain_steps=0)
-    assert late["lost"] == "training" and late["after_pretrain"] is None
-    assert A.state_information_summary([], 0)["initial"] is None

@@ -8,8 +8,11 @@ import numpy as np
 import pytest
 import torch
 
+from condt import mlflow_names as names
 from condt.config import VARIANTS, RunConfig
+from condt.data.trajectories import OfflineDataset
 from condt.experiment import resolve_config
+from condt.state_probe import state_information_summary
 from condt.train import Trainer, TrainHooks, learning_rates
 
 TINY = {
@@ -215,28 +218,74 @@ def test_the_state_probe_is_logged_at_init_after_pretraining_and_at_every_evalua
     rec = Recorder()
     trainer = Trainer(resolve_config(cfg, hopper_small), hopper_small)
     trainer.run(TrainHooks(on_metrics=rec))
-    steps = [s for s, _ in rec.series("probe/state_r2")]
+    steps = [s for s, _ in rec.series(names.PROBE_STATE_R2)]
     assert steps == [0, 10, 20, 30]  # init, end of pre-training, both evaluations
     assert {"probe/return_r2", "probe/action_r2"} <= {k for _, m in rec.rows for k in m}
-    first = rec.series("probe/state_r2")[0][1]
+    first = rec.series(names.PROBE_STATE_R2)[0][1]
     assert 0.2 < first <= 1.0  # a random linear embedding keeps the state linearly readable
 
 
-def test_the_state_probe_reads_the_state_token_and_sees_a_state_erased(hopper_small):
-    cfg = resolve_config(tiny("dt", 10, **{"eval.state_probe_size": 600}), hopper_small)
-    trainer = Trainer(cfg, hopper_small)
+def _gaussian_states(episodes: int, length: int) -> OfflineDataset:
+    """Hopper-shaped steps with standard normal states (no heavy tails: the interval then
+    measures the readers, not a few outlying trajectories) and returns spread over episodes."""
+    rng = np.random.default_rng(0)
+    n = episodes * length
+    obs = rng.normal(size=(n, 11)).astype(np.float32)
+    rewards = np.repeat(rng.uniform(0.0, 5.0, size=episodes), length).astype(np.float32)
+    return OfflineDataset(name="hopper-medium", env_id="Hopper-v5", observations=obs,
+                          actions=np.tanh(obs[:, :3]), rewards=rewards,
+                          episode_starts=np.arange(episodes) * length,
+                          episode_lengths=np.full(episodes, length), source="test:gaussian")
+
+
+def test_the_probe_tells_a_state_hidden_by_a_scale_per_bucket_from_a_state_erased():
+    """State tokens multiplied by a fixed random positive scale per return bucket (DT+Rot's
+    per-bucket matrices set to I, then to c_b I): a linear read-out of the GPT's input loses
+    much of the state, the non-linear reader of the token before LayerNorm keeps all of it, and
+    no loss is flagged."""
+    data = _gaussian_states(episodes=200, length=20)
+    cfg = resolve_config(tiny("dt_rot", 10, **{"eval.state_probe_size": 1500}), data)
+    trainer = Trainer(cfg, data)
+    rotations = trainer.model.rotations
+    eye = torch.eye(rotations.shape[-1], dtype=rotations.dtype)
+    with torch.no_grad():
+        rotations.copy_(eye.expand_as(rotations))
     before = trainer.state_information()
-    assert before["probe/state_r2"] > 0.3 and before["probe/action_r2"] > 0.3
+    gen = torch.Generator().manual_seed(0)
+    scale = torch.exp(torch.empty(len(rotations), dtype=rotations.dtype).uniform_(-3, 3, generator=gen))
+    with torch.no_grad():
+        rotations.copy_(scale[:, None, None] * eye)
+    after = trainer.state_information()
+    post, pre = names.probe_state("post", "linear"), names.probe_state("pre", "knn")
+    assert after[post + "_hi"] < before[post + "_lo"] and after[post] < before[post] - 0.1
+    assert after[pre] == pytest.approx(before[pre], abs=1e-6) and after[pre] > 0.5
+    assert after[names.probe_state("pre", "bucket")] > after[names.probe_state("pre", "linear")]
+    # shuffled targets: nothing to read (a k-neighbour mean of random targets scores about -1/k)
+    nulls = [names.probe_state(t, r, "null") for t in ("pre", "post") for r in ("linear", "knn")]
+    assert all(after[name] < 0.1 for name in nulls)
+    summary = state_information_summary({k: [(0, before[k]), (10, after[k])] for k in before}, 0)
+    assert summary["lost"] is None and summary["hidden"] is True
+    assert summary["readers"]["post_linear"]["fell"] == "training"
+
+
+def test_the_state_probe_reads_the_state_token_and_sees_a_state_erased():
+    ds = _gaussian_states(episodes=60, length=20)
+    cfg = resolve_config(tiny("dt", 10, **{"eval.state_probe_size": 1200}), ds)
+    trainer = Trainer(cfg, ds)
+    before = trainer.state_information()
+    assert before[names.PROBE_STATE_R2] > 0.3 and before["probe/action_r2"] > 0.3
     with torch.no_grad():  # the state embedding keeps only its bias: no state left in the token
         trainer.model.embed_state.weight.zero_()
     after = trainer.state_information()
     # (below 0: the timestep embedding left in the token does not generalise across steps)
-    assert after["probe/state_r2"] < 0.05
+    readers = [names.probe_state(tok, rd) for tok in ("pre", "post") for rd in ("linear", "knn")]
+    assert all(after[name] < 0.05 for name in readers)
+    summary = state_information_summary({k: [(0, before[k]), (10, after[k])] for k in before}, 0)
+    assert summary["lost"] == "training" and "lost in training" in summary["message"]
     assert after["probe/action_r2"] == pytest.approx(before["probe/action_r2"], abs=1e-9)
     # the tokens are the GPT's input: equal to what forward feeds the transformer
     idx = np.arange(5)
     tok = trainer.step_tokens(idx)
-    ds = hopper_small
     x = trainer.model.input_tokens(
         trainer.states(idx)[:, None], torch.from_numpy(ds.actions[idx]).float()[:, None],
         torch.from_numpy(ds.returns_to_go[idx] / np.float32(cfg.train.rtg_scale))[:, None],

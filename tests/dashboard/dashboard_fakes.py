@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 
+from condt import mlflow_names as names
 from condt import probes, tables
 from condt.config import VARIANTS
 from condt.data.catalog import DATASETS
@@ -21,6 +22,19 @@ def _history(n: int, start: float, end: float, noise: float, rng) -> list[dict]:
     steps = np.linspace(0, 500, n)
     return [{"step": int(s), "value": float(start + (end - start) * (1 - math.exp(-s / 150))
                                               + rng.normal(0, noise))} for s in steps]
+
+
+def _probe(falls: bool, rng) -> dict[str, list[dict]]:
+    """The state probe's summary readers with their intervals: both fall for a run that lost the
+    state (ConDT here), neither for the others."""
+    out = {}
+    for (token, reader), start in ((("post", "linear"), 0.62), (("pre", "knn"), 0.8)):
+        points = _history(3, start, 0.2 if falls else start + 0.08, 0.01, rng)
+        out[names.probe_state(token, reader)] = points
+        for stat, shift in (("lo", -0.03), ("hi", 0.03)):
+            out[names.probe_state(token, reader, stat)] = [{"step": p["step"], "value": p["value"] + shift}
+                                                           for p in points]
+    return out
 
 
 class FakeQueries:
@@ -63,8 +77,7 @@ class FakeQueries:
                                                 for p in _history(3, 0, 0, 0, rng)],
                             "similarity/positive": _history(11, 0.3, 0.9, 0.01, rng),
                             "similarity/negative": _history(11, 0.3, 0.1, 0.01, rng),
-                            "probe/state_r2": _history(3, 0.62, 0.2 if self.runs[r]["variant"] == "condt"
-                                                       else 0.7, 0.01, rng)} for r in self.runs}
+                            **_probe(self.runs[r]["variant"] == "condt", rng)} for r in self.runs}
         self.exports = {}
         for r, run in self.runs.items():
             if run["status"] != "succeeded":
@@ -137,8 +150,9 @@ class FakeQueries:
         return [RunRecord(r["dataset"], r["variant"], r["seed"], eval_history=r["eval_history"],
                           eval_steps=r["eval_steps"], budget=Budget(**r["budget"]),
                           total_seconds=r["time/total_seconds"], dataset_source=r["dataset_source"],
-                          state_r2_history=[(p["step"], p["value"]) for p in
-                                            self.metrics.get(r["id"], {}).get("probe/state_r2", [])],
+                          probe_history={name: [(p["step"], p["value"]) for p in points]
+                                         for name, points in self.metrics.get(r["id"], {}).items()
+                                         if name in names.PROBE_SUMMARY_METRICS},
                           run_id=r["id"])
                 for r in self.runs.values() if r["status"] == "succeeded"]
 

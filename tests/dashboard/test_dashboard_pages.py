@@ -112,13 +112,17 @@ def test_run_page_has_config_provenance_and_figures(client):
     for fig in ("fig-eval", "fig-loss", "fig-sim-pos", "fig-sim-neg", "fig-tsne", "fig-probe"):
         assert f'id="{fig}"' in html
     assert "train.steps" in html and "generated:ars-seed0" in html
-    # the fake ConDT run's probe falls from 0.62 to about 0.2: flagged in words
+    # the fake ConDT run's readers fall (the GPT input's linear one and the k-NN one before
+    # LayerNorm, beyond their intervals): flagged in words
     assert 'id="state-lost"' in html and "state information lost in training" in html
     assert 'id="state-lost"' not in client.get("/runs/1").text  # DT keeps it
     assert 'id="run-target"' in html
     figs = client.get("/runs/4/figures").json()
     assert set(figs) == {"fig-eval", "fig-loss", "fig-sim-pos", "fig-sim-neg", "fig-tsne", "fig-probe"}
-    assert len(figs["fig-probe"]["data"]) == 1
+    # the two readers the fake run has, each with its interval as error bars
+    probe = figs["fig-probe"]["data"]
+    assert [t["name"] for t in probe] == ["state: GPT input, linear", "state: before LayerNorm, k-NN"]
+    assert all(t["error_y"]["array"] and t["error_y"]["arrayminus"] for t in probe)
 
 
 @contextlib.contextmanager
@@ -162,6 +166,24 @@ def test_results_pages_draw_learning_curves_of_the_cells_runs(client):
     assert 'id="learning-curves"' in html and 'id="fig-curve-hopper-medium"' in html
     assert "hopper-medium: evaluation return" in html
     assert "No finished runs for this table yet" in client.get("/results/atari").text
+
+
+def test_the_estimate_the_form_shows_is_read_by_the_estimate_models_field_names():
+    """dashboard.js reads the dry run's answer by the names of `service.estimate.SweepEstimate`'s
+    fields (a name the model lacks would print "undefined"), the ones the form shows among them."""
+    from pathlib import Path
+
+    import dashboard
+    from service.estimate import SweepEstimate
+
+    js = (Path(dashboard.__file__).parent / "static" / "dashboard.js").read_text()
+    describe = re.search(r"function describeEstimate\(e\) \{(.*?)\n  \}\n", js, re.S).group(1)
+    answer = re.search(r"function estimate\(form, attempt\) \{(.*?)\n  \}\n", js, re.S).group(1)
+    read = set(re.findall(r"\be\.([a-z_]+)", describe)) | set(re.findall(r"\bbody\.([a-z_]+)", answer))
+    assert read <= set(SweepEstimate.model_fields), read - set(SweepEstimate.model_fields)
+    assert {"runs", "runnable", "total_steps", "eval_episodes", "wall_seconds", "slots", "cpu_hours",
+            "measuring", "kinds", "kinds_measured", "kinds_provisional", "measure_seconds_left",
+            "queued_ahead", "problems", "provisional"} <= read
 
 
 def test_the_form_offers_the_sweep_files_and_an_estimate_button(client):

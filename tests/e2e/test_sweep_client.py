@@ -25,7 +25,7 @@ SWEEP = {"name": "client test", "variants": ["dt", "condt"], "datasets": ["hoppe
 
 
 def _cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "condt.cli", "sweep", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "lab", "sweep", *args], capture_output=True,
                           text=True, timeout=timeout, cwd=ROOT)
 
 

@@ -18,6 +18,7 @@ import pytest
 from service_testing import TINY, live_client
 from sqlalchemy import inspect, text
 
+from condt import mlflow_names as names
 from condt.config import RunConfig, flatten
 
 TOKEN = "bundle-test-token"
@@ -78,7 +79,7 @@ def _mlflow_run(c, experiment: str, cfg: dict, value: float, failed: bool) -> st
     metrics = [Metric("eval/return_mean", value * (i + 1) / len(steps), 1000 + s, s)
                for i, s in enumerate(steps)]
     metrics += [Metric("loss/dt", 1.0 / (1 + s), 2000 + s, s) for s in range(0, 100, 10)]
-    metrics += [Metric("probe/state_r2", 0.6 - s / 1000, 3000 + s, s) for s in (0, 20, 50, 80)]
+    metrics += [Metric(names.PROBE_STATE_R2, 0.6 - s / 1000, 3000 + s, s) for s in (0, 20, 50, 80)]
     if cfg["variant"] == "condt":
         metrics += [Metric("similarity/positive", 0.5 + s / 200, 4000 + s, s) for s in range(0, 90, 30)]
         metrics += [Metric("similarity/negative", 0.1, 4000 + s, s) for s in range(0, 90, 30)]
@@ -237,7 +238,7 @@ def test_a_bundle_holds_the_runs_commits_machines_and_curves_but_no_checkpoints(
     assert manifest["runs"] == 10 and [s["name"] for s in manifest["sweeps"]] == ["short", "longer"]
     run = payload["sweeps"][0]["runs"][1]
     assert run["mlflow"]["datasets"][0]["digest"] == "a1b2c3d4e5"
-    assert run["mlflow"]["metrics"]["probe/state_r2"][0][:2] == [0, 0.6]
+    assert run["mlflow"]["metrics"][names.PROBE_STATE_R2][0][:2] == [0, 0.6]
     assert "checkpoint_dir" not in run and "checkpoint.pt" not in json.dumps(payload)
 
 

@@ -14,6 +14,7 @@ import pytest
 from scipy import stats
 from service_testing import TINY, live_client
 
+from condt import mlflow_names as names
 from condt import tables
 from condt.config import RunConfig, flatten
 from condt.records import Budget, RunRecord
@@ -101,20 +102,30 @@ def test_the_page_shows_the_difference_and_the_exports_carry_the_preset(api):
 
 
 def test_a_cell_says_when_most_seeds_lost_their_state_information():
-    def record(seed, history, pretrain=3000):
+    def record(seed, readers, pretrain=3000):
+        """readers: {(token, reader): [(step, r2, lo, hi)]}"""
+        history = {names.probe_state(tok, rd, stat): [(p[0], p[i]) for p in points]
+                   for (tok, rd), points in readers.items() for stat, i in (("", 1), ("lo", 2), ("hi", 3))}
         return RunRecord("hopper-medium", "condt", seed, eval_history=[50.0], pretrain_steps=pretrain,
-                         state_r2_history=history, budget=Budget("paper", 3000, pretrain, 10))
+                         probe_history=history, budget=Budget("paper", 3000, pretrain, 10))
 
-    runs = [record(0, [(0, 0.62), (3000, 0.2), (6000, 0.25)]),
-            record(1, [(0, 0.60), (3000, 0.25), (6000, 0.3)]),
-            record(2, [(0, 0.61), (3000, 0.55), (6000, 0.6)])]
+    def falls(a, b, c):
+        return [(0, a, a - 0.03, a + 0.03), (3000, b, b - 0.03, b + 0.03), (6000, c, c - 0.03, c + 0.03)]
+
+    linear_falls = falls(0.62, 0.2, 0.25)
+    runs = [record(0, {("post", "linear"): linear_falls, ("pre", "knn"): falls(0.8, 0.3, 0.3)}),
+            record(1, {("post", "linear"): falls(0.60, 0.25, 0.3), ("pre", "knn"): falls(0.8, 0.35, 0.3)}),
+            record(2, {("post", "linear"): falls(0.61, 0.55, 0.6), ("pre", "knn"): falls(0.8, 0.8, 0.8)})]
     (row,) = [r for r in tables.aggregate_table(runs, "gym") if r["variant"] == "condt" and r["n"]]
     info = row["state_information"]
-    assert info["n"] == 3 and info["lost"] == 2
+    assert info["n"] == 3 and info["lost"] == 2 and info["hidden"] == 0
     assert info["initial"] == pytest.approx(0.61) and info["after_pretrain"] == pytest.approx(1.0 / 3)
     assert info["message"].startswith("state information lost in pre-training (2 of 3 seeds")
-    kept = tables.aggregate_table(runs[2:], "gym")
-    assert next(r for r in kept if r["n"])["state_information"]["message"] is None
-    curves = tables.probe_curves(runs, "gym")
-    (curve,) = curves[0]["variants"]
-    assert curve["steps"] == [0, 3000, 6000] and curve["mean"][0] == pytest.approx(0.61)
+
+    # the same linear fall with the non-linear pre-LayerNorm reader kept: hidden, not lost
+    hidden = [record(s, {("post", "linear"): linear_falls, ("pre", "knn"): falls(0.8, 0.79, 0.8)})
+              for s in range(3)]
+    (row,) = [r for r in tables.aggregate_table(hidden, "gym") if r["variant"] == "condt" and r["n"]]
+    info = row["state_information"]
+    assert info["lost"] == 0 and info["hidden"] == 3
+    assert info["message"].startswith("state hidden, not erased (3 of 3 seeds")

@@ -18,6 +18,8 @@ from service_testing import (
     wait_for,
 )
 
+from condt import mlflow_names as names
+
 pytestmark = pytest.mark.slow(reason="trains sweeps on Ray; cancels, kills, re-attaches trials (minutes)")
 NAMED_METRICS = ["loss/dt", "similarity/positive", "similarity/negative", "eval/return_mean",
                  "eval/return_std", "eval/normalized_mean", "time/train_seconds", "time/eval_seconds",
@@ -84,7 +86,7 @@ def test_a_sweep_over_http_runs_to_completion_with_finished_mlflow_runs_and_resu
     assert len(live.get(f"/api/runs/{row['id']}/embeddings").json()["x"]) > 0
     # the state-information probe: at initialisation, after the 20 pre-training steps, at each
     # evaluation; served by the API and drawn on the run page
-    probe = live.get(f"/api/runs/{row['id']}/metrics/probe/state_r2").json()
+    probe = live.get(f"/api/runs/{row['id']}/metrics/{names.PROBE_STATE_R2}").json()
     assert [p["step"] for p in probe] == [0, 20, 50, 80] and all(-1 < p["value"] <= 1 for p in probe)
     assert {"probe/action_r2", "probe/return_r2"} <= set(live.get(f"/api/runs/{row['id']}/metrics").json())
     page = live.get(f"/runs/{row['id']}").text

@@ -131,11 +131,13 @@ def test_create_all_adds_this_versions_columns_to_a_database_an_older_version_ma
     url = f"sqlite:///{tmp_path / 'older.db'}"
     old = Database(url)
     old.create_all()
-    added = {"runs": ["config_index", "params", "stop_reason", "stop_step"],
+    added = {"runs": ["config_index", "params", "stop_reason", "stop_step", "origin"],
              "sweeps": ["search", "searcher_state", "stopper_state", "resources"]}
     with old.engine.begin() as conn:  # the tables as the previous version made them
         conn.execute(text("DROP TABLE alembic_version"))
         conn.execute(text("DROP INDEX ix_runs_config_index"))
+        for table in ("bundle_metrics", "bundle_sweeps", "bundles"):  # results bundles came later
+            conn.execute(text(f"DROP TABLE {table}"))
         for table, columns in added.items():
             for column in columns:
                 conn.execute(text(f'ALTER TABLE {table} DROP COLUMN "{column}"'))

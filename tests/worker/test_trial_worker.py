@@ -13,7 +13,7 @@ from condt.config import RunConfig
 from condt.records import TrialSpec
 from condt.tracking import find_run
 from worker.ray_backend import RayBackend, WorkerLost
-from worker.trial import TrialRunner
+from worker.trial import TrialRunner, trial_config
 
 
 def _spec(tmp_path, key: str, variant: str = "dt", dataset: str = "hopper-medium",
@@ -42,6 +42,15 @@ def test_a_missing_dataset_fails_the_trial_with_the_way_to_get_it(stored_hopper,
     state = _until_done(TrialRunner(_spec(tmp_path, "w-missing", dataset="pen")))
     assert state.phase == "failed" and state.mlflow_run_id is None
     assert "condt data generate pen" in state.error
+    assert "CONDT_EVAL_LANES" not in os.environ  # a trial's lanes are its config's, not the process's
+
+
+def test_a_trial_evaluates_in_one_lane_unless_its_config_asks_for_more():
+    auto = RunConfig(dataset="hopper-medium")
+    assert auto.eval.lanes == "auto" and trial_config(auto).eval.lanes == 1
+    assert trial_config(auto).with_overrides({"eval.lanes": "auto"}) == auto
+    two = auto.with_overrides({"eval.lanes": 2})
+    assert trial_config(two) is two
 
 
 def test_a_cancelled_trial_checkpoints_and_a_new_attempt_finds_its_mlflow_run_by_key(stored_hopper,

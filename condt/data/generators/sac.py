@@ -30,7 +30,6 @@ stored policies (``condt.data.generators.behaviour``) runs the actor in numpy.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import signal
 import sys
@@ -40,6 +39,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from condt.settings import get_settings
 
 ENV_IDS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
 
@@ -70,8 +71,7 @@ class TrainPlan:
 
 
 def default_workdir(env: str, seed: int = 0) -> Path:
-    root = os.environ.get("CONDT_POLICY_WORKDIR")
-    base = Path(root) if root else Path.home() / ".cache" / "condt" / "sac"
+    base = get_settings().policy_workdir or Path.home() / ".cache" / "condt" / "sac"
     return base / f"{env}-seed{seed}"
 
 

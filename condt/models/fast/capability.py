@@ -18,8 +18,8 @@ Which CPU runs which kernel (docs/performance.md, "Which CPU runs which kernel")
 Where the bf16 fused linear does not run, one line on stderr, once per process, says so. Without
 native bf16 (an AVX2-only x86 CPU) bf16 then takes its products as fp32 GEMMs on the
 bf16-rounded operands, each result rounded to bf16 (`linear._Fp32ComputedLinear`; the run's
-`linear_kernel` is `fp32_compute`), and so does its attention; with native bf16, or under
-``CONDT_FAST_BF16_LINEAR=0``, it takes the plain path, `F.linear` on bf16 operands, then ReLU:
+`linear_kernel` is `fp32_compute`), and so does its attention; with native bf16, or with
+`FAST_BF16_LINEAR` off, it takes the plain path, `F.linear` on bf16 operands, then ReLU:
 what autocast's own linear computes. Everything else of the fast path (attention, the residual
 joints, the C++ kernels) runs on every CPU in both dtypes.
 
@@ -35,18 +35,18 @@ transposed (`onednn_input_grad`, MLflow tag `runtime.input_grad_kernel`). On an 
 CPU (Zen 3) both libraries run AVX2 code and MKL's was the faster (the whole fp32 step 0.977x
 with oneDNN's), so it keeps ATen's matmul, as under ``ONEDNN_MAX_CPU_ISA=AVX2``.
 
-Overrides (tests, or to compare the paths): ``CONDT_FAST_BF16_LINEAR=0`` forces the plain bf16
-path (PyTorch's own bf16 `F.linear`) on any CPU; ``CONDT_FAST_BF16_LINEAR=1`` leaves it to the
-probe (the default).
-``CONDT_ONEDNN_INPUT_GRAD=1`` / ``=0`` takes g·W from oneDNN / from ATen's matmul on any CPU
-(unset: the probe's choice). They are read at the first probe; `reset()` forgets the cached
-probe (and the notice), so a test that changes a variable in-process calls it.
+Overrides, for tests and benchmarks that compare the paths (benchmarks/bf16_without_native.py,
+benchmarks/input_grad_kernel.py, `figures.py --bf16-linear / --input-grad`), not settings:
+`FAST_BF16_LINEAR = False` forces the plain bf16 path (PyTorch's own bf16 `F.linear`) on any CPU
+(True, the default, leaves it to the probe); `ONEDNN_INPUT_GRAD = True` / `False` takes g·W from
+oneDNN / from ATen's matmul on any CPU (None, the default: the probe's choice). They are read at
+the first probe; `reset()` forgets the cached probe (and the notice), so whatever changes one
+in-process calls it.
 """
 
 from __future__ import annotations
 
 import functools
-import os
 import platform
 import sys
 from dataclasses import dataclass, field
@@ -54,8 +54,12 @@ from pathlib import Path
 
 import torch
 
-ENV_BF16_LINEAR = "CONDT_FAST_BF16_LINEAR"
-ENV_ONEDNN_INPUT_GRAD = "CONDT_ONEDNN_INPUT_GRAD"
+from condt.settings import get_settings
+
+# the overrides (module docstring): read at the first probe, so `reset()` after a change
+FAST_BF16_LINEAR = True
+ONEDNN_INPUT_GRAD: bool | None = None
+BF16_LINEAR_OFF = "the fused bf16 linear is switched off (capability.FAST_BF16_LINEAR)"
 
 # x86 ISA classes, narrowest first; `cpu_isa` is one of these, or "aarch64" / the machine name
 _X86_CLASSES = ("x86_64", "avx2", "avx512", "avx512_bf16", "avx512_amx")
@@ -82,7 +86,7 @@ class CpuCapability:
     why_not: dict[str, str] = field(default_factory=dict)        # dtype -> why it does not run
     onednn_input_grad: bool = False  # the fp32 linear's g·W from oneDNN (AMD), not ATen's MKL matmul
     # bf16 linears and attention as fp32 GEMMs on bf16-rounded operands (`linear._Fp32ComputedLinear`):
-    # no native bf16, no fused bf16 kernel, the fused fp32 one, and no CONDT_FAST_BF16_LINEAR=0
+    # no native bf16, no fused bf16 kernel, the fused fp32 one, and FAST_BF16_LINEAR on
     computes_bf16_in_fp32: bool = False
 
     @property
@@ -183,7 +187,7 @@ def probe() -> CpuCapability:
     """This CPU's capability (runs once; `reset()` forgets it)."""
     model, flags = _cpuinfo()
     machine = platform.machine().lower()
-    cap = os.environ.get("ONEDNN_MAX_CPU_ISA") or os.environ.get("DNNL_MAX_CPU_ISA") or None
+    cap = get_settings().onednn_max_cpu_isa
     hw = _isa_class(machine, flags)
     isa = _capped(hw, cap)
     if isa in _X86_CLASSES:
@@ -195,16 +199,14 @@ def probe() -> CpuCapability:
     for dtype in (torch.float32, torch.bfloat16, torch.float16):
         name = str(dtype).removeprefix("torch.")
         reason = _try_linear(dtype)
-        if dtype == torch.bfloat16 and reason is None and os.environ.get(ENV_BF16_LINEAR, "1") == "0":
-            reason = f"{ENV_BF16_LINEAR}=0"
+        if dtype == torch.bfloat16 and reason is None and not FAST_BF16_LINEAR:
+            reason = BF16_LINEAR_OFF
         fused[name] = reason is None
         if reason is not None:
             why[name] = reason
-    choice = os.environ.get(ENV_ONEDNN_INPUT_GRAD, "")
-    input_grad = fused["float32"] and (choice == "1" if choice in ("0", "1") else
+    input_grad = fused["float32"] and (ONEDNN_INPUT_GRAD if ONEDNN_INPUT_GRAD is not None else
                                        onednn_input_grad_by_default(isa, model))
-    in_fp32 = (not native and not fused["bfloat16"] and fused["float32"]
-               and os.environ.get(ENV_BF16_LINEAR, "1") != "0")
+    in_fp32 = not native and not fused["bfloat16"] and fused["float32"] and FAST_BF16_LINEAR
     return CpuCapability(model, machine, flags, isa, native, cap, fused, why, input_grad, in_fp32)
 
 
@@ -224,7 +226,7 @@ def fused_linear(dtype: torch.dtype) -> bool:
     short = {"bfloat16": "bf16", "float16": "fp16"}.get(name)
     if not ok and short is not None:
         capped = f", oneDNN capped at {cap.onednn_cap}" if cap.onednn_cap else ""
-        what = (f"{ENV_BF16_LINEAR}=0 is set" if cap.why_not.get(name, "").startswith(ENV_BF16_LINEAR)
+        what = (BF16_LINEAR_OFF if cap.why_not.get(name) == BF16_LINEAR_OFF
                 else f"this CPU ({cap.model}, {cap.isa.upper()}{capped}) has no oneDNN {short} linear")
         if short == "bf16" and cap.computes_bf16_in_fp32:
             how = ("bf16 takes its products as fp32 GEMMs on bf16-rounded operands (no native bf16 "
@@ -237,7 +239,8 @@ def fused_linear(dtype: torch.dtype) -> bool:
 
 
 def reset() -> None:
-    """Forget the probe and the notice (a test that changes the environment in-process)."""
+    """Forget the probe and the notice (after a change of the overrides, or of the CPU's
+    environment, in-process)."""
     probe.cache_clear()
     fused_linear.cache_clear()
 

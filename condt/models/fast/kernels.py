@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import os
 import platform
 import shutil
 import sys
@@ -33,6 +32,7 @@ from pathlib import Path
 import torch
 
 from condt.models.fast.dropout import effective_p
+from condt.settings import get_settings, prepend_path
 
 _SOURCE = Path(__file__).with_name("cpu_kernels.cpp")
 _DTYPES = (torch.float32, torch.bfloat16)
@@ -116,14 +116,13 @@ def clear_stale_build(build_dir: Path, name: str, stale_after_s: float = STALE_L
 
 @functools.lru_cache(maxsize=1)
 def _load() -> bool:
-    if os.environ.get("CONDT_CPU_KERNELS", "1") == "0":
+    if not get_settings().cpu_kernels:
         return False
     try:
         from torch.utils import cpp_extension
 
         if shutil.which("ninja") is None:  # the pip ninja sits beside this interpreter
-            os.environ["PATH"] = os.pathsep.join([str(Path(sys.executable).parent),
-                                                  os.environ.get("PATH", "")])
+            prepend_path(Path(sys.executable).parent)
         # the native build, then (where the compiler refuses this CPU's flag) a generic one
         builds = [_CFLAGS] + ([list(_COMMON)] if _CFLAGS != _COMMON else [])
         for i, flags in enumerate(builds):

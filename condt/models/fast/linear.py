@@ -24,7 +24,7 @@ oneDNN GEMM (+ bias, + ReLU), and the result rounded to bf16; the backward's thr
 likewise. That is the arithmetic of a bf16 GEMM (bf16 operands, fp32 accumulation, a bf16
 result), up to the order of the sums, at fp32 GEMM speed: PyTorch's own bf16 GEMM on such a CPU
 is a fallback several times slower than fp32 (docs/performance.md). With native bf16 but no
-fused kernel, and on any CPU under ``CONDT_FAST_BF16_LINEAR=0``, bf16 takes the plain path,
+fused kernel, and on any CPU with `capability.FAST_BF16_LINEAR` off, bf16 takes the plain path,
 `F.linear` on bf16 operands (the parameters cast to the input's dtype, as autocast casts them)
 + `F.relu`.
 """

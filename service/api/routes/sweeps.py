@@ -7,12 +7,13 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response
 from fastapi.responses import JSONResponse
 
-from service import estimate, sweeps
+from service import sweeps
 from service.api import status_feed
 from service.api.deps import SessionDep, TokenDep
 from service.api.schemas.common import Problem
 from service.api.schemas.requests import SweepCreate
-from service.api.schemas.sweeps import SearchResults, SweepCreated, SweepDetail, SweepEstimate, SweepRow
+from service.api.schemas.sweeps import SearchResults, SweepCreated, SweepDetail, SweepRow
+from service.estimate import SweepEstimate, estimate_sweep
 from service.search import runs as search_runs
 
 router = APIRouter(prefix="/sweeps", tags=["sweeps"])
@@ -32,8 +33,7 @@ def create_sweep(payload: SweepCreate, session: SessionDep, request: Request,
     if dry_run:
         scheduler = request.app.state.scheduler
         cluster = (scheduler.status() or {}).get("ray") if scheduler is not None else None
-        body = SweepEstimate.model_validate(estimate.estimate_sweep(session, payload, cluster))
-        return JSONResponse(body.model_dump(mode="json"))
+        return JSONResponse(estimate_sweep(session, payload, cluster).model_dump(mode="json"))
     created = sweeps.submit_sweep(session, payload)
     request.app.state.status_cache.clear()  # after the commit: no poller caches the state before
     return created

@@ -6,19 +6,25 @@ the connected cluster), then submits; with `--wait` it follows the sweep with a 
 every run has ended. Ctrl-C stops the waiting, never the sweep. Exit codes: 0 submitted (with
 `--wait`: every run succeeded, or was stopped early by its search), 1 some run failed or was
 cancelled, 2 bad input or no service.
+
+The estimate is read through the service's own model of it (`service.estimate.SweepEstimate`),
+which is why this client is the top floor's: the core (`condt.cli`) imports no service code.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from condt.cli.http import DEFAULT_URL, ServiceError, request
+from condt.cli.http import ServiceError, request
+from condt.settings import get_settings
+
+if TYPE_CHECKING:
+    from service.estimate.models import SweepEstimate
 
 TERMINAL = ("succeeded", "failed", "cancelled")
 
@@ -53,56 +59,63 @@ def _duration(seconds: float | None) -> str:
     return f"{seconds / 3600:.1f} h"
 
 
-def _measuring_line(est: dict[str, Any]) -> str:
+def _measuring_line(est: SweepEstimate) -> str:
     """How far the service's measuring of this machine's step rates is."""
-    left = est.get("measure_seconds_left")
-    return (f"measuring step rates: {est.get('kinds_measured', 0)}/{est.get('kinds', 0)} kinds measured, "
-            f"{est.get('kinds_provisional', 0)} priced provisionally"
+    left = est.measure_seconds_left
+    return (f"measuring step rates: {est.kinds_measured}/{est.kinds} kinds measured, "
+            f"{est.kinds_provisional} priced provisionally"
             + (f", about {_duration(left)} left" if left is not None else ""))
 
 
-def describe_estimate(est: dict[str, Any]) -> str:
+def describe_estimate(est: SweepEstimate) -> str:
     """The dry run's answer in a few lines."""
-    lines = [f"{est['runs']} runs ({est['runnable']} can start), {est['total_steps']:,} gradient steps, "
-             f"{est['eval_episodes']:,} evaluation episodes"]
-    if est.get("wall_seconds") is None:
+    lines = [f"{est.runs} runs ({est.runnable} can start), {est.total_steps:,} gradient steps, "
+             f"{est.eval_episodes:,} evaluation episodes"]
+    if est.wall_seconds is None:
         lines.append("wall time: not known yet - the service is measuring this machine's step rates "
                      "(once per machine and kind of run); ask again shortly")
     else:
-        provisional = " (provisional)" if est.get("provisional") else ""
-        lines.append(f"estimated wall time{provisional}: {_duration(est['wall_seconds'])} on {est['slots']} "
-                     f"parallel slot{'s' if est['slots'] != 1 else ''} "
-                     f"({est['cpu_hours']:.1f} CPU-hours of training and evaluation)")
-    if est.get("measuring"):
+        provisional = " (provisional)" if est.provisional else ""
+        lines.append(f"estimated wall time{provisional}: {_duration(est.wall_seconds)} on {est.slots} "
+                     f"parallel slot{'s' if est.slots != 1 else ''} "
+                     f"({est.cpu_hours or 0.0:.1f} CPU-hours of training and evaluation)")
+    if est.measuring:
         lines.append(_measuring_line(est))
-    if est.get("queued_ahead"):
-        lines.append(f"{est['queued_ahead']} runs of other sweeps are queued or running ahead of it")
-    for problem in est.get("problems", []):
+    if est.queued_ahead:
+        lines.append(f"{est.queued_ahead} runs of other sweeps are queued or running ahead of it")
+    for problem in est.problems:
         lines.append(f"warning: {problem}")
     return "\n".join(lines)
 
 
+def dry_run(base: str, payload: dict[str, Any], token: str | None) -> SweepEstimate:
+    """The service's estimate of `payload` (`POST /api/sweeps?dry_run=true`), parsed with its model."""
+    from service.estimate.models import SweepEstimate
+
+    return SweepEstimate.model_validate(request(base, "POST", "/api/sweeps?dry_run=true", payload, token))
+
+
 def wait_for_estimate(base: str, payload: dict[str, Any], token: str | None, poll_s: float = 2.0,
-                      timeout_s: float = 900.0, progress: bool = True) -> dict[str, Any]:
+                      timeout_s: float = 900.0, progress: bool = True) -> SweepEstimate:
     """Ask for the dry run until it has a wall time for every run (measured, or provisional for
     the kinds not measured yet); a progress bar over the kinds measured on stderr meanwhile."""
     from tqdm import tqdm
 
-    est = request(base, "POST", "/api/sweeps?dry_run=true", payload, token)
-    if est.get("wall_seconds") is not None or not est.get("measuring"):
+    est = dry_run(base, payload, token)
+    if est.wall_seconds is not None or not est.measuring:
         return est
     deadline = time.monotonic() + timeout_s
-    bar = tqdm(total=est.get("kinds") or 0, desc="measuring step rates", unit="kind",
+    bar = tqdm(total=est.kinds, desc="measuring step rates", unit="kind",
                disable=not progress, dynamic_ncols=True,
                bar_format="{l_bar}{bar}| {n}/{total} kinds [{elapsed}]{postfix}")
     try:
-        while est.get("measuring") and est.get("wall_seconds") is None and time.monotonic() < deadline:
-            bar.n = est.get("kinds_measured", 0)
-            left = est.get("measure_seconds_left")
+        while est.measuring and est.wall_seconds is None and time.monotonic() < deadline:
+            bar.n = est.kinds_measured
+            left = est.measure_seconds_left
             bar.set_postfix_str("" if left is None else f"about {_duration(left)} left")
             bar.refresh()
             time.sleep(poll_s)
-            est = request(base, "POST", "/api/sweeps?dry_run=true", payload, token)
+            est = dry_run(base, payload, token)
     finally:
         bar.close()
     return est
@@ -211,7 +224,8 @@ def add_sweep_commands(subparsers: Any) -> None:
     """Register ``sweep submit|status`` on the main CLI's subparsers."""
     sweep = subparsers.add_parser("sweep", help="submit a sweep file to a running service, follow it")
     sub = sweep.add_subparsers(dest="sweep_command", required=True)
-    url = os.environ.get("CONDT_URL", DEFAULT_URL)
+    settings = get_settings()
+    url = settings.url
 
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("--url", default=url, help="the service (default: $CONDT_URL or %(default)s)")
@@ -220,7 +234,7 @@ def add_sweep_commands(subparsers: Any) -> None:
     p = sub.add_parser("submit", help="estimate, then submit a sweep file (the body of POST /api/sweeps)")
     p.add_argument("file", metavar="FILE", help="e.g. sweeps/table1-hopper-short.json")
     common(p)
-    p.add_argument("--token", default=os.environ.get("CONDT_API_TOKEN"),
+    p.add_argument("--token", default=settings.api_token,
                    help="the service's CONDT_API_TOKEN (default: that variable)")
     p.add_argument("--wait", action="store_true", help="follow the sweep until every run has ended")
     p.add_argument("--yes", action="store_true", help="do not ask before submitting")
