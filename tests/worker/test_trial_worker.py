@@ -116,11 +116,15 @@ def test_trials_sharing_a_gpu_start_together_and_record_the_device_their_reserva
     business): both trials run at once, each records its reservation, the GPU id Ray gave it
     and the device 'auto' chose with its reason, against what torch reports. A trial that
     reserves none is shown no GPU, by Ray's switch the actor sets, and trains on the CPU."""
+    import ray
     import torch
     from service_testing import lean
 
     backend = RayBackend()
     backend.connect()
+    # both CPUs free first: an actor an earlier test left would start the second trial only
+    # after the first had ended
+    wait_for(lambda: ray.available_resources().get("CPU", 0) >= 2, 120, "the shared Ray's CPUs to be free")
     auto = {**lean(LONG), "device": "auto"}
     names = [f"test-gpu-{i}-{time.time_ns()}" for i in range(2)]
     handles = [backend.submit(n, _spec(tmp_path, n, overrides=auto), num_cpus=1, num_gpus=0.5) for n in names]
