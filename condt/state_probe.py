@@ -85,14 +85,15 @@ def trajectory_split(episodes: np.ndarray, rng: np.random.Generator,
         cut = max(1, int(round((1 - test_share) * n)))
         fit, test = np.sort(order[:cut]), np.sort(order[cut:])
         return Split(fit, test, test, np.arange(len(fit)) % folds, "row")
-    counts = np.array([(episodes == e).sum() for e in uniq])
-    taken = int(np.searchsorted(np.cumsum(counts), test_share * n)) + 1
-    held = uniq[:min(taken, len(uniq) - 1)]
-    is_test = np.isin(episodes, held)
+    sorted_ids, counts = np.unique(episodes, return_counts=True)
+    rank = np.empty(len(uniq), dtype=np.int64)  # each trajectory's place in the random order
+    rank[np.searchsorted(sorted_ids, uniq)] = np.arange(len(uniq))
+    row_rank = rank[np.searchsorted(sorted_ids, episodes)]
+    taken = int(np.searchsorted(np.cumsum(counts[np.argsort(rank)]), test_share * n)) + 1
+    is_test = row_rank < min(taken, len(uniq) - 1)
     fit, test = np.flatnonzero(~is_test), np.flatnonzero(is_test)
-    rank = {int(e): i for i, e in enumerate(uniq)}  # fit folds follow the random order too
-    fit_groups = np.array([rank[int(e)] for e in episodes[fit]])
-    return Split(fit, test, episodes[test], _folds_of(fit_groups, folds), "trajectory")
+    # fit folds follow the random order too
+    return Split(fit, test, episodes[test], _folds_of(row_rank[fit], folds), "trajectory")
 
 
 # -- R², its interval and its null ---------------------------------------------------------------
