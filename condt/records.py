@@ -102,8 +102,9 @@ class Budget:
 # -- a finished run, as the tables read it --------------------------------------------------------
 @dataclass(frozen=True)
 class RunRecord:
-    """One training seed's run: its evaluations, budget and provenance. ``budget`` is None for a
-    run whose config was stored unresolved (its budget is unknown)."""
+    """One training seed's run: its evaluations, budget and provenance (where its data came from,
+    the bundle it was imported in, the commit it ran at). ``budget`` is None for a run whose config
+    was stored unresolved (its budget is unknown)."""
 
     dataset: str
     variant: str
@@ -121,6 +122,7 @@ class RunRecord:
     probe_history: Mapping[str, Sequence[tuple[int, float]]] = field(default_factory=dict)
     run_id: int | None = None
     origin: str | None = None  # a run that ran elsewhere: the name of the bundle it came in; None: here
+    commit: str | None = None  # the commit it ran at (its MLflow ``git_sha`` tag); None: not recorded
 
     @property
     def state_r2_history(self) -> Sequence[tuple[int, float]]:

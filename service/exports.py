@@ -5,9 +5,11 @@
 rows' order: dataset, variant, our mean, SE, n, p vs DT, the paper's mean and SE (Table 7 adds our
 and the paper's % over DT), then the cell's budget (main steps, pre-training steps, evaluation
 episodes, fraction of the paper's protocol, fidelity), the dataset sources of its runs and how
-many of them were imported from results bundles (and which). Every file ends with its
-provenance: the table, the view / score / budget selection, the commit that exported it, each
-dataset's sources, and the UTC time of the export.
+many of them were imported from results bundles (and which); the CSV adds, before the last, the
+commits the cell's runs ran at. Every file ends with its provenance: the table, the view / score /
+budget selection, the commits the runs ran at (each run's own MLflow ``git_sha`` tag, with its
+count of runs), each dataset's sources, and, apart from those, the commit that exported the file
+and the UTC time.
 
 No numbers are computed here: every mean, SE, p-value and verdict arrives from `condt.tables`.
 """
@@ -71,6 +73,9 @@ _TAIL = [("steps", _budget("steps"), "Main steps"),
          ("state_r2_last", _state("last"), "State R² last"),
          ("sources", lambda row: "; ".join(row.get("sources") or []), "Data sources"),
          ("imported", lambda row: _imported(row.get("imported")), "Imported runs")]
+# the CSV's, before "imported": the cell's runs' commits, ``<sha>=<runs>; ...`` (``unrecorded=<runs>``)
+_COMMITS = ("commits", lambda row: "; ".join(f"{c.get('commit') or 'unrecorded'}={c.get('runs')}"
+                                             for c in row.get("commits") or []), "Commits")
 
 
 def _imported(info: Mapping[str, Any] | None) -> str:
@@ -81,8 +86,15 @@ def _imported(info: Mapping[str, Any] | None) -> str:
 
 
 def columns(table: str) -> list[tuple[str, Callable[[Row], Any], str]]:
-    """The columns of a table's export (Table 7, "overhead", has the % over DT too)."""
+    """The columns of a table's export (Table 7, "overhead", has the % over DT too); the CSV's
+    add the cells' commits (`csv_columns`)."""
     return _HEAD + (_GAINS if table == "overhead" else []) + _TAIL
+
+
+def csv_columns(table: str) -> list[tuple[str, Callable[[Row], Any], str]]:
+    """The CSV's: `columns` with each cell's runs' commits and their counts before "imported"."""
+    cols = columns(table)
+    return cols[:-1] + [_COMMITS] + cols[-1:]
 
 
 # -- numbers --------------------------------------------------------------------------------------
@@ -138,10 +150,27 @@ def _readable(key: str, value: Any) -> str | None:
 
 # -- provenance -----------------------------------------------------------------------------------
 def export_provenance(sweep_id: int | None = None, now: datetime | None = None) -> dict[str, Any]:
-    """What an export says about where it came from: the commit, the time (UTC), the runs used."""
+    """What an export says about the export itself: the commit of the process exporting it (not
+    the runs': those are the result's ``commits``), the time (UTC), the runs used."""
     moment = (now or datetime.now(timezone.utc)).astimezone(timezone.utc)
-    return {"commit": git_sha(), "exported_at": moment.strftime("%Y-%m-%dT%H:%M:%SZ"),
+    return {"exporter_commit": git_sha(), "exported_at": moment.strftime("%Y-%m-%dT%H:%M:%SZ"),
             "sweep_id": sweep_id}
+
+
+def commits_text(commits: list[Mapping[str, Any]] | None) -> str:
+    """'abc (12 runs), def (3 runs), not recorded (1 run)' from a result's ``commits``; 'not
+    recorded' where no run has a commit tag, 'no runs' without runs."""
+    def runs(n: int) -> str:
+        return f"{n} run{'' if n == 1 else 's'}"
+
+    commits = [c for c in commits or [] if c.get("runs")]
+    if not commits:
+        return "no runs"
+    known = [f"{c['commit']} ({runs(c['runs'])})" for c in commits if c.get("commit")]
+    missing = sum(int(c["runs"]) for c in commits if not c.get("commit"))
+    if not known:
+        return f"not recorded ({runs(missing)})"
+    return ", ".join(known + ([f"not recorded ({runs(missing)})"] if missing else []))
 
 
 def _budget_text(result: Mapping[str, Any]) -> str:
@@ -174,14 +203,15 @@ def footer_lines(result: Mapping[str, Any], prov: Mapping[str, Any]) -> list[str
         lines.append(f"paper vs reference preset, {c['dataset']} {name}: "
                      f"{r['paper']} vs {r['ref']}, difference {r['diff']} ± {r['se']}, Welch p = {r['p']}: "
                      f"{c['verdict']}")
-    lines.append(f"commit: {prov.get('commit') or 'unknown'}")
+    lines.append(f"runs' commits: {commits_text(result.get('commits'))}")
     sources = result.get("sources") or {}
     if sources:
         lines += [f"sources of {dataset}: {', '.join(names)}" for dataset, names in sources.items()]
     else:
         lines.append("sources: no runs yet, only the paper's numbers")
     lines.append("numbers on different data (generated vs D4RL vs Minari) are not comparable")
-    lines.append(f"exported at: {prov.get('exported_at') or 'unknown'} (UTC)")
+    lines.append(f"exported by: {prov.get('exporter_commit') or 'unknown'} "
+                 f"at {prov.get('exported_at') or 'unknown'} (UTC)")
     return [_one_line(line) for line in lines]
 
 
@@ -195,7 +225,7 @@ def _one_line(text: str) -> str:
 
 # -- the formats ----------------------------------------------------------------------------------
 def _csv(result: Mapping[str, Any], prov: Mapping[str, Any]) -> str:
-    cols = columns(str(result.get("table")))
+    cols = csv_columns(str(result.get("table")))
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
     writer.writerow([key for key, _, _ in cols])
@@ -299,7 +329,8 @@ def filename(result: Mapping[str, Any], fmt: str) -> str:
 def render(result: Mapping[str, Any], fmt: str,
            provenance: Mapping[str, Any] | None = None) -> tuple[bytes, str, str]:
     """(body, media type, file name) of `result` (a `results_table`) as `fmt`: "csv", "md" or
-    "tex". `provenance` (`export_provenance()` by default) supplies the commit and the time."""
+    "tex". `provenance` (`export_provenance()` by default) supplies the exporter's commit and the
+    time; the runs' commits come from `result` (its ``commits``)."""
     if fmt not in _RENDERERS:
         raise ValueError(f"unknown export format '{fmt}'; formats: {', '.join(FORMATS)}")
     prov = provenance if provenance is not None else export_provenance()

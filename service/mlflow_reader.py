@@ -4,8 +4,9 @@ killed or early-stopped run's status and reason) is `condt.tracking`'s.
 
 The trial writes MLflow (`condt.tracking`) and hands the controller its numbers directly; MLflow
 is read here only for the dashboard's curves (histories of finished runs never change, so they are
-cached) and, after a controller restart found a run's actor gone, to learn whether the trial had
-finished meanwhile. The client comes from `condt.tracking.client`.
+cached), for the commit each finished run ran at (its ``git_sha`` tag, cached too: the results
+tables and their exports name it) and, after a controller restart found a run's actor gone, to
+learn whether the trial had finished meanwhile. The client comes from `condt.tracking.client`.
 """
 
 from __future__ import annotations
@@ -170,6 +171,37 @@ def metric_history(run_id: str, name: str, *, final: bool = False) -> list[dict[
     if final:
         _cache.put((run_id, name), points)
     return points
+
+
+_commits: dict[str, str | None] = {}  # MLflow run id -> its commit, for runs that have ended
+_commits_lock = threading.Lock()
+
+
+def recorded_commit(sha: str | None) -> str | None:
+    """A run's ``git_sha`` tag as the commit it ran at: None where it was not recorded (no tag,
+    or ``unknown``: its code was not in a git checkout)."""
+    sha = (sha or "").strip()
+    return None if sha in ("", "unknown") else sha
+
+
+def run_commit(run_id: str, *, final: bool = False) -> str | None:
+    """The commit the MLflow run ran at (`recorded_commit` of its tag): None where it was not
+    recorded, or while MLflow is unreachable (see `mlflow_problem`); `final` (the run has ended)
+    allows caching."""
+    if final:
+        with _commits_lock:
+            if run_id in _commits:
+                return _commits[run_id]
+    try:
+        sha = recorded_commit(client().get_run(run_id).data.tags.get(names.GIT_SHA))
+    except Exception as exc:
+        reachability.failed(exc)
+        return None
+    reachability.ok()
+    if final:
+        with _commits_lock:
+            _commits[run_id] = sha
+    return sha
 
 
 def metric_names(run_id: str) -> list[str]:

@@ -4,7 +4,8 @@ Tables and the t-SNE exports come from the numbers the database keeps for every 
 (results pages never wait on MLflow); curves are MLflow metric histories read on demand through
 `service.mlflow_reader`, or, for a run imported from another instance, the histories its bundle
 brought (`service.bundles.store`). Every table cell says how many of its runs were imported and
-from which bundles (``imported``).
+from which bundles (``imported``), and the commits its runs ran at (``commits``: each run's own
+MLflow ``git_sha`` tag, an imported run's as its bundle recorded it).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from condt import mlflow_names as names
 from condt import paper, tables
 from condt.data.catalog import DOMAINS
 from condt.records import Budget, RunRecord
+from condt.tables.cells import table_commits
 from service import mlflow_reader
 from service.bundles import store as bundles
 from service.jsonsafe import clean
@@ -72,8 +74,11 @@ def _finished_runs(session: Session, sweep_id: int | None = None) -> list[Run]:
     return list(session.scalars(query.order_by(Run.finished_at, Run.id)))
 
 
-def run_record(run: Run, probe_history: dict[str, list[tuple[int, float]]] | None = None) -> RunRecord:
-    """A run as `condt.tables` reads it, with its budget: built here, once, from the row."""
+def run_record(run: Run, probe_history: dict[str, list[tuple[int, float]]] | None = None,
+               commit: str | None = None) -> RunRecord:
+    """A run as `condt.tables` reads it, with its budget: built here, once, from the row. Its
+    commit: an imported run's from its bundle (the source's MLflow tag), else `commit` (this
+    instance's MLflow tag, `mlflow_reader.run_commit`)."""
     cfg = run.run_config
     resolved = not cfg.unresolved()  # a run stored unresolved (by an older version): budget unknown
     return RunRecord(
@@ -83,13 +88,14 @@ def run_record(run: Run, probe_history: dict[str, list[tuple[int, float]]] | Non
         budget=Budget.of(cfg) if resolved else None, pretrain_steps=cfg.train.pretrain_steps or 0,
         total_seconds=run.total_seconds, dataset_source=run.dataset_source,
         target_return=cfg.eval.target_return, probe_history=probe_history or {}, run_id=run.id,
-        origin=run.origin.get("bundle") if run.origin else None)
+        origin=run.origin.get("bundle") if run.origin else None,
+        commit=mlflow_reader.recorded_commit(run.origin.get("commit")) if run.origin else commit)
 
 
 def _records(session: Session, sweep_id: int | None) -> list[RunRecord]:
     """The finished runs as table records, each with its state-probe histories (the summary's
-    metrics, `mlflow_names.PROBE_SUMMARY_METRICS`: from MLflow, cached once a run has ended, or
-    from an imported run's bundle)."""
+    metrics, `mlflow_names.PROBE_SUMMARY_METRICS`) and the commit it ran at: from MLflow, cached
+    once a run has ended, or from an imported run's bundle."""
     runs = _finished_runs(session, sweep_id)
     origins = [r.id for r in runs if r.origin is not None]
     imported = {name: bundles.imported_histories(session, origins, name)
@@ -105,7 +111,9 @@ def _records(session: Session, sweep_id: int | None) -> list[RunRecord]:
             else:
                 points = []
             probes[name] = [(p["step"], p["value"]) for p in points]
-        out.append(run_record(run, probes))
+        commit = (mlflow_reader.run_commit(run.mlflow_run_id, final=True)
+                  if run.origin is None and run.mlflow_run_id else None)
+        out.append(run_record(run, probes, commit))
     return out
 
 
@@ -115,7 +123,8 @@ def results_table(session: Session, table: str, view: str = "last", score: str =
     """Table 1 (gym), 2 (atari), 3 (adroit) or 7 (overhead): every cell the paper reports, ours
     (mean, SE over training seeds, Welch p against DT) beside the paper's, and a verdict per claim.
     Each cell averages runs of one budget (`budget`: "auto", the largest with 2+ seeds, or a key
-    of ``budgets``). Later runs of the same (dataset, variant, seed, budget) replace earlier ones."""
+    of ``budgets``). Later runs of the same (dataset, variant, seed, budget) replace earlier ones.
+    ``commits`` lists the commits the cells' runs ran at, with their counts (each row has its own)."""
     if table not in paper.TABLE_NAMES:
         raise ValueError(f"unknown table '{table}'; tables: {', '.join(paper.TABLE_NAMES)}")
     records = _records(session, sweep_id)
@@ -129,7 +138,8 @@ def results_table(session: Session, table: str, view: str = "last", score: str =
                   "preset": preset, "rows": rows, "verdicts": tables.verdicts(rows),
                   "preset_comparisons": [] if table == "overhead" else
                   tables.preset_comparisons(records, table, view, score),  # type: ignore[arg-type]
-                  "sources": {d: sorted(s) for d, s in sources.items() if s}})
+                  "sources": {d: sorted(s) for d, s in sources.items() if s},
+                  "commits": table_commits(rows)})
 
 
 def learning_curves(session: Session, table: str, score: str = "return", *,

@@ -29,7 +29,7 @@ import numpy as np
 
 from condt.data.catalog import DATASETS, get_spec
 from condt.data.trajectories import OfflineDataset
-from condt.paths import datasets_dir
+from condt.paths import condt_home, datasets_dir
 from condt.settings import scoped_environment
 
 CONDT_NAMESPACE = "condt"
@@ -331,6 +331,52 @@ def _read_hdf5(path: Path, total_episodes: int) -> dict[str, Any]:
     return out
 
 
+# The arrays `_read_hdf5` gives, kept as uncompressed .npy files under
+# ``$CONDT_HOME/cache/datasets/<id>`` and memory-mapped on the next load: a trial that starts in
+# a fresh process reads hopper-medium's million steps in milliseconds rather than seconds (one
+# HDF5 read per episode, each with its own overhead), and the trials of one node share the pages
+# through the OS's page cache. Stamped with the dataset files' size and mtime, like `_CACHE`:
+# a dataset written again is read again. Copy-on-write maps: a write stays private to the process.
+_FLAT_KEYS = ("observations", "final_observations", "actions", "rewards", "terminals", "episode_lengths")
+
+
+def flat_cache_dir(dataset_id: str) -> Path:
+    return condt_home() / "cache" / "datasets" / dataset_id
+
+
+def _flat_load(dataset_id: str, stamp: tuple[float, int]) -> dict[str, Any] | None:
+    d = flat_cache_dir(dataset_id)
+    try:
+        meta = json.loads((d / "stamp.json").read_text())
+        if tuple(meta["stamp"]) != tuple(stamp):
+            return None
+        out: dict[str, Any] = {k: np.load(d / f"{k}.npy", mmap_mode="c") for k in _FLAT_KEYS}
+    except (OSError, ValueError, KeyError):
+        return None
+    out["seeds"] = meta.get("seeds") or [None] * len(out["episode_lengths"])
+    return out
+
+
+def _flat_save(dataset_id: str, stamp: tuple[float, int], arrays: dict[str, Any]) -> None:
+    """Write the cache beside, then swap it in; a failure (a full disk, a read-only home, another
+    process that got there first) leaves the next load to read the HDF5 file again."""
+    final = flat_cache_dir(dataset_id)
+    staged = final.with_name(f".{final.name}.{uuid.uuid4().hex[:8]}")
+    try:
+        staged.mkdir(parents=True)
+        for k in _FLAT_KEYS:
+            np.save(staged / f"{k}.npy", arrays[k])
+        seeds = [None if s is None else int(s) for s in arrays["seeds"]]
+        (staged / "stamp.json").write_text(json.dumps({"stamp": list(stamp), "seeds": seeds}))
+        if final.exists():
+            shutil.rmtree(final, ignore_errors=True)
+        staged.rename(final)
+    except OSError:
+        pass
+    finally:
+        shutil.rmtree(staged, ignore_errors=True)
+
+
 def _read_iterated(dataset_id: str) -> dict[str, Any]:
     """Fallback for arrow/parquet or JPEG-encoded images: Minari's own decoder."""
     import minari
@@ -369,11 +415,14 @@ def load_minari(dataset_id: str, name: str | None = None, cache: bool = True) ->
     if meta.get("total_episodes", 0) == 0:
         raise StoreError(f"{data_path}: dataset {dataset_id!r} holds no episodes")
     try:
-        if meta.get("data_format") == "hdf5" and not (
-            meta.get("jpeg_encoding", True) and _is_image_space(meta)
-        ):
+        flat = meta.get("data_format") == "hdf5" and not (
+            meta.get("jpeg_encoding", True) and _is_image_space(meta))
+        arrays = _flat_load(dataset_id, stamp) if cache and flat else None
+        if arrays is None and flat:
             arrays = _read_hdf5(data_path / MAIN_FILE, int(meta["total_episodes"]))
-        else:
+            if cache:
+                _flat_save(dataset_id, stamp, arrays)  # type: ignore[arg-type]
+        elif arrays is None:
             arrays = _read_iterated(dataset_id)
     except (OSError, KeyError) as e:
         raise StoreError(f"{data_path}: cannot read dataset {dataset_id!r} ({e}); the file may be "

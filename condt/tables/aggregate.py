@@ -28,8 +28,9 @@ def aggregate_table(runs: Iterable[RunRecord], table: str, view: View = "last",
     `condt.records.MainBudget`) and ``other_budgets`` (the cell's other budgets with their seed
     counts), ``fidelity`` (the preset of those runs: `preset` "paper" or "reference" keeps one,
     "auto" takes the chosen budget's), ``target_returns`` (the g_1 those runs were evaluated
-    with), ``state_information`` (`state_information` of those runs) and ``imported`` (how many of
-    them came from results bundles, and which: `condt.tables.cells.imported`; None when all ran here).
+    with), ``state_information`` (`state_information` of those runs), ``imported`` (how many of
+    them came from results bundles, and which: `condt.tables.cells.imported`; None when all ran here)
+    and ``commits`` (the commits those runs ran at, with their counts: `condt.tables.cells.commits`).
     ``p_vs_dt`` is None between cells of different main budgets.
     ``table="overhead"`` gives `overhead_table` (Table 7).
     """

@@ -11,7 +11,8 @@ our choice.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Sequence
+from collections import Counter
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 from condt import paper
@@ -117,7 +118,8 @@ def row(table: str, dataset: str, variant: str, cell: Cell, selector: Selector,
             "fidelity": fidelity_of(chosen),
             "target_returns": sorted({float(r.target_return) for r in records
                                       if r.target_return is not None}),
-            "state_information": state_information(records), "imported": imported(records)}
+            "state_information": state_information(records), "imported": imported(records),
+            "commits": commits(records)}
 
 
 def imported(runs: Sequence[RunRecord]) -> dict[str, Any] | None:
@@ -127,6 +129,29 @@ def imported(runs: Sequence[RunRecord]) -> dict[str, Any] | None:
     if not bundles:
         return None
     return {"n": len(bundles), "of": len(runs), "bundles": sorted(set(bundles))}
+
+
+def commit_counts(counts: Mapping[str | None, int]) -> list[dict[str, Any]]:
+    """``[{commit, runs}]``: most runs first (then by commit), the runs without a recorded commit
+    (``commit`` None) last."""
+    ordered = sorted(counts.items(), key=lambda kv: (kv[0] is None, -kv[1], kv[0] or ""))
+    return [{"commit": commit, "runs": n} for commit, n in ordered if n]
+
+
+def commits(runs: Sequence[RunRecord]) -> list[dict[str, Any]]:
+    """The commits a cell's runs ran at (`RunRecord.commit`: each run's own MLflow ``git_sha``
+    tag, not the commit reading them), each with its number of runs (`commit_counts`)."""
+    return commit_counts(Counter(r.commit for r in runs))
+
+
+def table_commits(rows: Iterable[Row]) -> list[dict[str, Any]]:
+    """The commits of all the runs a table's cells average: the rows' ``commits`` summed (a run
+    is in one cell of a table at most)."""
+    total: Counter[str | None] = Counter()
+    for r in rows:
+        for c in r.get("commits") or []:
+            total[c["commit"]] += int(c["runs"])
+    return commit_counts(total)
 
 
 def state_information(runs: Sequence[RunRecord]) -> dict[str, Any] | None:

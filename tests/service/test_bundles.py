@@ -145,7 +145,7 @@ def views(client) -> dict:
                     q = f"view={view}&score={score}&preset={preset}&budget={budget}"
                     out[f"gym?{q}"] = client.get(f"/api/results/gym?{q}").json()
     out["overhead"] = client.get("/api/results/overhead").json()
-    out["csv"] = client.get("/api/results/gym?format=csv").text.split("# commit")[0]
+    out["csv"] = client.get("/api/results/gym?format=csv").text.split("# exported by")[0]
     for name in ("learning-curves", "probe-curves"):
         out[name] = client.get(f"/api/figures/{name}?table=gym").json()
     for name in ("similarity", "tsne"):

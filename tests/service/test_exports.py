@@ -19,11 +19,12 @@ from service_testing import TINY, live_client
 from condt import paper, tables
 from condt.config import VARIANT_LABELS, RunConfig, flatten
 from condt.records import Budget, RunRecord
+from condt.tables.cells import table_commits
 from condt.tracking import git_sha
 from service import exports
 from service.jsonsafe import clean
 
-PROV = {"commit": "0123abcd", "exported_at": "2026-01-02T03:04:05Z", "sweep_id": None}
+PROV = {"exporter_commit": "0123abcd", "exported_at": "2026-01-02T03:04:05Z", "sweep_id": None}
 NAMES = {**VARIANT_LABELS, **paper.OVERHEAD_LABELS}
 SOURCE = "generated:test_rollouts#1 & more"  # LaTeX specials: escaped in .tex, verbatim elsewhere
 NUMBERS = ("mean", "se", "p_vs_dt", "paper_mean", "paper_se", "gain_pct", "paper_gain_pct")
@@ -42,7 +43,8 @@ def _records() -> list[RunRecord]:
             history = list(base + rng.normal(0, 80, size=3))
             out.append(RunRecord("hopper-medium", variant, seed, eval_history=history, dataset_source=SOURCE,
                                  total_seconds=600.0 + 90 * (variant != "dt") + rng.normal(0, 5),
-                                 pretrain_steps=pretrain, budget=_budget(1000, pretrain)))
+                                 pretrain_steps=pretrain, budget=_budget(1000, pretrain),
+                                 commit="c0ffee12" if seed < 2 else "deadbeef"))
     # one seed: no SE; a second, shorter budget of DT beside the first
     out.append(RunRecord("walker2d-medium", "condt", 0, eval_history=[-3.21987654],
                          dataset_source="generated:walker", total_seconds=61.0, budget=_budget(500)))
@@ -60,7 +62,7 @@ def _result(table: str, view: str = "last", score: str = "return", budget: str =
         sources.setdefault(row["dataset"], set()).update(row["sources"])
     return clean({"table": table, "title": paper.TABLE_TITLES[table], "view": view, "score": score,
                   "budget": budget, "budgets": tables.table_budgets(records, table), "rows": rows,
-                  "verdicts": tables.verdicts(rows),
+                  "verdicts": tables.verdicts(rows), "commits": table_commits(rows),
                   "sources": {d: sorted(s) for d, s in sources.items() if s}})
 
 
@@ -133,7 +135,7 @@ def _unescape_tex(text: str) -> str:
 # -- checks against the JSON rows -----------------------------------------------------------------
 def check_csv(text: str, result: dict) -> list[str]:
     rows, footer = parse_csv(text)
-    assert rows and list(rows[0]) == [key for key, _, _ in exports.columns(result["table"])]
+    assert rows and list(rows[0]) == [key for key, _, _ in exports.csv_columns(result["table"])]
     assert len(rows) == len(result["rows"])
     for got, want in zip(rows, result["rows"], strict=True):
         assert (got["dataset"], got["variant"]) == (want["dataset"], want["variant"])
@@ -148,6 +150,8 @@ def check_csv(text: str, result: dict) -> list[str]:
         assert (float(got["fraction"]) if got["fraction"] else None) == budget.get("fraction")
         assert (got["fidelity"] or None) == budget.get("fidelity")
         assert (got["sources"].split("; ") if got["sources"] else []) == want["sources"]
+        assert got["commits"] == "; ".join(f"{c['commit'] or 'unrecorded'}={c['runs']}"
+                                           for c in want["commits"])
     return footer
 
 
@@ -203,16 +207,17 @@ def check_tex(text: str, result: dict) -> None:
         assert ([_unescape_tex(s) for s in sources.split("; ")] if sources != "--" else []) == want["sources"]
 
 
-def check_footer(lines: list[str], result: dict, commit: str) -> datetime:
-    """The provenance lines: title, selection, commit, every dataset's sources, the UTC time."""
+def check_footer(lines: list[str], result: dict, exporter: str) -> datetime:
+    """The provenance lines: title, selection, the runs' commits, every dataset's sources, the
+    exporter's commit and the UTC time."""
     text = "\n".join(lines)
     assert f"ConDT Lab export: {result['title']}" in lines[0]
     assert f"view = {result['view']}" in text and f"score = {result['score']}" in text
     assert f"budget = {result['budget']}" in text
-    assert f"commit: {commit}" in lines
+    assert f"runs' commits: {exports.commits_text(result['commits'])}" in lines
     for dataset, names in result["sources"].items():
         assert f"sources of {dataset}: {', '.join(names)}" in lines
-    stamp = re.search(r"exported at: (\S+) \(UTC\)", text)
+    stamp = re.search(rf"exported by: {re.escape(exporter)} at (\S+) \(UTC\)", text)
     assert stamp, text
     return datetime.strptime(stamp[1], "%Y-%m-%dT%H:%M:%SZ").replace(tzinfo=timezone.utc)
 
@@ -224,8 +229,8 @@ def test_csv_parses_back_to_the_rows_exactly_with_a_provenance_footer(table):
     body, media_type, name = exports.render(result, "csv", PROV)
     assert media_type == "text/csv" and name == f"condt-{table}-last-return.csv"
     footer = check_csv(body.decode(), result)
-    check_footer(footer, result, PROV["commit"])
-    assert "exported at: 2026-01-02T03:04:05Z (UTC)" in footer
+    check_footer(footer, result, PROV["exporter_commit"])
+    assert "exported by: 0123abcd at 2026-01-02T03:04:05Z (UTC)" in footer
     assert any(r["n"] >= 2 and r["se"] is not None for r in result["rows"])  # real SEs were compared
     assert any(r["n"] == 1 and r["se"] is None for r in result["rows"])  # and a cell without one
 
@@ -240,7 +245,7 @@ def test_markdown_gives_the_rows_to_3_significant_digits_and_the_verdicts(table)
     assert text.startswith(f"## {result['title']}\n")
     footer = text.rstrip("\n").split("\n\n")[-1]  # the last paragraph
     lines = [line.rstrip("\\").strip("*").rstrip(".").replace("\\|", "|") for line in footer.splitlines()]
-    check_footer(lines, result, PROV["commit"])
+    check_footer(lines, result, PROV["exporter_commit"])
     if table == "gym":
         assert any("hopper-medium" in v for v in parse_md(text)[2])
 
@@ -255,7 +260,7 @@ def test_latex_is_a_booktabs_tabular_of_mean_pm_se_cells_with_comment_provenance
     check_tex(text, result)
     assert r"generated:test\_rollouts\#1 \& more" in text  # escaped in the table
     footer = [line[2:] for line in text.splitlines() if line.startswith("% ")]
-    check_footer(footer, result, PROV["commit"])  # comments stay verbatim
+    check_footer(footer, result, PROV["exporter_commit"])  # comments stay verbatim
 
 
 def test_the_budget_selection_and_the_sweep_appear_in_the_footer():

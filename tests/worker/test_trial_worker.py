@@ -125,7 +125,10 @@ def test_trials_sharing_a_gpu_start_together_and_record_the_device_their_reserva
     # both CPUs free first: an actor an earlier test left would start the second trial only
     # after the first had ended
     wait_for(lambda: ray.available_resources().get("CPU", 0) >= 2, 120, "the shared Ray's CPUs to be free")
-    auto = {**lean(LONG), "device": "auto"}
+    # trains until cancelled: a trial that could end on its own might end before a loaded
+    # machine has started the other one
+    endless = {**LONG["train"], "steps": 1_000_000}
+    auto = {**lean(LONG), "train": endless, "device": "auto"}
     names = [f"test-gpu-{i}-{time.time_ns()}" for i in range(2)]
     handles = [backend.submit(n, _spec(tmp_path, n, overrides=auto), num_cpus=1, num_gpus=0.5) for n in names]
 
@@ -134,7 +137,8 @@ def test_trials_sharing_a_gpu_start_together_and_record_the_device_their_reserva
         return all(s is not None and s.runtime for s in states) and states
 
     shared = wait_for(both_started, 600, "both trials to start")
-    assert all(s.phase == "running" and not s.done for s in shared)  # at the same time
+    assert all(s.phase == "running" and not s.done for s in shared), [  # at the same time
+        (s.phase, s.step, s.error) for s in shared]
     cuda = torch.cuda.is_available()
     for state in shared:
         facts = state.runtime

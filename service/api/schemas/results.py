@@ -28,3 +28,6 @@ class ResultsTable(BaseModel):
         default_factory=list, description="cells with runs of both presets at one budget: each "
         "preset's mean, SE and n, their difference (paper - reference) and a Welch verdict")
     sources: dict[str, list[str]]
+    commits: list[dict[str, Any]] = Field(
+        default_factory=list, description="the commits the cells' runs ran at (their MLflow git_sha "
+        "tags), each {commit, runs}, most runs first; commit null: runs without one recorded")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import warnings
 from pathlib import Path
@@ -107,6 +108,33 @@ def test_save_then_plain_minari_load_round_trips(home: Path, hopper_small: Offli
     np.testing.assert_array_equal(back.episode_lengths, hopper_small.episode_lengths)
     np.testing.assert_allclose(back.returns_to_go, hopper_small.returns_to_go)
     assert back.source == hopper_small.source
+
+
+def test_a_new_process_maps_the_flat_arrays_and_a_rewritten_dataset_is_read_again(
+        home: Path, hopper_small: OfflineDataset):
+    """The first load writes the arrays as .npy files under $CONDT_HOME/cache; a later one (here:
+    after the in-process cache is dropped, as in a fresh trial process) maps them, equal to the
+    HDF5 read. A write into the mapped arrays stays in the process; a dataset saved again is read
+    from its new files."""
+    dataset_id = store.save_dataset(hopper_small, "condt/test/hopper/flat-v0")
+    first = store.load_minari(dataset_id)
+    assert not isinstance(first.observations, np.memmap)
+    assert (store.flat_cache_dir(dataset_id) / "observations.npy").is_file()
+    store.invalidate_cache()
+    mapped = store.load_minari(dataset_id)
+    assert isinstance(mapped.observations, np.memmap)
+    for key in ("observations", "actions", "rewards", "terminals", "episode_lengths", "final_observations"):
+        a, b = getattr(first, key), getattr(mapped, key)
+        assert a.dtype == b.dtype and np.array_equal(a, b), key
+    assert mapped.metadata == first.metadata
+    mapped.observations[0] += 1.0  # copy-on-write: not in the file
+    store.invalidate_cache()
+    np.testing.assert_array_equal(store.load_minari(dataset_id).observations, first.observations)
+
+    halved = dataclasses.replace(hopper_small, rewards=hopper_small.rewards * 0.5)
+    store.save_dataset(halved, dataset_id)
+    store.invalidate_cache()
+    np.testing.assert_allclose(store.load_minari(dataset_id).rewards, hopper_small.rewards * 0.5)
 
 
 def test_a_failed_write_leaves_nothing_and_keeps_the_old_dataset(home: Path,
