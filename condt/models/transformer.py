@@ -106,13 +106,8 @@ class CausalSelfAttention(nn.Module):
                 queries: slice | None = None, qkv: torch.Tensor | None = None) -> torch.Tensor:
         """x (B, T, C) -> (B, T, C), or (B, Tq, C) for the query positions `queries` only
         (keys and values still cover every position). `qkv` (B, T, 3C): c_attn(x) already
-        computed (x is then unused)."""
-        q, k, v, mask, is_causal = self.heads(x, attn_mask, queries, qkv=qkv)
-        B, C = q.shape[0], q.shape[1] * q.shape[3]
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
-                                           dropout_p=self.dropout if self.training else 0.0)
-        y = y.transpose(1, 2).reshape(B, q.shape[2], C)
-        return self.resid_drop(self.c_proj(y))
+        computed (x is then unused). With its output's dropout, as in the block."""
+        return self.resid_drop(PLAIN.attention(self, x, attn_mask, queries, qkv, 0))
 
     def heads(self, x: torch.Tensor | None, attn_mask: torch.Tensor | None,
               queries: slice | None = None, linear=F.linear, qkv: torch.Tensor | None = None):
@@ -161,11 +156,12 @@ class MLP(nn.Module):
         self.drop = nn.Dropout(cfg.dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.drop(self.c_proj(self.act(self.c_fc(x))))
+        return self.drop(PLAIN.mlp(self, x))
 
 
 class Block(nn.Module):
-    """Pre-LN block: x += Attn(LN1 x); x += MLP(LN2 x)."""
+    """Pre-LN block: x += Attn(LN1 x); x += MLP(LN2 x). Its computation is `stack`'s loop body
+    (a block alone: ``stack`` over a one-block GPT)."""
 
     def __init__(self, cfg: GPTConfig) -> None:
         super().__init__()
@@ -174,16 +170,59 @@ class Block(nn.Module):
         self.ln_2 = nn.LayerNorm(cfg.n_embd)
         self.mlp = MLP(cfg)
 
-    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None,
-                queries: slice | None = None, qkv: torch.Tensor | None = None) -> torch.Tensor:
-        """`qkv`: attn.c_attn(ln_1(x)), already computed."""
-        if queries is not None:  # only these positions' outputs are needed after this block
-            x = x[:, queries] + self.attn(self.ln_1(x), attn_mask, queries=queries)
-        elif qkv is not None:
-            x = x + self.attn(None, attn_mask, qkv=qkv)
-        else:
-            x = x + self.attn(self.ln_1(x), attn_mask)
-        return x + self.mlp(self.ln_2(x))
+
+class Ops:
+    """How each op of `stack` runs: here in plain PyTorch (any device). The CPU fast path
+    (`condt.models.fast.blocks`) subclasses it: its linear and dropout, fused residual joints in
+    training, and the growing window's attention in evaluation; the stack itself is the same.
+
+    - ``join(x, y, drop, ln)``: the residual joint, ``x + drop(y)`` (x None: ``drop(y)``, the
+      embeddings), and ``ln`` of it, which the next op reads (None for no ``ln``): (x, h);
+    - ``attention(attn, h, attn_mask, queries, qkv, layer)``: c_proj(attention(h)), its output's
+      dropout left to the joint; ``qkv``: c_attn(h), already computed; ``layer``: the block's
+      index;
+    - ``mlp(m, h)``: c_proj(act(c_fc(h))), its dropout left to the joint.
+    """
+
+    def join(self, x: torch.Tensor | None, y: torch.Tensor, drop: nn.Dropout,
+             ln: nn.LayerNorm | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        y = drop(y)
+        x = y if x is None else x + y
+        return x, None if ln is None else ln(x)
+
+    def attention(self, attn: CausalSelfAttention, h: torch.Tensor | None,
+                  attn_mask: torch.Tensor | None, queries: slice | None, qkv: torch.Tensor | None,
+                  layer: int) -> torch.Tensor:
+        q, k, v, mask, is_causal = attn.heads(h, attn_mask, queries, qkv=qkv)
+        B, C = q.shape[0], q.shape[1] * q.shape[3]
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=is_causal,
+                                           dropout_p=attn.dropout if attn.training else 0.0)
+        return attn.c_proj(y.transpose(1, 2).reshape(B, q.shape[2], C))
+
+    def mlp(self, m: MLP, h: torch.Tensor) -> torch.Tensor:
+        return m.c_proj(m.act(m.c_fc(h)))
+
+
+PLAIN = Ops()
+
+
+def stack(gpt: GPT, x: torch.Tensor, attn_mask: torch.Tensor | None, queries: slice | None,
+          last_only: bool, first_qkv: torch.Tensor | None, ops: Ops) -> torch.Tensor:
+    """The GPT's block stack, the one place it is written: embedding dropout, then per block
+    x += drop(attn(ln_1 x)) and x += drop(mlp(ln_2 x)), then ln_f; each LayerNorm is taken at the
+    joint before it (the next block's ln_1, after the last block ln_f), so a fused joint is one op.
+    The last block computes only the positions `queries` (its keys and values still cover all);
+    `first_qkv` is the first block's c_attn(ln_1 x), already computed. `ops` says how each op runs."""
+    blocks = gpt.blocks
+    after = [b.ln_1 for b in blocks[1:]] + [gpt.ln_f]  # the LayerNorm after each block
+    x, h = ops.join(None, x, gpt.drop, None if first_qkv is not None else blocks[0].ln_1)
+    last = len(blocks) - 1
+    for i, block in enumerate(blocks):
+        q = queries if i == last else None
+        a = ops.attention(block.attn, h, attn_mask, q, first_qkv if i == 0 else None, i)
+        x, h = ops.join(x if q is None else x[:, q], a, block.attn.resid_drop, block.ln_2)
+        x, h = ops.join(x, ops.mlp(block.mlp, h), block.mlp.drop, after[i])
+    return h[:, -1] if last_only else h
 
 
 class GPT(nn.Module):
@@ -219,13 +258,7 @@ class GPT(nn.Module):
         if self._cpu_fast(x):
             return _cpu_forward(self, x, attn_mask, queries, last_only, first_qkv)
         # ---- plain PyTorch ---------------------------------------------------------------------
-        x = self.drop(x)
-        last = len(self.blocks) - 1
-        for i, block in enumerate(self.blocks):
-            x = block(x, attn_mask, queries=queries if i == last else None,
-                      qkv=first_qkv if i == 0 else None)
-        x = self.ln_f(x)
-        return x[:, -1] if last_only else x
+        return stack(self, x, attn_mask, queries, last_only, first_qkv, PLAIN)
 
     def first_qkv(self, x: torch.Tensor) -> torch.Tensor:
         """(..., C) -> (..., 3C): the first block's c_attn(ln_1(x)), per token, as `forward`

@@ -374,3 +374,29 @@ def test_the_gathered_rotation_off_the_cpu_equals_the_grouped_one_and_reads_noth
     (a,) = torch.autograd.grad(grouped.square().sum(), z)
     (b,) = torch.autograd.grad(gathered.square().sum(), z)
     assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_every_path_runs_the_one_block_stack_with_its_own_ops(monkeypatch):
+    """Plain PyTorch, the CPU fast path, its fused training joints and evaluation's growing window
+    all go through `transformer.stack`; what differs is the ops object it is given."""
+    from condt.models import transformer
+    from condt.models.fast import blocks, kernels
+
+    seen: list[str] = []
+    real = transformer.stack
+    monkeypatch.setattr(transformer, "stack", lambda *a: seen.append(type(a[-1]).__name__) or real(*a))
+    x = torch.randn(2, 9, 32)
+    for fast in (False, True):
+        torch.manual_seed(0)
+        gpt = transformer.GPT(transformer.GPTConfig(n_embd=32, n_layer=2, n_head=2, fast=fast))
+        gpt.train()(x)
+        gpt.eval()(x)
+    expected = ["Ops", "Ops", "FusedOps" if kernels.available() else "FastOps", "FastOps"]
+    if blocks.extend_usable(gpt, x):
+        with torch.no_grad():
+            qkv = gpt.first_qkv(x)
+            out, kv = blocks.extend(gpt, x[:, :1], qkv[:, :1], [torch.zeros(2, 0, 64)])
+            assert torch.equal(out, gpt(x[:, :1], last_only=True, first_qkv=qkv[:, :1]))
+            assert len(kv) == 1 and kv[0].shape == (2, 1, 64)
+        expected += ["_GrowingWindow", "FastOps"]
+    assert seen == expected

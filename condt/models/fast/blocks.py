@@ -1,18 +1,20 @@
-"""The GPT of `condt.models.transformer` on CPU, fast: the same modules and parameters, the same
-block stack, computed with the pieces of this package.
+"""The GPT of `condt.models.transformer` on CPU, fast: the same modules and parameters, and the
+same block stack (`transformer.stack`, written once), with each op run by this package's pieces.
 
-`forward(gpt, ...)` is what `GPT.forward` hands over to on CPU (`GPTConfig.fast`). Compared with
-the plain PyTorch of `transformer.py`:
+`forward(gpt, ...)` is what `GPT.forward` hands over to on CPU (`GPTConfig.fast`). The stack's
+ops (`transformer.Ops`) are chosen here, in one place (`_stack`, `extend`):
 
-- every linear is `condt.models.fast.linear.linear` (oneDNN, bias and ReLU in the GEMM);
-- dropout draws `condt.models.fast.dropout`'s cheap mask, and attention with dropout runs
-  `condt.models.fast.attention` instead of SDPA;
+- `FastOps`: every linear is `condt.models.fast.linear.linear` (oneDNN, bias and ReLU in the
+  GEMM); dropout draws `condt.models.fast.dropout`'s cheap mask, and attention with dropout runs
+  `condt.models.fast.attention` instead of SDPA (inference, causal, fp32: the C++ kernel);
+- `FusedOps`: in training, where the fused CPU kernels built (`condt.models.fast.kernels`), every
+  residual joint (dropout + add + LayerNorm) is one kernel each way, and so are ReLU's backward
+  with the bias gradient and the dropout of attention's weights;
+- `_GrowingWindow`: evaluation's growing window (`extend`), whose attention takes the older
+  tokens' keys and values from before;
 - under CPU autocast the whole block stack, the residual stream included, runs in the autocast
   dtype (LayerNorm and softmax still accumulate in fp32 inside their kernels; parameters stay
-  fp32), where autocast alone keeps the stream in fp32 and casts it around every linear;
-- in training, where the fused CPU kernels built (`condt.models.fast.kernels`), every residual
-  joint (dropout + add + LayerNorm) is one kernel each way, and so are ReLU's backward with the
-  bias gradient and the dropout of attention's weights.
+  fp32), where autocast alone keeps the stream in fp32 and casts it around every linear.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from condt.models import transformer
 from condt.models.fast import kernels
 from condt.models.fast.attention import additive_mask, attention_with_dropout, manual_attention
 from condt.models.fast.dropout import dropout
@@ -68,46 +71,43 @@ def first_qkv(gpt: GPT, x: torch.Tensor) -> torch.Tensor:
     return linear(gpt.blocks[0].ln_1(x), attn.c_attn.weight, attn.c_attn.bias)
 
 
+class FastOps(transformer.Ops):
+    """The stack's ops on CPU: the fused linear, the cheap dropout, attention by
+    `condt.models.fast.attention` or the C++ causal kernel (`attention`, `mlp` below)."""
+
+    def join(self, x, y, drop, ln):
+        y = dropout(y, drop.p, drop.training)
+        x = y if x is None else x + y
+        return x, None if ln is None else ln(x)
+
+    def attention(self, attn, h, attn_mask, queries, qkv, layer):
+        return attention(attn, h, attn_mask, queries=queries, resid_dropout=False, qkv=qkv)
+
+    def mlp(self, m, h):
+        return mlp(m, h, resid_dropout=False)
+
+
+class FusedOps(FastOps):
+    """Training with the C++ kernels: each residual joint (dropout + add + LayerNorm) is one kernel
+    each way."""
+
+    def join(self, x, y, drop, ln):
+        return kernels.add_dropout_layer_norm(x, y, ln, drop.p)
+
+
+FAST, FUSED = FastOps(), FusedOps()
+
+
 def _stack(gpt: GPT, x: torch.Tensor, attn_mask: torch.Tensor | None, queries: slice | None,
            last_only: bool, first_qkv: torch.Tensor | None = None) -> torch.Tensor:
-    """`GPT`'s stack: embedding dropout, x += drop(attn(ln_1 x)), x += drop(mlp(ln_2 x)), ln_f."""
-    if fused_joints(gpt, x):
-        return _fused_stack(gpt, x, attn_mask, queries, last_only)
-    x = dropout(x, gpt.drop.p, gpt.drop.training)
-    last = len(gpt.blocks) - 1
-    for i, block in enumerate(gpt.blocks):
-        q = queries if i == last else None
-        if q is not None:  # only these positions' outputs are needed after this block
-            x = x[:, q] + attention(block.attn, block.ln_1(x), attn_mask, queries=q)
-        elif i == 0 and first_qkv is not None:
-            x = x + attention(block.attn, None, attn_mask, qkv=first_qkv)
-        else:
-            x = x + attention(block.attn, block.ln_1(x), attn_mask)
-        x = x + mlp(block.mlp, block.ln_2(x))
-    x = gpt.ln_f(x)
-    return x[:, -1] if last_only else x
+    """`transformer.stack` with this package's ops, the joints fused where `fused_joints`."""
+    ops = FUSED if fused_joints(gpt, x) else FAST
+    return transformer.stack(gpt, x, attn_mask, queries, last_only, first_qkv, ops)
 
 
 def _layer_norms(gpt: GPT) -> list[nn.LayerNorm]:
     """The LayerNorm after each joint: ln_1, ln_2 of every block, then ln_f."""
     return [ln for b in gpt.blocks for ln in (b.ln_1, b.ln_2)] + [gpt.ln_f]
-
-
-def _fused_stack(gpt: GPT, x: torch.Tensor, attn_mask: torch.Tensor | None, queries: slice | None,
-                 last_only: bool) -> torch.Tensor:
-    """The same stack as `_stack`, with each dropout + add + LayerNorm fused: x, h = joint(None,
-    embeddings), then per block x, h = joint(x, attn(h)) and x, h = joint(x, mlp(h)), the second
-    LayerNorm of each pair being the next block's ln_1 (ln_f after the last block)."""
-    p = gpt.cfg.dropout
-    lns = _layer_norms(gpt)
-    x, h = kernels.add_dropout_layer_norm(None, x, lns[0], p)
-    last = len(gpt.blocks) - 1
-    for i, block in enumerate(gpt.blocks):
-        q = queries if i == last else None
-        a = attention(block.attn, h, attn_mask, queries=q, resid_dropout=False)
-        x, h = kernels.add_dropout_layer_norm(x if q is None else x[:, q], a, lns[2 * i + 1], p)
-        x, h = kernels.add_dropout_layer_norm(x, mlp(block.mlp, h, resid_dropout=False), lns[2 * i + 2], p)
-    return h[:, -1] if last_only else h
 
 
 def attention(attn: CausalSelfAttention, x: torch.Tensor | None, attn_mask: torch.Tensor | None,
@@ -139,9 +139,41 @@ def extend_usable(gpt: GPT, x: torch.Tensor) -> bool:
             and kernels.inference_attention_usable(x))  # CPU, fp32, built
 
 
+class _GrowingWindow(FastOps):
+    """`extend`'s attention: a window of T tokens whose first P went through the blocks before.
+    Block 0 takes every token's q, k, v as given; block i >= 1 computes its projections of the
+    new tokens alone, keeps their keys and values (`new_kv`), and attends over the past's
+    (`past[i - 1]`) with them; the last block computes its last query alone."""
+
+    def __init__(self, gpt: GPT, T: int, P: int, past: list[torch.Tensor]) -> None:
+        self.C, self.H, self.T, self.P, self.past = gpt.cfg.n_embd, gpt.cfg.n_head, T, P, past
+        self.new_kv: list[torch.Tensor] = []
+
+    def attention(self, attn, h, attn_mask, queries, qkv, layer):
+        C, T, P = self.C, self.T, self.P
+        if layer == 0:
+            q, k, v, offset = qkv[:, P:, :C], qkv[:, :, C:2 * C], qkv[:, :, 2 * C:], P
+        else:
+            w, b = attn.c_attn.weight, attn.c_attn.bias
+            if queries is not None:  # as `heads(queries=)`: the keys and values of all, one query
+                kv = linear(h, w[C:], b[C:])
+                q, offset = linear(h[:, queries], w[:C], b[:C]), T - 1
+            else:
+                qkv = linear(h, w, b)
+                q, kv, offset = qkv[..., :C], qkv[..., C:], P
+            self.new_kv.append(kv)
+            k = torch.cat([self.past[layer - 1][..., :C], kv[..., :C]], 1)
+            v = torch.cat([self.past[layer - 1][..., C:], kv[..., C:]], 1)
+        B = q.shape[0]
+        heads = lambda t: t.reshape(B, t.shape[1], self.H, C // self.H).transpose(1, 2)  # noqa: E731
+        y = kernels.causal_attention(heads(q), heads(k), heads(v), offset)
+        return linear(y.transpose(1, 2).reshape(B, y.shape[2], C), attn.c_proj.weight, attn.c_proj.bias)
+
+
 def extend(gpt: GPT, x_new: torch.Tensor, first_qkv: torch.Tensor,
            past: list[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
-    """The forward of a causal window from its new tokens alone, inference only.
+    """The forward of a causal window from its new tokens alone, inference only: `transformer.stack`
+    with the growing window's attention (`_GrowingWindow`).
 
     The window's first P tokens went through the blocks before; `past[i - 1]` (B, P, 2C) holds
     block i's keys and values of them (i = 1 .. L-1), `first_qkv` (B, T, 3C) the first block's
@@ -154,35 +186,10 @@ def extend(gpt: GPT, x_new: torch.Tensor, first_qkv: torch.Tensor,
     the other rows (`kernels.causal_attention`; the GEMMs of 20+ rows; LayerNorm per row), so
     the new rows come out as in the full forward (tests/condt/test_evaluate.py). Requires
     `extend_usable`."""
-    B, Tn, C = x_new.shape
-    T = first_qkv.shape[1]
-    P = T - Tn
-    H = gpt.cfg.n_head
-    heads = lambda t: t.reshape(B, t.shape[1], H, C // H).transpose(1, 2)  # noqa: E731
-    last = len(gpt.blocks) - 1
-    new_kv: list[torch.Tensor] = []
-    x = x_new
-    for i, block in enumerate(gpt.blocks):
-        attn = block.attn
-        if i == 0:  # the first block's q, k, v of every token are given
-            q, k, v, offset = first_qkv[:, P:, :C], first_qkv[:, :, C:2 * C], first_qkv[:, :, 2 * C:], P
-        else:
-            h = block.ln_1(x)
-            w, b = attn.c_attn.weight, attn.c_attn.bias
-            if i == last:  # as `heads(queries=)`: the keys and values of all, the last query alone
-                kv = linear(h, w[C:], b[C:])
-                q, offset = linear(h[:, -1:], w[:C], b[:C]), T - 1
-            else:
-                qkv = linear(h, w, b)
-                q, kv, offset = qkv[..., :C], qkv[..., C:], P
-            new_kv.append(kv)
-            k = torch.cat([past[i - 1][..., :C], kv[..., :C]], 1)
-            v = torch.cat([past[i - 1][..., C:], kv[..., C:]], 1)
-        y = kernels.causal_attention(heads(q), heads(k), heads(v), offset)
-        y = linear(y.transpose(1, 2).reshape(B, y.shape[2], C), attn.c_proj.weight, attn.c_proj.bias)
-        x = (x[:, -1:] if i == last else x) + y
-        x = x + mlp(block.mlp, block.ln_2(x))
-    return gpt.ln_f(x)[:, -1], new_kv
+    Tn, T = x_new.shape[1], first_qkv.shape[1]
+    window = _GrowingWindow(gpt, T, T - Tn, past)
+    out = transformer.stack(gpt, x_new, None, slice(Tn - 1, Tn), True, first_qkv, window)
+    return out, window.new_kv
 
 
 def _causal_offset(queries: slice | None, T: int, Tq: int) -> int | None:
