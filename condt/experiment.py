@@ -16,10 +16,13 @@ Every way of running a trial goes through here: the CLI's `condt train` and the 
 
 from __future__ import annotations
 
+import dataclasses
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from condt import mlflow_names as names
 from condt.config import RunConfig
 from condt.data.registry import load_dataset
 from condt.data.trajectories import OfflineDataset
@@ -69,10 +72,12 @@ def prepare(config: RunConfig, *, dataset: OfflineDataset | None = None, track: 
 
 
 def run(prepared: Prepared, *, checkpoint_dir: Path | None = None, hooks: TrainHooks | None = None,
-        progress: bool = False) -> TrainResult:
+        progress: bool = False, submitted_at: float | None = None) -> TrainResult:
     """Train the prepared trial. A checkpoint in `checkpoint_dir` (default: the MLflow run's
     directory under `$CONDT_HOME/runs`) is resumed from; the MLflow run then skips the metric
-    steps it already holds, so no point is logged twice."""
+    steps it already holds, so no point is logged twice. `submitted_at` (``time.time()``): when
+    the trial was asked for; the seconds from then to its training loop are logged as
+    ``time/start_seconds``."""
     trainer = Trainer(prepared.config, prepared.dataset, prepared.device)
     tracker = prepared.tracker
     if checkpoint_dir is None and tracker is not None:
@@ -83,6 +88,8 @@ def run(prepared: Prepared, *, checkpoint_dir: Path | None = None, hooks: TrainH
     if tracker is not None:
         tracker.log_runtime(trainer.runtime)
         hooks = tracker.wrap(hooks)
+    if submitted_at is not None:
+        hooks = _with_start_time(hooks, trainer, submitted_at)
     try:
         result = trainer.run(hooks, checkpoint_dir=checkpoint_dir, progress=progress)
     except TrainingCancelled:
@@ -97,3 +104,13 @@ def run(prepared: Prepared, *, checkpoint_dir: Path | None = None, hooks: TrainH
         tracker.finish(result, trainer)
     return result
 
+
+def _with_start_time(hooks: TrainHooks, trainer: Trainer, submitted_at: float) -> TrainHooks:
+    """`hooks` whose `on_start` also reports ``time/start_seconds`` through `on_metrics`."""
+    def on_start(facts: dict) -> None:
+        started = round(time.time() - submitted_at, 3)
+        if hooks.on_start:
+            hooks.on_start(facts)
+        if hooks.on_metrics:
+            hooks.on_metrics(trainer.step_count, {names.TIME_START: started})
+    return dataclasses.replace(hooks, on_start=on_start)

@@ -47,6 +47,9 @@ PROBE_RETURN_R2 = "probe/return_r2"
 TIME_TRAIN = "time/train_seconds"  # logged once, at the final step
 TIME_EVAL = "time/eval_seconds"
 TIME_TOTAL = "time/total_seconds"
+# a trial's start: from its submission to the scheduler (or its process's start) to its training
+# loop, logged once, at the step it starts from
+TIME_START = "time/start_seconds"
 
 # -- a trial's tags -----------------------------------------------------------------------------
 VARIANT = "variant"

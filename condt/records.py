@@ -146,6 +146,7 @@ class TrialSpec:
     num_cpus: int = 1  # torch threads; the Ray actor reserves as many CPUs
     env: dict[str, str] = field(default_factory=dict)  # CONDT_HOME, MLFLOW_TRACKING_URI
     tags: dict[str, str] = field(default_factory=dict)  # extra MLflow tags (sweep and run ids)
+    submitted_at: float | None = None  # time.time() when the controller submitted it (its start's origin)
 
 
 @dataclass

@@ -3,6 +3,8 @@ nodes started by `ray start` as separate processes (loopback, their own ports an
 auth on as in production), an `mlflow server` with its own backend store and artifact root,
 PostgreSQL for the service's state (where installed; else SQLite, saying so), and `condt serve`
 joined to them through `RAY_ADDRESS`, `MLFLOW_TRACKING_URI=http://...` and `CONDT_DATABASE_URL`.
+`start_own_home_node` adds a node with a data home of its own, which cannot see the controller's
+(`run_pinned_trial` runs one trial there).
 
 Everything is found and stopped by what it was started with (the cluster's own temp dir), never
 by `ray stop`, which would stop every Ray on the machine.
@@ -10,8 +12,10 @@ by `ray stop`, which would stop every Ray on the machine.
 
 from __future__ import annotations
 
+import json
 import os
 import secrets
+import shutil
 import signal
 import socket
 import subprocess
@@ -84,6 +88,44 @@ def wait_for(probe: Callable[[], Any], timeout: float, what: str, interval: floa
     raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}; last: {last!r}")
 
 
+def can_hide() -> bool:
+    """Whether this process may start a node in a mount namespace of its own (root, or
+    CAP_SYS_ADMIN, and `unshare`)."""
+    if shutil.which("unshare") is None:
+        return False
+    return subprocess.run(["unshare", "--mount", "true"], capture_output=True).returncode == 0
+
+
+# run by `Cluster.run_pinned_trial` in a process of its own, Ray's driver: RayBackend.submit
+# reserves CPUs, GPUs and memory only, so the actor class it starts is given the custom resource
+_PINNED_DRIVER = """
+import json, sys, time
+import ray
+from condt.config import RunConfig
+from condt.records import TrialSpec
+from worker.ray_backend import RayBackend, TrialActor
+
+args = json.loads(sys.argv[1])
+backend = RayBackend(address=args["address"], linger_s=30)
+backend.connect()
+backend._actor_class = ray.remote(resources={args["resource"]: 1})(TrialActor)
+config = RunConfig(variant="dt", dataset="hopper-medium", seed=7).with_overrides(args["config"])
+spec = TrialSpec(key=args["key"], config=config, checkpoint_dir=args["checkpoint_dir"], num_cpus=1,
+                 env={"MLFLOW_TRACKING_URI": args["tracking_uri"]})
+handle = backend.submit(args["key"], spec, num_cpus=0)
+deadline = time.monotonic() + args["timeout"]
+state = None
+while time.monotonic() < deadline and not (state is not None and state.done):
+    state = backend.poll(handle) or state
+    time.sleep(0.5)
+if state is None or not state.done:
+    sys.exit(f"the trial did not end within {args['timeout']} s: {state}")
+print(json.dumps({"phase": state.phase, "error": state.error, "node": handle.node,
+                  "mlflow_run_id": state.mlflow_run_id, "step": state.step,
+                  "embeddings": bool(state.outcome and state.outcome.embeddings)}))
+"""
+
+
 class Cluster:
     """The processes of one test cluster and the verbs the fault tests need."""
 
@@ -111,9 +153,15 @@ class Cluster:
         self.logs.mkdir(parents=True, exist_ok=True)
 
     # -- Ray ---------------------------------------------------------------------------------
-    def _ray(self, *args: str) -> None:
-        out = subprocess.run([str(BIN / "ray"), "start", *args, "--disable-usage-stats"],
-                             env=self.env, capture_output=True, text=True, timeout=120, cwd=ROOT)
+    def _ray(self, *args: str, env: dict[str, str] | None = None, hide: Path | None = None) -> None:
+        """`ray start` with `args`; `hide`: in a mount namespace of its own where an empty,
+        read-only tmpfs covers that folder, for the node and every process it starts."""
+        command = [str(BIN / "ray"), "start", *args, "--disable-usage-stats"]
+        if hide is not None:
+            command = ["unshare", "--mount", "--propagation", "private", "sh", "-c",
+                       'mount -t tmpfs -o ro,size=64k condt-hidden "$0" && exec "$@"', str(hide), *command]
+        out = subprocess.run(command, env=env or self.env, capture_output=True, text=True, timeout=120,
+                             cwd=ROOT)
         if out.returncode != 0:
             raise RuntimeError(f"ray start {' '.join(args)} failed:\n{out.stdout[-2000:]}\n"
                                f"{out.stderr[-2000:]}")
@@ -124,11 +172,50 @@ class Cluster:
                   "--include-dashboard=false", f"--temp-dir={self.temp}",
                   f"--ray-client-server-port={free_port()}")
 
-    def start_node(self, name: str) -> None:
+    def start_node(self, name: str, num_cpus: int = 1, resources: dict[str, float] | None = None,
+                   env: dict[str, str] | None = None, hide: Path | None = None) -> None:
         port = free_port()
+        extra = [f"--resources={json.dumps(resources)}"] if resources else []
         self._ray(f"--address=127.0.0.1:{self.head_port}", "--node-ip-address=127.0.0.1",
-                  "--num-cpus=1", f"--node-manager-port={port}", f"--object-manager-port={free_port()}")
+                  f"--num-cpus={num_cpus}", f"--node-manager-port={port}",
+                  f"--object-manager-port={free_port()}", *extra, env=env, hide=hide)
         self.nodes[name] = port
+
+    def start_own_home_node(self, name: str, home: Path, resource: str) -> bool:
+        """A node whose data home is `home` (its `CONDT_HOME`, checkpoints and MLflow wait there),
+        with no CPUs (no sweep's trial lands on it) and one unit of the custom Ray resource
+        `resource` (what `run_pinned_trial` asks for). Where this process may make a mount
+        namespace (root), the node cannot see the controller's home at all: True; else it only
+        has a home of its own to write to: False."""
+        env = {**self.env, "CONDT_HOME": str(home), "MINARI_DATASETS_PATH": str(home / "datasets"),
+               "CONDT_CHECKPOINT_ROOT": str(home / "checkpoints"), "CONDT_MLFLOW_WAIT_S": "60"}
+        hidden = can_hide()
+        self.start_node(name, num_cpus=0, resources={resource: 1}, env=env,
+                        hide=self.home if hidden else None)
+        return hidden
+
+    def node_id(self, name: str) -> str | None:
+        """The Ray node id of the node started as `name`."""
+        port = self.nodes.get(name)
+        return next((node for node, pid in self.raylets().items()
+                     if f"--node_manager_port={port}" in _cmdline(pid)), None)
+
+    def run_pinned_trial(self, resource: str, key: str, config: dict[str, Any], checkpoint_dir: Path,
+                         timeout: float) -> dict[str, Any]:
+        """One trial, run as the scheduler runs it (`RayBackend.submit`: a detached, named
+        `TrialActor`) from a driver process of its own, on the node that has the custom Ray
+        resource `resource`; its final state. The service has no way to ask for a custom
+        resource, hence this driver. The spec names the tracking URI but not the controller's
+        `CONDT_HOME` (which the scheduler forwards, for nodes that share it): the node's own."""
+        args = {"address": self.env["RAY_ADDRESS"], "tracking_uri": self.env["MLFLOW_TRACKING_URI"],
+                "resource": resource, "key": key, "config": config,
+                "checkpoint_dir": str(checkpoint_dir), "timeout": timeout}
+        out = subprocess.run([sys.executable, "-c", _PINNED_DRIVER, json.dumps(args)], env=self.env,
+                             capture_output=True, text=True, timeout=timeout + 120, cwd=ROOT)
+        if out.returncode != 0:
+            raise AssertionError(f"the pinned trial's driver failed:\n{out.stdout[-3000:]}\n"
+                                 f"{out.stderr[-3000:]}")
+        return json.loads(out.stdout.strip().splitlines()[-1])
 
     def raylets(self) -> dict[str, int]:
         """node id -> raylet pid, for this cluster's raylets."""

@@ -51,6 +51,7 @@ class TrialRunner:
         """`gpus_reserved`: the GPUs the trial's scheduler reserved for it (its Ray actor's
         share), which the device choice of ``device: 'auto'`` follows; None outside a scheduler."""
         self.spec = spec
+        self._created = time.time()  # the start's origin where the spec does not say when it was submitted
         self.gpus_reserved = gpus_reserved
         self._on_done = on_done
         self._lock = threading.Lock()
@@ -118,7 +119,8 @@ class TrialRunner:
                                on_progress=self._on_progress, on_checkpoint=self._on_checkpoint,
                                should_stop=self._stop.is_set,
                                on_start=lambda facts: self._update(runtime=facts))
-            result = run(prepared, checkpoint_dir=Path(self.spec.checkpoint_dir), hooks=hooks)
+            result = run(prepared, checkpoint_dir=Path(self.spec.checkpoint_dir), hooks=hooks,
+                         submitted_at=self.spec.submitted_at or self._created)
             with self._lock:
                 if self._state.resumed_from_step is None:  # resumed from a final checkpoint
                     self._state.resumed_from_step = result.steps

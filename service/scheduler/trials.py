@@ -7,6 +7,7 @@ every live actor an active run wants and kills ours that no run wants."""
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -163,7 +164,8 @@ class Reconciler:
             mlflow_run_id=run.mlflow_run_id, num_cpus=ask.num_cpus,
             env={"CONDT_HOME": str(condt_home()), "MLFLOW_TRACKING_URI": tracking_uri()},
             tags={names.SWEEP_ID: str(run.sweep_id), names.SERVICE_RUN_ID: str(run.id),
-                  **self.child_tags(run)})
+                  **self.child_tags(run)},
+            submitted_at=time.time())
         try:
             handle = self.backend.submit(run.actor_name, spec, num_cpus=ask.num_cpus,
                                          num_gpus=ask.num_gpus, memory=ask.memory)

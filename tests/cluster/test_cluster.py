@@ -5,11 +5,16 @@ lost, nothing run twice, no duplicate MLflow run or point.
 (2) the node that hosts a running trial killed (its raylet and workers): the trial is resubmitted
     to the other node and resumes from its last checkpoint, redoing at most one interval;
 (3) the MLflow server stopped for a while: trials keep training, their metrics are written when it
-    is back, and the dashboard says MLflow is unreachable instead of failing.
+    is back, and the dashboard says MLflow is unreachable instead of failing;
+(4) a trial on a node with a data home of its own, which cannot see the controller's: its
+    checkpoint, t-SNE export and model are on the MLflow server, downloadable from it, and on
+    neither data home.
 """
 
 from __future__ import annotations
 
+import json
+import shutil
 import time
 from pathlib import Path
 
@@ -18,9 +23,11 @@ import pytest
 import torch
 from cluster_testing import wait_for
 from mlflow.tracking import MlflowClient
+from service_testing import TINY
 
 pytestmark = pytest.mark.slow(
-    reason="starts a Ray cluster of three nodes, an MLflow server, PostgreSQL and a controller process")
+    reason="starts a Ray cluster of three or four nodes, an MLflow server, PostgreSQL and a "
+    "controller process")
 
 # a few tens of seconds of training on one CPU, checkpoints every 100 steps
 TRIAL = {"model": {"embed_dim": 32, "n_layer": 1, "context_length": 5},
@@ -144,3 +151,76 @@ def test_an_mlflow_outage_loses_nothing_and_the_dashboard_says_so(cluster):
     assert cluster.get(f"/api/runs/{run_id}")["attempts"] == 1  # it never stopped
     _assert_one_mlflow_run_each_without_duplicate_points(cluster, sweep)
     assert cluster.get("/api/health")["mlflow"] == "ok"
+
+
+# what a tiny trial leaves on the MLflow server and, were its artifacts written to a local path,
+# beside it: the run's files and its logged model's
+RUN_FILES = {"checkpoint.pt", "embeddings.json", "eval_returns.json", "run_config.json", "MLmodel"}
+
+
+def _in_folders_of(root: Path, ids: set[str]) -> list[Path]:
+    """The files under `root` in a folder named by one of `ids` (the run's, its model's)."""
+    return [p for p in root.rglob("*") if p.is_file() and ids & set(p.relative_to(root).parts)]
+
+
+def _artifacts_beside(home: Path, ids: set[str], skip: Path) -> list[Path]:
+    """The files under a data home (not under `skip`, the server's store) that look like a run's
+    artifacts (a checkpoint is no sign: trials keep theirs in the home) or lie in a folder
+    named by one of `ids`."""
+    return [p for p in home.rglob("*") if p.is_file() and not p.is_relative_to(skip)
+            and (p.name in RUN_FILES - {"checkpoint.pt"} or ids & set(p.relative_to(home).parts))]
+
+
+def test_a_trial_on_a_node_with_its_own_data_home_logs_artifacts_the_server_serves(
+        cluster, tmp_path_factory, tmp_path, monkeypatch):
+    own = tmp_path_factory.mktemp("own_home")  # not under the controller's home, which it hides
+    shutil.copytree(cluster.home / "datasets", own / "datasets")  # its own copy of the dataset
+    hidden = cluster.start_own_home_node("own", own, resource="own_home")
+    if not hidden:
+        print("\nown-home node: no mount namespace here (not root?), so it could still see the "
+              "controller's home; it has a home of its own all the same")
+    key = f"own-home-{time.time_ns()}"
+    config = {**TINY, "eval": {**TINY["eval"], "export_embeddings": True, "state_probe_size": 0}}
+    t0 = time.monotonic()
+    state = cluster.run_pinned_trial("own_home", key, config, own / "checkpoints" / key, timeout=240)
+    print(f"\nthe own-home node's trial: {state['phase']} at step {state['step']} in "
+          f"{time.monotonic() - t0:.0f} s")
+    assert state["phase"] == "succeeded", state["error"]
+    assert cluster.node_id("own").startswith(state["node"].split("/")[-1])  # it ran there
+    assert state["embeddings"]
+    # it trained from its own home: the dataset's cache and its checkpoint are there
+    assert (own / "cache" / "datasets").is_dir()
+    assert (own / "checkpoints" / key / "checkpoint.pt").is_file()
+
+    client = _mlflow(cluster)
+    run_id = state["mlflow_run_id"]
+    run = client.get_run(run_id)
+    assert run.info.status == "FINISHED"
+    assert client.get_experiment(run.info.experiment_id).artifact_location.startswith("mlflow-artifacts:")
+    assert run.info.artifact_uri.startswith("mlflow-artifacts:")
+    (model,) = client.search_logged_models([run.info.experiment_id],
+                                           filter_string=f"source_run_id = '{run_id}'")
+    assert model.artifact_location.startswith("mlflow-artifacts:")
+
+    # from this process, through the server: the checkpoint, the t-SNE export, the model
+    out = tmp_path / "downloaded"
+    out.mkdir()
+    checkpoint = torch.load(client.download_artifacts(run_id, "checkpoint/checkpoint.pt", str(out)),
+                            weights_only=False)
+    assert checkpoint["step"] == state["step"]
+    tsne = json.loads(Path(client.download_artifacts(run_id, "embeddings.json", str(out))).read_text())
+    assert tsne["variant"] == "dt" and len(tsne["x"]) > 0
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", cluster.env["MLFLOW_TRACKING_URI"])
+    import mlflow.pytorch
+
+    policy = mlflow.pytorch.load_model(f"runs:/{run_id}/policy")
+    assert sum(p.numel() for p in policy.model.parameters()) > 0
+
+    # on the server's own store, and in neither data home (no local-path artifact location)
+    ids = {run_id, model.model_id}
+    server = cluster.home / "mlflow-server"
+    stored = {p.name for p in _in_folders_of(server / "artifacts", ids)}
+    assert RUN_FILES <= stored, stored
+    for home in (own, cluster.home):
+        assert not (home / "mlartifacts").exists(), home
+        assert not _artifacts_beside(home, ids, skip=server), home

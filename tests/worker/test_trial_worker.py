@@ -9,6 +9,7 @@ import time
 import pytest
 from service_testing import LONG, TINY, assert_no_duplicate_points, mlflow_client, wait_for
 
+from condt import mlflow_names as names
 from condt.config import RunConfig
 from condt.records import TrialSpec
 from condt.tracking import find_run
@@ -82,6 +83,11 @@ def test_a_cancelled_trial_checkpoints_and_a_new_attempt_finds_its_mlflow_run_by
     assert (got.total_seconds, got.dataset_source) == (want.total_seconds, want.dataset_source)
     assert (got.embeddings or {}).get("x") == (want.embeddings or {}).get("x")
     assert second.metrics["time/total_seconds"] == want.total_seconds
+    # each attempt's start (its construction to its training loop), at the step it started from
+    starts = mlflow_client().get_metric_history(run_id, names.TIME_START)
+    assert sorted(m.step for m in starts) == [0, stopped.step]
+    assert all(0 < m.value < 60 for m in starts)
+    assert second.metrics[names.TIME_START] == max(starts, key=lambda m: m.step).value
 
 
 def test_a_ray_actor_runs_the_trial_pinned_to_its_cpus_and_can_be_found_by_name(local_ray, stored_hopper,
