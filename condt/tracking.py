@@ -27,6 +27,7 @@ project makes a client (the service's reader included).
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import logging
 import subprocess
@@ -173,6 +174,14 @@ def tag_stopped(run_id: str, reason: str) -> None:
     client().set_tag(run_id, names.STOPPED_EARLY, reason[:5000])
 
 
+# a write that failed on this machine's own disk (read-only, full, not allowed): no retry helps
+_LOCAL_ERRNOS = {errno.EROFS, errno.ENOSPC, errno.EACCES, errno.EPERM, errno.EDQUOT}
+
+
+def _local_fault(exc: BaseException) -> bool:
+    return isinstance(exc, OSError) and exc.errno in _LOCAL_ERRNOS
+
+
 def _patiently(fn, what: str, wait_s: float | None = None):
     """`fn()`, tried again (5 s, doubling up to 60 s) until it works or `wait_s` have passed."""
     deadline = time.monotonic() + (mlflow_wait_s() if wait_s is None else wait_s)
@@ -181,6 +190,10 @@ def _patiently(fn, what: str, wait_s: float | None = None):
         try:
             return fn()
         except Exception as exc:
+            if _local_fault(exc):  # waiting cannot fix this machine's disk: say what it is at once
+                raise RuntimeError(f"{what}: {type(exc).__name__}: {exc} (a local file, not MLflow at "
+                                   f"{tracking_uri()}: check the disk and the data home's "
+                                   "permissions)") from exc
             if time.monotonic() + delay > deadline:
                 raise RuntimeError(f"MLflow at {tracking_uri()} did not answer for "
                                    f"{mlflow_wait_s():.0f} s ({what}): {type(exc).__name__}: "

@@ -347,3 +347,26 @@ def test_without_psutil_system_metrics_are_off_with_one_line_and_the_run_is_made
         assert client().get_run(run.run_id).info.status == "KILLED"
     said = [r.getMessage() for r in caplog.records if "psutil" in r.getMessage()]
     assert said == ["system metrics are off: psutil is not installed (pip install psutil)"]
+
+
+def test_a_local_disk_fault_is_named_at_once_and_an_unreachable_server_is_waited_for():
+    """A write that failed on this machine's disk is not MLflow being away: no wait, and the
+    message says so. A refused connection is waited for (here: no time at all) and named."""
+    import errno
+    import time
+
+    from condt import tracking
+
+    def read_only():
+        raise OSError(errno.EROFS, "Read-only file system", "/data/mlartifacts/x")
+
+    def refused():
+        raise ConnectionRefusedError(errno.ECONNREFUSED, "Connection refused")
+
+    t0 = time.monotonic()
+    local = "logging artifacts: OSError.*Read-only file system.*a local file, not MLflow"
+    with pytest.raises(RuntimeError, match=local):
+        tracking._patiently(read_only, "logging artifacts", wait_s=600)
+    assert time.monotonic() - t0 < 1
+    with pytest.raises(RuntimeError, match="did not answer.*ConnectionRefusedError"):
+        tracking._patiently(refused, "logging metrics", wait_s=0)
