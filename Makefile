@@ -61,7 +61,7 @@ test: setup
 	$(PY) -m pytest -q -m "not slow" --durations=15
 
 test-all: setup
-	$(PY) -m pytest -q --durations=15
+	$(PY) -m pytest -q --durations=40
 
 # ruff's rules and settings are in pyproject.toml ([tool.ruff]); `ruff check --fix` applies the safe
 # fixes. No `ruff format --check`: the code is not in ruff's format (it would rewrite most files).

@@ -44,6 +44,11 @@ BOOTSTRAP = 200
 TEST_SHARE = 0.25
 # the reader whose fall means the state is gone: non-linear, on the token before LayerNorm and τ
 ERASED_READER = ("pre", "knn")
+# A reader "fell" when its R² dropped beyond its interval AND by at least this much: with 2,000
+# probe steps the intervals are a few thousandths wide, so a drop from 0.98 to 0.95 (measured on
+# hopper-medium's ConDT, the state all but whole) is beyond them and still no loss worth a flag.
+# 0.1: a tenth of the state's variance no longer read.
+MATERIAL_FALL = 0.1
 VISIBLE_READER = ("post", "linear")  # the classic linear probe of the GPT's input
 
 Reader = Callable[..., tuple[np.ndarray, int]]
@@ -345,7 +350,8 @@ def _points(history: History | None) -> dict[int, float]:
 def _reader_course(histories: Mapping[str, History], token: str, reader: str,
                    pretrain_steps: int) -> dict[str, Any] | None:
     """One reader's R² at initialisation, after pre-training and last, and the phase in which it
-    fell beyond its interval (its upper bound below the initial lower bound), if it did."""
+    fell: beyond its interval (its upper bound below the initial lower bound) and by at least
+    `MATERIAL_FALL`, if it did."""
     value = _points(histories.get(names.probe_state(token, reader)))
     if not value or 0 not in value:
         return None
@@ -356,7 +362,7 @@ def _reader_course(histories: Mapping[str, History], token: str, reader: str,
     if 0 not in lo:
         return course
     for phase, step in (("pretrain", pretrain_steps if after is not None else None), ("training", last)):
-        if step and hi.get(step, value[step]) < lo[0]:
+        if step and hi.get(step, value[step]) < lo[0] and value[0] - value[step] >= MATERIAL_FALL:
             course["fell"], course["fell_to"] = phase, value[step]
             break
     return course

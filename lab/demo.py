@@ -14,6 +14,7 @@ import sys
 import threading
 import time
 from argparse import Namespace
+from pathlib import Path
 from typing import Any
 
 from condt.cli.http import ServiceError, request
@@ -21,6 +22,8 @@ from condt.config import VARIANTS
 
 DEMO_NAME = "demo: the five variants on hopper-medium"
 DATASET = "hopper-medium"
+# the project's published reproductions (result bundles), imported by the demo
+PUBLISHED = Path(__file__).resolve().parents[1] / "docs" / "reproduction"
 
 
 def demo_config(steps: int) -> dict[str, Any]:
@@ -160,4 +163,8 @@ def cmd_demo(args: Namespace) -> int:
             print(f"demo: generating a small {DATASET} dataset (ARS behaviour policy) ...",
                   flush=True)
             generate(DATASET, transitions=args.transitions, seed=0, ars_steps=300_000)
+    from service.bundles.commands import import_published
+
+    # the project's own reproductions: the dashboard opens on Table 1's published cells
+    import_published(PUBLISHED, say=lambda line: print(f"demo: {line}", flush=True))
     return run_demo(host=args.host, port=args.port, steps=args.steps, seeds=args.seeds)

@@ -103,6 +103,39 @@ def cmd_import(args: argparse.Namespace) -> int:
     return code
 
 
+def import_published(folder: Path, say: Callable[[str], None] = print) -> list[str]:
+    """Import every bundle file (``*.condt.zip``) in `folder` that this instance does not hold yet
+    (the same file, by its checksum): what `make demo` does with the project's own reproductions
+    in docs/reproduction/. A bundle that cannot be imported is reported and skipped; the others
+    still go in. The names of the bundles imported now."""
+    from sqlalchemy import select
+
+    from service.bundles.store import import_bundle
+    from service.models import Bundle
+
+    done: list[str] = []
+    files = sorted(folder.glob("*.condt.zip")) if folder.is_dir() else []
+    if not files:
+        return done
+    with _session() as session:
+        held = set(session.scalars(select(Bundle.sha256)))
+        for path in files:
+            data = path.read_bytes()
+            try:
+                checksum = format.read(data)[0]["sha256"]  # the payload's, as the database keeps it
+                if checksum in held:
+                    continue
+                bundle = import_bundle(session, data)
+            except _refusals() as exc:
+                say(f"{path.name}: not imported: {exc}")
+                continue
+            held.add(checksum)
+            done.append(bundle["name"])
+            say(f"imported {path.name}: {len(bundle['sweeps'])} sweep(s), "
+                f"{sum(s['runs'] for s in bundle['sweeps'])} runs (read-only, marked imported)")
+    return done
+
+
 def cmd_list(args: argparse.Namespace) -> int:
     from service.bundles.store import list_bundles
 

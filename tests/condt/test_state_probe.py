@@ -135,6 +135,19 @@ def test_the_flag_needs_the_non_linear_pre_layernorm_reader_to_fall():
     assert noisy["lost"] is None
 
 
+def test_a_small_fall_beyond_a_tight_interval_is_no_fall():
+    """As measured on hopper-medium (ConDT, paper preset, 1 % budget): the pre-LayerNorm token's
+    k-NN reader went 0.98 -> 0.95 with intervals a few thousandths wide, while the linear read-out
+    of the GPT's input went 0.56 -> 0.26: the state is hidden, not erased."""
+    visible = [(0.56, 0.55, 0.57), (0.25, 0.24, 0.26), (0.26, 0.25, 0.27)]
+    tight = [(0.98, 0.978, 0.982), (0.95, 0.948, 0.952), (0.95, 0.948, 0.952)]
+    summary = sp.state_information_summary(
+        _history({("post", "linear"): visible, ("pre", "knn"): tight}), pretrain_steps=100)
+    assert summary["lost"] is None and summary["hidden"] is True
+    assert summary["readers"]["pre_knn"]["fell"] is None
+    assert summary["readers"]["post_linear"]["fell"] == "pretrain"
+
+
 def test_a_run_with_only_the_old_probe_gets_no_flag():
     old = {names.probe_state("post", "linear"): [(0, 0.8), (100, 0.1)]}
     summary = sp.state_information_summary(old, pretrain_steps=100)

@@ -460,3 +460,36 @@ def test_a_cell_that_averages_local_and_imported_runs_says_so(source, tmp_path):
         csv_text = dest.get("/api/results/gym?format=csv&budget=paper/60/2").text
         assert "3 of 4 from two sweeps" in csv_text
         assert "3 of 4 imported" in dest.get("/results/gym?budget=paper/60/2").text
+
+
+# -- (e) the project's published bundles ------------------------------------------------------------
+def test_the_demo_imports_each_published_bundle_once_and_reports_one_it_cannot(source, tmp_path):
+    from service.bundles.commands import import_published
+
+    folder = tmp_path / "published"
+    folder.mkdir()
+    (folder / "a-good.condt.zip").write_bytes(source["data"])
+    (folder / "b-truncated.condt.zip").write_bytes(source["data"][: len(source["data"]) // 2])
+    said: list[str] = []
+    with instance(tmp_path, mlflow_store=source["mlflow_store"]) as dest:
+        assert import_published(folder, say=said.append) == ["two sweeps"]
+        assert said[0].startswith("imported a-good.condt.zip: 2 sweep(s)")
+        assert said[1].startswith("b-truncated.condt.zip: not imported:") and len(said) == 2
+        assert len(dest.get("/api/bundles").json()) == 1
+        said.clear()
+        assert import_published(folder, say=said.append) == []  # a second demo: nothing twice
+        assert said == [said[0]] and "not imported" in said[0]
+        assert len(dest.get("/api/bundles").json()) == 1
+
+
+def test_every_bundle_the_project_publishes_is_readable_by_this_version():
+    from lab.demo import PUBLISHED
+    from service.bundles import format
+    from service.bundles.content import Payload
+
+    files = sorted(PUBLISHED.glob("*.condt.zip"))
+    assert files, f"{PUBLISHED} holds no bundle: `make demo` would open on empty tables"
+    for path in files:
+        manifest, raw = format.read(path.read_bytes())
+        payload = Payload.read(raw)
+        assert payload.sweeps and all(s.runs for s in payload.sweeps), path.name
