@@ -72,12 +72,14 @@ def prepare(config: RunConfig, *, dataset: OfflineDataset | None = None, track: 
 
 
 def run(prepared: Prepared, *, checkpoint_dir: Path | None = None, hooks: TrainHooks | None = None,
-        progress: bool = False, submitted_at: float | None = None) -> TrainResult:
+        progress: bool = False, started_at: float | None = None,
+        submitted_at: float | None = None) -> TrainResult:
     """Train the prepared trial. A checkpoint in `checkpoint_dir` (default: the MLflow run's
     directory under `$CONDT_HOME/runs`) is resumed from; the MLflow run then skips the metric
-    steps it already holds, so no point is logged twice. `submitted_at` (``time.time()``): when
-    the trial was asked for; the seconds from then to its training loop are logged as
-    ``time/start_seconds``."""
+    steps it already holds, so no point is logged twice. `started_at` (``time.time()``): when the
+    trial's work began (its process's start, for a Ray actor); the seconds from then to the
+    training loop are logged as ``time/start_seconds``, and from `submitted_at` (when it was
+    asked for) to `started_at` as ``time/queued_seconds``."""
     trainer = Trainer(prepared.config, prepared.dataset, prepared.device)
     tracker = prepared.tracker
     if checkpoint_dir is None and tracker is not None:
@@ -88,8 +90,8 @@ def run(prepared: Prepared, *, checkpoint_dir: Path | None = None, hooks: TrainH
     if tracker is not None:
         tracker.log_runtime(trainer.runtime)
         hooks = tracker.wrap(hooks)
-    if submitted_at is not None:
-        hooks = _with_start_time(hooks, trainer, submitted_at)
+    if started_at is not None:
+        hooks = _with_start_time(hooks, trainer, started_at, submitted_at)
     try:
         result = trainer.run(hooks, checkpoint_dir=checkpoint_dir, progress=progress)
     except TrainingCancelled:
@@ -105,12 +107,16 @@ def run(prepared: Prepared, *, checkpoint_dir: Path | None = None, hooks: TrainH
     return result
 
 
-def _with_start_time(hooks: TrainHooks, trainer: Trainer, submitted_at: float) -> TrainHooks:
-    """`hooks` whose `on_start` also reports ``time/start_seconds`` through `on_metrics`."""
+def _with_start_time(hooks: TrainHooks, trainer: Trainer, started_at: float,
+                     submitted_at: float | None) -> TrainHooks:
+    """`hooks` whose `on_start` also reports ``time/start_seconds`` (and ``time/queued_seconds``)
+    through `on_metrics`."""
     def on_start(facts: dict) -> None:
-        started = round(time.time() - submitted_at, 3)
+        times = {names.TIME_START: round(time.time() - started_at, 3)}
+        if submitted_at is not None:
+            times[names.TIME_QUEUED] = round(max(started_at - submitted_at, 0.0), 3)
         if hooks.on_start:
             hooks.on_start(facts)
         if hooks.on_metrics:
-            hooks.on_metrics(trainer.step_count, {names.TIME_START: started})
+            hooks.on_metrics(trainer.step_count, times)
     return dataclasses.replace(hooks, on_start=on_start)

@@ -47,9 +47,11 @@ PROBE_RETURN_R2 = "probe/return_r2"
 TIME_TRAIN = "time/train_seconds"  # logged once, at the final step
 TIME_EVAL = "time/eval_seconds"
 TIME_TOTAL = "time/total_seconds"
-# a trial's start: from its submission to the scheduler (or its process's start) to its training
-# loop, logged once, at the step it starts from
+# a trial's start: from its process's start (a Ray actor's: when Ray placed it) to its training
+# loop; and before that, from its submission to the scheduler to its process's start (waiting for
+# free resources). Logged once per attempt, at the step it starts from.
 TIME_START = "time/start_seconds"
+TIME_QUEUED = "time/queued_seconds"
 
 # -- a trial's tags -----------------------------------------------------------------------------
 VARIANT = "variant"

@@ -116,6 +116,7 @@ class TrialActor:
     def __init__(self, spec: TrialSpec, linger_s: float = 600.0) -> None:
         import socket
 
+        import psutil
         import ray
 
         context = ray.get_runtime_context()
@@ -124,7 +125,9 @@ class TrialActor:
         gpus = float(context.get_assigned_resources().get("GPU", 0.0))
         if not gpus:  # before torch meets CUDA in this process
             set_environment({"CUDA_VISIBLE_DEVICES": ""})
-        self.runner = TrialRunner(spec, on_done=self._linger, gpus_reserved=gpus)
+        # the process Ray started for this actor once it could place it: the trial's start
+        self.runner = TrialRunner(spec, on_done=self._linger, gpus_reserved=gpus,
+                                  started_at=psutil.Process().create_time())
 
     def poll(self) -> tuple[TrialState, str]:
         return self.runner.poll(), self.node

@@ -47,11 +47,13 @@ class TrialRunner:
     """Runs `spec` in a daemon thread from construction on; `poll()` and `cancel()` are cheap."""
 
     def __init__(self, spec: TrialSpec, on_done: Callable[[TrialState], None] | None = None,
-                 gpus_reserved: float | None = None) -> None:
+                 gpus_reserved: float | None = None, started_at: float | None = None) -> None:
         """`gpus_reserved`: the GPUs the trial's scheduler reserved for it (its Ray actor's
         share), which the device choice of ``device: 'auto'`` follows; None outside a scheduler."""
         self.spec = spec
-        self._created = time.time()  # the start's origin where the spec does not say when it was submitted
+        # when the trial's work began (`time/start_seconds` counts from here): its process's start
+        # for a Ray actor (when Ray placed it), else this object's construction
+        self.started_at = started_at or time.time()
         self.gpus_reserved = gpus_reserved
         self._on_done = on_done
         self._lock = threading.Lock()
@@ -120,7 +122,7 @@ class TrialRunner:
                                should_stop=self._stop.is_set,
                                on_start=lambda facts: self._update(runtime=facts))
             result = run(prepared, checkpoint_dir=Path(self.spec.checkpoint_dir), hooks=hooks,
-                         submitted_at=self.spec.submitted_at or self._created)
+                         started_at=self.started_at, submitted_at=self.spec.submitted_at)
             with self._lock:
                 if self._state.resumed_from_step is None:  # resumed from a final checkpoint
                     self._state.resumed_from_step = result.steps

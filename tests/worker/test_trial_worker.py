@@ -98,6 +98,8 @@ def test_a_ray_actor_runs_the_trial_pinned_to_its_cpus_and_can_be_found_by_name(
     handle = backend.submit(name, _spec(tmp_path, name, overrides=LONG, num_cpus=1), num_cpus=1)
     state = wait_for(lambda: (s := backend.poll(handle)) and s.step >= 20 and s, 90, "20 steps")
     assert state.torch_threads == 1 and state.phase == "running" and handle.node
+    # from the process Ray started for it to its training loop (it was submitted without a time)
+    assert 0 < state.metrics[names.TIME_START] < 90 and names.TIME_QUEUED not in state.metrics
     # the trial yields the CPU to the controller: the thread that trains (the one that has used
     # the most CPU) runs at a lower priority than this process (Ray's worker niceness)
     busiest = max(_threads(state.pid), key=lambda t: t["cpu_ticks"])
