@@ -53,7 +53,8 @@ class TrialRunner:
         self.spec = spec
         # when the trial's work began (`time/start_seconds` counts from here): its process's start
         # for a Ray actor (when Ray placed it), else this object's construction
-        self.started_at = started_at or time.time()
+        # (a process Ray had started before the trial was submitted counts from the submission)
+        self.started_at = max(started_at or time.time(), spec.submitted_at or 0.0)
         self.gpus_reserved = gpus_reserved
         self._on_done = on_done
         self._lock = threading.Lock()
