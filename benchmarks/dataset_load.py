@@ -46,11 +46,11 @@ def main() -> None:
     for _ in range(args.reps):
         for way in times:
             times[way].append(load_seconds(args.dataset, hdf5=way == "hdf5")[0])
-    hdf5, flat = (statistics.median(times[w]) for w in ("hdf5", "flat"))
+    median = {way: statistics.median(t) for way, t in times.items()}
     print(f"{args.dataset}: {n:,} transitions, median of {args.reps} new processes each")
-    print(f"  from the HDF5 file      {hdf5:7.3f} s")
-    print(f"  from the flat cache     {flat:7.3f} s")
-    print(f"  HDF5 / flat: {hdf5 / flat:.1f}x")
+    for way, label in (("hdf5", "the HDF5 file"), ("flat", "the flat cache")):
+        print(f"  from {label:<18} {median[way]:7.3f} s")
+    print(f"  HDF5 / flat: {median['hdf5'] / median['flat']:.1f}x")
 
 
 if __name__ == "__main__":
