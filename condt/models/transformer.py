@@ -177,7 +177,8 @@ class Ops:
     training, and the growing window's attention in evaluation; the stack itself is the same.
 
     - ``join(x, y, drop, ln)``: the residual joint, ``x + drop(y)`` (x None: ``drop(y)``, the
-      embeddings), and ``ln`` of it, which the next op reads (None for no ``ln``): (x, h);
+      embeddings), and ``ln`` of it, which the next op reads (None for no ``ln``): (x, h); its
+      dropout is ``dropout(y, drop)``;
     - ``attention(attn, h, attn_mask, queries, qkv, layer)``: c_proj(attention(h)), its output's
       dropout left to the joint; ``qkv``: c_attn(h), already computed; ``layer``: the block's
       index;
@@ -186,9 +187,13 @@ class Ops:
 
     def join(self, x: torch.Tensor | None, y: torch.Tensor, drop: nn.Dropout,
              ln: nn.LayerNorm | None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        y = drop(y)
+        y = self.dropout(y, drop)
         x = y if x is None else x + y
         return x, None if ln is None else ln(x)
+
+    def dropout(self, y: torch.Tensor, drop: nn.Dropout) -> torch.Tensor:
+        """`drop`'s dropout (its p, its training flag) of `y`."""
+        return drop(y)
 
     def attention(self, attn: CausalSelfAttention, h: torch.Tensor | None,
                   attn_mask: torch.Tensor | None, queries: slice | None, qkv: torch.Tensor | None,

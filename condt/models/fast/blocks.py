@@ -75,10 +75,8 @@ class FastOps(transformer.Ops):
     """The stack's ops on CPU: the fused linear, the cheap dropout, attention by
     `condt.models.fast.attention` or the C++ causal kernel (`attention`, `mlp` below)."""
 
-    def join(self, x, y, drop, ln):
-        y = dropout(y, drop.p, drop.training)
-        x = y if x is None else x + y
-        return x, None if ln is None else ln(x)
+    def dropout(self, y, drop):
+        return dropout(y, drop.p, drop.training)
 
     def attention(self, attn, h, attn_mask, queries, qkv, layer):
         return attention(attn, h, attn_mask, queries=queries, resid_dropout=False, qkv=qkv)
