@@ -1,6 +1,7 @@
 """The gym datasets made from the committed SAC policies, at D4RL's sizes, beside D4RL's levels.
 
     CONDT_HOME=/tmp/condt-levels .venv/bin/python benchmarks/data_levels.py [ENV ...] [--seed S]
+        [--quality medium-replay ...]
 
 For each dataset of the named environments (default: all three) it generates the dataset at its
 default size (medium 1M, medium-expert 2M, medium-replay the learner's own length), then prints
@@ -28,6 +29,8 @@ def main() -> None:
     parser.add_argument("envs", nargs="*", default=list(ENVS), choices=ENVS)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--force", action="store_true", help="remake datasets already stored")
+    parser.add_argument("--quality", action="append", choices=QUALITIES, default=None,
+                        help="only these datasets of each environment (default: all three)")
     args = parser.parse_args()
     print(cpu_header(), file=sys.stderr, flush=True)
     from condt.data.catalog import d4rl_level, get_spec
@@ -40,7 +43,7 @@ def main() -> None:
             print(f"{env}: no stored policies (condt data train-policies {env}); skipped",
                   file=sys.stderr)
             continue
-        for quality in QUALITIES:
+        for quality in args.quality or QUALITIES:
             name = f"{env}-{quality}"
             t0 = time.perf_counter()
             ds = generate(name, seed=args.seed, progress=False, force=args.force, learner="sac")

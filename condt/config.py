@@ -113,6 +113,11 @@ class TrainConfig(_Strict):
     beta_after_pretrain: float | None = Field(
         None, ge=0, description="beta in the main phase after pre-training (paper 0; reference code = beta)"
     )
+    pretrain_freeze_return: bool = Field(
+        False, description="ablation, in neither the paper nor the code: the return embedding z_g "
+        "gets no update during pre-training, so L_SimRCRL can shape e_s and e_a only (the route "
+        "by which a product token's state could be hidden behind its return bucket; "
+        "docs/fidelity.md, the state-information probe)")
     contrastive_every: int = Field(1, ge=1, description="add the contrastive term every N steps")
     rtg_scale: float | None = Field(None, gt=0, description="g_t is divided by this (scaled g_t)")
     trajectory_sampling: Literal["length", "uniform", "return"] | None = Field(

@@ -399,6 +399,9 @@ class Trainer:
                 loss = loss + l_dt
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if pretrain and t.pretrain_freeze_return and self.model.embed_return is not None:
+            for p in self.model.embed_return.parameters():  # AdamW skips a grad-less parameter
+                p.grad = None
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip)
         self.optimizer.step()
         self._step += 1

@@ -173,6 +173,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
         budget["ars_steps"] = args.ars_steps
     if args.learner is not None:
         budget["learner"] = args.learner
+    if args.replay_warmup is not None:
+        budget["replay_warmup"] = args.replay_warmup
     t0 = time.perf_counter()
     try:
         ds = generate(args.name, transitions=args.transitions, seed=args.seed, **budget)
@@ -271,6 +273,9 @@ def add_data_commands(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--learner", choices=["sac", "ars"], default=None,
                    help="gym behaviour: the stored SAC policies (default where they exist) or an "
                         "ARS learner trained here")
+    p.add_argument("--replay-warmup", choices=["d4rl", "learner"], default=None,
+                   help="SAC medium-replay: its uniform-random warm-up as D4RL's learner had it "
+                        "(1,000 steps, the default) or all of ours (10,000)")
     p.add_argument("--workers", type=int, default=None, help="rollout processes (default 2)")
     p.add_argument("--force", action="store_true", help="remake even if stored with these settings")
     p.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -180,6 +180,29 @@ def test_pretraining_updates_only_the_embedding_layers(hopper_small):
     assert changed, "pre-training changed nothing"
 
 
+def test_the_frozen_return_ablation_keeps_z_g_through_pre_training_and_trains_it_after(
+        hopper_small):
+    cfg = tiny("condt", 3, **{"train.pretrain_steps": 5, "train.pretrain_freeze_return": True})
+    trainer = Trainer(resolve_config(cfg, hopper_small), hopper_small)
+    z_g = dict(trainer.model.embed_return.named_parameters())
+    before = {n: p.detach().clone() for n, p in z_g.items()}
+    state = {n: p.detach().clone() for n, p in trainer.model.embed_state.named_parameters()}
+    for _ in range(5):
+        trainer.step()
+    assert all(torch.equal(p, before[n]) for n, p in z_g.items()), "z_g moved in pre-training"
+    assert any(not torch.equal(p, state[n])
+               for n, p in trainer.model.embed_state.named_parameters()), "e_s did not train"
+    trainer.step()  # the main phase: z_g trains again
+    assert any(not torch.equal(p, before[n]) for n, p in z_g.items())
+    # without the ablation the same pre-training moves z_g
+    plain = Trainer(resolve_config(tiny("condt", 0, **{"train.pretrain_steps": 5}), hopper_small),
+                    hopper_small)
+    start = {n: p.detach().clone() for n, p in plain.model.embed_return.named_parameters()}
+    for _ in range(5):
+        plain.step()
+    assert any(not torch.equal(p, start[n]) for n, p in plain.model.embed_return.named_parameters())
+
+
 @pytest.mark.parametrize("loss", ["sim_rcrl", "ntxent"])
 def test_the_contrastive_loss_is_computed_in_fp32_under_bf16_autocast(hopper_small, loss):
     from condt.losses import ntxent, sim_rcrl

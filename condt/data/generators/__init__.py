@@ -44,8 +44,10 @@ def generate(name: str, transitions: int | None = None, seed: int = 0, **budget:
     """Generate dataset `name`, store it (``condt/generated/...``) and return it.
 
     `budget` knobs: ``progress`` (tqdm bars, default True), ``force`` (remake even if stored),
-    ``workers`` (rollout processes, default 2); gym and Adroit: ``ars_steps`` (ARS training
-    budget in env steps) and ``action_noise``; Atari: see `generators.atari.generate_atari`.
+    ``workers`` (rollout processes, default 2); gym medium-replay from the stored SAC policies:
+    ``replay_warmup`` ("d4rl", the default, or "learner"; `generators.behaviour`); gym and
+    Adroit: ``ars_steps`` (ARS training budget in env steps) and ``action_noise``; Atari: see
+    `generators.atari.generate_atari`.
     """
     from condt.data.registry import get_spec as registry_spec
 
@@ -114,7 +116,7 @@ def _generate_sac(spec: DatasetSpec, transitions: int | None, seed: int, progres
                   force: bool, budget: dict[str, Any]) -> OfflineDataset:
     from condt.data.generators.behaviour import policy_path, to_generated
 
-    unknown = sorted(set(budget) - {"workers"})
+    unknown = sorted(set(budget) - {"workers", "replay_warmup"})
     if unknown:
         raise TypeError(f"unknown generator setting(s) {unknown} for SAC behaviour policies")
     if transitions is not None and int(transitions) <= 0:
@@ -124,14 +126,20 @@ def _generate_sac(spec: DatasetSpec, transitions: int | None, seed: int, progres
         raise ValueError(f"no stored SAC policies for {spec.env_name} ({path}); run "
                          f"`condt data train-policies {spec.env_name}` or use --learner ars")
     digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-    key = _generation_key(spec.name, transitions or 0, seed, {"learner": "sac",
-                                                              "policies": digest})
+    settings: dict[str, Any] = {"learner": "sac"}
+    warmup = budget.get("replay_warmup")
+    if spec.quality == "medium-replay":  # the only dataset the warm-up changes
+        settings["replay_warmup"] = warmup or "d4rl"
+    elif warmup is not None:
+        raise ValueError(f"{spec.name}: replay_warmup shapes medium-replay only; leave it out")
+    key = _generation_key(spec.name, transitions or 0, seed, {**settings, "policies": digest})
     dataset_id = store.dataset_id_for(spec.name, "generated")
     if not force and store.exists(dataset_id):
         if store.read_metadata(dataset_id).get("condt", {}).get("generation_key") == key:
             return store.load_minari(dataset_id, name=spec.name)
-    ds = to_generated(spec, transitions, seed, progress=progress, workers=budget.get("workers"))
-    ds.metadata.update(generation_key=key, generation_budget={"learner": "sac"},
+    ds = to_generated(spec, transitions, seed, progress=progress, workers=budget.get("workers"),
+                      replay_warmup=settings.get("replay_warmup", "d4rl"))
+    ds.metadata.update(generation_key=key, generation_budget=settings,
                        policies_sha256=digest, dataset_source=ds.source)
     ds.metadata["minari_id"] = store.save_dataset(ds, dataset_id)
     return ds

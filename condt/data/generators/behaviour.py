@@ -8,10 +8,12 @@ a dataset needs neither Stable-Baselines3 nor a trained learner:
   return is within 10 % of D4RL's ``<env>-medium-v2`` dataset mean (`D4RL_MEDIUM_RETURN`), the
   one whose history until then has the mean episode return nearest D4RL's medium-replay (the
   two datasets come from one choice; `choose_medium`);
-* ``medium-replay`` = the learner's experience until that snapshot, rebuilt: the first
-  ``learning_starts`` steps uniformly random actions (what SAC does before it learns), then for
-  each stretch of ``replay_every`` steps rollouts of the snapshot taken in its middle. Its size is
-  the medium snapshot's step, the learner's own (D4RL's was its own too);
+* ``medium-replay`` = the learner's experience until that snapshot, rebuilt: a warm-up of
+  uniformly random actions (what SAC does before it learns), then for each stretch of the history
+  rollouts of the snapshot taken in its middle. The warm-up is D4RL's learner's by default
+  (`D4RL_REPLAY_WARMUP`: 1,000 steps) rather than ours (``learning_starts``, rl-zoo's 10,000;
+  ``replay_warmup="learner"``): see `REPLAY_WARMUPS`. Its size is the medium snapshot's step less
+  the warm-up steps left out;
 * ``medium-expert`` = medium rollouts then **expert** rollouts, as D4RL concatenated its medium
   and expert datasets (D4RL's medium-expert sets hold 2M transitions).
 
@@ -38,6 +40,16 @@ POLICY_FORMAT = 1
 
 D4RL_MEDIUM_RETURN = {env: D4RL_MEAN_RETURN[f"{env}-medium"]
                       for env in ("hopper", "halfcheetah", "walker2d")}
+
+# The uniform-random warm-up at the head of medium-replay. D4RL's medium-replay files are rlkit
+# SAC replay buffers (D4RL's scripts/generation/mujoco/convert_buffer.py reads rlkit's
+# ``itr_N.pkl`` snapshots), and rlkit's SAC starts learning after 1,000 random steps
+# (``min_num_steps_before_training=1000`` in its examples/sac.py); our learner took rl-zoo's
+# 10,000 (`generators.sac`). A random episode is 20-odd steps with a return near zero, so the
+# longer warm-up adds some 400 (walker2d) to 500 (hopper) near-zero episodes to the history's
+# mean: docs/datasets.md measures both. "d4rl" keeps D4RL's 1,000, "learner" all of ours.
+D4RL_REPLAY_WARMUP = 1_000
+REPLAY_WARMUPS = ("d4rl", "learner")
 
 
 @dataclass
@@ -118,7 +130,18 @@ def has_policies(env: str) -> bool:
     return policy_path(env).exists()
 
 
-def load_policies(env: str, low: np.ndarray, high: np.ndarray) -> StoredPolicies:
+def replay_warmup_steps(meta: dict[str, Any], replay_warmup: str = "d4rl") -> int:
+    """The random warm-up steps at the head of the rebuilt medium-replay."""
+    if replay_warmup not in REPLAY_WARMUPS:
+        raise ValueError(f"replay_warmup {replay_warmup!r}: choose one of "
+                         f"{', '.join(REPLAY_WARMUPS)} (D4RL's learner's 1,000 random steps, or "
+                         f"all of ours)")
+    ours = int(meta["learning_starts"])
+    return ours if replay_warmup == "learner" else min(D4RL_REPLAY_WARMUP, ours)
+
+
+def load_policies(env: str, low: np.ndarray, high: np.ndarray,
+                  replay_warmup: str = "d4rl") -> StoredPolicies:
     path = policy_path(env)
     if not path.exists():
         raise FileNotFoundError(
@@ -134,9 +157,10 @@ def load_policies(env: str, low: np.ndarray, high: np.ndarray) -> StoredPolicies
                          f"--export-only`")
     medium = SACActor.from_arrays(z, "medium_", low, high)
     expert = SACActor.from_arrays(z, "expert_", low, high)
+    starts = int(meta["learning_starts"])
+    uniform = UniformActions(np.asarray(low, np.float32), np.asarray(high, np.float32))
     replay: list[tuple[int, int, SACActor | UniformActions]] = [
-        (0, meta["learning_starts"], UniformActions(np.asarray(low, np.float32),
-                                                    np.asarray(high, np.float32)))]
+        (starts - replay_warmup_steps(meta, replay_warmup), starts, uniform)]
     for seg in meta["replay_segments"]:
         replay.append((seg["from"], seg["to"],
                        SACActor.from_arrays(z, f"replay{seg['snapshot']}_", low, high)))
@@ -152,7 +176,7 @@ def replay_episodes(pool: RolloutPool, pol: StoredPolicies, seed: int, progress:
                     limit: int | None = None) -> list[Episode]:
     """The learner's experience until the medium snapshot, one stretch at a time; with `limit`
     each stretch shrinks in proportion (for small test datasets)."""
-    total = pol.replay[-1][1]
+    total = sum(b - a for a, b, _ in pol.replay)
     episodes: list[Episode] = []
     for i, (a, b, policy) in enumerate(pol.replay):
         n = b - a if limit is None else max(1, round((b - a) * limit / total))
@@ -161,7 +185,8 @@ def replay_episodes(pool: RolloutPool, pol: StoredPolicies, seed: int, progress:
 
 
 def generate_sac(spec: DatasetSpec, transitions: int | None, seed: int, progress: bool = True,
-                 workers: int | None = None) -> tuple[list[Episode], dict[str, Any]]:
+                 workers: int | None = None,
+                 replay_warmup: str = "d4rl") -> tuple[list[Episode], dict[str, Any]]:
     """Episodes of one gym dataset from the stored policies, and its provenance."""
     import gymnasium as gym
 
@@ -169,7 +194,7 @@ def generate_sac(spec: DatasetSpec, transitions: int | None, seed: int, progress
 
     register_envs(spec.env_id)
     space = gym.make(spec.env_id).action_space
-    pol = load_policies(spec.env_name, space.low, space.high)
+    pol = load_policies(spec.env_name, space.low, space.high, replay_warmup)
     data_seed = seed * 7919 + 1
     with RolloutPool(spec.env_id, max_steps=spec.max_ep_len, workers=workers) as pool:
         if spec.quality == "medium":
@@ -195,6 +220,10 @@ def generate_sac(spec: DatasetSpec, transitions: int | None, seed: int, progress
                       if k in m},
         "policies_file": f"condt/data/policies/{spec.env_name}.npz",
         "d4rl_mean_return": D4RL_MEAN_RETURN.get(spec.name),
+        **({"replay_warmup": {"choice": replay_warmup,
+                              "steps": pol.replay[0][1] - pol.replay[0][0],
+                              "learner_steps": int(m["learning_starts"])}}
+           if spec.quality == "medium-replay" else {}),
         "env_kwargs": dict(spec.env_kwargs),
         "description": (f"generated {spec.name}: Stable-Baselines3 SAC behaviour policies on "
                         f"{spec.env_id}, D4RL recipe (medium = the snapshot at D4RL's medium "
@@ -204,33 +233,36 @@ def generate_sac(spec: DatasetSpec, transitions: int | None, seed: int, progress
 
 
 def to_generated(spec: DatasetSpec, transitions: int | None, seed: int, progress: bool = True,
-                 workers: int | None = None) -> OfflineDataset:
+                 workers: int | None = None, replay_warmup: str = "d4rl") -> OfflineDataset:
     from condt.data.generators.mujoco import to_dataset
 
-    episodes, meta = generate_sac(spec, transitions, seed, progress, workers)
+    episodes, meta = generate_sac(spec, transitions, seed, progress, workers, replay_warmup)
     return to_dataset(spec, episodes, f"generated:sac-seed{seed}", meta)
 
 
 # -- from a training run's work folder to the committed file -------------------------------------
-MAX_REPLAY_SEGMENTS = 8  # keeps a file at a few hundred KB per segment
+MAX_REPLAY_SEGMENTS = 16  # about 100 kB a segment; 10 for our learners (docs/datasets.md)
 CANDIDATES = 8  # snapshots re-evaluated for each choice
-# The medium snapshot: among the candidates whose re-evaluated return is within MEDIUM_BAND of
-# D4RL's medium level, the one whose history until then (the medium-replay) has the mean episode
-# return nearest D4RL's medium-replay; where none is in the band, the nearest to the medium level.
+# The medium snapshot, early-stopped as D4RL's: of the snapshots before the expert's, the
+# candidates nearest D4RL's medium level; among those whose re-evaluated return is within
+# MEDIUM_BAND of it, the one whose history until then (the medium-replay, from D4RL's warm-up on)
+# has the mean episode return nearest D4RL's medium-replay; where none is in the band, the
+# nearest to the medium level.
 MEDIUM_BAND = 0.10
 
 
-def _history_mean(history: list[dict[str, Any]], step: int) -> float:
-    rets = [h["return"] for h in history if h["step"] <= step]
+def _history_mean(history: list[dict[str, Any]], step: int, since: int = 0) -> float:
+    rets = [h["return"] for h in history if since < h["step"] <= step]
     return float(np.mean(rets)) if rets else float("nan")
 
 
 def choose_medium(checked: list[list[float]], history: list[dict[str, Any]], target: float,
-                  replay_target: float) -> tuple[int, float, bool]:
+                  replay_target: float, since: int = 0) -> tuple[int, float, bool]:
     """`checked`: [step, re-evaluated return] per candidate; each gets its history's mean episode
-    return appended. Returns the chosen step, its return, and whether it was in the band."""
+    return (episodes ending after `since`: the replay's warm-up left out) appended. Returns the
+    chosen step, its return, and whether it was in the band."""
     for c in checked:  # the learner's own mean episode return until then: its replay's
-        c.append(round(_history_mean(history, int(c[0])), 1))
+        c.append(round(_history_mean(history, int(c[0]), since), 1))
     band = [c for c in checked if abs(c[1] - target) <= MEDIUM_BAND * target]
     best = (min(band, key=lambda c: abs(c[2] - replay_target)) if band else
             min(checked, key=lambda c: abs(c[1] - target)))
@@ -302,22 +334,24 @@ def export_policies(env: str, workdir: Path, out: Path | None = None, eval_episo
     target = D4RL_MEDIUM_RETURN[env]
     grid = train_meta["plan"]["snapshot_every"]
     learning_starts = train_meta["settings"]["learning_starts"]
-    near = sorted(snaps, key=lambda r: abs(r["eval_return"] - target))[:CANDIDATES]
     replay_target = D4RL_MEAN_RETURN[f"{env}-medium-replay"]
+    warm_from = learning_starts - replay_warmup_steps({"learning_starts": learning_starts})
     with RolloutPool(env_id, workers=workers) as pool:
-        _, _, m_checked = _pick(pool, workdir, sorted(r["step"] for r in near), space.low,
-                                space.high, eval_episodes, 20_000, lambda r: -abs(r - target))
-        m_step, m_ret, band = choose_medium(m_checked, history, target, replay_target)
         top = sorted(snaps, key=lambda r: r["eval_return"])[-CANDIDATES:]
         e_step, e_ret, e_checked = _pick(pool, workdir, sorted(r["step"] for r in top),
                                          space.low, space.high, eval_episodes, 30_000,
                                          lambda r: r)
+        early = [r for r in snaps if r["step"] < e_step] or snaps
+        near = sorted(early, key=lambda r: abs(r["eval_return"] - target))[:CANDIDATES]
+        _, _, m_checked = _pick(pool, workdir, sorted(r["step"] for r in near), space.low,
+                                space.high, eval_episodes, 20_000, lambda r: -abs(r - target))
+        m_step, m_ret, band = choose_medium(m_checked, history, target, replay_target, warm_from)
     plan = replay_plan(m_step, learning_starts, grid)
     arrays: dict[str, np.ndarray] = {}
     for prefix, step in [("medium_", m_step), ("expert_", e_step)] + [
             (f"replay{s['snapshot']}_", s["snapshot"]) for s in plan]:
         arrays.update({prefix + k: v for k, v in _snapshot(workdir, step).items()})
-    until = [h for h in history if h["step"] <= m_step]
+    until = [h for h in history if warm_from < h["step"] <= m_step]
     last = max(r["step"] for r in snaps)
     meta = {
         "format": POLICY_FORMAT, "env": env, "env_id": env_id,
@@ -332,8 +366,8 @@ def export_policies(env: str, workdir: Path, out: Path | None = None, eval_episo
         "expert": {"step": e_step, "return": e_ret, "candidates": e_checked,
                    "eval_episodes": eval_episodes},
         "replay_segments": plan,
-        "learner_history_until_medium": {
-            "episodes": len(until), "transitions": m_step,
+        "learner_history_until_medium": {  # from D4RL's warm-up on, as the medium-replay
+            "episodes": len(until), "transitions": m_step - warm_from,
             "mean_return": float(np.mean([h["return"] for h in until])) if until else None},
         "learning_curve": [[r["step"], round(r["eval_return"], 1)] for r in snaps],
         "stored_precision": "float16",

@@ -59,6 +59,10 @@ def test_medium_is_the_in_band_snapshot_whose_history_is_nearest_d4rls_replay():
     assert step == 20
     step, _, in_band = behaviour.choose_medium([[20, 500.0], [30, 1300.0]], history, 1000.0, 1.0)
     assert (step, in_band) == (30, False)  # none in the band: the nearest to the level
+    # the history counted from the replay's warm-up on: the episode ending at 5 left out
+    checked = [[20, 950.0], [40, 1080.0]]
+    assert behaviour.choose_medium(checked, history, 1000.0, 100.0, since=5)[0] == 20
+    assert [c[2] for c in checked] == [100.0, 700.0]
 
 
 def test_the_replay_plan_covers_the_history_in_at_most_eight_stretches():
@@ -107,9 +111,12 @@ def test_export_takes_the_snapshots_near_the_medium_level_and_re_evaluates_them(
     work, meta = stored_hopper
     path = behaviour.policy_path("hopper")
     assert path.exists() and path.stat().st_size < 2_000_000
-    # the candidates are the (up to 8) snapshots whose logged return is nearest D4RL's 1422;
-    # random actors are nowhere near it, so the nearest re-evaluated one is taken
-    assert [c[0] for c in meta["medium"]["candidates"]] == list(range(10_000, 70_001, 10_000))
+    # the candidates are the (up to 8) snapshots before the expert's (medium is early-stopped)
+    # whose logged return is nearest D4RL's 1422; random actors are nowhere near it, so the
+    # nearest re-evaluated one is taken
+    steps = list(range(10_000, 70_001, 10_000))
+    early = [s for s in steps if s < meta["expert"]["step"]] or steps
+    assert [c[0] for c in meta["medium"]["candidates"]] == early
     assert meta["medium"]["in_band"] is False
     chosen = min(meta["medium"]["candidates"], key=lambda c: abs(c[1] - 1422.1))
     assert meta["medium"]["step"] == chosen[0] and meta["medium"]["target"] == 1422.1
@@ -124,7 +131,8 @@ def test_export_takes_the_snapshots_near_the_medium_level_and_re_evaluates_them(
     assert again == pytest.approx(meta["medium"]["return"], abs=0.1)
     segs = meta["replay_segments"]
     assert not segs or segs[-1]["to"] == meta["medium"]["step"]
-    assert meta["learner_history_until_medium"]["transitions"] == meta["medium"]["step"]
+    # the history the medium-replay rebuilds: from D4RL's 1,000-step warm-up on
+    assert meta["learner_history_until_medium"]["transitions"] == meta["medium"]["step"] - 9_000
 
 
 def test_generated_from_the_stored_file_is_deterministic_and_says_where_it_came_from(
@@ -146,19 +154,57 @@ def test_generated_from_the_stored_file_is_deterministic_and_says_where_it_came_
     store.invalidate_cache()
 
 
-def test_medium_replay_starts_with_sacs_uniform_warm_up_and_keeps_its_proportions(
+def test_medium_replay_starts_with_d4rls_uniform_warm_up_and_keeps_its_proportions(
         stored_hopper, tmp_path, monkeypatch):
     _, meta = stored_hopper
     pol = behaviour.load_policies("hopper", LOW, HIGH)
+    # D4RL's learner's 1,000 random steps, the last of our learner's 10,000
     assert isinstance(pol.replay[0][2], behaviour.UniformActions)
-    assert pol.replay[0][:2] == (0, 10_000) and pol.replay[-1][1] == meta["medium"]["step"]
+    assert pol.replay[0][:2] == (9_000, 10_000) and pol.replay[-1][1] == meta["medium"]["step"]
+    ours = behaviour.load_policies("hopper", LOW, HIGH, replay_warmup="learner")
+    assert ours.replay[0][:2] == (0, 10_000)
+    assert [r[:2] for r in ours.replay[1:]] == [r[:2] for r in pol.replay[1:]]
+    with pytest.raises(ValueError, match="d4rl, learner"):
+        behaviour.load_policies("hopper", LOW, HIGH, replay_warmup="rlkit")
     with RolloutPool("Hopper-v5", workers=1) as pool:
         eps = behaviour.replay_episodes(pool, pol, seed=0, progress=False, limit=2000)
-    total = sum(len(e) for e in eps)
-    share = (10_000 / meta["medium"]["step"]) * 2000  # the warm-up's share of the history
-    assert abs(total - 2000) <= len(pol.replay)
-    first = eps[0]
-    assert len(first) > 0 and np.abs(first.actions).max() <= 1.0 and share > 0
+        long_eps = behaviour.replay_episodes(pool, ours, seed=0, progress=False, limit=2000)
+    # each stretch shrinks in proportion: the warm-up's share of 2,000 follows its length
+    for p, e in ((pol, eps), (ours, long_eps)):
+        assert abs(sum(len(x) for x in e) - 2000) <= len(p.replay)
+    total = sum(b - a for a, b, _ in pol.replay)
+    warm = round(1_000 * 2000 / total)
+    assert abs(sum(len(x) for x in eps[:_episodes_covering(eps, warm)]) - warm) < 200
+    assert np.abs(eps[0].actions).max() <= 1.0
+
+
+def _episodes_covering(eps: list, n: int) -> int:
+    """How many leading episodes hold the first `n` transitions."""
+    seen = 0
+    for i, e in enumerate(eps):
+        seen += len(e)
+        if seen >= n:
+            return i + 1
+    return len(eps)
+
+
+def test_the_warm_up_choice_is_medium_replays_own_setting_and_its_provenance(
+        stored_hopper, tmp_path, monkeypatch):
+    from condt.data.generators import generate
+
+    monkeypatch.setenv("CONDT_HOME", str(tmp_path / "home3"))
+    monkeypatch.delenv("MINARI_DATASETS_PATH", raising=False)
+    store.invalidate_cache()
+    d4rl = generate("hopper-medium-replay", transitions=1200, progress=False, workers=1)
+    ours = generate("hopper-medium-replay", transitions=1200, progress=False, workers=1,
+                    replay_warmup="learner")
+    assert d4rl.metadata["replay_warmup"] == {"choice": "d4rl", "steps": 1_000,
+                                              "learner_steps": 10_000}
+    assert ours.metadata["replay_warmup"]["steps"] == 10_000
+    assert d4rl.metadata["generation_key"] != ours.metadata["generation_key"]
+    with pytest.raises(ValueError, match="medium-replay only"):
+        generate("hopper-medium", transitions=500, replay_warmup="learner")
+    store.invalidate_cache()
 
 
 def test_generate_chooses_sac_where_policies_are_stored_and_refuses_ars_knobs_with_it(
