@@ -57,6 +57,7 @@ def _fuzz(operation, mode: GenerationMode, examples: int) -> None:
         assert mode is GenerationMode.NEGATIVE
 
 
+@pytest.mark.slow(reason="fuzzes every operation of the API, both modes (30 s)")
 def test_no_request_makes_the_api_fail(fuzzed_app):
     """Every operation, with schema-valid and schema-violating data (paths, queries, bodies)."""
     schema = schemathesis.openapi.from_asgi("/openapi.json", fuzzed_app)

@@ -36,6 +36,7 @@ def hopper_medium(gen_home: Path):
     return generate("hopper-medium", transitions=20_000, seed=0, **HOPPER_BUDGET)
 
 
+@pytest.mark.slow(reason="trains an ARS learner for 300k steps first (45 s): the fallback path")
 def test_generated_hopper_medium_is_a_third_of_the_expert_and_loads_with_minari(gen_home, hopper_medium):
     ds = hopper_medium
     expert = ds.metadata["policy_returns"]["expert"]
@@ -54,6 +55,7 @@ def test_generated_hopper_medium_is_a_third_of_the_expert_and_loads_with_minari(
     np.testing.assert_allclose(loaded.returns_to_go, ds.returns_to_go)
 
 
+@pytest.mark.slow(reason="trains an ARS learner for 300k steps first (45 s): the fallback path")
 def test_medium_replay_and_medium_expert_reuse_the_cached_learner(gen_home, hopper_medium):
     t0 = time.perf_counter()
     replay = generate("hopper-medium-replay", transitions=10_000, seed=0, **HOPPER_BUDGET)
@@ -69,6 +71,7 @@ def test_medium_replay_and_medium_expert_reuse_the_cached_learner(gen_home, hopp
     assert mixed.episode_returns[half + 1:].mean() > 1.5 * mixed.episode_returns[:half].mean()
 
 
+@pytest.mark.slow(reason="trains an ARS learner for 300k steps first (45 s): the fallback path")
 def test_generate_again_with_same_settings_returns_the_stored_dataset(gen_home, hopper_medium):
     t0 = time.perf_counter()
     again = generate("hopper-medium", transitions=20_000, seed=0, **HOPPER_BUDGET)
