@@ -70,6 +70,7 @@ def test_a_dry_run_counts_the_grid_measures_once_and_stores_nothing(api, rates_f
     assert not again.measuring and again.wall_seconds == est.wall_seconds
 
 
+@pytest.mark.slow(reason="measures the step rates of two budgets' kinds (20 s)")
 def test_a_longer_budget_costs_more_and_a_missing_dataset_is_priced_with_a_warning(api):
     base = _measured(api)
     longer = _estimate(api, {**GOOD, "config": {**TINY, "train": {**TINY["train"], "steps": 600}}})
