@@ -130,13 +130,14 @@ def has_policies(env: str) -> bool:
     return policy_path(env).exists()
 
 
-def replay_warmup_steps(meta: dict[str, Any], replay_warmup: str = "d4rl") -> int:
-    """The random warm-up steps at the head of the rebuilt medium-replay."""
+def replay_warmup_steps(learning_starts: int, replay_warmup: str = "d4rl") -> int:
+    """The random warm-up steps at the head of the rebuilt medium-replay, of the learner's
+    `learning_starts`."""
     if replay_warmup not in REPLAY_WARMUPS:
         raise ValueError(f"replay_warmup {replay_warmup!r}: choose one of "
                          f"{', '.join(REPLAY_WARMUPS)} (D4RL's learner's 1,000 random steps, or "
                          f"all of ours)")
-    ours = int(meta["learning_starts"])
+    ours = int(learning_starts)
     return ours if replay_warmup == "learner" else min(D4RL_REPLAY_WARMUP, ours)
 
 
@@ -160,7 +161,7 @@ def load_policies(env: str, low: np.ndarray, high: np.ndarray,
     starts = int(meta["learning_starts"])
     uniform = UniformActions(np.asarray(low, np.float32), np.asarray(high, np.float32))
     replay: list[tuple[int, int, SACActor | UniformActions]] = [
-        (starts - replay_warmup_steps(meta, replay_warmup), starts, uniform)]
+        (starts - replay_warmup_steps(starts, replay_warmup), starts, uniform)]
     for seg in meta["replay_segments"]:
         replay.append((seg["from"], seg["to"],
                        SACActor.from_arrays(z, f"replay{seg['snapshot']}_", low, high)))
@@ -335,7 +336,7 @@ def export_policies(env: str, workdir: Path, out: Path | None = None, eval_episo
     grid = train_meta["plan"]["snapshot_every"]
     learning_starts = train_meta["settings"]["learning_starts"]
     replay_target = D4RL_MEAN_RETURN[f"{env}-medium-replay"]
-    warm_from = learning_starts - replay_warmup_steps({"learning_starts": learning_starts})
+    warm_from = learning_starts - replay_warmup_steps(learning_starts)
     with RolloutPool(env_id, workers=workers) as pool:
         top = sorted(snaps, key=lambda r: r["eval_return"])[-CANDIDATES:]
         e_step, e_ret, e_checked = _pick(pool, workdir, sorted(r["step"] for r in top),
