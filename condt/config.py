@@ -271,6 +271,31 @@ def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+# The fields a sweep may set and stay on its preset's recipe: how long it trains, how it is
+# evaluated, logged, checkpointed and placed. Any other field it sets changes what is trained
+# (a model size, a learning rate, an ablation switch), and the results tables keep such runs in
+# cells of their own (`recipe_overrides`, `condt.records.Budget.recipe`).
+BUDGET_FIELDS: frozenset[str] = frozenset({
+    "device", "seed",
+    "train.steps", "train.pretrain_steps", "train.warmup_steps", "train.pretrain_warmup_steps",
+    "train.log_every", "train.checkpoint_every", "train.compile", "train.threads",
+    "eval.episodes", "eval.every", "eval.seed", "eval.batched", "eval.lanes",
+    "eval.similarity_every", "eval.similarity_probe_size", "eval.similarity_probe_buckets",
+    "eval.export_embeddings", "eval.state_probe_size",
+})
+
+
+def recipe_overrides(overrides: dict[str, Any] | None) -> tuple[str, ...]:
+    """The fields of a sweep's `config` (nested or dotted) that leave the preset's recipe, as
+    sorted ``field=value`` texts (value in JSON): empty when it sets budget fields only
+    (`BUDGET_FIELDS`). What it sets counts, whatever the value: the preset's own value set by
+    hand counts too, so that a later change of the preset cannot silently move a run."""
+    import json
+
+    return tuple(sorted(f"{k}={json.dumps(v, sort_keys=True)}" for k, v in flatten(overrides or {}).items()
+                        if v is not None and k not in BUDGET_FIELDS))
+
+
 def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:
     if isinstance(value, dict):
         for k, v in value.items():

@@ -13,25 +13,51 @@ The names of the MLflow metrics and tags these records are read from are `condt.
 
 from __future__ import annotations
 
+import hashlib
 import os
+import re
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from condt import mlflow_names as names
-from condt.config import RunConfig
+from condt.config import RunConfig, recipe_overrides
 
 # -- budgets ------------------------------------------------------------------------------------
 UNKNOWN_BUDGET = "unknown"  # the key of a run stored without a resolved config (no budget to tell)
 
 
-def _key_parts(key: str, n: int, form: str) -> list[str]:
+RECIPE_ID = re.compile(r"^r[0-9a-f]{8}$")
+# the API's ``budget`` parameter: "auto", "unknown" or a main budget's key
+BUDGET_PATTERN = r"^(auto|unknown|[a-z]+/\d+/\d+(/r[0-9a-f]{8})?)$"
+
+
+def recipe_id(recipe: Sequence[str]) -> str:
+    """A short stable name for a set of recipe overrides (`condt.config.recipe_overrides`), "r"
+    and 8 hex digits: the last part of a budget's key; empty for the preset's own recipe."""
+    return "r" + hashlib.sha256("\n".join(recipe).encode()).hexdigest()[:8] if recipe else ""
+
+
+def _key_parts(key: str, n: int, form: str) -> tuple[list[str], str]:
+    """The numeric parts of a budget key and its recipe id (empty when it has none)."""
     parts = key.split("/")
+    rid = ""
+    if len(parts) == n + 1 and RECIPE_ID.match(parts[-1]):
+        rid = parts.pop()
     if len(parts) != n or not parts[0] or not all(p.isdigit() for p in parts[1:]):
-        raise ValueError(f"budget '{key}' is not of the form {form} (e.g. "
-                         f"{'paper/100000/0/10' if n == 4 else 'paper/100000/10'})")
-    return parts
+        raise ValueError(f"budget '{key}' is not of the form {form}[/recipe] (e.g. "
+                         f"{'paper/100000/0/10' if n == 4 else 'paper/100000/10'}, or with a recipe "
+                         "id: .../r1a2b3c4d)")
+    return parts, rid
+
+
+def recipe_label(recipe: Sequence[str], rid: str) -> str:
+    """What a budget's label adds for a changed recipe: the overrides, or their id where only the
+    key is known."""
+    if not rid:
+        return ""
+    return f"; recipe changed: {', '.join(recipe)}" if recipe else f"; recipe changed ({rid})"
 
 
 @dataclass(frozen=True)
@@ -42,43 +68,52 @@ class MainBudget:
     fidelity: str
     steps: int
     eval_episodes: int
+    recipe_id: str = ""  # `recipe_id` of the runs' recipe overrides; empty: the preset's recipe
+    recipe: tuple[str, ...] = field(default=(), compare=False)  # those overrides, where known
 
     def key(self) -> str:
-        """``fidelity/main steps/episodes``, the form of the API's ``budget`` parameter."""
-        return f"{self.fidelity}/{self.steps}/{self.eval_episodes}"
+        """``fidelity/main steps/episodes[/recipe id]``, the form of the API's ``budget`` parameter."""
+        return (f"{self.fidelity}/{self.steps}/{self.eval_episodes}"
+                + (f"/{self.recipe_id}" if self.recipe_id else ""))
 
     @classmethod
     def parse(cls, key: str) -> MainBudget:
-        fidelity, steps, episodes = _key_parts(key, 3, "fidelity/steps/episodes")
-        return cls(fidelity, int(steps), int(episodes))
+        (fidelity, steps, episodes), rid = _key_parts(key, 3, "fidelity/steps/episodes")
+        return cls(fidelity, int(steps), int(episodes), rid)
 
     @property
     def size(self) -> tuple[int, int]:
         return self.steps, self.eval_episodes
 
     def label(self) -> str:
-        return f"{self.steps:,} main steps, {self.eval_episodes} eval episodes ({self.fidelity})"
+        return (f"{self.steps:,} main steps, {self.eval_episodes} eval episodes ({self.fidelity})"
+                + recipe_label(self.recipe, self.recipe_id))
 
 
 @dataclass(frozen=True)
 class Budget:
     """How much training a run's number cost: the fidelity preset, main steps, pre-training
-    steps and evaluation episodes."""
+    steps and evaluation episodes; and whether its sweep changed the preset's recipe (`recipe`:
+    the overrides outside `condt.config.BUDGET_FIELDS`, e.g. an ablation switch or a model size).
+    Runs of different recipes are different budgets: they never share a cell or a comparison."""
 
     fidelity: str
     steps: int
     pretrain_steps: int = 0
     eval_episodes: int = 0
+    recipe_id: str = ""
+    recipe: tuple[str, ...] = field(default=(), compare=False)
 
     @classmethod
-    def of(cls, config: RunConfig) -> Budget:
-        """A resolved config's budget."""
+    def of(cls, config: RunConfig, overrides: dict[str, Any] | None = None) -> Budget:
+        """A resolved config's budget; `overrides`: its sweep's ``config`` as submitted."""
+        recipe = recipe_overrides(overrides)
         return cls(config.fidelity, int(config.train.steps), int(config.train.pretrain_steps or 0),
-                   int(config.eval.episodes))
+                   int(config.eval.episodes), recipe_id(recipe), recipe)
 
     @property
     def main(self) -> MainBudget:
-        return MainBudget(self.fidelity, self.steps, self.eval_episodes)
+        return MainBudget(self.fidelity, self.steps, self.eval_episodes, self.recipe_id, self.recipe)
 
     @property
     def total_steps(self) -> int:
@@ -90,13 +125,14 @@ class Budget:
         return self.total_steps, self.eval_episodes, self.pretrain_steps
 
     def key(self) -> str:
-        """``fidelity/main steps/pre-training steps/episodes``, as the API's JSON shows it."""
-        return f"{self.fidelity}/{self.steps}/{self.pretrain_steps}/{self.eval_episodes}"
+        """``fidelity/main steps/pre-training steps/episodes[/recipe id]``, as the API's JSON shows it."""
+        return (f"{self.fidelity}/{self.steps}/{self.pretrain_steps}/{self.eval_episodes}"
+                + (f"/{self.recipe_id}" if self.recipe_id else ""))
 
     @classmethod
     def parse(cls, key: str) -> Budget:
-        fidelity, steps, pretrain, episodes = _key_parts(key, 4, "fidelity/steps/pretrain/episodes")
-        return cls(fidelity, int(steps), int(pretrain), int(episodes))
+        (fidelity, steps, pretrain, episodes), rid = _key_parts(key, 4, "fidelity/steps/pretrain/episodes")
+        return cls(fidelity, int(steps), int(pretrain), int(episodes), rid)
 
 
 # -- a finished run, as the tables read it --------------------------------------------------------

@@ -23,6 +23,7 @@ from fastapi.templating import Jinja2Templates
 from condt import mlflow_names, paper
 from condt.config import VARIANT_LABELS, RunConfig, is_contrastive
 from condt.data.catalog import DATASETS
+from condt.records import BUDGET_PATTERN
 from condt.tables import Score, View
 from condt.tracking import tracking_uri
 from dashboard import figures, form, tables
@@ -51,7 +52,7 @@ templates.env.globals.update(VARIANT_LABELS=VARIANT_LABELS, TABLE_TITLES=paper.T
                              LIVE_METRICS=tables.LIVE_METRICS)
 
 router = APIRouter(include_in_schema=False)
-BUDGET_KEY = re.compile(r"^(auto|unknown|[a-z]+/\d+/\d+)$")
+BUDGET_KEY = re.compile(BUDGET_PATTERN)
 
 
 # -- the service, through its query functions only ----------------------------------------------

@@ -13,7 +13,7 @@ from __future__ import annotations
 from typing import Any
 
 from sqlalchemy import or_, select
-from sqlalchemy.orm import Session, undefer
+from sqlalchemy.orm import Session, selectinload, undefer
 
 from condt import mlflow_names as names
 from condt import paper, tables
@@ -68,7 +68,7 @@ def _finished_runs(session: Session, sweep_id: int | None = None) -> list[Run]:
     search's (their configurations differ within a cell: the search's own page ranks them)."""
     query = select(Run).where(Run.status == "succeeded", Run.config_index.is_(None)).options(
         undefer(Run.eval_history), undefer(Run.normalized_history), undefer(Run.config),
-        undefer(Run.resolved_config))
+        undefer(Run.resolved_config), selectinload(Run.sweep))
     if sweep_id is not None:
         query = query.where(Run.sweep_id == sweep_id)
     return list(session.scalars(query.order_by(Run.finished_at, Run.id)))
@@ -85,7 +85,8 @@ def run_record(run: Run, probe_history: dict[str, list[tuple[int, float]]] | Non
         dataset=run.dataset, variant=run.variant, seed=run.seed, eval_history=run.eval_history or [],
         normalized_history=run.normalized_history or [],
         eval_steps=cfg.evaluation_steps() if resolved else [],
-        budget=Budget.of(cfg) if resolved else None, pretrain_steps=cfg.train.pretrain_steps or 0,
+        budget=Budget.of(cfg, run.sweep.config) if resolved else None,
+        pretrain_steps=cfg.train.pretrain_steps or 0,
         total_seconds=run.total_seconds, dataset_source=run.dataset_source,
         target_return=cfg.eval.target_return, probe_history=probe_history or {}, run_id=run.id,
         origin=run.origin.get("bundle") if run.origin else None,

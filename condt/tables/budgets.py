@@ -14,7 +14,7 @@ from typing import Any, Literal, TypeVar
 
 from condt.config import VARIANTS
 from condt.data.catalog import DATASETS
-from condt.records import UNKNOWN_BUDGET, Budget, MainBudget
+from condt.records import UNKNOWN_BUDGET, Budget, MainBudget, recipe_label
 
 AUTO_BUDGET = "auto"
 PRESETS_SHOWN = ("auto", "paper", "reference")
@@ -60,8 +60,9 @@ def choose(cell: Mapping[Budget | None, Mapping[int, V]], selector: Selector,
            preset: str = "auto") -> tuple[Budget | None, ...]:
     """The budget a cell shows, as a tuple of one (empty when none fits): with `selector` "auto"
     the largest with 2+ seeds (else the largest; the paper preset before the reference one at
-    equal sizes); else the largest whose main budget is `selector`. `preset` "paper" or
-    "reference" keeps only that preset's runs."""
+    equal sizes; a changed recipe only where the cell has no run of the preset's own); else the
+    largest whose main budget is `selector`. `preset` "paper" or "reference" keeps only that
+    preset's runs."""
     if isinstance(selector, str) and selector not in (AUTO_BUDGET, UNKNOWN_BUDGET):
         raise ValueError(f"budget selector '{selector}': pass 'auto', 'unknown' or a MainBudget "
                          "(condt.tables.parse_selector reads the API's text)")
@@ -72,6 +73,8 @@ def choose(cell: Mapping[Budget | None, Mapping[int, V]], selector: Selector,
         want = None if selector == UNKNOWN_BUDGET else selector
         keys = [k for k in keys if (None if k is None else k.main) == want]
         return tuple(keys[:1])
+    own = [k for k in keys if k is None or not k.recipe_id]  # the preset's recipe
+    keys = own or keys
     return tuple(next(([k] for k in keys if len(cell[k]) >= 2), keys[:1]))
 
 
@@ -96,18 +99,21 @@ def describe_budget(budget: Budget | None, dataset: str, variant: str) -> dict[s
         return None
     out: dict[str, Any] = {"key": budget.key(), "main": budget.main.key(), "fidelity": budget.fidelity,
                            "steps": budget.steps, "pretrain_steps": budget.pretrain_steps,
-                           "eval_episodes": budget.eval_episodes}
+                           "eval_episodes": budget.eval_episodes, "recipe": list(budget.recipe),
+                           "recipe_id": budget.recipe_id or None}
     protocol = paper_protocol(dataset, "condt" if variant == "condt_pretrain" else variant)
     label = f"{budget.steps:,}" + (f" + {budget.pretrain_steps:,} pre-train" if budget.pretrain_steps else "")
     label += f" steps, {budget.eval_episodes} eval episodes"
+    recipe = recipe_label(budget.recipe, budget.recipe_id)
     if protocol is None:
-        out.update(paper_steps=None, paper_episodes=None, fraction=None, short=None, label=label)
+        out.update(paper_steps=None, paper_episodes=None, fraction=None, short=None, label=label + recipe)
         return out
     paper_steps, paper_episodes = protocol
     fraction = budget.total_steps / paper_steps if paper_steps else None
     short = bool(fraction is not None and fraction < 1.0) or budget.eval_episodes < paper_episodes
     if fraction is not None:
         label += f" ({percent(fraction)} of the paper's {paper_steps:,} steps)"
+    label += recipe
     out.update(paper_steps=paper_steps, paper_episodes=paper_episodes, fraction=fraction,
                short=short, label=label)
     return out

@@ -139,7 +139,7 @@ def preset_comparisons(runs: Iterable[RunRecord], table: str, view: View = "last
         cell = groups.get((dataset, variant), {})
         by_size: dict[tuple[int, int, int], dict[str, Any]] = {}
         for budget in cell:
-            if budget is not None:
+            if budget is not None and not budget.recipe_id:  # the presets' own recipes
                 sized = (budget.steps, budget.pretrain_steps, budget.eval_episodes)
                 by_size.setdefault(sized, {})[budget.fidelity] = budget
         both = [k for k, v in by_size.items() if {"paper", "reference"} <= set(v)]

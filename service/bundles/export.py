@@ -98,7 +98,8 @@ def _run(run: Run) -> dict[str, Any]:
             "created_at": iso(run.created_at), "started_at": iso(run.started_at),
             "finished_at": iso(run.finished_at), "commit": tags.get(names.GIT_SHA),
             "machine": machine(run.worker, tags),
-            "budget": None if cfg.unresolved() else Budget.of(cfg).key(), "mlflow": record}
+            "budget": None if cfg.unresolved() else Budget.of(cfg, run.sweep.config).key(),
+            "mlflow": record}
 
 
 def _mlflow_record(run: Run) -> dict[str, Any]:

@@ -197,6 +197,50 @@ def test_cells_of_different_budgets_are_not_compared_and_short_budgets_are_named
     assert A.paper_protocol("hopper-medium", "dt") == (100_000, 100)
 
 
+def test_a_sweep_that_changes_the_recipe_gets_cells_of_its_own_never_the_presets():
+    from condt.config import RunConfig, recipe_overrides
+
+    # budget fields leave the recipe alone; anything else (an ablation switch, a model size) does not
+    assert recipe_overrides({"train": {"steps": 3000, "pretrain_steps": 3000, "warmup_steps": 300},
+                             "eval": {"episodes": 10, "every": 1000}, "device": "cpu"}) == ()
+    ablation = {"train": {"steps": 3000, "pretrain_freeze_return": True}, "model.n_layer": 2}
+    assert recipe_overrides(ablation) == ("model.n_layer=2", "train.pretrain_freeze_return=true")
+    cfg = RunConfig(variant="condt", dataset="hopper-medium", train={"steps": 3000, "pretrain_steps": 3000},
+                    eval={"episodes": 10})
+    plain, changed = Budget.of(cfg, {"train": {"steps": 3000}}), Budget.of(cfg, ablation)
+    assert plain.key() == "paper/3000/3000/10" and plain.recipe_id == ""
+    assert changed.key().startswith("paper/3000/3000/10/r") and changed != plain
+    assert Budget.parse(changed.key()) == changed and MainBudget.parse(changed.main.key()) == changed.main
+    assert A.parse_selector(changed.main.key()) == changed.main
+    # the ablation's runs, though larger, never enter the preset's cell, and never its comparisons
+    runs = [run("hopper-medium", "condt", s, [100.0 + s], budget=_b(1000, pretrain=1000)) for s in range(3)]
+    runs += [run("hopper-medium", "dt", s, [50.0], budget=_b(1000)) for s in range(3)]
+    runs += [run("hopper-medium", "condt", s, [900.0 + s], budget=changed) for s in range(3)]
+    rows = A.aggregate_table(runs, "gym")
+    cell = next(r for r in rows if r["dataset"] == "hopper-medium" and r["variant"] == "condt")
+    assert cell["mean"] == 101.0 and cell["budget"]["recipe"] == [] and cell["budget"]["recipe_id"] is None
+    other = cell["other_budgets"][0]["budget"]
+    assert other["recipe_id"] == changed.recipe_id
+    assert other["label"].endswith("; recipe changed: model.n_layer=2, train.pretrain_freeze_return=true")
+    # asked for by its key: the ablation alone, with no DT of its recipe to be compared with
+    asked = next(r for r in A.aggregate_table(runs, "gym", budget=changed.main)
+                 if r["dataset"] == "hopper-medium" and r["variant"] == "condt")
+    assert asked["mean"] == 901.0 and asked["p_vs_dt"] is None
+    # a cell with nothing but the changed recipe shows it, labelled
+    only = [r for r in runs if r.budget == changed]
+    alone = next(r for r in A.aggregate_table(only, "gym") if r["dataset"] == "hopper-medium"
+                 and r["variant"] == "condt")
+    assert alone["mean"] == 901.0 and "recipe changed" in alone["budget"]["label"]
+    # the paper-vs-reference comparison takes the presets' own recipes only
+    changed_ref = Budget("reference", 1000, 1000, 10, "r0000beef")
+    ref = [run("hopper-medium", "condt", s, [300.0 + s], budget=changed_ref) for s in range(3)]
+    assert A.preset_comparisons(runs + ref, "gym") == []
+    ref = [run("hopper-medium", "condt", s, [300.0 + s], budget=Budget("reference", 1000, 1000, 10))
+           for s in range(3)]
+    [both] = A.preset_comparisons(runs + ref, "gym")
+    assert both["paper"]["mean"] == 101.0 and both["reference"]["mean"] == 301.0
+
+
 def test_learning_curves_average_the_cells_runs_at_each_step_they_all_evaluated():
     runs = [run("hopper-medium", "dt", s, [100.0 + s, 200.0 + 3 * s], budget=_b(300),
                 eval_steps=[150, 300]) for s in range(3)]

@@ -129,3 +129,44 @@ def test_a_cell_says_when_most_seeds_lost_their_state_information():
     info = row["state_information"]
     assert info["lost"] == 0 and info["hidden"] == 3
     assert info["message"].startswith("state hidden, not erased (3 of 3 seeds")
+
+
+def test_an_ablation_sweep_stays_out_of_the_presets_cell_and_is_shown_under_its_own_budget(tmp_path):
+    """A grid sweep that sets a field of the recipe (here the frozen-return ablation) is kept out
+    of the preset's cell at every budget: its runs are another budget, labelled with what it changed."""
+    from service.models import Run, Sweep, utcnow
+
+    with live_client(tmp_path / "service.db", scheduler=False) as client:
+        with client.app.state.db.sessions() as session:
+            for name, config, values in (("plain", {"train": {"steps": 80}}, [60.0, 110.0, 85.0]),
+                                         ("frozen", {"train": {"pretrain_freeze_return": True}},
+                                          [900.0, 950.0, 1000.0])):
+                sweep = Sweep(name=name, fidelity="paper", variants=["condt"], datasets=["hopper-medium"],
+                              seeds=[0, 1, 2], config=config)
+                session.add(sweep)
+                session.flush()
+                for seed, value in enumerate(values):
+                    cfg = _config("condt", seed, "paper")
+                    session.add(Run(
+                        sweep_id=sweep.id, variant="condt", dataset="hopper-medium", seed=seed,
+                        status="succeeded", config=cfg, resolved_config=cfg, total_steps=80, step=80,
+                        checkpoint_dir=f"/nonexistent/{name}-{seed}", eval_history=[value / 2, value],
+                        dataset_source="generated:test-rollouts", total_seconds=30.0, finished_at=utcnow()))
+            session.commit()
+
+        def cell(**query):
+            body = client.get("/api/results/gym", params=query).json()
+            return next(r for r in body["rows"]
+                        if r["dataset"] == "hopper-medium" and r["variant"] == "condt")
+
+        shown = cell()
+        assert shown["mean"] == pytest.approx(85.0) and shown["budget"]["recipe_id"] is None
+        [other] = shown["other_budgets"]
+        assert other["n"] == 3 and other["budget"]["recipe"] == ["train.pretrain_freeze_return=true"]
+        key = other["budget"]["main"]
+        ablation = cell(budget=key)
+        assert ablation["mean"] == pytest.approx(950.0)
+        assert ablation["budget"]["label"].endswith("; recipe changed: train.pretrain_freeze_return=true")
+        page = client.get("/results/gym", params={"budget": key})
+        assert page.status_code == 200 and "recipe changed: train.pretrain_freeze_return=true" in page.text
+        assert client.get("/api/results/gym", params={"budget": key + "x"}).status_code == 422

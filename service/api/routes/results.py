@@ -8,6 +8,7 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, Query
 from fastapi.responses import Response
 
+from condt.records import BUDGET_PATTERN
 from condt.tables import Score, View
 from service import exports, results
 from service.api.deps import SessionDep
@@ -32,7 +33,7 @@ def paper_table(table: Table, session: SessionDep,
                 score: Annotated[Score, Query(description="raw return or D4RL-normalised score")] = "return",
                 sweep_id: Annotated[int | None, Query(ge=1, le=2**31 - 1,
                                                       description="only this sweep's runs")] = None,
-                budget: Annotated[str, Query(max_length=64, pattern=r"^(auto|unknown|[a-z]+/\d+/\d+)$",
+                budget: Annotated[str, Query(max_length=64, pattern=BUDGET_PATTERN,
                                              description="'auto' or a key of `budgets`")] = "auto",
                 fmt: Annotated[Format, Query(alias="format", description=(
                     "json (the default), or a file: csv (exact numbers), md or tex (rounded), "
@@ -53,7 +54,7 @@ def paper_table(table: Table, session: SessionDep,
 def learning_curves(session: SessionDep, table: Literal["gym", "atari", "adroit"] = "gym",
                     score: Annotated[Score, Query(description="raw return or normalised")] = "return",
                     sweep_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
-                    budget: Annotated[str, Query(max_length=64, pattern=r"^(auto|unknown|[a-z]+/\d+/\d+)$",
+                    budget: Annotated[str, Query(max_length=64, pattern=BUDGET_PATTERN,
                                                  description="as for the tables")] = "auto",
                     preset: Preset = "auto") -> list[dict]:
     return results.learning_curves(session, table, score, sweep_id=sweep_id, budget=budget,
@@ -65,7 +66,7 @@ def learning_curves(session: SessionDep, table: Literal["gym", "atari", "adroit"
                     "the GPT's state tokens) over training steps: mean and SE over seeds")
 def probe_curves(session: SessionDep, table: Literal["gym", "atari", "adroit"] = "gym",
                  sweep_id: Annotated[int | None, Query(ge=1, le=2**31 - 1)] = None,
-                 budget: Annotated[str, Query(max_length=64, pattern=r"^(auto|unknown|[a-z]+/\d+/\d+)$",
+                 budget: Annotated[str, Query(max_length=64, pattern=BUDGET_PATTERN,
                                               description="as for the tables")] = "auto",
                  preset: Preset = "auto") -> list[dict]:
     return results.probe_curves(session, table, sweep_id=sweep_id, budget=budget, preset=preset)
