@@ -28,6 +28,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -147,6 +148,11 @@ class TrialHandle:
     actor: Any  # ray.actor.ActorHandle
     poll_ref: Any = None  # the poll in flight, if any
     node: str | None = None  # "<hostname>/<ray node id>" of the actor
+    poll_sent_at: float | None = None  # time.monotonic() when the poll in flight was sent
+
+    def poll_waiting_s(self) -> float:
+        """How long the poll in flight has been waiting for its answer (0: none in flight)."""
+        return 0.0 if self.poll_sent_at is None else time.monotonic() - self.poll_sent_at
 
 
 class RayBackend:
@@ -273,10 +279,11 @@ class RayBackend:
 
         if handle.poll_ref is None:
             handle.poll_ref = handle.actor.poll.remote()
+            handle.poll_sent_at = time.monotonic()
         ready, _ = ray.wait([handle.poll_ref], timeout=0)
         if not ready:
             return None
-        ref, handle.poll_ref = handle.poll_ref, None
+        ref, handle.poll_ref, handle.poll_sent_at = handle.poll_ref, None, None
         try:
             state, handle.node = ray.get(ref)
         except ActorUnavailableError:  # transient (a network blip): ask again next time

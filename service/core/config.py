@@ -60,6 +60,11 @@ class Settings(BaseSettings):
                                   "stop by itself before its Ray actor is killed")
     worker_linger_s: float = Field(600.0, ge=0, description="a finished trial actor waits this long "
                                    "for the controller to collect it, then exits")
+    poll_stall_s: float = Field(
+        120.0, gt=0, description="a trial whose state poll has not come back for this long is "
+        "looked up in MLflow (a trial that ended there is taken from its MLflow run) and its actor "
+        "looked up again by name, every as many seconds; a trial still waiting for its resources "
+        "has no MLflow run and is left as it is")
     sweeps_dir: Path | None = Field(None, description="the sweep files the form offers "
                                     "(default: the repo's sweeps/ folder, where it exists)")
     mlflow_ui_url: str | None = Field(None, description="base URL of an MLflow UI for run links")

@@ -48,6 +48,7 @@ class Tracked:
     started: bool = False  # the actor has reported at least once (it runs, not waits)
     stop_deadline: float | None = None  # cooperative stop asked; kill after this
     killed_at: float | None = None
+    stall_checked_at: float | None = None  # when a poll that did not come back was last looked into
 
 
 class Reconciler:
@@ -143,7 +144,7 @@ class Reconciler:
         except WorkerLost as exc:
             return [lambda: self.tracked.pop(run.id, None)] + self._work_gone(run, str(exc), failure=True)
         if state is None:
-            return []
+            return self._if_stalled(run, tracked)
         tracked.started = True
         return self._apply(run, state, tracked)
 
@@ -188,8 +189,9 @@ class Reconciler:
         self.judge(run, state)
         return []
 
-    def _work_gone(self, run: Run, reason: str, *, failure: bool) -> After:
-        """The run's actor is dead. MLflow says whether the trial had finished; if not, resubmit."""
+    def _ended_in_mlflow(self, run: Run) -> bool:
+        """Whether the run's trial ended in MLflow: then the row takes its end from there (its
+        outcome, or its failure) and True."""
         mlflow_id = run.mlflow_run_id or find_run(mlflow_reader.client(), self.run_key(run))
         record = mlflow_reader.read_record(mlflow_id) if mlflow_id else None
         if mlflow_id:
@@ -197,9 +199,39 @@ class Reconciler:
         if record is not None and record.outcome is not None:
             succeed(run, record.outcome, record.metrics)
             log.info("run %s: had finished (its MLflow run says so)", run.id)
-            return []
+            return True
         if record is not None and record.status == "FAILED" and record.error:
             set_changed(run, status="failed", error=record.error, finished_at=utcnow())
+            return True
+        return False
+
+    def _if_stalled(self, run: Run, tracked: Tracked) -> After:
+        """A poll that has not come back for `poll_stall_s`: waiting for resources (nothing in
+        MLflow yet), or an answer Ray lost (seen under heavy load: the trial trained and ended in
+        MLflow while its polls never returned, until the controller restarted). Looked into once
+        per `poll_stall_s`: a trial that ended in MLflow ends the run from there; one that did
+        not gets its actor looked up again by name, with a new poll."""
+        waited, now = tracked.handle.poll_waiting_s(), self.clock()
+        stall = self.settings.poll_stall_s
+        last = tracked.stall_checked_at
+        if waited < stall or (last is not None and now - last < stall):
+            return []
+        tracked.stall_checked_at = now
+        if self._ended_in_mlflow(run):
+            log.warning("run %s: its Ray actor %s has not answered a poll for %.0f s; its MLflow "
+                        "run has ended, and the run is taken from there", run.id, tracked.handle.name, waited)
+            return [lambda: self._forget(run.id, kill=True)]
+        if run.mlflow_run_id:  # training (its MLflow run exists) but silent: ask again, afresh
+            fresh = self.backend.attach(tracked.handle.name)
+            if fresh is not None:
+                log.warning("run %s: its Ray actor %s has not answered a poll for %.0f s; looked up "
+                            "again by name", run.id, tracked.handle.name, waited)
+                tracked.handle = fresh
+        return []
+
+    def _work_gone(self, run: Run, reason: str, *, failure: bool) -> After:
+        """The run's actor is dead. MLflow says whether the trial had finished; if not, resubmit."""
+        if self._ended_in_mlflow(run):
             return []
         log.info("run %s: %s; resubmitting from its checkpoint", run.id, reason)
         worker_gone(run, reason, failure=failure, max_retries=self.settings.max_retries)

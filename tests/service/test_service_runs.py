@@ -193,3 +193,32 @@ def test_a_restarted_controller_reattaches_to_a_trial_that_kept_running(local_ra
     assert done["attempts"] == 1 and done["worker"]["actor"] == actor  # the same actor throughout
     assert done["resumed_from_step"] == 0
     assert_no_duplicate_points(done["mlflow_run_id"])
+
+
+def test_a_trial_whose_polls_never_come_back_is_taken_from_mlflow_once_it_has_ended(
+        local_ray, stored_hopper, tmp_path, monkeypatch, caplog):
+    """Under heavy load the answers to a new actor's polls have been seen not to come back while
+    the trial trained and ended in MLflow, until the controller restarted. Here every answer is
+    lost on purpose (the poll is sent and never collected): the run still ends, from its MLflow
+    run, within `poll_stall_s` of the trial's end, with its outcome and once."""
+    from worker import ray_backend
+
+    def answers_lost(self, handle):
+        if handle.poll_ref is None:
+            handle.poll_ref = handle.actor.poll.remote()
+            handle.poll_sent_at = time.monotonic()
+        return None
+
+    monkeypatch.setattr(ray_backend.RayBackend, "poll", answers_lost)
+    caplog.set_level("WARNING", logger="condt.service.scheduler")
+    with live_client(tmp_path / "stall.db", CONDT_POLL_STALL_S="2") as client:
+        r = client.post("/api/sweeps", json={"variants": ["dt"], "datasets": ["hopper-medium"],
+                                             "seeds": [31], "config": lean(TINY)})
+        run_id = r.json()["runs"][0]["id"]
+        done = wait_for(lambda: (x := _run(client, run_id))["status"] in ("succeeded", "failed") and x,
+                        240, "the run to end although no poll ever came back")
+    assert done["status"] == "succeeded", done["error"]
+    assert done["attempts"] == 1 and done["mlflow_run_id"]
+    assert done["latest_metrics"]["eval/return_mean"] is not None
+    assert any("has not answered a poll" in m and "taken from there" in m for m in caplog.messages)
+    assert_no_duplicate_points(done["mlflow_run_id"])
