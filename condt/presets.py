@@ -14,11 +14,12 @@ or a small named function of the `Trial` where it depends on the dataset: its ro
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple
 
 from condt.config import VARIANTS, RunConfig, is_contrastive, uses_product
-from condt.data.catalog import get_spec
+from condt.data.catalog import UnknownDatasetName, get_spec
 from condt.data.registry import DatasetFacts
 from condt.data.trajectories import OfflineDataset
 
@@ -367,6 +368,21 @@ def resolve(cfg: RunConfig, num_transitions: int | None = None, max_ep_len: int 
         # train.pretrain_steps=1000 applies to the ConDT variants and is void for the baselines.
         data["train"].update(pretrain_steps=0, beta=0.0, beta_after_pretrain=0.0)
     return RunConfig.model_validate(data)
+
+
+@functools.lru_cache(maxsize=None)
+def preset_pretrains(dataset: str, variant: str, fidelity: str = "paper") -> bool:
+    """Whether the preset pre-trains this cell: the ConDT variants where Table 6 (or the code)
+    ticks Pre-Train; not the baselines, nor a parallel-trained cell (gym's halfcheetah-medium:
+    L_ConDT with β = 0.01 from the first step). A dataset outside the catalog: True (its
+    preset is the domain's)."""
+    if not is_contrastive(variant):
+        return False
+    try:
+        cfg = resolve(RunConfig(dataset=dataset, variant=variant, fidelity=fidelity))
+    except UnknownDatasetName:
+        return True
+    return bool(cfg.train.pretrain_steps)
 
 
 def preset_summary(dataset: str, variant: str, fidelity: str = "paper") -> dict[str, Any]:

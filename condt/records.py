@@ -106,8 +106,15 @@ class Budget:
 
     @classmethod
     def of(cls, config: RunConfig, overrides: dict[str, Any] | None = None) -> Budget:
-        """A resolved config's budget; `overrides`: its sweep's ``config`` as submitted."""
+        """A resolved config's budget; `overrides`: its sweep's ``config`` as submitted. A run
+        that pre-trained a cell its preset trains in parallel (what a grid-wide
+        ``train.pretrain_steps`` did before it was a budget only) has a changed recipe too."""
+        from condt.presets import preset_pretrains
+
         recipe = recipe_overrides(overrides)
+        pretrain = int(config.train.pretrain_steps or 0)
+        if pretrain and not preset_pretrains(config.dataset, config.variant, config.fidelity):
+            recipe = tuple(sorted((*recipe, f"train.pretrain_steps={pretrain}")))
         return cls(config.fidelity, int(config.train.steps), int(config.train.pretrain_steps or 0),
                    int(config.eval.episodes), recipe_id(recipe), recipe)
 

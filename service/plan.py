@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session
 
 from condt.config import RunConfig, flatten
 from condt.data.registry import DatasetFacts, DatasetNotAvailable, dataset_facts
-from condt.presets import resolve_config
+from condt.presets import preset_pretrains, resolve_config
 from service.api.schemas.requests import SweepCreate
 from service.core.config import get_settings
 from service.db import instance_id
@@ -53,8 +53,13 @@ def run_config(payload: SweepCreate | Sweep, variant: str, dataset: str, seed: i
     if "train.checkpoint_every" not in overrides:
         overrides["train.checkpoint_every"] = get_settings().checkpoint_every
     overrides.setdefault("device", "auto")  # the service's default: CUDA where the trial has it
-    base = RunConfig(variant=variant, dataset=dataset, seed=seed,
-                     fidelity=fidelity or fidelities(payload)[0])
+    fidelity = fidelity or fidelities(payload)[0]
+    if not preset_pretrains(dataset, variant, fidelity):
+        # a grid-wide pre-training length is a budget: it shortens the pre-training of the cells
+        # whose recipe has one, and does not give one to a cell trained in parallel (gym's
+        # halfcheetah-medium) or to a baseline
+        overrides.pop("train.pretrain_steps", None)
+    base = RunConfig(variant=variant, dataset=dataset, seed=seed, fidelity=fidelity)
     return base.with_overrides(overrides)
 
 

@@ -77,3 +77,35 @@ def test_the_3pct_blocks_scale_the_warmup_and_keep_the_codes_pretraining_lr(name
         assert emb_lr == pytest.approx(6e-3 if fidelity == "paper" else 0.00603217 / 10_000)
     if name == "table1-hopper-presets.json":
         assert payload.fidelities() == ["paper", "reference"] and len(payload.variants) == 5
+
+
+@pytest.mark.parametrize("env", ["hopper", "halfcheetah", "walker2d"])
+def test_the_1pct_blocks_pretrain_exactly_the_cells_whose_recipe_pretrains(env):
+    """`train.pretrain_steps` is the block's budget, not a recipe: it shortens the pre-training
+    of the cells that have one and gives none to halfcheetah-medium, which Table 6 trains in
+    parallel (L_ConDT with beta = 0.01, no pre-training), under either preset."""
+    from condt.data.registry import DatasetFacts
+    from condt.experiment import resolve_config
+    from condt.records import Budget
+    from service.plan import run_config
+
+    for suffix in ("", "-reference"):
+        body = json.loads((SWEEPS / f"table1-{env}-1pct{suffix}.json").read_text())
+        payload = SweepCreate.model_validate(body)
+        for dataset in payload.datasets:
+            facts = DatasetFacts(dataset, 1_000_000, 1000, "generated:x")
+            for variant in payload.variants:
+                cfg = resolve_config(run_config(payload, variant, dataset, 0, None, payload.fidelities()[0]),
+                                     facts)
+                pretrains = variant in ("condt", "condt_wo_prod") and dataset != "halfcheetah-medium"
+                assert cfg.train.pretrain_steps == (1000 if pretrains else 0), (dataset, variant, suffix)
+                if dataset == "halfcheetah-medium" and variant == "condt":
+                    assert cfg.train.beta == pytest.approx(0.01)  # Table 6: parallel, beta 0.01
+                assert Budget.of(cfg, payload.config).recipe_id == ""  # the preset's own recipe
+    # a run made before this rule (pre-trained where the recipe trains in parallel) is a changed recipe
+    legacy = resolve_config(RunConfig(dataset="halfcheetah-medium", variant="condt",
+                                      train={"steps": 1000, "pretrain_steps": 1000}),
+                            DatasetFacts("halfcheetah-medium", 1_000_000, 1000, "generated:x"))
+    assert legacy.train.pretrain_steps == 1000
+    assert Budget.of(legacy, {"train": {"steps": 1000, "pretrain_steps": 1000}}).recipe == (
+        "train.pretrain_steps=1000",)
