@@ -6,13 +6,13 @@
 Reads the sweeps' runs through the API (one sweep: `sweep_id`; several: every finished run of
 the service at the budget, `--budget STEPS/EPISODES`, or, without it, each cell's largest) and
 writes into `--out`, for the datasets of `--env` (default: every Gym dataset the runs have):
-Table 1 as the API exports it (Markdown, raw and normalised; one file per preset the runs have),
+Table 1 as the API exports it (without `--env`: Markdown, raw and normalised, one file per preset),
 the paper-vs-reference comparison, the claims' verdicts, the state-information probe per cell and
-the timings as JSON (`summary.json`); the same as the Markdown tables of docs/reproduction.md
-(`block.md`: the returns per seed, the normalised table, the "ConDT > DT" count and mean gain
-beside the paper's on the same datasets, the probe's readers per cell); and the results page's
-learning-curve and probe figures as PNGs, exported by plotly itself (`Plotly.toImage`) in
-headless Debian chromium from the page a user sees.
+the timings as JSON (`summary-<env or gym>.json`); the same as the Markdown tables of
+docs/reproduction.md (`block-<env or gym>.md`: the returns per seed, the normalised table, the
+"ConDT > DT" count and mean gain beside the paper's on the same datasets, the probe's readers per
+cell); and the results page's learning-curve and probe figures as PNGs, exported by plotly
+itself (`Plotly.toImage`) in headless Debian chromium from the page a user sees.
 """
 
 from __future__ import annotations
@@ -100,13 +100,22 @@ def _num(x: float | None, digits: int = 0) -> str:
     return "–" if x is None else f"{x:,.{digits}f}"
 
 
-def probe_cells(base: str, sweeps: list[dict], datasets: set[str]) -> dict[tuple[str, str, str], dict]:
+def probe_cells(base: str, sweeps: list[dict], datasets: set[str],
+                budget: str | None) -> dict[tuple[str, str, str], dict]:
     """Per (dataset, variant, preset): the mean over seeds of each reader's first and last R²
-    (`probe/state_r2/<reader>` from the runs' MLflow histories), and the seeds counted."""
+    (`probe/state_r2/<reader>` from the runs' MLflow histories), and the seeds counted; of the
+    runs the tables count: at `budget` ("STEPS/EPISODES"; None: any), on the preset's recipe."""
+    from condt.config import RunConfig
+    from condt.records import Budget
+
     cells: dict[tuple[str, str, str], list[dict]] = {}
     for sweep in sweeps:
         for run in sweep["runs"]:
             if run["status"] != "succeeded" or run["dataset"] not in datasets:
+                continue
+            cfg = RunConfig.model_validate(get(base, f"/api/runs/{run['id']}")["config"])  # as resolved
+            main = Budget.of(cfg, sweep["config"]).main
+            if main.recipe_id or (budget and f"{main.steps}/{main.eval_episodes}" != budget):
                 continue
             metrics = get(base, f"/api/runs/{run['id']}/metrics")
             row = {}
@@ -239,7 +248,7 @@ def main() -> None:
         keys = sorted({r["budget"]["main"] for r in rows if r.get("budget")})
         if len(keys) != 1:
             raise SystemExit(f"the {preset} runs have {len(keys)} budgets: {keys}; pick one with --budget")
-        for score in ("return", "normalized"):
+        for score in ("return", "normalized") if args.env is None else ():  # the API's: all of Table 1
             md = get(base, f"/api/results/gym?{query(preset)}&score={score}&format=md", raw=True)
             (args.out / f"table1-{tag}-{preset}-{score}.md").write_text(md)
         norm_rows = get(base, f"/api/results/gym?{query(preset)}&score=normalized")["rows"]
@@ -266,9 +275,9 @@ def main() -> None:
     summary["probe_curves"] = {
         p: [c for c in get(base, f"/api/figures/probe-curves?{query(p)}") if wanted(c["dataset"])]
         for p in presets}
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
-    probes = probe_cells(base, sweeps, datasets)
-    (args.out / "block.md").write_text(block_markdown(summary, normalized, probes))
+    (args.out / f"summary-{tag}.json").write_text(json.dumps(summary, indent=1) + "\n")
+    probes = probe_cells(base, sweeps, datasets, args.budget)
+    (args.out / f"block-{tag}.md").write_text(block_markdown(summary, normalized, probes))
     print(json.dumps(summary["sweeps"], indent=1))
     for preset, block in summary["presets"].items():
         print(f"## {preset} ({block['budget']})")
@@ -279,7 +288,7 @@ def main() -> None:
               f"{c['reference']['mean']:.1f}, diff {c['diff']:.1f} ± {c['diff_se']}, p = {c['p_value']}: "
               f"{c['verdict']}")
     print("figures:", ", ".join(figures))
-    print(f"tables: {args.out / 'block.md'}")
+    print(f"tables: {args.out / f'block-{tag}.md'}")
 
 
 if __name__ == "__main__":
