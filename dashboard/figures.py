@@ -375,6 +375,9 @@ def _plain(value: Any) -> str:
     return f"{value:.4g}" if isinstance(value, float) else str(value)
 
 
+UNSET = "(as set)"
+
+
 def _dimension(key: str, values: list[Any]) -> dict[str, Any]:
     """One axis: each configuration's position on it (0..1) and the labels of its ends."""
     numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
@@ -385,9 +388,11 @@ def _dimension(key: str, values: list[Any]) -> dict[str, Any]:
         y = [((p - lo) / (hi - lo) if hi > lo else 0.5) for p in pos]
         return {"label": f"{key} (log)" if log else key, "y": y,
                 "top": _plain(max(values)), "bottom": _plain(min(values)) if hi > lo else ""}
-    choices = sorted({str(v) for v in values})
+    # a listed configuration that leaves the key alone: as the sweep's config and the preset set it
+    names = [UNSET if v is None else str(v) for v in values]
+    choices = sorted(set(names))
     step = 1.0 / max(1, len(choices) - 1)
-    y = [choices.index(str(v)) * step if len(choices) > 1 else 0.5 for v in values]
+    y = [choices.index(n) * step if len(choices) > 1 else 0.5 for n in names]
     return {"label": key, "y": y, "top": choices[-1], "bottom": choices[0] if len(choices) > 1 else ""}
 
 

@@ -28,6 +28,7 @@ from service.search.searchers import (
     DEFAULT_MAX_CONCURRENT,
     Suggester,
     planned_configurations,
+    search_axes,
     suggests_as_it_goes,
 )
 from service.search.stopping import EarlyStopper, grace_period
@@ -203,7 +204,7 @@ def search_results(session: Session, sweep_id: int, seeds: int = BEST_SEEDS) -> 
                 "config": {**flatten(sweep.config or {}), **top["params"]}}
     return clean({"sweep_id": sweep.id, "metric": metric, "mode": mode,
                   "algorithm": search.get("algorithm", "random"), "early_stop": search.get("early_stop"),
-                  "axes": list(search["space"]), "planned_configurations": planned_configurations(search),
+                  "axes": search_axes(search), "planned_configurations": planned_configurations(search),
                   "active": any(r.status in ACTIVE_STATUSES for r in runs) or (
                       sweep.cancelled_at is None and len(by_config) < planned_configurations(search)),
                   "configurations": configurations, "best": best})

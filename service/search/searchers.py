@@ -3,7 +3,8 @@
 * grid and random search: Tune's `BasicVariantGenerator` (seeded with the search's `seed`)
   expands the grid axes and samples the others, `num_samples` times, at submission (`expand`);
 * Optuna: Tune's `OptunaSearch` suggests configurations as earlier ones finish (`Suggester`); its
-  state is saved with Tune's own `save`/`restore`.
+  state is saved with Tune's own `save`/`restore`;
+* a list (an ablation): the configurations as the search gives them, in its order (`expand`).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import pickle
 import tempfile
 from typing import Any
 
+from condt.config import flatten
 from service.search.space import dotted, grid_points, tune_space
 from service.search.tune import import_tune, restored, saved
 
@@ -26,7 +28,9 @@ def _never_called(config: dict[str, Any]) -> None:  # pragma: no cover - Tune's 
 def expand(search: dict[str, Any]) -> list[dict[str, Any]]:
     """Grid / random search: every configuration, in Tune's order, from Tune's
     `BasicVariantGenerator` seeded with the search's seed (the same payload gives the same
-    configurations, so a dry run prices what will run)."""
+    configurations, so a dry run prices what will run); a list: its configurations, dotted."""
+    if search.get("algorithm") == "list":
+        return [flatten(c) for c in search["configurations"]]
     import_tune()
     from ray.tune.search import BasicVariantGenerator
 
@@ -43,10 +47,20 @@ def expand(search: dict[str, Any]) -> list[dict[str, Any]]:
     return configs
 
 
+def search_axes(search: dict[str, Any]) -> list[str]:
+    """The keys a search's configurations differ in: its space's, or every key a listed
+    configuration sets (in the order they first appear)."""
+    if search.get("algorithm") == "list":
+        return list(dict.fromkeys(k for c in search["configurations"] for k in flatten(c)))
+    return list(search["space"])
+
+
 def planned_configurations(search: dict[str, Any]) -> int:
     """How many configurations the search will run in all."""
     if search.get("algorithm") == "optuna":
         return int(search.get("num_samples", 1))
+    if search.get("algorithm") == "list":
+        return len(search["configurations"])
     return grid_points(search["space"]) * int(search.get("num_samples", 1))
 
 

@@ -10,6 +10,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from condt import mlflow_names as names
+from condt.config import flatten
 from service.search.space import axis_kind, axis_problem
 
 METRIC_PREFIXES = (names.EVAL_PREFIX, names.LOSS_PREFIX, names.SIMILARITY_PREFIX)
@@ -31,12 +32,17 @@ class SearchSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     space: dict[str, dict[str, Any]] = Field(
+        default_factory=dict,
         description="dotted RunConfig key -> one axis: {'grid': [..]}, {'choice': [..]}, "
         "{'uniform': [low, high]}, {'loguniform': [low, high]}, {'randint': [low, high]}, "
-        "{'quniform': [low, high, q]}, ... (Ray Tune's names)", json_schema_extra={"minProperties": 1})
-    algorithm: Literal["random", "grid", "optuna"] = Field(
+        "{'quniform': [low, high, q]}, ... (Ray Tune's names); every algorithm but 'list'")
+    algorithm: Literal["random", "grid", "optuna", "list"] = Field(
         "random", description="grid: every grid point; random: grid axes crossed, the others sampled, "
-        "num_samples times (Tune's BasicVariantGenerator); optuna: Tune's OptunaSearch (TPE)")
+        "num_samples times (Tune's BasicVariantGenerator); optuna: Tune's OptunaSearch (TPE); "
+        "list: `configurations` as given (an ablation: one change at a time)")
+    configurations: list[dict[str, Any]] | None = Field(
+        None, description="algorithm 'list': the configurations, each a set of config overrides "
+        "(dotted or nested keys; {} is the sweep's config as it is), ranked like any search's")
     num_samples: int = Field(1, ge=1, le=1000, description="random: repeats of the grid, each freshly "
                              "sampled; optuna: configurations in all; grid: 1")
     metric: str = Field(names.EVAL_NORMALIZED, description="what a run reports and the search ranks: "
@@ -52,8 +58,6 @@ class SearchSpec(BaseModel):
     @field_validator("space")
     @classmethod
     def _valid_axes(cls, space: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
-        if not space:
-            raise ValueError("give at least one axis, e.g. {\"train.lr\": {\"loguniform\": [1e-5, 1e-3]}}")
         problems = [p for key, axis in space.items() if (p := axis_problem(key, axis))]
         if problems:
             raise ValueError("; ".join(problems))
@@ -69,6 +73,12 @@ class SearchSpec(BaseModel):
 
     @model_validator(mode="after")
     def _fits_algorithm(self) -> SearchSpec:
+        if self.algorithm == "list":
+            return self._fits_list()
+        if self.configurations is not None:
+            raise ValueError("configurations are for algorithm 'list'; the others search a space")
+        if not self.space:
+            raise ValueError("give at least one axis, e.g. {\"train.lr\": {\"loguniform\": [1e-5, 1e-3]}}")
         kinds = {key: axis_kind(axis)[0] for key, axis in self.space.items()}
         if self.algorithm == "grid":
             sampled = [k for k, kind in kinds.items() if kind != "grid"]
@@ -88,6 +98,27 @@ class SearchSpec(BaseModel):
         elif self.max_concurrent is not None:
             raise ValueError("max_concurrent is for algorithm 'optuna' (grid and random configurations "
                              "are all queued at once)")
+        return self
+
+    def _fits_list(self) -> SearchSpec:
+        if self.space:
+            raise ValueError("algorithm 'list' runs its configurations as given: give them in "
+                             "`configurations`, not `space`")
+        if not self.configurations:
+            raise ValueError("algorithm 'list' needs configurations, e.g. "
+                             "[{}, {\"train.pretrain_lr\": 1e-5}]")
+        if self.num_samples != 1 or self.early_stop is not None or self.max_concurrent is not None:
+            raise ValueError("algorithm 'list' runs each configuration once, to the end: leave "
+                             "num_samples, early_stop and max_concurrent unset")
+        seen: dict[str, int] = {}
+        for i, config in enumerate(self.configurations):
+            if not isinstance(config, dict):
+                raise ValueError(f"configurations[{i}] is not an object of config overrides")
+            key = repr(sorted(flatten(config).items()))
+            if key in seen:
+                raise ValueError(f"configurations[{i}] repeats configurations[{seen[key]}]: each "
+                                 "configuration once (repeat with seeds instead)")
+            seen[key] = i
         return self
 
     def _fits_optuna(self, kinds: dict[str, str]) -> None:

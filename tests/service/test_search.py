@@ -54,6 +54,18 @@ def api(tmp_path_factory, stored_hopper):
     ({"space": {"train.lr": {"grid": [1e-5, 1e-3]}}, "early_stop": "hyperband"}, ["early_stop", "asha"]),
     ({"space": {"train.lr": {"loguniform": [1e-5, 1e-3]}}, "num_samples": 1000},
      ["2000 runs", "1000 configurations"]),
+    ({"algorithm": "list"}, ["'list' needs configurations"]),
+    ({"algorithm": "list", "configurations": [{}], "space": {"train.lr": {"grid": [1e-4]}}},
+     ["`configurations`, not `space`"]),
+    ({"configurations": [{}]}, ["configurations are for algorithm 'list'"]),
+    ({"algorithm": "list", "configurations": [{"train.lr": 1e-4}, {"train": {"lr": 1e-4}}]},
+     ["configurations[1] repeats configurations[0]"]),
+    ({"algorithm": "list", "configurations": [{}, {"train.steps": 10}]},
+     ["configurations[1]['train.steps']", "also set in config"]),
+    ({"algorithm": "list", "configurations": [{"seed": 3}]}, ["configurations[0]['seed']", "top-level"]),
+    ({"algorithm": "list", "configurations": [{}, {"model.embedding": "conv"}]},
+     ["configurations[1]", "model.embedding"]),
+    ({"algorithm": "list", "configurations": [{}], "early_stop": "asha"}, ["early_stop"]),
 ])
 def test_a_bad_search_block_is_a_422_that_names_the_key(api, search, words):
     r = api.post("/api/sweeps", json=_payload(**search))
@@ -91,6 +103,33 @@ def test_grid_axes_multiply_and_random_axes_are_sampled_num_samples_times_by_tun
     assert all(1e-5 <= c["train.lr"] <= 1e-2 for c in configs) and len({c["train.lr"] for c in configs}) == 6
     assert expand(mixed) == configs  # seeded: a dry run prices what will run
     assert expand({**mixed, "seed": 8}) != configs
+
+
+def test_a_list_search_runs_its_configurations_as_given_and_ranks_them_on_the_sweep_page(api):
+    """An ablation: the sweep's config as it is, then one change at a time. Each configuration
+    runs every grid point; the search's axes are the keys the configurations set."""
+    listed = [{}, {"model.embedding": "mlp"}, {"train": {"embedding_lr_scale": 1.0}},
+              {"train.embedding_lr_scale": 1.0, "model.embedding": "mlp"}]
+    search = _search(algorithm="list", configurations=listed)
+    assert planned_configurations(search) == 4
+    assert expand(search) == [{}, {"model.embedding": "mlp"}, {"train.embedding_lr_scale": 1.0},
+                              {"train.embedding_lr_scale": 1.0, "model.embedding": "mlp"}]
+    r = api.post("/api/sweeps", json=_payload(algorithm="list", configurations=listed))
+    assert r.status_code == 201, r.text
+    sweep_id = r.json()["id"]
+    runs = api.get(f"/api/sweeps/{sweep_id}").json()["runs"]
+    assert len(runs) == 4 * len(GRID["seeds"])
+    by_index = {run["config_index"]: run for run in runs}
+    assert not by_index[0]["params"] and by_index[3]["params"] == expand(search)[3]
+    resolved = api.get(f"/api/runs/{by_index[3]['id']}").json()["config"]
+    assert resolved["model"]["embedding"] == "mlp" and resolved["train"]["embedding_lr_scale"] == 1.0
+    assert api.get(f"/api/runs/{by_index[0]['id']}").json()["config"]["model"]["embedding"] == "linear"
+    results = api.get(f"/api/sweeps/{sweep_id}/search").json()
+    assert results["algorithm"] == "list" and results["planned_configurations"] == 4
+    assert results["axes"] == ["model.embedding", "train.embedding_lr_scale"]
+    page = api.get(f"/sweeps/{sweep_id}")
+    assert page.status_code == 200 and "<code>train.embedding_lr_scale</code>" in page.text
+    assert api.post(f"/api/sweeps/{sweep_id}/cancel").status_code == 200
 
 
 def test_optuna_suggestions_survive_a_save_and_restore_and_learn_from_results():

@@ -121,6 +121,19 @@ class SweepCreate(BaseModel):
             return self
         fixed = flatten(self.config)
         problems = []
+        for i, listed in enumerate(self.search.configurations or ()):
+            for key in flatten(listed):
+                if key.split(".")[0] in GRID_KEYS:
+                    problems.append(f"search.configurations[{i}]['{key}']: set {key.split('.')[0]} "
+                                    "with the sweep's top-level lists instead")
+                elif key in fixed:
+                    problems.append(f"search.configurations[{i}]['{key}']: also set in config; "
+                                    "remove it from one of them")
+            if not problems:
+                try:
+                    validate_overrides({**fixed, **flatten(listed)})
+                except ValueError as exc:
+                    problems.append(f"search.configurations[{i}]: {exc}")
         for key, axis in self.search.space.items():
             if key.split(".")[0] in GRID_KEYS:
                 problems.append(f"search.space['{key}']: search over {key.split('.')[0]} with the "
