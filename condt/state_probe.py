@@ -374,8 +374,10 @@ def state_information_summary(histories: Mapping[str, History], pretrain_steps: 
     ``initial``, ``after_pretrain``, ``last``: the linear read-out of the GPT's input token (the
     classic probe); ``readers``: each reader's course (`_reader_course`); ``lost``: the phase in
     which the state was erased, only where the non-linear reader of the pre-LayerNorm token fell
-    beyond its interval; ``hidden``: the linear read-out fell but that reader did not (the state
-    is still in the token, no longer linearly visible); ``message``: which reader fell."""
+    beyond its interval and no other reader of that token kept the state (a reader's R² is a
+    lower bound on what the token holds: one that keeps it shows it is there); ``hidden``: the
+    linear read-out fell but a reader of the pre-LayerNorm token did not (the state is still in
+    the token, no longer linearly visible); ``message``: which readers fell and which kept it."""
     readers = {f"{tok}_{rd}": c for tok in TOKENS for rd in READERS
                if (c := _reader_course(histories, tok, rd, pretrain_steps)) is not None}
     visible = readers.get("_".join(VISIBLE_READER)) or {}
@@ -383,17 +385,22 @@ def state_information_summary(histories: Mapping[str, History], pretrain_steps: 
     out.update(readers=readers, lost=None, hidden=False, message=None)
     erased = readers.get("_".join(ERASED_READER))
     fell = [name for name, c in readers.items() if c["fell"]]
-    if erased and erased["fell"]:
+    kept = sorted(((c["last"], name) for name, c in readers.items()
+                   if name.startswith(f"{ERASED_READER[0]}_") and not c["fell"]), reverse=True)
+    if erased and erased["fell"] and not kept:
         phase = "pre-training" if erased["fell"] == "pretrain" else "training"
         out["lost"] = erased["fell"]
         out["message"] = (f"state information lost in {phase}: the non-linear reader of the "
                           f"pre-LayerNorm token fell from {erased['initial']:.2f} to "
-                          f"{erased['fell_to']:.2f}, beyond its interval (readers that fell: "
-                          f"{', '.join(fell)})")
-    elif visible.get("fell") and erased:
+                          f"{erased['fell_to']:.2f}, beyond its interval, and no reader of that "
+                          f"token kept it (readers that fell: {', '.join(fell)})")
+    elif visible.get("fell") and kept:
+        best, name = kept[0]
         out["hidden"] = True
+        also = (f"; its {ERASED_READER[1]} reader fell from {erased['initial']:.2f} to "
+                f"{erased['fell_to']:.2f}" if erased and erased["fell"] else "")
         out["message"] = (f"state hidden, not erased: the linear read-out of the GPT's input fell "
                           f"from {visible['initial']:.2f} to {visible['fell_to']:.2f}, while the "
-                          f"non-linear reader of the pre-LayerNorm token kept {erased['last']:.2f} "
-                          f"(from {erased['initial']:.2f})")
+                          f"{name.split('_', 1)[1]} reader of the pre-LayerNorm token kept {best:.2f} "
+                          f"(from {readers[name]['initial']:.2f}){also}")
     return out

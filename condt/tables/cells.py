@@ -158,7 +158,8 @@ def state_information(runs: Sequence[RunRecord]) -> dict[str, Any] | None:
     """A cell's state-information probe (``probe_history`` of its runs): the mean over seeds of
     the linear read-out of the GPT's input at initialisation, after pre-training and last; how
     many seeds lost the state (the non-linear reader of the pre-LayerNorm token fell beyond its
-    interval) and how many only hid it (the linear read-out fell, that reader did not); and in
+    interval, and no reader of that token kept it) and how many only hid it (the linear read-out
+    fell, a reader of the pre-LayerNorm token did not); and in
     words what most of the seeds did (`condt.state_probe.state_information_summary`)."""
     from condt.state_probe import state_information_summary
 
@@ -177,8 +178,9 @@ def state_information(runs: Sequence[RunRecord]) -> dict[str, Any] | None:
            "n": len(per_run), "lost": len(lost), "hidden": hidden, "message": None}
     if len(lost) * 2 > len(per_run):
         out["message"] = (f"state information lost in {where} ({len(lost)} of {len(per_run)} seeds: "
-                          "the non-linear reader of the pre-LayerNorm token fell)")
+                          "the non-linear reader of the pre-LayerNorm token fell, and no reader of "
+                          "that token kept the state)")
     elif hidden * 2 > len(per_run):
         out["message"] = (f"state hidden, not erased ({hidden} of {len(per_run)} seeds: the linear "
-                          "read-out fell, the non-linear reader of the pre-LayerNorm token did not)")
+                          "read-out fell, a reader of the pre-LayerNorm token did not)")
     return out

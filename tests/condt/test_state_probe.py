@@ -148,6 +148,29 @@ def test_a_small_fall_beyond_a_tight_interval_is_no_fall():
     assert summary["readers"]["post_linear"]["fell"] == "pretrain"
 
 
+def test_the_state_is_not_lost_while_another_reader_of_the_pre_layernorm_token_keeps_it():
+    """As measured on halfcheetah-medium (ConDT pre-trained 1,000 steps at 6e-3, 1 % budget, three
+    seeds): the pre-LayerNorm token's cosine k-NN reader fell 0.91 -> 0.60, its linear reader kept
+    1.00 and the linear read-out of the GPT's input fell 0.37 -> 0.00. A reader that recovers the
+    state shows it is in the token: hidden, not lost."""
+    visible = [(0.37, 0.33, 0.41), (0.00, -0.01, 0.01), (0.00, -0.01, 0.01)]
+    knn = [(0.91, 0.90, 0.92), (0.60, 0.58, 0.62), (0.64, 0.62, 0.66)]
+    linear = [(1.00, 0.999, 1.0), (1.00, 0.999, 1.0), (1.00, 0.999, 1.0)]
+    summary = sp.state_information_summary(
+        _history({("post", "linear"): visible, ("pre", "knn"): knn, ("pre", "linear"): linear}),
+        pretrain_steps=100)
+    assert summary["readers"]["pre_knn"]["fell"] == "pretrain"
+    assert summary["lost"] is None and summary["hidden"] is True
+    assert "linear reader of the pre-LayerNorm token kept 1.00" in summary["message"]
+    assert "knn reader fell from 0.91 to 0.60" in summary["message"]
+    # once that reader falls too, nothing keeps the state: lost, in pre-training
+    gone = [(1.00, 0.999, 1.0), (0.5, 0.45, 0.55), (0.5, 0.45, 0.55)]
+    summary = sp.state_information_summary(
+        _history({("post", "linear"): visible, ("pre", "knn"): knn, ("pre", "linear"): gone}),
+        pretrain_steps=100)
+    assert summary["lost"] == "pretrain" and "no reader of that token kept it" in summary["message"]
+
+
 def test_a_run_with_only_the_old_probe_gets_no_flag():
     old = {names.probe_state("post", "linear"): [(0, 0.8), (100, 0.1)]}
     summary = sp.state_information_summary(old, pretrain_steps=100)
