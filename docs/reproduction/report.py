@@ -198,7 +198,6 @@ def block_markdown(summary: dict, normalized: dict[str, list[dict]], probes: dic
             "last; pre: the state token before τ_t and the LayerNorm; post: as the GPT reads it):", "",
             "| Dataset | Variant | preset | seeds | pre, linear | pre, k-NN | post, linear "
             "| post, k-NN | flag |",
-            "| flag |",
             "|---|---|---|---:|---|---|---|---|---|"]
     for d, v, f in sorted(probes, key=key):
         p = probes[(d, v, f)]
