@@ -146,7 +146,7 @@ def _autogroup(pid: int) -> str | None:
 
 def controller_processes(server_pid: int) -> dict[int, str]:
     """The controller's processes by role: the API (`condt serve`), the scheduler process (its
-    child, in a session of its own), the trials (`ray::TrialActor`) and Ray's own services;
+    child, in a session of its own), the trials (`ray::RunnerActor`) and Ray's own services;
     all are in the server's session or in the scheduler's."""
     sessions = {server_pid}
     found: dict[int, str] = {}
@@ -160,7 +160,7 @@ def controller_processes(server_pid: int) -> dict[int, str]:
         if st is None or st[1] not in sessions or pid in found:
             continue
         found[pid] = ("api" if pid == server_pid else
-                      "trials" if _cmdline(pid).startswith("ray::TrialActor") else "ray services")
+                      "trials" if _cmdline(pid).startswith("ray::RunnerActor") else "ray services")
     return found
 
 

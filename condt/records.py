@@ -231,6 +231,9 @@ class TrialState:
     error: str | None = None
     traceback: str | None = None
     pid: int = field(default_factory=os.getpid)
+    # the trial's place among the trials its process ran (1: the process started for it; 2 and
+    # later: a warm process that had run others, whose start skips the imports)
+    process_trial: int = 1
     started_at: float = field(default_factory=time.time)
     finished_at: float | None = None
 

@@ -103,12 +103,12 @@ import json, sys, time
 import ray
 from condt.config import RunConfig
 from condt.records import TrialSpec
-from worker.ray_backend import RayBackend, TrialActor
+from worker.ray_backend import RayBackend, RunnerActor
 
 args = json.loads(sys.argv[1])
 backend = RayBackend(address=args["address"], linger_s=30)
 backend.connect()
-backend._actor_class = ray.remote(resources={args["resource"]: 1})(TrialActor)
+backend._runner_class = ray.remote(resources={args["resource"]: 1})(RunnerActor)
 config = RunConfig(variant="dt", dataset="hopper-medium", seed=7).with_overrides(args["config"])
 spec = TrialSpec(key=args["key"], config=config, checkpoint_dir=args["checkpoint_dir"], num_cpus=1,
                  env={"MLFLOW_TRACKING_URI": args["tracking_uri"]})
@@ -120,6 +120,8 @@ while time.monotonic() < deadline and not (state is not None and state.done):
     time.sleep(0.5)
 if state is None or not state.done:
     sys.exit(f"the trial did not end within {args['timeout']} s: {state}")
+backend.kill(handle)
+backend.shutdown_runners()  # its node's resource back now, not after the runner's idle time
 print(json.dumps({"phase": state.phase, "error": state.error, "node": handle.node,
                   "mlflow_run_id": state.mlflow_run_id, "step": state.step,
                   "embeddings": bool(state.outcome and state.outcome.embeddings)}))
@@ -203,7 +205,7 @@ class Cluster:
     def run_pinned_trial(self, resource: str, key: str, config: dict[str, Any], checkpoint_dir: Path,
                          timeout: float) -> dict[str, Any]:
         """One trial, run as the scheduler runs it (`RayBackend.submit`: a detached, named
-        `TrialActor`) from a driver process of its own, on the node that has the custom Ray
+        `RunnerActor`) from a driver process of its own, on the node that has the custom Ray
         resource `resource`; its final state. The service has no way to ask for a custom
         resource, hence this driver. The spec names the tracking URI but not the controller's
         `CONDT_HOME` (which the scheduler forwards, for nodes that share it): the node's own."""

@@ -47,9 +47,11 @@ class TrialRunner:
     """Runs `spec` in a daemon thread from construction on; `poll()` and `cancel()` are cheap."""
 
     def __init__(self, spec: TrialSpec, on_done: Callable[[TrialState], None] | None = None,
-                 gpus_reserved: float | None = None, started_at: float | None = None) -> None:
+                 gpus_reserved: float | None = None, started_at: float | None = None,
+                 process_trial: int = 1) -> None:
         """`gpus_reserved`: the GPUs the trial's scheduler reserved for it (its Ray actor's
-        share), which the device choice of ``device: 'auto'`` follows; None outside a scheduler."""
+        share), which the device choice of ``device: 'auto'`` follows; None outside a scheduler.
+        `process_trial`: this trial's number among those its process ran (`TrialState`)."""
         self.spec = spec
         # when the trial's work began (`time/start_seconds` counts from here): its process's start
         # for a Ray actor (when Ray placed it), else this object's construction
@@ -59,7 +61,7 @@ class TrialRunner:
         self._on_done = on_done
         self._lock = threading.Lock()
         self._stop = threading.Event()
-        self._state = TrialState(mlflow_run_id=spec.mlflow_run_id)
+        self._state = TrialState(mlflow_run_id=spec.mlflow_run_id, process_trial=process_trial)
         set_environment(spec.env)
         self._thread = threading.Thread(target=self._run, name=f"trial-{spec.key}", daemon=True)
         self._thread.start()

@@ -58,8 +58,13 @@ class Settings(BaseSettings):
                                   "may serve a rendered status to pollers (0: never)")
     cancel_grace_s: float = Field(10.0, ge=0, description="how long a cancelled run may take to "
                                   "stop by itself before its Ray actor is killed")
-    worker_linger_s: float = Field(600.0, ge=0, description="a finished trial actor waits this long "
-                                   "for the controller to collect it, then exits")
+    worker_linger_s: float = Field(600.0, ge=0, description="a runner (the Ray actor that runs trials "
+                                   "one after another) keeps an ended trial's state this long for "
+                                   "the controller to collect, and exits after this long without a "
+                                   "call from any controller")
+    worker_idle_s: float = Field(30.0, ge=0, description="a runner with nothing to run exits after "
+                                 "this long, giving its reservation back to the cluster; until "
+                                 "then the next trial of its shape starts in its warm process")
     poll_stall_s: float = Field(
         120.0, gt=0, description="a trial whose state poll has not come back for this long is "
         "looked up in MLflow (a trial that ended there is taken from its MLflow run) and its actor "

@@ -55,18 +55,19 @@ if TYPE_CHECKING:
         rate_book,
     )
     from service.estimate.models import Calibration, RunEstimate, RunParts, SweepEstimate
-    from service.estimate.pricing import ACTOR_START_S
+    from service.estimate.pricing import ACTOR_START_S, WARM_START_S
     from service.estimate.rates import RateBook
     from service.estimate.runs import Kind, priced_plan
 
-__all__ = ["ACTOR_START_S", "QUICK_PROBE_FLOPS", "Calibration", "Kind", "Measurer", "RateBook",
-           "RunEstimate", "RunParts", "SweepEstimate", "assumed_facts", "estimate_sweep",
+__all__ = ["ACTOR_START_S", "QUICK_PROBE_FLOPS", "WARM_START_S", "Calibration", "Kind", "Measurer",
+           "RateBook", "RunEstimate", "RunParts", "SweepEstimate", "assumed_facts", "estimate_sweep",
            "measure_order", "measurer", "priced_plan", "quick_probes", "rate_book"]
 _MODULES = {"estimate_sweep": "answer", "assumed_facts": "datasets", "QUICK_PROBE_FLOPS": "measuring",
             "Measurer": "measuring", "measure_order": "measuring", "measurer": "measuring",
             "quick_probes": "measuring", "rate_book": "measuring", "Calibration": "models",
             "RunEstimate": "models", "RunParts": "models", "SweepEstimate": "models",
-            "ACTOR_START_S": "pricing", "RateBook": "rates", "Kind": "runs", "priced_plan": "runs"}
+            "ACTOR_START_S": "pricing", "WARM_START_S": "pricing", "RateBook": "rates", "Kind": "runs",
+            "priced_plan": "runs"}
 
 
 def __getattr__(name: str) -> Any:

@@ -51,8 +51,11 @@ def estimate_sweep(session: Session, payload: SweepCreate,
     rates = kind_rates(plan, measurements, measure)
     n_slots, slot_problems = slots(cluster, plan.threads(cpus_per_run))
     calibration, calibration_problems = calibrate(session, cpus_per_run, measurements.book, datasets)
-    priced = [price_run(run, r, calibration.factor, run.kind.key in rates.provisional)
-              for run in plan.runs if (r := rates.rates[run.kind.key]) is not None]
+    # each slot's first run starts a runner process; the later ones find it warm (the runs of a
+    # sweep share one shape, `worker.ray_backend`)
+    priced = [price_run(run, r, calibration.factor, run.kind.key in rates.provisional,
+                        warm=i >= n_slots)
+              for i, run in enumerate(plan.runs) if (r := rates.rates[run.kind.key]) is not None]
     durations = [seconds for seconds, _ in priced]
     busy = measurements.busy()
     known = rates.known  # then every run is priced: `durations` are the runs' in order

@@ -28,9 +28,9 @@ CALIBRATION_RUNS = 20  # the recent finished runs whose wall time over its predi
 
 def _finished_runs(session: Session) -> list[Any]:
     """The last CALIBRATION_RUNS runs that succeeded in one attempt, here, newest first: (id,
-    dataset, started, finished, resolved config)."""
+    dataset, started, finished, resolved config, worker record)."""
     return list(session.execute(
-        select(Run.id, Run.dataset, Run.started_at, Run.finished_at, Run.resolved_config)
+        select(Run.id, Run.dataset, Run.started_at, Run.finished_at, Run.resolved_config, Run.worker)
         .where(Run.status == "succeeded", Run.attempts <= 1, Run.started_at.is_not(None),
                Run.finished_at.is_not(None), Run.resolved_config.is_not(None),
                Run.origin.is_(None))  # an imported run ran on another machine
@@ -38,14 +38,15 @@ def _finished_runs(session: Session) -> list[Any]:
 
 
 def _ratio(resolved: dict[str, Any], dataset: Dataset, wall: timedelta, book: RateBook,
-           cpus_per_run: int) -> float | None:
-    """A finished run's wall seconds over its predicted seconds; None where its kind is not
-    measured or its dataset is not here any more."""
+           cpus_per_run: int, warm: bool = False) -> float | None:
+    """A finished run's wall seconds over its predicted seconds (`warm`: it ran in a runner that
+    had run a trial before); None where its kind is not measured or its dataset is not here any
+    more."""
     cfg = RunConfig.model_validate(resolved)
     rates = book.get(rate_key(cfg, needs(cfg, cpus_per_run)[0], dataset.spec))
     if rates is None or not dataset.here:
         return None
-    return round(wall.total_seconds() / predicted(cfg, rates, dataset.facts)["total"], 4)
+    return round(wall.total_seconds() / predicted(cfg, rates, dataset.facts, warm)["total"], 4)
 
 
 def calibrate(session: Session, cpus_per_run: int, book: RateBook,
@@ -55,10 +56,12 @@ def calibrate(session: Session, cpus_per_run: int, book: RateBook,
     instance = session.scalar(select(Meta.value).where(Meta.key == INSTANCE_KEY)) or "?"
     stored = {k: v for k, v in book.calibration_ratios().items() if k.startswith(instance + "/")}
     recent: dict[str, float] = {}
-    for run_id, dataset, started, finished, resolved in _finished_runs(session):
+    for run_id, dataset, started, finished, resolved, worker in _finished_runs(session):
         name = f"{instance}/{run_id}"
+        warm = ((worker or {}).get("process_trial") or 1) > 1  # priced as it started
         ratio = stored[name] if name in stored else _ratio(resolved, datasets[dataset],
-                                                            finished - started, book, cpus_per_run)
+                                                            finished - started, book, cpus_per_run,
+                                                            warm)
         if ratio is not None:
             recent[name] = ratio
     if recent != stored:

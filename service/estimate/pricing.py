@@ -19,10 +19,14 @@ from service.estimate.models import RunEstimate, RunParts
 from service.estimate.rates import from_entry
 from service.estimate.runs import Kind, Plan, PricedRun
 
-# a trial's own start on top of the measured load: the Ray actor's process and imports, and its
-# MLflow run: 10-14 s per run here (a run's wall time less its trainer's time and load, on the
-# demo's runs; docs/reproduction.md)
+# a trial's own start on top of the measured load, in a new runner process (each slot's first
+# trial): the process and its imports, and the MLflow run: 10-14 s per run here (a run's wall
+# time less its trainer's time and load, on the demo's runs; docs/reproduction.md)
 ACTOR_START_S = 12.0
+# the same in a runner that has run a trial of its shape before (the later trials of a sweep):
+# the MLflow run, the model and the dataset mapped from the cache (docs/performance.md, a
+# trial's start)
+WARM_START_S = 3.0
 
 
 @dataclass(frozen=True)
@@ -84,19 +88,22 @@ def kind_rates(plan: Plan, measurer: Measurer, measure: bool = True) -> KindRate
     return KindRates(rates, provisional, measuring or (bool(missing) and not failed), problems)
 
 
-def predicted(config: RunConfig, rates: Rates, facts: DatasetFacts) -> dict[str, float]:
-    """A run's predicted seconds by phase and in all ("total"), its trial's start included."""
+def predicted(config: RunConfig, rates: Rates, facts: DatasetFacts,
+              warm: bool = False) -> dict[str, float]:
+    """A run's predicted seconds by phase and in all ("total"), its trial's start included: in a
+    new runner process, or with `warm` in one that has run a trial before."""
     parts = predict(config, rates, facts.num_transitions, facts.mean_episode_length)
-    parts["start"] += ACTOR_START_S
-    parts["total"] += ACTOR_START_S
+    start = WARM_START_S if warm else ACTOR_START_S
+    parts["start"] += start
+    parts["total"] += start
     return parts
 
 
-def price_run(run: PricedRun, rates: Rates, factor: float = 1.0,
-              provisional: bool = False) -> tuple[float, RunEstimate]:
+def price_run(run: PricedRun, rates: Rates, factor: float = 1.0, provisional: bool = False,
+              warm: bool = False) -> tuple[float, RunEstimate]:
     """The run's predicted wall time (times the machine's calibration `factor`), and its row of
-    the estimate's `per_run`."""
-    parts = predicted(run.config, rates, run.dataset.facts)
+    the estimate's `per_run`; `warm`: it runs in a runner that has run a trial before."""
+    parts = predicted(run.config, rates, run.dataset.facts, warm)
     seconds = parts["total"] * factor
     return seconds, RunEstimate(
         variant=run.config.variant, dataset=run.config.dataset, seed=run.config.seed,

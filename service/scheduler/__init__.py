@@ -15,9 +15,10 @@ controller turns it into Ray work, one small transaction per run per tick:
 * **worker lost** (its process or node died): resubmit, resuming from the checkpoint into the
   same MLflow run, up to ``max_retries`` times; then `failed` with the reason.
 
-After a restart, `reattach` re-attaches to every actor that is still alive (a persistent
-cluster keeps detached actors through a controller crash) and kills actors no run wants. Runs
-whose actor is gone (the embedded Ray dies with the controller) are looked up in MLflow first: a
+After a restart, `reattach` re-attaches to every trial that is still alive (a persistent
+cluster keeps the detached runner actors through a controller crash) and kills trials no run
+wants. Runs whose trial is gone (the embedded Ray dies with the controller) are looked up in
+MLflow first: a
 trial that had finished is collected, not rerun; the others are resubmitted from their checkpoint
 without counting as a failure. So no run is lost, none trains twice to completion, and MLflow
 never gets a duplicate point (the core skips steps already logged on resume).

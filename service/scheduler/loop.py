@@ -37,7 +37,8 @@ class Scheduler:
         self.on_fatal = on_fatal  # told when the scheduler cannot work at all (state "failed")
         self.settings = settings
         self.backend = backend or RayBackend(settings.ray_address, settings.ray_num_cpus,
-                                             linger_s=settings.worker_linger_s)
+                                             linger_s=settings.worker_linger_s,
+                                             idle_s=settings.worker_idle_s)
         self.state = "starting"
         self.last_error: str | None = None
         self._connecting_since: float | None = None

@@ -1,8 +1,9 @@
-"""Reconciliation of runs with trials: each active run's Ray actor made to follow its row.
+"""Reconciliation of runs with trials: each active run's trial (on a Ray runner actor,
+`worker.ray_backend`) made to follow its row. A run's `actor_name` names its attempt's trial.
 
 One small transaction per run per tick (`Reconciler.step`); how the row changes is
 `service.transitions` (pure, tested without Ray). After a restart, `Reconciler.reattach` holds
-every live actor an active run wants and kills ours that no run wants."""
+every live trial an active run wants and kills ours that no run wants."""
 
 from __future__ import annotations
 
@@ -37,22 +38,22 @@ from worker import RayBackend, TrialHandle, WorkerLost
 
 log = logging.getLogger("condt.service.scheduler")
 After = list[Callable[[], None]]
-KILL_CONFIRM_S = 30.0  # a killed actor that never reports its death is forgotten after this
+KILL_CONFIRM_S = 30.0  # a killed trial that never reports its death is forgotten after this
 
 
 @dataclass
 class Tracked:
-    """A live Ray actor of one run, as the scheduler holds it."""
+    """The live trial of one run, as the scheduler holds it."""
 
     handle: TrialHandle
-    started: bool = False  # the actor has reported at least once (it runs, not waits)
+    started: bool = False  # the trial has reported at least once (it runs, not waits)
     stop_deadline: float | None = None  # cooperative stop asked; kill after this
     killed_at: float | None = None
     stall_checked_at: float | None = None  # when a poll that did not come back was last looked into
 
 
 class Reconciler:
-    """The live actors of this controller's runs, and the steps that make them follow the rows.
+    """The live trials of this controller's runs, and the steps that make them follow the rows.
 
     `judge(run, state)` is told of each report of a running run (early stopping), `rolled_back`
     of a run whose step was rolled back, `report` of what went wrong; `resources` is the
@@ -79,8 +80,9 @@ class Reconciler:
         return f"{self.instance}/{run.id}"
 
     def reattach(self) -> None:
-        """After a (re)start: hold every live actor of an active run; kill ours that no run wants.
-        Active runs whose actor is gone are handled by their next step (`_work_gone`)."""
+        """After a (re)start: hold every live trial of an active run; kill ours that no run wants.
+        Active runs whose trial is gone are handled by their next step (`_work_gone`)."""
+        self.backend.owner = f"condt-{self.instance}"  # the runners it starts, and finds, are this instance's
         try:
             live = self.backend.live_names()
             with self.db.session() as s:
@@ -90,10 +92,10 @@ class Reconciler:
                 handle = self.backend.attach(name) if name in live else None
                 if handle is not None:
                     self.tracked[run_id] = Tracked(handle)
-                    log.info("run %s: re-attached to its live Ray actor %s", run_id, name)
+                    log.info("run %s: re-attached to its live trial %s", run_id, name)
             for name in live:
                 if name.startswith(f"condt-{self.instance}-") and name not in wanted:
-                    log.info("killing Ray actor %s: no active run wants it", name)
+                    log.info("killing trial %s: no active run wants it", name)
                     self.backend.kill_named(name)
         except Exception as exc:
             self.report(f"reconcile: {type(exc).__name__}: {exc}")
@@ -136,7 +138,7 @@ class Reconciler:
         if tracked is None:  # after a restart: the actor was not found alive by `reattach`
             handle = self.backend.attach(run.actor_name)
             if handle is None:
-                return self._work_gone(run, "the controller restarted and the run's Ray actor is gone",
+                return self._work_gone(run, "the controller restarted and the run's trial is gone",
                                        failure=False)
             tracked = self.tracked[run.id] = Tracked(handle)
         try:
@@ -180,7 +182,7 @@ class Reconciler:
     def _worker(self, run: Run, state: TrialState, tracked: Tracked) -> dict[str, Any]:
         return {"actor": tracked.handle.name, "attempt": run.attempts, "pid": state.pid,
                 "node": tracked.handle.node, "torch_threads": state.torch_threads,
-                "runtime": state.runtime}
+                "runtime": state.runtime, "process_trial": state.process_trial}
 
     def _apply(self, run: Run, state: TrialState, tracked: Tracked) -> After:
         if on_report(run, state, self._worker(run, state, tracked)) == "done":
@@ -210,7 +212,7 @@ class Reconciler:
         MLflow yet), or an answer Ray lost (seen under heavy load: the trial trained and ended in
         MLflow while its polls never returned, until the controller restarted). Looked into once
         per `poll_stall_s`: a trial that ended in MLflow ends the run from there; one that did
-        not gets its actor looked up again by name, with a new poll."""
+        not gets its trial looked up again by name, with a new poll."""
         waited, now = tracked.handle.poll_waiting_s(), self.clock()
         stall = self.settings.poll_stall_s
         last = tracked.stall_checked_at
@@ -218,19 +220,20 @@ class Reconciler:
             return []
         tracked.stall_checked_at = now
         if self._ended_in_mlflow(run):
-            log.warning("run %s: its Ray actor %s has not answered a poll for %.0f s; its MLflow "
+            log.warning("run %s: its trial %s has not answered a poll for %.0f s; its MLflow "
                         "run has ended, and the run is taken from there", run.id, tracked.handle.name, waited)
             return [lambda: self._forget(run.id, kill=True)]
         if run.mlflow_run_id:  # training (its MLflow run exists) but silent: ask again, afresh
             fresh = self.backend.attach(tracked.handle.name)
             if fresh is not None:
-                log.warning("run %s: its Ray actor %s has not answered a poll for %.0f s; looked up "
+                log.warning("run %s: its trial %s has not answered a poll for %.0f s; looked up "
                             "again by name", run.id, tracked.handle.name, waited)
                 tracked.handle = fresh
         return []
 
     def _work_gone(self, run: Run, reason: str, *, failure: bool) -> After:
-        """The run's actor is dead. MLflow says whether the trial had finished; if not, resubmit."""
+        """The run's trial is gone (its runner died). MLflow says whether the trial had finished;
+        if not, resubmit."""
         if self._ended_in_mlflow(run):
             return []
         log.info("run %s: %s; resubmitting from its checkpoint", run.id, reason)
@@ -238,7 +241,7 @@ class Reconciler:
         return []
 
     def _stop_work(self, run: Run, tracked: Tracked) -> After:
-        """The database no longer wants this actor (cancelled, or superseded by a retry)."""
+        """The database no longer wants this trial (cancelled, or superseded by a retry)."""
         after = self._stop_or_kill(run, tracked)
         try:
             state = self.backend.poll(tracked.handle)
@@ -256,7 +259,7 @@ class Reconciler:
 
     def _stop_or_kill(self, run: Run, tracked: Tracked) -> After:
         """A cooperative stop first (the trial checkpoints), a kill after `cancel_grace_s`; an
-        actor still waiting for resources is killed at once (nothing to checkpoint)."""
+        trial still waiting for a runner is dropped at once (nothing to checkpoint)."""
         now, handle = self.clock(), tracked.handle
         if tracked.killed_at is not None:
             return []

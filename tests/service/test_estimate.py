@@ -182,7 +182,7 @@ def test_a_kind_not_measured_yet_is_priced_provisionally_from_its_group(priced):
 def test_finished_runs_calibrate_the_price_by_their_wall_time_over_its_prediction(priced):
     """A run that took twice what the rates predict doubles the next estimate (the median of the
     machine's recent runs), and the estimate says so."""
-    from service.estimate import ACTOR_START_S, estimate_sweep
+    from service.estimate import ACTOR_START_S, WARM_START_S, estimate_sweep
 
     db, payload, planned, book = priced
     for p in planned[::2]:
@@ -196,7 +196,10 @@ def test_finished_runs_calibrate_the_price_by_their_wall_time_over_its_predictio
     assert after.wall_seconds == pytest.approx(2 * before.wall_seconds, rel=1e-2)
     assert any("multiplied by 2" in p for p in after.problems)
     assert len(book.calibration_ratios()) == 4  # kept in the rate book
-    assert before.per_run[0].parts.start >= ACTOR_START_S
+    assert before.per_run[0].parts.start >= ACTOR_START_S  # a new runner's process
+    assert before.slots < len(before.per_run)  # then the later runs find a warm one
+    cold, warm = before.per_run[0].parts.start, before.per_run[before.slots].parts.start
+    assert cold - warm == pytest.approx(ACTOR_START_S - WARM_START_S, abs=0.01)
     from service.estimate import calibration
 
     with pytest.MonkeyPatch.context() as mp, db.session() as s:  # only the recent runs are kept
@@ -214,8 +217,9 @@ def _finish_as_priced(session, payload, est: SweepEstimate, times: float) -> Non
 
     sweeps.submit_sweep(session, payload)
     runs = session.query(Run).order_by(Run.id).all()
-    for run, row in zip(runs, est.per_run, strict=True):
+    for i, (run, row) in enumerate(zip(runs, est.per_run, strict=True)):
         run.status, run.attempts = "succeeded", 1
+        run.worker = {"process_trial": 1 if i < est.slots else 2}  # as the scheduler records it
         run.started_at = run.created_at
         run.finished_at = run.created_at + timedelta(seconds=times * row.seconds)
     session.commit()

@@ -19,6 +19,7 @@ from service_testing import (
 )
 
 from condt import mlflow_names as names
+from worker.ray_backend import RayBackend
 
 pytestmark = pytest.mark.slow(reason="trains sweeps on Ray; cancels, kills, re-attaches trials (minutes)")
 NAMED_METRICS = ["loss/dt", "similarity/positive", "similarity/negative", "eval/return_mean",
@@ -133,15 +134,14 @@ def test_cancel_stops_the_ray_work_promptly_and_retry_resumes_into_the_same_mlfl
                                        "seeds": [11], "config": lean(LONG)})
     sweep_id, run_id = r.json()["id"], r.json()["runs"][0]["id"]
     wait_for(lambda: _run(live, run_id)["step"] >= 60, 90, "the run to train 60 steps")
-    actor = _run(live, run_id)["worker"]["actor"]
+    mlflow_id = _run(live, run_id)["mlflow_run_id"]
     t0 = time.monotonic()
     cancelled = live.post(f"/api/sweeps/{sweep_id}/cancel").json()
     assert cancelled["runs"][0]["status"] == "cancelled"
-    wait_for(lambda: actor not in local_ray.util.list_named_actors(), 30, "the actor to be gone")
+    # the trial stops at its next check, checkpoints and closes its MLflow run as KILLED
+    wait_for(lambda: mlflow_client().get_run(mlflow_id).info.status == "KILLED", 30, "MLflow KILLED")
     stop_s = time.monotonic() - t0
     assert stop_s < 10, f"cancel took {stop_s:.1f} s"
-    mlflow_id = _run(live, run_id)["mlflow_run_id"]
-    wait_for(lambda: mlflow_client().get_run(mlflow_id).info.status == "KILLED", 10, "MLflow KILLED")
     stopped_at = _run(live, run_id)["step"]
     assert 60 <= stopped_at < 600
 
@@ -175,8 +175,8 @@ def test_a_killed_worker_is_resubmitted_and_resumes_from_its_checkpoint(live):
 
 def test_a_restarted_controller_reattaches_to_a_trial_that_kept_running(local_ray, stored_hopper,
                                                                         tmp_path):
-    """On a persistent Ray cluster the trial actors outlive the controller: the next controller
-    finds the live actor by name and follows it; nothing is resubmitted."""
+    """On a persistent Ray cluster the runners outlive the controller: the next controller finds
+    the live trial on its runner by name and follows it; nothing is resubmitted."""
     db = tmp_path / "reattach.db"
     with live_client(db) as first:  # its Ray is the test's: stopping it leaves the actors running
         r = first.post("/api/sweeps", json={"variants": ["dt"], "datasets": ["hopper-medium"],
@@ -184,7 +184,9 @@ def test_a_restarted_controller_reattaches_to_a_trial_that_kept_running(local_ra
         run_id = r.json()["runs"][0]["id"]
         actor = wait_for(lambda: (x := _run(first, run_id))["step"] >= 20 and x["worker"]["actor"],
                          90, "20 steps")
-    assert actor in local_ray.util.list_named_actors()  # still training, nobody watching
+        owner = f"condt-{first.app.state.db.instance_id}"  # its runners' names start so
+    # still training on its runner, nobody watching: a backend of the same instance finds it
+    assert actor in RayBackend(owner=owner).live_names()
 
     with live_client(db) as second:
         done = wait_for(lambda: (x := _run(second, run_id))["status"] in ("succeeded", "failed") and x,
@@ -203,9 +205,13 @@ def test_a_trial_whose_polls_never_come_back_is_taken_from_mlflow_once_it_has_en
     run, within `poll_stall_s` of the trial's end, with its outcome and once."""
     from worker import ray_backend
 
+    real_poll = ray_backend.RayBackend.poll
+
     def answers_lost(self, handle):
-        if handle.poll_ref is None:
-            handle.poll_ref = handle.actor.poll.remote()
+        if handle.runner is None or handle.start_ref is not None:
+            real_poll(self, handle)  # waiting for its runner, or being handed to it
+        elif handle.poll_ref is None:
+            handle.poll_ref = handle.actor.poll.remote(handle.name)
             handle.poll_sent_at = time.monotonic()
         return None
 

@@ -105,16 +105,79 @@ def test_a_ray_actor_runs_the_trial_pinned_to_its_cpus_and_can_be_found_by_name(
     busiest = max(_threads(state.pid), key=lambda t: t["cpu_ticks"])
     assert busiest["nice"] > os.getpriority(os.PRIO_PROCESS, 0), busiest
     assert name in backend.live_names()
-    again = backend.attach(name)  # as a restarted controller would
+    again = backend.attach(name)  # as the watchdog does: a fresh handle on the same runner
     assert again is not None
     assert wait_for(lambda: backend.poll(again), 10, "a poll through the attached handle").step >= 20
+    # a restarted controller (a backend that knows nothing yet) finds the trial on its runner
+    restarted = RayBackend(owner=backend.owner)
+    assert name in restarted.live_names()
+    found = restarted.attach(name)
+    assert found is not None and found.runner == handle.runner and not found.ended
+    assert wait_for(lambda: restarted.poll(found), 10, "a poll after the restart").step >= 20
+    assert RayBackend(owner="another-controller").live_names().isdisjoint({name})
 
     os.kill(state.pid, signal.SIGKILL)
     with pytest.raises(WorkerLost):
         wait_for(lambda: backend.poll(handle), 30, "the loss to be noticed")
-    wait_for(lambda: backend.attach(name) is None, 30, "the dead actor to be unnamed")
+    wait_for(lambda: backend.attach(name) is None, 30, "the dead runner to be unnamed")
     backend.shutdown()
     assert local_ray.is_initialized()  # not ours to stop
+
+
+def _runner_pids(ray, owner: str) -> dict[str, int]:
+    """The live runners of `owner`, by name, with their processes' pids."""
+    out = {}
+    for name in ray.util.list_named_actors():
+        if name.startswith(f"{owner}-runner-"):
+            try:
+                out[name] = ray.get(ray.get_actor(name).describe.remote(), timeout=30)["pid"]
+            except Exception:  # noqa: BLE001 - exiting meanwhile
+                pass
+    return out
+
+
+def test_a_runner_runs_the_next_trial_of_its_shape_in_its_warm_process_with_the_same_result(
+        local_ray, stored_hopper, tmp_path):
+    """Two trials of one config and seed one after another: the second runs in the first's
+    process, starts in seconds (the first paid for Python, the imports and the dataset) and
+    trains to the same numbers bit for bit. A trial of another shape waiting behind a free runner
+    takes that runner's reservation (the runner exits); a clean stop leaves no idle runner."""
+    import ray
+
+    owner = f"test-reuse-{time.time_ns()}"
+    backend = RayBackend(owner=owner)
+    backend.connect()
+    wait_for(lambda: ray.available_resources().get("CPU", 0) >= 2, 120, "the shared Ray's CPUs to be free")
+    states, handles = [], []
+    for i in range(2):
+        name = f"{owner}-t{i}"
+        handle = backend.submit(name, _spec(tmp_path, name, num_cpus=1, submitted_at=time.time()),
+                                num_cpus=1)
+        states.append(wait_for(lambda h=handle: (s := backend.poll(h)) is not None and s.done and s,
+                               120, f"trial {i} to end"))
+        handles.append(handle)
+        backend.kill(handle)  # collected: released, the runner goes on
+    first, second = states
+    assert first.phase == second.phase == "succeeded", (first.error, second.error)
+    assert handles[0].runner == handles[1].runner and first.pid == second.pid
+    assert (first.process_trial, second.process_trial) == (1, 2)  # what pricing reads
+    assert list(_runner_pids(ray, owner).values()) == [first.pid]
+    assert second.metrics[names.TIME_START] < 5
+    assert second.metrics[names.TIME_START] < first.metrics[names.TIME_START]
+    assert second.outcome.eval_history == first.outcome.eval_history
+    assert {k: v for k, v in second.metrics.items() if k.startswith("loss/")} == \
+        {k: v for k, v in first.metrics.items() if k.startswith("loss/")}
+
+    # another shape (both CPUs): the free one-CPU runner gives its reservation back for it
+    name = f"{owner}-wide"
+    wide = backend.submit(name, _spec(tmp_path, name, num_cpus=2), num_cpus=2)
+    state = wait_for(lambda: (s := backend.poll(wide)) is not None and s.done and s, 120, "the wide trial")
+    assert state.phase == "succeeded" and state.pid != first.pid and state.torch_threads == 2
+    assert state.process_trial == 1
+    backend.kill(wide)
+    assert list(_runner_pids(ray, owner).values()) == [state.pid]
+    backend.shutdown()  # a clean stop: the idle runner goes now, not after its idle time
+    wait_for(lambda: not _runner_pids(ray, owner), 30, "the idle runner to stop")
 
 
 @pytest.mark.slow(reason="starts three trial actors on the tests' shared Ray, one after the other")
@@ -158,7 +221,7 @@ def test_trials_sharing_a_gpu_start_together_and_record_the_device_their_reserva
         backend.cancel(h)
     for h in handles:
         wait_for(lambda h=h: (s := backend.poll(h)) is not None and s.done, 120, "the trial to stop")
-        backend.kill(h)  # a finished actor lingers with its reservation: free its CPU now
+        backend.kill(h)  # released: its runner waits for another trial of its shape
 
     name = f"test-no-gpu-{time.time_ns()}"
     handle = backend.submit(name, _spec(tmp_path, name, overrides=auto), num_cpus=1, num_gpus=0)
