@@ -138,10 +138,12 @@ def _runner_pids(ray, owner: str) -> dict[str, int]:
 
 def test_a_runner_runs_the_next_trial_of_its_shape_in_its_warm_process_with_the_same_result(
         local_ray, stored_hopper, tmp_path):
-    """Two trials of one config and seed one after another: the second runs in the first's
-    process, starts in seconds (the first paid for Python, the imports and the dataset) and
-    trains to the same numbers bit for bit. A trial of another shape waiting behind a free runner
-    takes that runner's reservation (the runner exits); a clean stop leaves no idle runner."""
+    """Three trials one after another: DT, ConDT (another variant: pre-training, the contrastive
+    loss), then DT again with the first one's config and seed. All three run in the first's
+    process; the later ones start in seconds (the first paid for Python, the imports and the
+    dataset), and the second DT trains to the first's numbers bit for bit: nothing a trial leaves
+    in its process changes the next. A trial of another shape waiting behind a free runner takes
+    that runner's reservation (the runner exits); a clean stop leaves no idle runner."""
     import ray
 
     owner = f"test-reuse-{time.time_ns()}"
@@ -149,19 +151,20 @@ def test_a_runner_runs_the_next_trial_of_its_shape_in_its_warm_process_with_the_
     backend.connect()
     wait_for(lambda: ray.available_resources().get("CPU", 0) >= 2, 120, "the shared Ray's CPUs to be free")
     states, handles = [], []
-    for i in range(2):
+    for i, variant in enumerate(["dt", "condt", "dt"]):
         name = f"{owner}-t{i}"
-        handle = backend.submit(name, _spec(tmp_path, name, num_cpus=1, submitted_at=time.time()),
-                                num_cpus=1)
+        handle = backend.submit(name, _spec(tmp_path, name, variant=variant, num_cpus=1,
+                                            submitted_at=time.time()), num_cpus=1)
         states.append(wait_for(lambda h=handle: (s := backend.poll(h)) is not None and s.done and s,
                                120, f"trial {i} to end"))
         handles.append(handle)
         backend.kill(handle)  # collected: released, the runner goes on
-    first, second = states
-    assert first.phase == second.phase == "succeeded", (first.error, second.error)
-    assert handles[0].runner == handles[1].runner and first.pid == second.pid
-    assert (first.process_trial, second.process_trial) == (1, 2)  # what pricing reads
+    first, between, second = states
+    assert {s.phase for s in states} == {"succeeded"}, [s.error for s in states]
+    assert len({h.runner for h in handles}) == 1 and len({s.pid for s in states}) == 1
+    assert [s.process_trial for s in states] == [1, 2, 3]  # what pricing reads
     assert list(_runner_pids(ray, owner).values()) == [first.pid]
+    assert names.LOSS_CONTRASTIVE in between.metrics  # the ConDT trial trained its contrastive loss there
     assert second.metrics[names.TIME_START] < 5
     assert second.metrics[names.TIME_START] < first.metrics[names.TIME_START]
     assert second.outcome.eval_history == first.outcome.eval_history
