@@ -165,6 +165,7 @@ class RunnerActor:
         self._ended: dict[str, float] = {}  # when each trial was seen ended (time.monotonic())
         self._current: str | None = None
         self._served = 0
+        self._exiting = False
         self._last_call = self._idle_since = time.monotonic()
         threading.Thread(target=self._watch, name="runner-watch", daemon=True).start()
 
@@ -177,10 +178,11 @@ class RunnerActor:
                     "served": self._served}
 
     def start(self, name: str, spec: TrialSpec) -> bool:
-        """Run `spec` as trial `name`: False, and nothing started, while another trial runs."""
+        """Run `spec` as trial `name`: False, and nothing started, while another trial runs or
+        once this runner is exiting."""
         with self._lock:
             self._last_call = time.monotonic()
-            if self._busy():
+            if self._busy() or self._exiting:
                 return False
             # the first trial counts its start from the process's (when Ray placed it, so Python,
             # the imports and Ray's worker are in it); a later one from now, in a warm process
@@ -243,9 +245,24 @@ class RunnerActor:
                     continue
                 if (not self._trials and now - self._idle_since > self.idle_s) \
                         or now - self._last_call > self.linger_s:
-                    # under the lock: a `start` comes before this or finds the process gone
+                    # under the lock: a `start` comes before this or is refused from here on
                     # (the backend then gives its trial to another runner)
-                    os._exit(0)
+                    self._exiting = True
+                    break
+        self._exit()
+
+    @staticmethod
+    def _exit() -> None:
+        """End this runner as Ray's own kill does: Ray then counts the exit as intended (an
+        `os._exit` is reported to every driver as a worker that died of a system error)."""
+        try:
+            import ray
+
+            ray.kill(ray.get_runtime_context().current_actor, no_restart=True)
+            time.sleep(10.0)  # the kill is asynchronous; a process still here then goes anyway
+        except Exception:  # noqa: BLE001 - no Ray to ask (its node is going): leave directly
+            log.debug("a runner's self-kill failed", exc_info=True)
+        os._exit(0)
 
 
 @dataclass
@@ -600,11 +617,8 @@ class RayBackend:
         if took:
             handle.spec = None
             return True
-        runner = self._runners.get(handle.runner or "")
-        if runner is not None:
-            runner.holds.discard(handle.name)
-            if runner.trial == handle.name:
-                runner.trial = None
+        # a runner that refused is exiting (idle) or busy after all: no more trials for it
+        self._runners.pop(handle.runner or "", None)
         handle.runner = handle.actor = None
         self._waiting.append(handle)
         self._dispatch()

@@ -7,7 +7,7 @@ import signal
 import time
 
 import pytest
-from service_testing import LONG, TINY, assert_no_duplicate_points, mlflow_client, wait_for
+from service_testing import LONG, TINY, assert_no_duplicate_points, lean, mlflow_client, wait_for
 
 from condt import mlflow_names as names
 from condt.config import RunConfig
@@ -181,6 +181,33 @@ def test_a_runner_runs_the_next_trial_of_its_shape_in_its_warm_process_with_the_
     assert list(_runner_pids(ray, owner).values()) == [state.pid]
     backend.shutdown()  # a clean stop: the idle runner goes now, not after its idle time
     wait_for(lambda: not _runner_pids(ray, owner), 30, "the idle runner to stop")
+
+
+def test_an_idle_runner_gives_its_reservation_back_and_the_next_trial_gets_a_new_one(
+        local_ray, stored_hopper, tmp_path):
+    """A runner with nothing to run for `idle_s` ends itself (as Ray's kill does, so no driver
+    is told of a worker dying of a system error); the next trial of its shape gets a new runner,
+    in a new process, and counts as that process's first."""
+    import ray
+
+    owner = f"test-idle-{time.time_ns()}"
+    backend = RayBackend(owner=owner, idle_s=2.0)
+    backend.connect()
+    wait_for(lambda: ray.available_resources().get("CPU", 0) >= 1, 120, "a free CPU on the shared Ray")
+    states = []
+    for i in range(2):
+        name = f"{owner}-t{i}"
+        handle = backend.submit(name, _spec(tmp_path, name, overrides=lean(TINY), num_cpus=1), num_cpus=1)
+        states.append(wait_for(lambda h=handle: (s := backend.poll(h)) is not None and s.done and s,
+                               120, f"trial {i} to end"))
+        backend.kill(handle)
+        if i == 0:  # released: the runner is idle from here
+            wait_for(lambda: not any(n.startswith(f"{owner}-runner-") for n in ray.util.list_named_actors()),
+                     30, "the idle runner to end")
+    first, second = states
+    assert first.phase == second.phase == "succeeded", (first.error, second.error)
+    assert first.pid != second.pid and first.process_trial == second.process_trial == 1
+    backend.shutdown()
 
 
 @pytest.mark.slow(reason="starts three trial actors on the tests' shared Ray, one after the other")
