@@ -146,7 +146,7 @@ def block_markdown(summary: dict, normalized: dict[str, list[dict]], probes: dic
     norm = {(r["dataset"], r["variant"], f): r for f, rows in normalized.items() for r in rows if r["n"]}
     datasets = sorted({d for d, _, _ in cell}, key=dataset_order)
     key = lambda c: (dataset_order(c[0]), presets.index(c[2]), VARIANTS.index(c[1]))  # noqa: E731
-    out = ["**Return** (μ ± SE over seeds; one-sided Welch p against DT; the paper's Table 1 beside):", "",
+    out = ["**Return** (μ ± SE over seeds; two-sided Welch p against DT; the paper's Table 1 beside):", "",
            "| Dataset | Variant | preset | ours | seeds | p vs DT | paper |",
            "|---|---|---|---:|---|---:|---:|"]
     for d, v, f in sorted(cell, key=key):
