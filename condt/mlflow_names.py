@@ -38,10 +38,9 @@ def probe_state(token: str, reader: str, stat: str = "") -> str:
 
 
 PROBE_STATE_R2 = probe_state("post", "linear")  # the classic probe: the GPT's input, linearly
-# what a run's summary and the tables read (`condt.state_probe.state_information_summary`)
-# what a results cell's flag reads (`condt.state_probe.state_information_summary`): the GPT's
-# input read linearly, and every reader of the pre-LayerNorm token (one that keeps the state
-# shows it is there)
+# what a run's summary and a results cell's flag read (`condt.state_probe.state_information_summary`):
+# the GPT's input read linearly, and every reader of the pre-LayerNorm token (one that keeps the
+# state shows it is there)
 PROBE_SUMMARY_METRICS = tuple(probe_state(token, reader, stat) for token, reader in
                               (("post", "linear"), ("pre", "knn"), ("pre", "linear"), ("pre", "bucket"))
                               for stat in ("", "lo", "hi"))

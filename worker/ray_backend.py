@@ -43,12 +43,14 @@ A runner's reservation never changes, so trials of one runner all see the same G
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import logging
 import os
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -170,9 +172,15 @@ class RunnerActor:
         threading.Thread(target=self._watch, name="runner-watch", daemon=True).start()
 
     # -- the backend's verbs (each under the lock, so none sees the runner half-way) --------------
-    def describe(self) -> dict[str, Any]:
+    @contextlib.contextmanager
+    def _called(self) -> Iterator[None]:
+        """A verb's critical section: the lock, and the controller's call on record."""
         with self._lock:
             self._last_call = time.monotonic()
+            yield
+
+    def describe(self) -> dict[str, Any]:
+        with self._called():
             return {"node": self.node, "shape": list(self.shape), "pid": os.getpid(),
                     "busy": self._busy(), "current": self._current, "trials": sorted(self._trials),
                     "served": self._served}
@@ -180,8 +188,7 @@ class RunnerActor:
     def start(self, name: str, spec: TrialSpec) -> bool:
         """Run `spec` as trial `name`: False, and nothing started, while another trial runs or
         once this runner is exiting."""
-        with self._lock:
-            self._last_call = time.monotonic()
+        with self._called():
             if self._busy() or self._exiting:
                 return False
             # the first trial counts its start from the process's (when Ray placed it, so Python,
@@ -195,14 +202,12 @@ class RunnerActor:
 
     def poll(self, name: str) -> tuple[TrialState | None, str]:
         """Trial `name`'s state (None: this runner does not hold it) and this runner's node."""
-        with self._lock:
-            self._last_call = time.monotonic()
+        with self._called():
             runner = self._trials.get(name)
         return (runner.poll() if runner is not None else None), self.node
 
     def cancel(self, name: str) -> None:
-        with self._lock:
-            self._last_call = time.monotonic()
+        with self._called():
             runner = self._trials.get(name)
         if runner is not None:
             runner.cancel()
@@ -211,8 +216,7 @@ class RunnerActor:
         """Forget trial `name`, which has ended (the controller has its final state)."""
         import gc
 
-        with self._lock:
-            self._last_call = time.monotonic()
+        with self._called():
             runner = self._trials.get(name)
             if runner is None or not runner.join(0):
                 return
@@ -482,8 +486,6 @@ class RayBackend:
     def kill(self, handle: TrialHandle) -> None:
         """The controller is done with the trial: one still waiting leaves the queue, one that has
         ended is released (its runner goes on), one that still runs loses its runner's process."""
-        import ray
-
         if handle.runner is None:
             self._waiting = [h for h in self._waiting if h is not handle]
             return
@@ -497,10 +499,7 @@ class RayBackend:
                 log.debug("release %s: %s", handle.name, exc)
             return
         self._runners.pop(handle.runner, None)
-        try:
-            ray.kill(handle.actor, no_restart=True)
-        except Exception as exc:  # already gone
-            log.debug("kill %s (runner %s): %s", handle.name, handle.runner, exc)
+        _kill(handle.actor, f"{handle.name} (runner {handle.runner})")
 
     def kill_named(self, name: str) -> None:
         handle = self.attach(name)
@@ -661,13 +660,20 @@ class RayBackend:
             log.info("found runner %s holding %s", name, ", ".join(facts["trials"]) or "nothing")
         return bool(ready)
 
-    def _kill_runner(self, runner: Runner) -> None:
-        import ray
+    @staticmethod
+    def _kill_runner(runner: Runner) -> None:
+        _kill(runner.actor, f"runner {runner.name}")
 
-        try:
-            ray.kill(runner.actor, no_restart=True)
-        except Exception as exc:  # already gone
-            log.debug("kill runner %s: %s", runner.name, exc)
+
+def _kill(actor: Any, what: str) -> None:
+    """Ray's kill of a runner's process (its reservation goes back at once); one already gone is
+    fine."""
+    import ray
+
+    try:
+        ray.kill(actor, no_restart=True)
+    except Exception as exc:  # noqa: BLE001 - already gone
+        log.debug("kill %s: %s", what, exc)
 
 
 def _first_line(exc: BaseException) -> str:

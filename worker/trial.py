@@ -27,7 +27,6 @@ import dataclasses
 import threading
 import time
 import traceback
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -46,19 +45,18 @@ def trial_config(config: RunConfig) -> RunConfig:
 class TrialRunner:
     """Runs `spec` in a daemon thread from construction on; `poll()` and `cancel()` are cheap."""
 
-    def __init__(self, spec: TrialSpec, on_done: Callable[[TrialState], None] | None = None,
-                 gpus_reserved: float | None = None, started_at: float | None = None,
-                 process_trial: int = 1) -> None:
-        """`gpus_reserved`: the GPUs the trial's scheduler reserved for it (its Ray actor's
-        share), which the device choice of ``device: 'auto'`` follows; None outside a scheduler.
+    def __init__(self, spec: TrialSpec, gpus_reserved: float | None = None,
+                 started_at: float | None = None, process_trial: int = 1) -> None:
+        """`gpus_reserved`: the GPUs the trial's scheduler reserved for it (its runner's share),
+        which the device choice of ``device: 'auto'`` follows; None outside a scheduler.
         `process_trial`: this trial's number among those its process ran (`TrialState`)."""
         self.spec = spec
-        # when the trial's work began (`time/start_seconds` counts from here): its process's start
-        # for a Ray actor (when Ray placed it), else this object's construction
-        # (a process Ray had started before the trial was submitted counts from the submission)
+        # when the trial's work began (`time/start_seconds` counts from here): a runner's first
+        # trial gives its process's start (when Ray placed it), a later one its hand-over, and
+        # outside Ray it is this object's construction (a process Ray had started before the
+        # trial was submitted counts from the submission)
         self.started_at = max(started_at or time.time(), spec.submitted_at or 0.0)
         self.gpus_reserved = gpus_reserved
-        self._on_done = on_done
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._state = TrialState(mlflow_run_id=spec.mlflow_run_id, process_trial=process_trial)
@@ -145,5 +143,3 @@ class TrialRunner:
                          traceback="".join(traceback.format_exc(limit=-12)))
         finally:
             self._update(finished_at=time.time())
-            if self._on_done is not None:
-                self._on_done(self.poll())

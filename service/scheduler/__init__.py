@@ -18,9 +18,8 @@ controller turns it into Ray work, one small transaction per run per tick:
 After a restart, `reattach` re-attaches to every trial that is still alive (a persistent
 cluster keeps the detached runner actors through a controller crash) and kills trials no run
 wants. Runs whose trial is gone (the embedded Ray dies with the controller) are looked up in
-MLflow first: a
-trial that had finished is collected, not rerun; the others are resubmitted from their checkpoint
-without counting as a failure. So no run is lost, none trains twice to completion, and MLflow
+MLflow first: a trial that had finished is collected, not rerun; the others are resubmitted from
+their checkpoint without counting as a failure. So no run is lost, none trains twice to completion, and MLflow
 never gets a duplicate point (the core skips steps already logged on resume).
 
 Writes race with the API's (a cancel arriving mid-tick): rows carry a version column, a stale

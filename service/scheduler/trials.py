@@ -73,8 +73,13 @@ class Reconciler:
     def instance(self) -> str:
         return self.db.instance_id
 
+    @property
+    def owner(self) -> str:
+        """The prefix of every name this instance gives on Ray: its trials' and its runners'."""
+        return f"condt-{self.instance}"
+
     def actor_name(self, run: Run) -> str:
-        return f"condt-{self.instance}-run{run.id}-a{run.attempts}"
+        return f"{self.owner}-run{run.id}-a{run.attempts}"
 
     def run_key(self, run: Run) -> str:
         return f"{self.instance}/{run.id}"
@@ -82,7 +87,7 @@ class Reconciler:
     def reattach(self) -> None:
         """After a (re)start: hold every live trial of an active run; kill ours that no run wants.
         Active runs whose trial is gone are handled by their next step (`_work_gone`)."""
-        self.backend.owner = f"condt-{self.instance}"  # the runners it starts, and finds, are this instance's
+        self.backend.owner = self.owner  # the runners it starts, and finds, are this instance's
         try:
             live = self.backend.live_names()
             with self.db.session() as s:
@@ -94,7 +99,7 @@ class Reconciler:
                     self.tracked[run_id] = Tracked(handle)
                     log.info("run %s: re-attached to its live trial %s", run_id, name)
             for name in live:
-                if name.startswith(f"condt-{self.instance}-") and name not in wanted:
+                if name.startswith(f"{self.owner}-") and name not in wanted:
                     log.info("killing trial %s: no active run wants it", name)
                     self.backend.kill_named(name)
         except Exception as exc:
