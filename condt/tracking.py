@@ -170,7 +170,9 @@ def mark_killed(run_id: str) -> None:
 
 
 def tag_stopped(run_id: str, reason: str) -> None:
-    """An early-stopped run: why, on its MLflow run (whose status the worker set to KILLED)."""
+    """An early-stopped run: why, on its MLflow run. The worker set its status: KILLED, or
+    FINISHED when the trial had ended before the stop reached it (the configuration is stopped
+    as a whole all the same, so the row stays `stopped`)."""
     client().set_tag(run_id, names.STOPPED_EARLY, reason[:5000])
 
 

@@ -210,8 +210,11 @@ def _finished(client, sweep_id):
 def asha_sweep(live):
     """Three learning rates of which one cannot learn (1e-9), ranked by the DT loss; two start
     at once (two CPUs), the bad one only when a good one has finished, so the good ones have set
-    the rungs it is judged at. Submitted first, so that it runs beside the grid test's sweep."""
-    config = lean({**LONG, "train": {**LONG["train"], "steps": 200, "log_every": 10}})
+    the rungs it is judged at. Submitted first, so that it runs beside the grid test's sweep.
+    1000 steps (a few seconds a run): the bad run is judged at step 80 or so and must still be
+    training when the stop reaches it, a tick or two later (at 200 steps it had sometimes
+    finished by then, and its MLflow run ended FINISHED)."""
+    config = lean({**LONG, "train": {**LONG["train"], "steps": 1000, "log_every": 10}})
     r = live.post("/api/sweeps", json={
         "variants": ["dt"], "datasets": ["hopper-medium"], "seeds": [0], "config": config,
         "search": {"space": {"train.lr": {"grid": [3e-3, 1e-3, 1e-9]}}, "algorithm": "grid",
@@ -261,7 +264,7 @@ def test_asha_stops_the_run_that_cannot_learn_early_and_it_is_not_a_failure(live
     assert bad["status"] == "stopped", bad
     assert "ASHA" in bad["stop_reason"] and "loss/dt" in bad["stop_reason"]
     assert bad["step"] < bad["total_steps"] and sweep["counts"]["stopped"] >= 1
-    assert 40 <= bad["stop_step"] < 200 and f"at main step {bad['stop_step']}:" in bad["stop_reason"]
+    assert 40 <= bad["stop_step"] < 1000 and f"at main step {bad['stop_step']}:" in bad["stop_reason"]
     assert sweep["counts"]["failed"] == 0
     assert any(x["status"] == "succeeded" for x in sweep["runs"])
     results = live.get(f"/api/sweeps/{asha_sweep}/search").json()
