@@ -114,23 +114,22 @@ def tune_domain(kind: str, args: list[Any]):
 
 
 def tune_space(space: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    """The payload's axes (dotted keys) as a nested dict of Tune domains, as `tune.Tuner` takes."""
-    nested: dict[str, Any] = {}
-    for key, axis in space.items():
-        node = nested
-        *parents, leaf = key.split(".")
-        for part in parents:
-            node = node.setdefault(part, {})
-        node[leaf] = tune_domain(*axis_kind(axis))
-    return nested
+    """The payload's axes as Tune domains, under their dotted keys (flat: Tune reads a nested
+    dict whose only key is ``eval`` or ``grid_search`` as its own syntax, so a space of nothing
+    but ``eval.*`` axes nested as {"eval": {...}} was taken for an expression to evaluate)."""
+    return {key: tune_domain(*axis_kind(axis)) for key, axis in space.items()}
 
 
 def dotted(config: dict[str, Any], keys: Iterable[str]) -> dict[str, Any]:
-    """A configuration Tune made (nested) as the axes' dotted keys and plain values."""
+    """A configuration Tune made as the axes' dotted keys and plain values: flat (`tune_space`),
+    or nested as an Optuna searcher saved before the space was flat suggests it."""
     out = {}
     for key in keys:
         node: Any = config
-        for part in key.split("."):
-            node = node[part]
+        if key in config:
+            node = config[key]
+        else:
+            for part in key.split("."):
+                node = node[part]
         out[key] = node.item() if hasattr(node, "item") else node  # numpy scalars from Tune
     return out

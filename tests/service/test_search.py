@@ -105,6 +105,20 @@ def test_grid_axes_multiply_and_random_axes_are_sampled_num_samples_times_by_tun
     assert expand({**mixed, "seed": 8}) != configs
 
 
+def test_a_space_of_eval_fields_alone_expands_and_is_priced(api):
+    """Tune reads a dict whose only key is "eval" as an expression: a space of nothing but
+    eval.* axes, nested as Tune's examples nest them, was a 500 at the dry run."""
+    grid = _search(space={"eval.target_return": {"grid": [1800.0, 3600.0]}}, algorithm="grid")
+    assert expand(grid) == [{"eval.target_return": 1800.0}, {"eval.target_return": 3600.0}]
+    optuna = _search(space={"eval.target_return": {"uniform": [1800.0, 3600.0]}}, algorithm="optuna",
+                     num_samples=2)
+    assert 1800.0 <= Suggester(optuna, None).suggest(0)["eval.target_return"] <= 3600.0
+    payload = _payload(space={"eval.target_return": {"grid": [1800.0, 3600.0]}}, algorithm="grid")
+    r = api.post("/api/sweeps?dry_run=true", json=payload)
+    assert r.status_code == 200, r.text
+    assert r.json()["runs"] == 2 * len(GRID["seeds"])
+
+
 def test_a_list_search_runs_its_configurations_as_given_and_ranks_them_on_the_sweep_page(api):
     """An ablation: the sweep's config as it is, then one change at a time. Each configuration
     runs every grid point; the search's axes are the keys the configurations set."""
