@@ -291,6 +291,66 @@ def bench_train_step(reps: int = 9, inner: int = 5) -> list[Figure]:
     return figs
 
 
+# -- every preset and phase against its own bound -------------------------------------------------
+STEP_BOUND_TARGET = 0.8  # the step at >= 80 % of its bound (its FLOPs at the matmul peak)
+PRESET_STEPS = (("dt", "paper", "main"), ("dt", "reference", "main"),
+                ("condt", "paper", "pretrain"), ("condt", "paper", "main"),
+                ("condt", "reference", "pretrain"), ("condt", "reference", "main"))
+
+
+def preset_trainer(variant: str, fidelity: str, phase: str, ds):
+    """A Trainer of `variant` under the `fidelity` preset (its own pre-training length, losses,
+    embeddings and cadence), fp32, at the first step of `phase` ("pretrain" or "main")."""
+    cfg = RunConfig(variant=variant, dataset="hopper-medium", fidelity=fidelity).with_overrides(
+        {"eval.episodes": 0, "eval.export_embeddings": False, "train.log_every": 10_000})
+    tr = make_trainer(cfg, ds)
+    pre = tr.cfg.train.pretrain_steps
+    if phase == "pretrain" and not pre:
+        raise ValueError(f"{variant} under the {fidelity} preset has no pre-training phase")
+    tr.jump_to(0 if phase == "pretrain" else pre)
+    return tr
+
+
+def _steps_flops(trainer, steps: int) -> float:
+    """The matmul FLOPs of the trainer's next `steps` steps (whole steps: the contrastive loss,
+    the DT loss, their backward), per step."""
+    flops = _flops(lambda: [trainer.step() for _ in range(steps)], trainer.model)
+    return flops / steps
+
+
+def bench_step_bounds(reps: int = 9, inner: int = 5, profiled: int = 10) -> list[Figure]:
+    """Each preset's and phase's fp32 step (`PRESET_STEPS`) as a fraction of its bound: its
+    FLOPs at the matmul peak, the peak measured in the same repetitions (the faster of ATen's
+    `mm` and oneDNN's linear on 1024 x 1024, timed between the steps). Every figure also says
+    where the step's time goes (`step_breakdown`, over `profiled` steps), so a step short of
+    80 % shows why."""
+    import step_breakdown
+
+    ds = bench_dataset()
+    trainers = {key: preset_trainer(*key, ds) for key in PRESET_STEPS}
+    flops = {key: _steps_flops(tr, 4) for key, tr in trainers.items()}
+    for key, tr in trainers.items():  # back to the phase's first step after the counting
+        tr.jump_to(0 if key[2] == "pretrain" else tr.cfg.train.pretrain_steps)
+    n = 1024
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    res = interleaved({"mm": lambda: a @ b, "linear": lambda: linear(a, b),
+                       **{key: tr.step for key, tr in trainers.items()}}, reps, inner)
+    peaks = [2 * n ** 3 / min(x, y) for x, y in zip(res["mm"], res["linear"], strict=True)]
+    figs = []
+    for key, tr in trainers.items():
+        variant, fidelity, phase = key
+        bounds = [flops[key] / peak for peak in peaks]  # seconds: every FLOP at that repetition's peak
+        floor = flops[key] / statistics.median(peaks)
+        parts = step_breakdown.breakdown(tr, steps=profiled, warmup=min(3, profiled))
+        figs.append(_paired(
+            f"train step at its bound, {variant}, {fidelity} preset, {phase} phase (fp32)", "ms/step",
+            res[key], bounds, STEP_BOUND_TARGET,
+            f"the ratio is the bound over the step: {flops[key] / 1e9:.2f} GFLOP/step at the "
+            f"{statistics.median(peaks) / 1e9:.0f} GFLOP/s matmul peak take {floor * 1e3:.1f} ms. "
+            + step_breakdown.describe(parts, floor * 1e3), scale=1e3))
+    return figs
+
+
 def _no_bf16() -> str:
     info = cpu_info()
     return (f"{info['model']} ({info['isa']}) has "
@@ -531,7 +591,8 @@ def bench_atari_eval(episodes: int = 4, max_steps: int = 100, reps: int = 3) -> 
     return [fig]
 
 
-BENCHES = {"train-step": bench_train_step, "overhead": bench_overhead, "eval": bench_eval,
+BENCHES = {"train-step": bench_train_step, "step-bounds": bench_step_bounds,
+           "overhead": bench_overhead, "eval": bench_eval,
            "sweep": bench_sweep, "atari-eval": bench_atari_eval}
 
 

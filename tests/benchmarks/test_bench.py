@@ -94,3 +94,35 @@ def test_the_header_names_the_cpu_and_a_figure_it_cannot_run_says_so(monkeypatch
     assert fp32.supported and fp32.ours > 0 and fp32.peer > 0
     table = figures.format_table(figs)
     assert table.count("not supported on this CPU") == 2  # the row and its note
+
+
+def test_the_step_breakdown_accounts_for_the_whole_profiled_step():
+    """Every microsecond of the profiled step lands in one category (ops by kind, the samplers,
+    the optimizer, and the time in no op), and the GEMM calls are replayed alone."""
+    import step_breakdown
+
+    ds = small_datasets.rollout_dataset(episodes=8, max_steps=100)
+    trainer = figures.preset_trainer("condt", "reference", "main", ds)
+    calls: dict = {}
+    parts = step_breakdown.breakdown(trainer, steps=2, warmup=1, gemm_calls=calls)
+    total = sum(parts[k] for k in step_breakdown.CATEGORIES)
+    assert abs(total - parts["wall"]) <= 1e-6 * parts["wall"] + 1e-9
+    for k in ("GEMMs", "fused kernels", "other ops", "optimizer", "sampling"):
+        assert parts[k] > 0, (k, parts)
+    assert parts["GEMMs alone"] > 0 and calls
+    assert any(name == "mkldnn::_linear_pointwise" or name == "aten::mm" for name, _ in calls)
+    assert "of the peak at these shapes" in step_breakdown.describe(parts, floor_ms=1.0)
+
+
+def test_every_preset_and_phase_is_a_figure_against_its_own_bound(monkeypatch):
+    monkeypatch.setattr(figures, "bench_dataset", lambda: small_datasets.rollout_dataset(
+        episodes=8, max_steps=100))
+    figs = figures.bench_step_bounds(reps=1, inner=1, profiled=1)
+    assert len(figs) == len(figures.PRESET_STEPS) == 6
+    for f, (variant, fidelity, phase) in zip(figs, figures.PRESET_STEPS, strict=True):
+        assert f"{variant}, {fidelity} preset, {phase} phase" in f.name
+        assert f.target == 0.8 and 0 < f.ratio < 1  # no step beats its FLOPs at the matmul peak
+        assert "GFLOP/step" in f.note and "Profiled step" in f.note
+    with pytest.raises(ValueError, match="no pre-training phase"):
+        figures.preset_trainer("dt", "paper", "pretrain", small_datasets.rollout_dataset(
+            episodes=8, max_steps=100))
