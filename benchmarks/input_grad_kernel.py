@@ -4,7 +4,8 @@ First the backward's products alone, per shape of the gym config's step (3,776 r
 tokens), then the whole fp32 DT step of `benchmarks/figures.py train-step` with
 `capability.ONEDNN_INPUT_GRAD` off and on in turn (blocks of 5 steps, taking turns, one process).
 The ratio is ATen's time over oneDNN's: above 1, oneDNN is the faster (the default on AMD CPUs
-with AVX-512).
+with AVX-512). The weight gradient gᵀ·x is timed the same way, per shape, with the copies oneDNN's
+linear needs.
 
     .venv/bin/python benchmarks/input_grad_kernel.py [--pairs 21]
 """
@@ -36,6 +37,20 @@ def products() -> None:
         print(f"  g.W for {k}->{n}: ATen mm {aten:.2f} ms, oneDNN {onednn:.2f} ms ({aten / onednn:.2f}x)")
 
 
+def weight_grads() -> None:
+    """The weight gradient gᵀ·x, which stays on ATen's `mm` (MKL): against oneDNN's linear,
+    which needs gᵀ and xᵀ as contiguous copies (its operands are row-major)."""
+    op = torch.ops.mkldnn._linear_pointwise
+    for k, n in SHAPES:
+        g, x = torch.randn(ROWS, n), torch.randn(ROWS, k)
+        res = interleaved({"aten": lambda g=g, x=x: g.t() @ x,
+                           "onednn": lambda g=g, x=x: op(g.t().contiguous(), x.t().contiguous(), None,
+                                                         "none", [], "")}, 15, 10)
+        aten, onednn = (statistics.median(res[key]) * 1e3 for key in ("aten", "onednn"))
+        print(f"  g^T.x for {k}->{n}: ATen mm {aten:.2f} ms, oneDNN with the copies {onednn:.2f} ms "
+              f"({aten / onednn:.2f}x)")
+
+
 def whole_step(pairs: int) -> None:
     tr = figures.make_trainer(figures.gym_config("dt"), figures.bench_dataset())
 
@@ -63,6 +78,7 @@ def main() -> int:
         return 0
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     products()
+    weight_grads()
     whole_step(args.pairs)
     return 0
 
