@@ -130,9 +130,14 @@ def matmul_peak(dtype: torch.dtype, n: int = 1024, reps: int = 5) -> float:
     `dtype`), alternating. On an AMD CPU with AVX-512 ATen's
     fp32 `mm` is MKL's AVX2 code and oneDNN's linear the faster (Zen 4: 110-183 against
     63-126 GFLOP/s), so `mm` alone would make the bound and the evaluation's limit too easy."""
-    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
-    res = interleaved({"mm": lambda: a @ b, "linear": lambda: linear(a, b)}, reps, 10)
+    res = interleaved(peak_candidates(dtype, n), reps, 10)
     return max(2 * n ** 3 / statistics.median(ts) / 1e9 for ts in res.values())
+
+
+def peak_candidates(dtype: torch.dtype, n: int = 1024) -> dict[str, Callable[[], Any]]:
+    """The two n x n x n products the matmul peak is the faster of (`matmul_peak`)."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    return {"mm": lambda: a @ b, "linear": lambda: linear(a, b)}
 
 
 # -- the data ----------------------------------------------------------------------------------
@@ -240,18 +245,6 @@ def _flops(fn: Callable[[], Any], ours: torch.nn.Module | None = None) -> float:
     return float(fc.get_total_flops())
 
 
-def _train_step_flops(trainer) -> float:
-    b = trainer.dt_sampler.sample()
-
-    def step() -> None:
-        pred = trainer.model(b.states, b.actions, b.returns_to_go, b.timesteps, mask=b.mask)
-        ((pred - b.actions) ** 2).mean().backward()
-
-    flops = _flops(step, trainer.model)
-    trainer.model.zero_grad(set_to_none=True)
-    return flops
-
-
 def bench_train_step(reps: int = 9, inner: int = 5) -> list[Figure]:
     ds = bench_dataset()
     peer = ReferencePipeline(ds)
@@ -264,7 +257,7 @@ def bench_train_step(reps: int = 9, inner: int = 5) -> list[Figure]:
     res = interleaved({"peer": peer.step, "peer_model": lambda: peer.model_step(fixed),
                         **{p: tr.step for p, tr in ours.items()}, "model_fp32": model_only.step},
                        reps, inner)
-    flops = _train_step_flops(ours["fp32"])
+    flops = _steps_flops(ours["fp32"], 1)
     peer_flops = _peer_step_flops(peer, fixed)
     p_full = statistics.median(res["peer"])
     peak32 = matmul_peak(torch.float32)
@@ -332,8 +325,7 @@ def bench_step_bounds(reps: int = 9, inner: int = 5, profiled: int = 10) -> list
     for key, tr in trainers.items():  # back to the phase's first step after the counting
         tr.jump_to(0 if key[2] == "pretrain" else tr.cfg.train.pretrain_steps)
     n = 1024
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    res = interleaved({"mm": lambda: a @ b, "linear": lambda: linear(a, b),
+    res = interleaved({**peak_candidates(torch.float32, n),
                        **{key: tr.step for key, tr in trainers.items()}}, reps, inner)
     peaks = [2 * n ** 3 / min(x, y) for x, y in zip(res["mm"], res["linear"], strict=True)]
     figs = []

@@ -20,15 +20,14 @@ The profiler's wall time is longer than an unprofiled step's: the shares are wha
 from __future__ import annotations
 
 import argparse
-import ast
 import statistics
 import sys
 import time
-from collections import Counter
 from contextlib import contextmanager
 from typing import Any, Callable
 
 import torch
+from common import interleaved
 from torch.autograd.profiler import record_function
 
 GEMMS = {"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::addbmm",
@@ -104,28 +103,27 @@ def breakdown(trainer, steps: int = 10, warmup: int = 3,
                 trainer.step()
             wall = time.perf_counter() - t0
     out = dict.fromkeys(CATEGORIES, 0.0)
-    calls: Counter[tuple[str, str]] = Counter()
-    in_step: Counter[tuple[str, str]] = Counter()
+    calls: dict[tuple[str, str], list] = {}  # (op, its inputs' repr) -> [count, ms in the step, inputs]
     for event in prof.events():
         category = _category(event)
         out[category] += event.self_cpu_time_total / 1e3  # us -> ms
         if category == "GEMMs":
-            key = (event.name, repr((event.input_shapes, list(event.concrete_inputs or []))))
-            calls[key] += 1
-            in_step[key] += event.self_cpu_time_total / 1e3
+            inputs = (event.input_shapes, list(event.concrete_inputs or []))
+            call = calls.setdefault((event.name, repr(inputs)), [0, 0.0, inputs])
+            call[0] += 1
+            call[1] += event.self_cpu_time_total / 1e3
     out["Python and autograd"] += max(0.0, wall * 1e3 - sum(out.values()))  # in no op at all
-    alone = {key: n * _alone_ms(*key) for key, n in calls.items()}
-    if gemm_calls is not None:  # per call kind: (calls, ms in the step, ms alone), per step
-        gemm_calls.update({key: (n / steps, in_step[key] / steps, alone[key] / steps)
-                           for key, n in calls.items()})
+    alone = {key: n * _alone_ms(key[0], *inputs) for key, (n, _, inputs) in calls.items()}
+    if gemm_calls is not None:  # per call kind: (shapes, calls, ms in the step, ms alone), per step
+        gemm_calls.update({key: (inputs[0], n / steps, ms / steps, alone[key] / steps)
+                           for key, (n, ms, inputs) in calls.items()})
     return {**{k: v / steps for k, v in out.items()}, "wall": wall * 1e3 / steps,
             "GEMMs alone": sum(alone.values()) / steps}
 
 
-def _alone_ms(name: str, key: str, reps: int = 5, inner: int = 5) -> float:
-    """One GEMM call of `name` with the inputs `key` records (shapes, scalars), by itself: the
-    median of `reps` blocks of `inner` calls, milliseconds per call."""
-    shapes, concrete = ast.literal_eval(key)
+def _alone_ms(name: str, shapes: list, concrete: list, reps: int = 5, inner: int = 5) -> float:
+    """One GEMM call of `name` on random contiguous inputs of `shapes` (and the scalars in
+    `concrete`), by itself: milliseconds per call, the median of `reps` blocks of `inner`."""
     t = [torch.randn(s) if s else None for s in shapes]
     c = concrete + [None] * (len(shapes) - len(concrete))
     ops = {
@@ -142,15 +140,7 @@ def _alone_ms(name: str, key: str, reps: int = 5, inner: int = 5) -> float:
     fn = ops.get(name)
     if fn is None:  # a GEMM op without a replay here: counted as it ran in the step
         return 0.0
-    for _ in range(3):
-        fn()
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        for _ in range(inner):
-            fn()
-        times.append((time.perf_counter() - t0) / inner)
-    return statistics.median(times) * 1e3
+    return statistics.median(interleaved({name: fn}, reps, inner)[name]) * 1e3
 
 
 def describe(parts: dict[str, float], floor_ms: float) -> str:
@@ -184,9 +174,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{k:<22}{parts[k]:>9.2f} ms")
     print("\nGEMM calls per step, by how much longer they take in the step than alone:")
     print(f"{'op':<30}{'shapes':<48}{'calls':>6}{'in step':>10}{'alone':>10}")
-    for (name, key), (n, ms, alone) in sorted(calls.items(), key=lambda kv: kv[1][2] - kv[1][1]):
-        shapes = str(ast.literal_eval(key)[0])[:47]
-        print(f"{name:<30}{shapes:<48}{n:>6.0f}{ms:>8.2f}ms{alone:>8.2f}ms")
+    for (name, _), (shapes, n, ms, alone) in sorted(calls.items(), key=lambda kv: kv[1][3] - kv[1][2]):
+        print(f"{name:<30}{str(shapes)[:47]:<48}{n:>6.0f}{ms:>8.2f}ms{alone:>8.2f}ms")
     return 0
 
 

@@ -133,12 +133,13 @@ def main(argv: list[str] | None = None) -> int:
             merged[key] += rows
     labelled = [(", ".join(f"`{k}` = {v:g}" for k, v in json.loads(key).items()), rows)
                 for key, rows in sorted(merged.items(), key=lambda kv: sorted(json.loads(kv[0]).values()))]
+    base_rows: list[dict] = []
     for sweep_id in args.baseline + args.ablation:
         groups, n = rows_of(args.url, sweep_id, False)
         skipped += n
         labelled += [(name, rows) for name, rows in groups.items()]
-    base_rows = [r for sweep_id in args.baseline for rows in rows_of(args.url, sweep_id, False)[0].values()
-                 for r in rows]
+        if sweep_id in args.baseline:
+            base_rows += [r for rows in groups.values() for r in rows]
     baseline = [r["return"] for r in sorted(base_rows, key=lambda r: r["seed"])] or None
     print(table(labelled, baseline))
     searched = [r for key in merged for r in merged[key]]
