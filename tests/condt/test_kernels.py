@@ -5,7 +5,9 @@ use the very same mask. Plus: thread-count invariance, and the fallback when the
 
 from __future__ import annotations
 
+import json
 import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -403,10 +405,10 @@ def test_the_inference_forward_takes_the_attention_kernel_and_matches_sdpa():
     assert torch.equal(last, fast_out[:, -1])
 
 
-GENERIC_BUILD = r"""
-import sys, torch
+OTHER_BUILD = r"""
+import json, sys, torch
 from condt.models.fast import kernels
-kernels._CFLAGS = list(kernels._COMMON)  # no -march: the portable loops, not the AVX2 ones
+kernels._CFLAGS = [*kernels._COMMON, *json.loads(sys.argv[2])]
 assert kernels.available()
 sys.path.insert(0, sys.argv[1])
 from test_kernels import _causal_reference
@@ -419,10 +421,15 @@ print(err, torch.equal(part, y[:, 30:]))
 """
 
 
-@pytest.mark.slow("compiles the kernels once more, without -march (about 30 s)")
+@pytest.mark.slow("compiles the kernels once more, with other flags (about 30 s)")
 @needs_kernels
-def test_the_portable_build_of_the_attention_kernel_matches_float64_and_keeps_rows_apart():
-    out = subprocess.run([sys.executable, "-c", GENERIC_BUILD, os.path.dirname(__file__)],
+@pytest.mark.parametrize("extra", [[], ["-march=native", "-mno-avx512f"]], ids=["portable", "avx2"])
+def test_another_build_of_the_attention_kernel_matches_float64_and_keeps_rows_apart(extra):
+    """The portable loops (no -march) and, on x86, the 256-bit kernels that an AVX2-only CPU
+    builds (here: this CPU's flags less AVX-512), beside the native build the other tests load."""
+    if extra and platform.machine().lower() not in ("x86_64", "amd64"):
+        pytest.skip("the 256-bit kernels are x86's")
+    out = subprocess.run([sys.executable, "-c", OTHER_BUILD, os.path.dirname(__file__), json.dumps(extra)],
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     err, same = out.stdout.split()[-2:]

@@ -369,6 +369,65 @@ inline void tile4x16(const float* const a[4], const float* __restrict__ b, int64
   acc[2][0] = c20, acc[2][1] = c21, acc[3][0] = c30, acc[3][1] = c31;
 }
 
+#if defined(__AVX512F__)
+// The same tile 32 columns wide in 512-bit registers, where the CPU has them: every element is
+// the same chain of fused multiply-adds in order t as in tile4x16, so its bits are the same;
+// twice the columns per load of a[r][t].
+inline void tile4x32(const float* const a[4], const float* __restrict__ b, int64_t ldb, int64_t n,
+                     __m512 acc[4][2]) {
+  __m512 c00 = _mm512_setzero_ps(), c01 = c00, c10 = c00, c11 = c00, c20 = c00, c21 = c00, c30 = c00, c31 = c00;
+  const float *a0 = a[0], *a1 = a[1], *a2 = a[2], *a3 = a[3];
+  for (int64_t t = 0; t < n; ++t, b += ldb) {
+    const __m512 b0 = _mm512_loadu_ps(b), b1 = _mm512_loadu_ps(b + 16);
+    __m512 w = _mm512_set1_ps(a0[t]);
+    c00 = _mm512_fmadd_ps(w, b0, c00);
+    c01 = _mm512_fmadd_ps(w, b1, c01);
+    w = _mm512_set1_ps(a1[t]);
+    c10 = _mm512_fmadd_ps(w, b0, c10);
+    c11 = _mm512_fmadd_ps(w, b1, c11);
+    w = _mm512_set1_ps(a2[t]);
+    c20 = _mm512_fmadd_ps(w, b0, c20);
+    c21 = _mm512_fmadd_ps(w, b1, c21);
+    w = _mm512_set1_ps(a3[t]);
+    c30 = _mm512_fmadd_ps(w, b0, c30);
+    c31 = _mm512_fmadd_ps(w, b1, c31);
+  }
+  acc[0][0] = c00, acc[0][1] = c01, acc[1][0] = c10, acc[1][1] = c11;
+  acc[2][0] = c20, acc[2][1] = c21, acc[3][0] = c30, acc[3][1] = c31;
+}
+constexpr int64_t kKeyTile = 32;  // keys per score tile (and the padding of kT's rows)
+#else
+constexpr int64_t kKeyTile = 16;
+#endif
+
+// dst[d * ldd + j] = src[j * lds + d] for j, d < 8: an 8 x 8 block transposed in registers
+inline void transpose8x8(const float* __restrict__ src, int64_t lds, float* __restrict__ dst, int64_t ldd) {
+  const __m256 r0 = _mm256_loadu_ps(src), r1 = _mm256_loadu_ps(src + lds),
+               r2 = _mm256_loadu_ps(src + 2 * lds), r3 = _mm256_loadu_ps(src + 3 * lds),
+               r4 = _mm256_loadu_ps(src + 4 * lds), r5 = _mm256_loadu_ps(src + 5 * lds),
+               r6 = _mm256_loadu_ps(src + 6 * lds), r7 = _mm256_loadu_ps(src + 7 * lds);
+  const __m256 t0 = _mm256_unpacklo_ps(r0, r1), t1 = _mm256_unpackhi_ps(r0, r1),
+               t2 = _mm256_unpacklo_ps(r2, r3), t3 = _mm256_unpackhi_ps(r2, r3),
+               t4 = _mm256_unpacklo_ps(r4, r5), t5 = _mm256_unpackhi_ps(r4, r5),
+               t6 = _mm256_unpacklo_ps(r6, r7), t7 = _mm256_unpackhi_ps(r6, r7);
+  const __m256 u0 = _mm256_shuffle_ps(t0, t2, _MM_SHUFFLE(1, 0, 1, 0)),
+               u1 = _mm256_shuffle_ps(t0, t2, _MM_SHUFFLE(3, 2, 3, 2)),
+               u2 = _mm256_shuffle_ps(t1, t3, _MM_SHUFFLE(1, 0, 1, 0)),
+               u3 = _mm256_shuffle_ps(t1, t3, _MM_SHUFFLE(3, 2, 3, 2)),
+               u4 = _mm256_shuffle_ps(t4, t6, _MM_SHUFFLE(1, 0, 1, 0)),
+               u5 = _mm256_shuffle_ps(t4, t6, _MM_SHUFFLE(3, 2, 3, 2)),
+               u6 = _mm256_shuffle_ps(t5, t7, _MM_SHUFFLE(1, 0, 1, 0)),
+               u7 = _mm256_shuffle_ps(t5, t7, _MM_SHUFFLE(3, 2, 3, 2));
+  _mm256_storeu_ps(dst, _mm256_permute2f128_ps(u0, u4, 0x20));
+  _mm256_storeu_ps(dst + ldd, _mm256_permute2f128_ps(u1, u5, 0x20));
+  _mm256_storeu_ps(dst + 2 * ldd, _mm256_permute2f128_ps(u2, u6, 0x20));
+  _mm256_storeu_ps(dst + 3 * ldd, _mm256_permute2f128_ps(u3, u7, 0x20));
+  _mm256_storeu_ps(dst + 4 * ldd, _mm256_permute2f128_ps(u0, u4, 0x31));
+  _mm256_storeu_ps(dst + 5 * ldd, _mm256_permute2f128_ps(u1, u5, 0x31));
+  _mm256_storeu_ps(dst + 6 * ldd, _mm256_permute2f128_ps(u2, u6, 0x31));
+  _mm256_storeu_ps(dst + 7 * ldd, _mm256_permute2f128_ps(u3, u7, 0x31));
+}
+
 // Up to 4 query rows r0..r0+nr-1 of one item (their key counts L_r = L0 + r, kt: D x ldk,
 // ldk a multiple of 16, zero past the keys): y_r = softmax(s_r) v. Scores in tiles of the rows x
 // 16 keys, s_rj = sum_d q_rd kT_dj in order d; a row's keys past its own are -inf, so its
@@ -376,10 +435,19 @@ inline void tile4x16(const float* const a[4], const float* __restrict__ b, int64
 void attn_rows(const float* __restrict__ q, int64_t sq, const float* __restrict__ kt, int64_t ldk,
                const float* __restrict__ v, int64_t sv, int64_t D, int64_t L0, int nr, float alpha,
                float* __restrict__ s, int64_t lds, float* __restrict__ y, int64_t sy) {
-  const int64_t Lmax = L0 + nr - 1, nk = (Lmax + 15) / 16 * 16;
+  const int64_t Lmax = L0 + nr - 1, nk = (Lmax + kKeyTile - 1) / kKeyTile * kKeyTile;
   const float* qr[4];
   for (int r = 0; r < 4; ++r) qr[r] = q + std::min(r, nr - 1) * sq;  // a short tile repeats its last row
-  for (int64_t j0 = 0; j0 < nk; j0 += 16) {
+  for (int64_t j0 = 0; j0 < nk; j0 += kKeyTile) {
+#if defined(__AVX512F__)
+    __m512 acc[4][2];
+    tile4x32(qr, kt + j0, ldk, D, acc);
+    const __m512 al = _mm512_set1_ps(alpha);
+    for (int r = 0; r < nr; ++r) {
+      _mm512_storeu_ps(s + r * lds + j0, _mm512_mul_ps(acc[r][0], al));
+      _mm512_storeu_ps(s + r * lds + j0 + 16, _mm512_mul_ps(acc[r][1], al));
+    }
+#else
     __m256 acc[4][2];
     tile4x16(qr, kt + j0, ldk, D, acc);
     const __m256 al = _mm256_set1_ps(alpha);
@@ -387,6 +455,7 @@ void attn_rows(const float* __restrict__ q, int64_t sq, const float* __restrict_
       _mm256_storeu_ps(s + r * lds + j0, _mm256_mul_ps(acc[r][0], al));
       _mm256_storeu_ps(s + r * lds + j0 + 8, _mm256_mul_ps(acc[r][1], al));
     }
+#endif
   }
   for (int r = 0; r < nr; ++r) {  // softmax per row over its own keys; weights past them 0
     float* sr = s + r * lds;
@@ -415,6 +484,16 @@ void attn_rows(const float* __restrict__ q, int64_t sq, const float* __restrict_
   const float* pr[4];
   for (int r = 0; r < 4; ++r) pr[r] = s + std::min(r, nr - 1) * lds;
   int64_t d0 = 0;
+#if defined(__AVX512F__)
+  for (; d0 + 32 <= D; d0 += 32) {
+    __m512 out[4][2];
+    tile4x32(pr, v + d0, sv, Lmax, out);
+    for (int r = 0; r < nr; ++r) {
+      _mm512_storeu_ps(y + r * sy + d0, out[r][0]);
+      _mm512_storeu_ps(y + r * sy + d0 + 16, out[r][1]);
+    }
+  }
+#endif
   for (; d0 + 16 <= D; d0 += 16) {
     __m256 out[4][2];
     tile4x16(pr, v + d0, sv, Lmax, out);
@@ -467,6 +546,23 @@ void attn_rows(const float* __restrict__ q, int64_t sq, const float* __restrict_
 }
 #endif
 
+// kt[d * ldk + j] = k[j * sk + d] for j < keys, d < D (a copy: the bits do not change); by 8 x 8
+// blocks in registers where the CPU has AVX2, the edges one by one
+void transpose_keys(const float* __restrict__ k, int64_t sk, int64_t keys, int64_t D, float* __restrict__ kt,
+                    int64_t ldk) {
+  int64_t j0 = 0;
+#if defined(__AVX2__) && defined(__FMA__)
+  for (; j0 + 8 <= keys; j0 += 8) {
+    int64_t d0 = 0;
+    for (; d0 + 8 <= D; d0 += 8) transpose8x8(k + j0 * sk + d0, sk, kt + d0 * ldk + j0, ldk);
+    for (int64_t j = j0; j < j0 + 8; ++j)
+      for (int64_t d = d0; d < D; ++d) kt[d * ldk + j] = k[j * sk + d];
+  }
+#endif
+  for (int64_t j = j0; j < keys; ++j)
+    for (int64_t d = 0; d < D; ++d) kt[d * ldk + j] = k[j * sk + d];
+}
+
 at::Tensor causal_attention(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, int64_t offset) {
   TORCH_CHECK(q.dim() == 3 && k.dim() == 3 && v.dim() == 3, "condt causal_attention: q, k, v must be (N, T, D)");
   TORCH_CHECK(q.scalar_type() == at::kFloat && k.scalar_type() == at::kFloat && v.scalar_type() == at::kFloat,
@@ -485,14 +581,17 @@ at::Tensor causal_attention(const at::Tensor& q, const at::Tensor& k, const at::
   const int64_t sq0 = q.stride(0), sq1 = q.stride(1), sk0 = k.stride(0), sk1 = k.stride(1);
   const int64_t sv0 = v.stride(0), sv1 = v.stride(1);
   const int64_t keys = offset + Tq;  // the last query sees keys 0..keys-1
+#if defined(__AVX2__) && defined(__FMA__)
+  const int64_t ldk = (keys + kKeyTile - 1) / kKeyTile * kKeyTile;
+#else
   const int64_t ldk = (keys + 15) / 16 * 16;
+#endif
   const float alpha = 1.0f / std::sqrt(static_cast<float>(D));
   at::parallel_for(0, N, 1, [&](int64_t n0, int64_t n1) {
     std::vector<float> kt(static_cast<size_t>(D * ldk), 0.0f), s(static_cast<size_t>(4 * ldk));
     for (int64_t n = n0; n < n1; ++n) {
       const float* kn = kp + n * sk0;
-      for (int64_t j = 0; j < keys; ++j)
-        for (int64_t d = 0; d < D; ++d) kt[d * ldk + j] = kn[j * sk1 + d];
+      transpose_keys(kn, sk1, keys, D, kt.data(), ldk);
       for (int64_t i = 0; i < Tq; i += 4)
         attn_rows(qp + n * sq0 + i * sq1, sq1, kt.data(), ldk, vp + n * sv0, sv1, D, offset + i + 1,
                   static_cast<int>(std::min<int64_t>(4, Tq - i)), alpha, s.data(), ldk,
