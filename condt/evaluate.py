@@ -63,7 +63,7 @@ import torch
 from condt import mlflow_names as names
 from condt.buckets import assign_buckets
 from condt.data.catalog import DatasetSpec
-from condt.envs import make_env
+from condt.envs import give_back, take_envs
 from condt.eval_lanes import Lanes, lane_count, run_in_lanes, split
 from condt.models.fast.blocks import extend, extend_usable
 
@@ -171,8 +171,10 @@ class _Rollout:
         atari = spec.domain == "atari"  # frame stacks and up-to-30 no-op starts, as DT's Atari eval
         # the Atari base env counts raw frames (frameskip=1 under the preprocessing wrapper), so its
         # horizon is left to ALE (108k frames) and the loop stops at `horizon` agent steps
-        self.envs = [make_env(spec, frame_stack=4 if atari else 1, noop_max=30 if atari else 0,
-                              **({} if atari else {"max_episode_steps": horizon})) for _ in seeds]
+        self.spec = spec
+        self.env_kwargs = {"frame_stack": 4 if atari else 1, "noop_max": 30 if atari else 0,
+                           **({} if atari else {"max_episode_steps": horizon})}
+        self.envs = take_envs(spec, len(seeds), **self.env_kwargs)  # kept between evaluations
         self.obs0 = [np.asarray(env.reset(seed=s)[0]) for env, s in zip(self.envs, seeds, strict=True)]
         self.discrete = spec.discrete
         self.state_shape = tuple(self.obs0[0].shape)
@@ -215,8 +217,7 @@ class _Rollout:
         self.scale = torch.as_tensor(inp.state_std + inp.state_eps, device=device)
 
     def close(self) -> None:
-        for env in self.envs:
-            env.close()
+        give_back(self.spec, self.envs, **self.env_kwargs)
 
     def _to_state(self, o: np.ndarray) -> torch.Tensor:
         """A stack of observations as stored: uint8 frames, or normalised float states."""
@@ -227,6 +228,14 @@ class _Rollout:
         """Row indices `idx`, padded to `min_rows` by repeating the first (batch invariance)."""
         padded = np.concatenate([idx, np.full(max(0, self.min_rows - len(idx)), idx[0])])
         return torch.from_numpy(padded).to(self.device)
+
+    def _rows(self, live_idx: np.ndarray) -> torch.Tensor | slice:
+        """The buffers' rows a forward reads for the live episodes `live_idx`: every row, as a
+        slice (the windows are then views of the buffers, not copies: the same values), while all
+        episodes live and they fill `min_rows`; else their indices padded (`_padded`)."""
+        if len(live_idx) == len(self.seeds) >= self.min_rows:
+            return slice(None)
+        return self._padded(live_idx)
 
     def _write_states(self, idx: np.ndarray, row: int, obs: np.ndarray) -> None:
         """Store the observations `obs` of episodes `idx` at buffer row `row`, and their state
@@ -256,7 +265,7 @@ class _Rollout:
     def _forward(self, live_idx: np.ndarray, row: int, t: int) -> torch.Tensor:
         """The model's action output for step t (at buffer row `row`) of the live episodes,
         (n_live, act_dim)."""
-        rows = self._padded(live_idx)
+        rows = self._rows(live_idx)
         K = self.inp.context_length
         if self.grown is not None and t < K:  # the window still grows: its new tokens alone
             return self._forward_new_tokens(live_idx, rows, t)
@@ -275,7 +284,7 @@ class _Rollout:
                          **({"state_embeddings": self.state_emb[rows, window]} if cached else {}))
         return out[: len(live_idx)].float()
 
-    def _forward_new_tokens(self, live_idx: np.ndarray, rows: torch.Tensor, t: int) -> torch.Tensor:
+    def _forward_new_tokens(self, live_idx: np.ndarray, rows: torch.Tensor | slice, t: int) -> torch.Tensor:
         """Step t < K: the window is steps 0..t (row = t), T = m(t+1) - 1 tokens (the last action
         dropped); step t-1's forward took the first P = m·t - 1 of them through the blocks."""
         m = self.model.tokens_per_step

@@ -181,3 +181,48 @@ def test_a_checkpoint_resumes_whatever_the_lanes_of_either_config(hopper_small, 
     again = Trainer(first.cfg.with_overrides({"eval.lanes": 1}), hopper_small)
     again.load_checkpoint(tmp_path / "checkpoint.pt")
     assert again.step_count == 2
+
+
+def test_an_evaluation_reuses_the_envs_of_the_last_and_plays_the_same_episodes(hopper_small, monkeypatch):
+    """The envs an evaluation gives back (`condt.envs.take_envs`) play the next evaluation's
+    episodes, reset with its seeds, as new envs would: the same returns as with every env made
+    anew, and no env is made the second time."""
+    import condt.envs as envs
+
+    cfg = RunConfig(variant="dt", dataset="hopper-medium").with_overrides(SMALL)
+    trainer = Trainer(resolve_config(cfg, hopper_small), hopper_small)
+    trainer.run()
+    monkeypatch.setattr(envs, "_POOL", {})
+    first = trainer.evaluate(lanes=1)
+    spec_kwargs = {"frame_stack": 1, "noop_max": 0, "max_episode_steps": trainer.cfg.eval.max_steps}
+    assert envs.pooled(trainer.spec, **spec_kwargs) == trainer.cfg.eval.episodes
+    made = []
+    real = envs.make_env
+    monkeypatch.setattr(envs, "make_env", lambda *a, **k: made.append(1) or real(*a, **k))
+    again = trainer.evaluate(lanes=1)
+    assert made == [] and envs.pooled(trainer.spec, **spec_kwargs) == trainer.cfg.eval.episodes
+    np.testing.assert_array_equal(again.returns, first.returns)
+    np.testing.assert_array_equal(again.lengths, first.lengths)
+    monkeypatch.setattr(envs, "_POOL", {})  # every env new: still the same episodes
+    np.testing.assert_array_equal(trainer.evaluate(lanes=1).returns, first.returns)
+    assert len(made) == trainer.cfg.eval.episodes
+
+
+def test_the_env_pool_keeps_a_bounded_number_of_envs_and_kinds(monkeypatch):
+    import condt.envs as envs
+    from condt.data.catalog import get_spec
+
+    monkeypatch.setattr(envs, "_POOL", {})
+    monkeypatch.setattr(envs, "POOL_MAX_ENVS", 3)
+    monkeypatch.setattr(envs, "POOL_MAX_KINDS", 2)
+    spec = get_spec("hopper-medium")
+    made = envs.take_envs(spec, 5, max_episode_steps=10)
+    closed = []
+    for env in made:
+        env.close = lambda e=env: closed.append(e)
+    envs.give_back(spec, made, max_episode_steps=10)
+    assert envs.pooled(spec, max_episode_steps=10) == 3 and len(closed) == 2  # the rest closed
+    for steps in (20, 30):  # two more kinds: the oldest kind's envs are closed
+        envs.give_back(spec, envs.take_envs(spec, 1, max_episode_steps=steps), max_episode_steps=steps)
+    assert envs.pooled(spec, max_episode_steps=10) == 0 and len(closed) == 5
+    assert envs.pooled(spec, max_episode_steps=20) == envs.pooled(spec, max_episode_steps=30) == 1
