@@ -112,8 +112,10 @@ def _mlflow_record(run: Run) -> dict[str, Any]:
 
 
 def machine(worker: dict[str, Any] | None, tags: dict[str, str]) -> dict[str, Any]:
-    """Where a run trained: the worker's host (its node is "<host>/<ray node id>"), the CPU and
-    the device its trainer reported (MLflow tags runtime.*, else the worker's runtime facts)."""
+    """Where a run trained: the worker's host (its node is "<host>/<ray node id>"), the CPU (its
+    model name, and its generation where the run recorded one: a virtual machine's "AMD EPYC" is
+    Zen 3, 4 or 5) and the device its trainer reported (MLflow tags runtime.*, else the worker's
+    runtime facts)."""
     worker = worker or {}
     runtime = worker.get("runtime") or {}
     node = worker.get("node")
@@ -122,7 +124,10 @@ def machine(worker: dict[str, Any] | None, tags: dict[str, str]) -> dict[str, An
         value = tags.get(names.runtime_tag(key), runtime.get(key))
         return None if value is None else str(value)
 
-    return {"host": str(node).split("/")[0] if node else None, "cpu": fact("cpu"),
+    cpu, generation = fact("cpu"), fact("cpu_generation")  # "AMD EPYC", "family 26 model 2"
+    if cpu and generation:
+        cpu = f"{cpu} {generation}"
+    return {"host": str(node).split("/")[0] if node else None, "cpu": cpu,
             "cpu_isa": fact("cpu_isa"), "device": fact("device")}
 
 

@@ -8,6 +8,7 @@ import pytest
 
 from condt.config import RunConfig
 from condt.experiment import resolve_config
+from condt.models.fast import capability
 from condt.train import Trainer
 
 
@@ -123,6 +124,8 @@ def test_a_contrastive_batch_cut_by_the_data_is_warned_about_and_recorded(breako
              "cpu_isa", "bf16_native"}
     if seen[0]["linear_kernel"] == "onednn_fused":
         facts.add("input_grad_kernel")
+    if capability.probe().generation:  # "family F model M" where /proc/cpuinfo says it
+        facts.add("cpu_generation")
     assert seen == [trainer.runtime] and set(seen[0]) - {"onednn_max_cpu_isa"} == facts
 
 

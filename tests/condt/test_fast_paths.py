@@ -229,6 +229,20 @@ def test_bf16_runs_the_fused_onednn_linear_where_the_cpu_has_it():
     assert capability.probe().facts("bf16")["linear_kernel"] == "onednn_fused"
 
 
+def test_the_cpu_generation_comes_from_cpuinfo_where_it_says_one():
+    """A virtual machine's model name ("AMD EPYC") hides the generation; x86's family and model
+    (of the first processor) and Arm's implementer and part say it; nothing else gives ""."""
+    x86 = ("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel\t\t: 2\n"
+           "model name\t: AMD EPYC\n\nprocessor\t: 1\ncpu family\t: 25\nmodel\t\t: 1\n")
+    assert capability._generation(x86) == "family 26 model 2"
+    arm = "processor\t: 0\nCPU implementer\t: 0x41\nCPU architecture: 8\nCPU part\t: 0xd0c\n"
+    assert capability._generation(arm) == "implementer 0x41 part 0xd0c"
+    assert capability._generation("processor\t: 0\nmodel name\t: Some CPU\n") == ""
+    cap = capability.probe()
+    assert cap.facts("fp32").get("cpu_generation", "") == cap.generation
+    assert (f"({cap.generation})" in cap.describe()) == bool(cap.generation)
+
+
 def test_the_capability_of_an_avx2_only_cpu_has_no_native_bf16_and_computes_bf16_in_fp32(monkeypatch):
     """The ISA class and bf16 support from an AVX2-only CPU's flags (an AMD EPYC 7763), and
     from this CPU's under oneDNN's cap; bf16 computes in fp32 where oneDNN's bf16 kernel is

@@ -222,6 +222,10 @@ def test_run_page_shows_the_runtime_facts_the_worker_reported():
     with _client(fake) as c:
         runtime = re.search(r'<div id="run-runtime">(.*?)</div>', c.get("/runs/4").text, re.S).group(1)
     assert "linear bf16 on fp32 GEMMs" in runtime and "input gradient" not in runtime
+    fake.runs[4]["worker"]["runtime"].update(cpu="AMD EPYC", cpu_generation="family 26 model 2")
+    with _client(fake) as c:  # a virtual machine's model name, and the generation beside it
+        runtime = re.search(r'<div id="run-runtime">(.*?)</div>', c.get("/runs/4").text, re.S).group(1)
+    assert "AMD EPYC (family 26 model 2), avx2" in runtime
 
 
 def test_run_page_says_which_device_the_run_trained_on_and_why():

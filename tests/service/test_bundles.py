@@ -225,6 +225,17 @@ def upload(client, data: bytes, headers=AUTH):
 
 
 # -- (a) the round trip -----------------------------------------------------------------------------
+def test_a_runs_machine_names_its_cpu_generation_where_the_run_recorded_one():
+    from service.bundles import export
+
+    worker = {"node": "labhost/abc123", "runtime": {**RUNTIME, "cpu": "AMD EPYC"}}
+    assert export.machine(worker, {})["cpu"] == "AMD EPYC"
+    tags = {names.runtime_tag("cpu_generation"): "family 26 model 2"}
+    m = export.machine(worker, tags)
+    assert m == {"host": "labhost", "cpu": "AMD EPYC family 26 model 2", "cpu_isa": "avx2", "device": "cpu"}
+    assert export.describe_machine(m) == "labhost: AMD EPYC family 26 model 2 (avx2), cpu"
+
+
 def test_a_bundle_holds_the_runs_commits_machines_and_curves_but_no_checkpoints(source):
     with zipfile.ZipFile(io.BytesIO(source["data"])) as archive:
         assert sorted(archive.namelist()) == ["manifest.json", "payload.json"]

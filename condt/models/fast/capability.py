@@ -88,6 +88,9 @@ class CpuCapability:
     # bf16 linears and attention as fp32 GEMMs on bf16-rounded operands (`linear._Fp32ComputedLinear`):
     # no native bf16, no fused bf16 kernel, the fused fp32 one, and FAST_BF16_LINEAR on
     computes_bf16_in_fp32: bool = False
+    # which generation of the model name: x86's "family 26 model 2" (an AMD EPYC says only
+    # "AMD EPYC" in a virtual machine, Zen 3, 4 and 5 alike), Arm's implementer and part
+    generation: str = ""
 
     @property
     def isa_flags(self) -> list[str]:
@@ -101,7 +104,8 @@ class CpuCapability:
                 return "fused"
             return "on fp32 GEMMs" if dtype == "bfloat16" and self.computes_bf16_in_fp32 else "plain"
         linear = ", ".join(f"{d} {how(d, ok)}" for d, ok in self.fused_linear.items())
-        return (f"CPU {self.model}; ISA {self.isa}{cap}; flags {' '.join(self.isa_flags) or '-'}; "
+        gen = f" ({self.generation})" if self.generation else ""
+        return (f"CPU {self.model}{gen}; ISA {self.isa}{cap}; flags {' '.join(self.isa_flags) or '-'}; "
                 f"native bf16 {'yes' if self.bf16_native else 'no'}, AMX "
                 f"{'yes' if 'amx_bf16' in self.flags and self.isa == 'avx512_amx' else 'no'}; "
                 f"oneDNN linear: {linear or 'unavailable'}; fp32 input gradient "
@@ -119,6 +123,8 @@ class CpuCapability:
         out: dict[str, object] = {
             "linear_kernel": kernel,
             "cpu": self.model, "cpu_isa": self.isa, "bf16_native": self.bf16_native}
+        if self.generation:
+            out["cpu_generation"] = self.generation
         if out["linear_kernel"] == "onednn_fused" and dtype == "float32":
             out["input_grad_kernel"] = "onednn" if self.onednn_input_grad else "aten_mm"
         if self.onednn_cap:
@@ -139,6 +145,29 @@ def _cpuinfo() -> tuple[str, frozenset[str]]:
     except OSError:
         pass
     return model or platform.processor() or platform.machine() or "unknown CPU", flags
+
+
+def _generation(text: str | None = None) -> str:
+    """The CPU's generation from /proc/cpuinfo (`text`, else the file): x86's "family F model M",
+    Arm's "implementer 0xI part 0xP"; "" where it says neither."""
+    if text is None:
+        try:
+            text = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return ""
+    seen: dict[str, str] = {}
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key in ("cpu family", "model", "CPU implementer", "CPU part") and key not in seen:
+            seen[key] = value.strip()
+        if not line.strip() and seen:  # the first processor's block is enough
+            break
+    if "cpu family" in seen and "model" in seen:
+        return f"family {seen['cpu family']} model {seen['model']}"
+    if "CPU implementer" in seen and "CPU part" in seen:
+        return f"implementer {seen['CPU implementer']} part {seen['CPU part']}"
+    return ""
 
 
 def _isa_class(machine: str, flags: frozenset[str]) -> str:
@@ -207,7 +236,8 @@ def probe() -> CpuCapability:
     input_grad = fused["float32"] and (ONEDNN_INPUT_GRAD if ONEDNN_INPUT_GRAD is not None else
                                        onednn_input_grad_by_default(isa, model))
     in_fp32 = not native and not fused["bfloat16"] and fused["float32"] and FAST_BF16_LINEAR
-    return CpuCapability(model, machine, flags, isa, native, cap, fused, why, input_grad, in_fp32)
+    return CpuCapability(model, machine, flags, isa, native, cap, fused, why, input_grad, in_fp32,
+                         _generation())
 
 
 def onednn_input_grad_by_default(isa: str, model: str) -> bool:
