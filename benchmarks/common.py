@@ -51,6 +51,42 @@ def cpu_info() -> dict[str, Any]:
             "onednn_max_cpu_isa": cap.onednn_cap}
 
 
+def host_steadiness(seconds: float = 10.0, n: int = 1024, calls: int = 5) -> dict[str, float]:
+    """How steady this host's speed is: fp32 GFLOP/s of `calls` n x n x n products (oneDNN's
+    linear where this CPU runs it, else `mm`; about 35 ms on 2 cores) sampled back to back for
+    `seconds`, on all of torch's threads. A quiet machine keeps its samples within a few percent;
+    a virtual machine beside busy neighbours does not, and a figure judged within 1.1x of a limit
+    measured at another moment then passes or fails with the host. Returns the samples' min,
+    p10, median, p90, max and spread (p90 / p10)."""
+    import statistics
+
+    import torch
+
+    from condt.models.fast.linear import linear
+
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    for _ in range(3):
+        linear(a, b)
+    samples: list[float] = []
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end or len(samples) < 10:
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            linear(a, b)
+        samples.append(2 * n ** 3 * calls / (time.perf_counter() - t0) / 1e9)
+    xs = sorted(samples)
+    p10, p90 = xs[len(xs) // 10], xs[(9 * len(xs)) // 10]
+    return {"samples": len(xs), "min": xs[0], "p10": p10, "median": statistics.median(xs), "p90": p90,
+            "max": xs[-1], "spread": p90 / p10}
+
+
+def steadiness_line(s: dict[str, float], when: str) -> str:
+    """`host_steadiness`'s result in one line."""
+    return (f"host steadiness {when}: {s['samples']:.0f} samples of fp32 matmul GFLOP/s, "
+            f"p10 {s['p10']:.0f} / median {s['median']:.0f} / p90 {s['p90']:.0f} "
+            f"(min {s['min']:.0f}, max {s['max']:.0f}): p90 / p10 = {s['spread']:.2f}")
+
+
 def cpu_header() -> str:
     """One line for a benchmark's header: which CPU gave its numbers."""
     from condt.models.fast import capability

@@ -9,7 +9,10 @@ comparison (`condt.models.fast.capability`'s overrides).
 Every figure is the median of `--reps` repetitions, with min and max; `ratio` is a speed-up
 (higher is better): the peer's median over ours, printed with the min / median / max of the
 per-repetition ratios (ours and the peer alternate, so repetition i of each ran side by side).
-Each figure names the CPU it ran on and its target, and says whether it met it. The targets:
+Each figure names the CPU it ran on and its target, and says whether it met it. Before and
+after the figures the header says how steady the host's speed was (`common.host_steadiness`: the
+spread of back-to-back matmul samples; a p90 / p10 far above 1 says the host, not the code, moves
+the figures). The targets:
 train step fp32 2.5x and bf16 5x the pipeline peer, evaluation 8x sequential or at most 1.1x
 its limit (physics + forwards at the matmul peak, where the CPU's peak makes 8x impossible),
 sweep scaling 1.9x, Atari evaluation 4x the evaluation that recomputes the Nature CNN.
@@ -52,8 +55,10 @@ from common import (
     cpu_header,
     cpu_info,
     cpu_short,
+    host_steadiness,
     interleaved,
     rollout_dataset,
+    steadiness_line,
 )
 
 from condt.config import RunConfig
@@ -78,6 +83,9 @@ class Figure:
     # figure whose target the CPU's own limit may rule out
     limit: float = 0.0
     limit_factor: float = 0.0
+    # ours over the limit per repetition, each limit measured in its repetition (beside ours):
+    # where given, the median of these is what passes, not ours' median over one limit
+    limit_ratios: tuple[float, ...] = ()
     cpu: str = ""  # the CPU it ran on (`report` fills it in)
 
     @classmethod
@@ -87,12 +95,19 @@ class Figure:
 
     @property
     def passed(self) -> bool:
-        within_limit = self.limit > 0 and self.ours <= self.limit_factor * self.limit
+        if self.limit_ratios:
+            within_limit = statistics.median(self.limit_ratios) <= self.limit_factor
+        else:
+            within_limit = self.limit > 0 and self.ours <= self.limit_factor * self.limit
         return self.supported and (self.ratio >= self.target or within_limit)
 
     def target_text(self) -> str:
         text = f">= {self.target:g}x"
-        if self.limit > 0:
+        if self.limit_ratios:
+            lo, med, hi = min(self.limit_ratios), statistics.median(self.limit_ratios), max(self.limit_ratios)
+            text += (f" or <= {self.limit_factor:g}x its limit (median {self.limit:.2f} {self.unit}; "
+                     f"ours over the limit of its repetition {lo:.2f} / {med:.2f} / {hi:.2f})")
+        elif self.limit > 0:
             text += f" or <= {self.limit_factor:g}x its limit ({self.limit:.2f} {self.unit})"
         return text
 
@@ -103,7 +118,8 @@ class Figure:
                 "peer_min_max": [round(x, 4) for x in self.peer_range], "note": self.note,
                 "supported": self.supported, "ratio_min_median_max": [
                     round(x, 3) for x in (self.ratio_range[0], self.ratio_median, self.ratio_range[1])],
-                "target_text": self.target_text(), "limit": round(self.limit, 4), "cpu": self.cpu}
+                "target_text": self.target_text(), "limit": round(self.limit, 4),
+                "limit_ratios": [round(x, 3) for x in self.limit_ratios], "cpu": self.cpu}
 
 
 def _med(xs: list[float]) -> tuple[float, tuple[float, float]]:
@@ -132,6 +148,14 @@ def matmul_peak(dtype: torch.dtype, n: int = 1024, reps: int = 5) -> float:
     63-126 GFLOP/s), so `mm` alone would make the bound and the evaluation's limit too easy."""
     res = interleaved(peak_candidates(dtype, n), reps, 10)
     return max(2 * n ** 3 / statistics.median(ts) / 1e9 for ts in res.values())
+
+
+def peak_now(dtype: torch.dtype, n: int = 1024, inner: int = 20) -> float:
+    """The matmul peak (`matmul_peak`) from one repetition of `inner` products each (about 0.3 s
+    on 2 cores: longer than the host's sub-second swings, `common.host_steadiness`), for a figure
+    that measures its limit beside each of its own repetitions."""
+    res = interleaved(peak_candidates(dtype, n), 1, inner, warmup=1)
+    return max(2 * n ** 3 / ts[0] / 1e9 for ts in res.values())
 
 
 def peak_candidates(dtype: torch.dtype, n: int = 1024) -> dict[str, Callable[[], Any]]:
@@ -391,9 +415,12 @@ def bench_eval(episodes: int = 100, max_steps: int = 100, reps: int = 5) -> list
     every window), same model and seeds. Hopper's unhealthy termination is off so every episode
     runs `max_steps` steps in both modes (same work). The repetitions alternate (ours, peer,
     ours, ...) so a slow spell of the machine hits both. The limit is that of an evaluation that
-    recomputes every window: physics + the full forwards' FLOPs at the fp32 matmul peak. Ours
-    takes the evaluation's default lanes (one forked process per thread, each with its share of
-    the episodes); a context row prints one group on all threads beside it."""
+    recomputes every window: physics + the full forwards' FLOPs at the fp32 matmul peak, both
+    measured in each repetition right after ours (this host's speed drifts by more than the
+    1.1x the figure allows within minutes: docs/performance.md), so ours is judged against the
+    limit of its own moment. Ours takes the evaluation's default lanes (one forked process per
+    thread, each with its share of the episodes); a context row prints one group on all threads
+    beside it."""
     from condt.eval_lanes import lane_count
     from condt.evaluate import evaluate
 
@@ -408,23 +435,26 @@ def bench_eval(episodes: int = 100, max_steps: int = 100, reps: int = 5) -> list
         min_rows=min_rows, cache=cache, lanes=lanes).seconds
     run(True, 32, True)  # warm-up
     lanes = lane_count("auto", episodes, 32)
-    ours, peer, uncached, one_group = [], [], [], []
+    flops = _eval_forward_flops(tr, episodes) * max_steps
+    ours, peer, uncached, one_group, physics, peaks = [], [], [], [], [], []
     for _ in range(reps):
         ours.append(run(True, 32, True))
+        physics.append(_physics_seconds(spec, episodes * max_steps))
+        peaks.append(peak_now(torch.float32))
         peer.append(run(False, 1, False))
         uncached.append(run(True, 32, False))
         if lanes > 1:
             one_group.append(run(True, 32, True, 1))
-    o = statistics.median(ours)
-    physics = _physics_seconds(spec, episodes * max_steps)
-    flops = _eval_forward_flops(tr, episodes) * max_steps
-    peak = matmul_peak(torch.float32)
-    limit = physics + flops / (peak * 1e9)
+    limits = [ph + flops / (pk * 1e9) for ph, pk in zip(physics, peaks, strict=True)]
+    ratios = tuple(o / lim for o, lim in zip(ours, limits, strict=True))
+    limit, phys, peak = (statistics.median(x) for x in (limits, physics, peaks))
     return [_paired(f"evaluation, {episodes} Hopper episodes x {max_steps} steps (batched vs one at a time)",
                     "s", ours, peer, 8.0,
-                    f"limit {limit:.2f} s = physics {physics:.2f} s + {flops / 1e9:.0f} GFLOP of recomputing "
-                    f"forwards at the {peak:.0f} GFLOP/s fp32 peak; batched is {o / limit:.2f}x the limit",
-                    limit=limit, limit_factor=1.1),
+                    f"limit {limit:.2f} s (median of the repetitions') = physics {phys:.2f} s + "
+                    f"{flops / 1e9:.0f} GFLOP of recomputing forwards at the {peak:.0f} GFLOP/s fp32 "
+                    f"peak (the repetitions' peaks {min(peaks):.0f}-{max(peaks):.0f}); batched is "
+                    f"{statistics.median(ratios):.2f}x the limit of its repetition (median)",
+                    limit=limit, limit_factor=1.1, limit_ratios=ratios),
             _paired("evaluation, the same batched with the caches vs without", "s", ours, uncached, 1.0,
                     "no target: context (what the token and first-block caches save)")] + ([
             _paired(f"evaluation, the same in {lanes} lanes vs in one group on "
@@ -624,23 +654,29 @@ def format_table(figs: list[Figure]) -> str:
     return "\n".join(lines)
 
 
-def report(which: str, as_json: bool = False, reps: int | None = None) -> int:
-    """Run the figures of `which` (a name in BENCHES, or "all") and print them."""
+def report(which: str, as_json: bool = False, reps: int | None = None, steady_s: float = 10.0) -> int:
+    """Run the figures of `which` (a name in BENCHES, or "all") and print them, with how steady
+    the host's speed was before and after them (`common.host_steadiness`, `steady_s` each)."""
     from condt.models.fast import kernels
 
     on = kernels.available()  # built before any timing starts
+    before = host_steadiness(steady_s)
     figs = run(which, reps=reps)
+    after = host_steadiness(steady_s)
     where = cpu_short()
     for f in figs:
         f.cpu = where
     if as_json:
         print(json.dumps({"threads": torch.get_num_threads(), "torch": torch.__version__,
-                          "cpu_kernels": on, "cpu": cpu_info(), "figures": [f.row() for f in figs]},
+                          "cpu_kernels": on, "cpu": cpu_info(), "host_steadiness": {
+                              "before": before, "after": after}, "figures": [f.row() for f in figs]},
                          indent=2))
     else:
         print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, fused CPU kernels "
               f"{'on' if on else 'off (PyTorch path)'}")
         print(cpu_header())
+        print(steadiness_line(before, "before the figures"))
+        print(steadiness_line(after, "after them"))
         print(format_table(figs))
     return 0
 
@@ -665,10 +701,13 @@ def main(argv: list[str] | None = None) -> int:
                              "train-step figures, 5 for evaluation and the sweep, 3 for the "
                              "Atari evaluation")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--steady-s", type=_positive, default=10, metavar="S",
+                        help="seconds of the host-steadiness samples before and after the figures "
+                             "(default 10)")
     add_fast_path_overrides(parser)
     args = parser.parse_args(argv)
     apply_fast_path_overrides(args)
-    return report(args.which, args.json, args.reps)
+    return report(args.which, args.json, args.reps, args.steady_s)
 
 
 if __name__ == "__main__":

@@ -20,8 +20,12 @@ def test_interleaved_alternates_the_candidates_within_each_repetition():
 
 
 def test_overhead_bench_prints_the_figures_as_json(capsys):
-    assert figures.main(["overhead", "--json", "--reps", "1"]) == 0
+    assert figures.main(["overhead", "--json", "--reps", "1", "--steady-s", "1"]) == 0
     out = json.loads(capsys.readouterr().out)
+    for when in ("before", "after"):  # how steady the host was either side of the figures
+        st = out["host_steadiness"][when]
+        assert st["samples"] >= 10 and 0 < st["min"] <= st["p10"] <= st["median"] <= st["p90"] <= st["max"]
+        assert st["spread"] == st["p90"] / st["p10"] >= 1
     figs = out["figures"]
     assert len(figs) == 2
     for f in figs:
@@ -53,6 +57,17 @@ def test_a_figure_prints_its_cpu_spread_and_target_and_may_pass_by_its_limit():
     assert "target >= 8x or <= 1.1x its limit (1.95 s): met" in table
     fig.limit = 1.5  # 2.1 s > 1.65 s: neither way
     assert not fig.passed and "NOT met" in figures.format_table([fig])
+
+
+def test_a_figure_with_a_limit_per_repetition_passes_by_the_median_of_ours_over_each():
+    """The limit measured in each repetition: ours' median over one limit would pass (2.1 s is
+    within 1.1 x 1.95 s), but repetition by repetition ours is 1.2 x its limit twice in three."""
+    fig = figures._paired("eval", "s", [2.0, 2.2, 2.1], [9.0, 8.8, 9.9], 8.0, "n", limit=1.95,
+                          limit_factor=1.1, limit_ratios=(1.0, 1.2, 1.2))
+    assert not fig.passed
+    assert "ours over the limit of its repetition 1.00 / 1.20 / 1.20): NOT met" in figures.format_table([fig])
+    fig.limit_ratios = (1.0, 1.05, 1.2)
+    assert fig.passed and fig.row()["limit_ratios"] == [1.0, 1.05, 1.2]
 
 
 def test_format_table_marks_failures():
