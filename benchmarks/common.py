@@ -111,6 +111,9 @@ def add_fast_path_overrides(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--input-grad", choices=("auto", "onednn", "aten"), default="auto",
                         help="the fp32 linear's input gradient g.W from oneDNN or ATen's matmul "
                              "on any CPU (default: the CPU probe's choice)")
+    parser.add_argument("--weight-grad", choices=["auto", "onednn", "aten"], default="auto",
+                        help="the fp32 linear's weight gradient g^T.x from oneDNN's backward-weights "
+                             "primitive or ATen's matmul on any CPU (default: the CPU probe's choice)")
 
 
 def apply_fast_path_overrides(args: argparse.Namespace) -> None:
@@ -119,6 +122,7 @@ def apply_fast_path_overrides(args: argparse.Namespace) -> None:
 
     capability.FAST_BF16_LINEAR = args.bf16_linear == "fast"
     capability.ONEDNN_INPUT_GRAD = {"auto": None, "onednn": True, "aten": False}[args.input_grad]
+    capability.ONEDNN_WEIGHT_GRAD = {"auto": None, "onednn": True, "aten": False}[args.weight_grad]
     capability.reset()
 
 

@@ -1,9 +1,10 @@
 """Speed measurements as ratios against a peer measured in the same run (what `make bench` runs).
 
-    .venv/bin/python benchmarks/figures.py train-step|overhead|eval|sweep|atari-eval|all [--json] [--reps N]
-        [--bf16-linear fast|plain] [--input-grad auto|onednn|aten]
+    .venv/bin/python benchmarks/figures.py train-step|step-bounds|overhead|eval|sweep|atari-eval|all
+        [--json] [--reps N] [--steady-s S] [--bf16-linear fast|plain] [--input-grad auto|onednn|aten]
+        [--weight-grad auto|onednn|aten]
 
-`--bf16-linear plain` and `--input-grad` take the fast path's other kernels on any CPU, for
+`--bf16-linear plain`, `--input-grad` and `--weight-grad` take the fast path's other kernels on any CPU, for
 comparison (`condt.models.fast.capability`'s overrides).
 
 Every figure is the median of `--reps` repetitions, with min and max; `ratio` is a speed-up

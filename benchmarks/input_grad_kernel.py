@@ -5,7 +5,8 @@ tokens), then the whole fp32 DT step of `benchmarks/figures.py train-step` with
 `capability.ONEDNN_INPUT_GRAD` off and on in turn (blocks of 5 steps, taking turns, one process).
 The ratio is ATen's time over oneDNN's: above 1, oneDNN is the faster (the default on AMD CPUs
 with AVX-512). The weight gradient gᵀ·x is timed the same way, per shape, with the copies oneDNN's
-linear needs.
+linear needs, and with oneDNN's backward-weights primitive (`weight_grads`); then the whole step
+with `capability.ONEDNN_WEIGHT_GRAD` off and on, the same way.
 
     .venv/bin/python benchmarks/input_grad_kernel.py [--pairs 21]
 """
@@ -39,32 +40,51 @@ def products() -> None:
 
 def weight_grads() -> None:
     """The weight gradient gᵀ·x, which stays on ATen's `mm` (MKL): against oneDNN's linear,
-    which needs gᵀ and xᵀ as contiguous copies (its operands are row-major)."""
+    which needs gᵀ and xᵀ as contiguous copies (its operands are row-major), and against oneDNN's
+    backward-weights primitive (`aten::mkldnn_linear_backward_weights`, with the bias gradient),
+    which takes only MKLDNN-layout tensors: timed on tensors converted beforehand (what it costs
+    where the activations already lived in that layout) and converting g and x in each call (what
+    a dense step would pay). GFLOP/s beside each time."""
     op = torch.ops.mkldnn._linear_pointwise
+    bw = torch.ops.aten.mkldnn_linear_backward_weights
     for k, n in SHAPES:
-        g, x = torch.randn(ROWS, n), torch.randn(ROWS, k)
-        res = interleaved({"aten": lambda g=g, x=x: g.t() @ x,
-                           "onednn": lambda g=g, x=x: op(g.t().contiguous(), x.t().contiguous(), None,
-                                                         "none", [], "")}, 15, 10)
-        aten, onednn = (statistics.median(res[key]) * 1e3 for key in ("aten", "onednn"))
-        print(f"  g^T.x for {k}->{n}: ATen mm {aten:.2f} ms, oneDNN with the copies {onednn:.2f} ms "
-              f"({aten / onednn:.2f}x)")
+        g, x, w = torch.randn(ROWS, n), torch.randn(ROWS, k), torch.randn(n, k)
+        gm, xm, wm = g.to_mkldnn(), x.to_mkldnn(), w.to_mkldnn()
+        res = interleaved({
+            "aten": lambda g=g, x=x: g.t() @ x,
+            "onednn": lambda g=g, x=x: op(g.t().contiguous(), x.t().contiguous(), None, "none", [], ""),
+            "bw": lambda gm=gm, xm=xm, wm=wm: bw(gm, xm, wm, True),
+            "bw+convert": lambda g=g, x=x, wm=wm: bw(g.to_mkldnn(), x.to_mkldnn(), wm, True),
+        }, 15, 10)
+        flops = 2 * ROWS * k * n
+        t = {key: statistics.median(v) for key, v in res.items()}
+        labels = (("aten", "ATen mm"), ("onednn", "oneDNN linear with the copies"),
+                  ("bw", "oneDNN backward-weights on MKLDNN tensors"),
+                  ("bw+convert", "the same converting g, x"))
+        text = ", ".join(f"{label} {t[key] * 1e3:.2f} ms ({flops / t[key] / 1e9:.0f} GFLOP/s)"
+                         for key, label in labels)
+        print(f"  g^T.x for {k}->{n}: {text}")
 
 
-def whole_step(pairs: int) -> None:
+def whole_step(pairs: int, override: str = "ONEDNN_INPUT_GRAD", what: str = "g.W") -> None:
+    """The fp32 DT step with `capability.<override>` off and on in turn (blocks of 5 steps)."""
     tr = figures.make_trainer(figures.gym_config("dt"), figures.bench_dataset())
 
-    def block(choice: str) -> None:  # 5 steps with g·W from ATen's mm ("0") or oneDNN ("1")
-        capability.ONEDNN_INPUT_GRAD = choice == "1"
+    def block(choice: str) -> None:  # 5 steps with the gradient from ATen's mm ("0") or oneDNN ("1")
+        setattr(capability, override, choice == "1")
         capability.reset()
         for _ in range(5):
             tr.step()
 
-    res = interleaved({"0": lambda: block("0"), "1": lambda: block("1")}, pairs, 1, warmup=2)
+    try:
+        res = interleaved({"0": lambda: block("0"), "1": lambda: block("1")}, pairs, 1, warmup=2)
+    finally:
+        setattr(capability, override, None)
+        capability.reset()
     ratios = sorted(a / b for a, b in zip(res["0"], res["1"], strict=True))
     aten, onednn = (statistics.median(res[key]) / 5 * 1e3 for key in ("0", "1"))
     spread = " / ".join(f"{r:.2f}" for r in (ratios[0], statistics.median(ratios), ratios[-1]))
-    print(f"  fp32 DT step: ATen mm {aten:.1f} ms, oneDNN {onednn:.1f} ms, {aten / onednn:.3f}x "
+    print(f"  fp32 DT step, {what}: ATen mm {aten:.1f} ms, oneDNN {onednn:.1f} ms, {aten / onednn:.3f}x "
           f"(per pair min / median / max {spread})")
 
 
@@ -80,6 +100,7 @@ def main() -> int:
     products()
     weight_grads()
     whole_step(args.pairs)
+    whole_step(args.pairs, "ONEDNN_WEIGHT_GRAD", "g^T.x")
     return 0
 
 

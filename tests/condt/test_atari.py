@@ -123,7 +123,7 @@ def test_a_contrastive_batch_cut_by_the_data_is_warned_about_and_recorded(breako
     facts = {"device", "device_reason", "cpu_kernels", "contrastive_batch_size", "linear_kernel", "cpu",
              "cpu_isa", "bf16_native"}
     if seen[0]["linear_kernel"] == "onednn_fused":
-        facts.add("input_grad_kernel")
+        facts |= {"input_grad_kernel", "weight_grad_kernel"}
     if capability.probe().generation:  # "family F model M" where /proc/cpuinfo says it
         facts.add("cpu_generation")
     assert seen == [trainer.runtime] and set(seen[0]) - {"onednn_max_cpu_isa"} == facts

@@ -71,6 +71,7 @@ def test_a_trial_is_one_finished_mlflow_run_with_the_named_metrics(stored_hopper
     assert tags["runtime.bf16_native"] == str(cap.bf16_native).lower()
     if cap.fused_linear["float32"]:  # where the fp32 backward's g·W came from (AMD: oneDNN)
         assert tags["runtime.input_grad_kernel"] == ("onednn" if cap.onednn_input_grad else "aten_mm")
+        assert tags["runtime.weight_grad_kernel"] == ("onednn" if cap.onednn_weight_grad else "aten_mm")
     for key in NAMED_METRICS:
         assert key in run.data.metrics, key
     evals = _client().get_metric_history(run_id, "eval/return_mean")

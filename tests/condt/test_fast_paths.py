@@ -213,6 +213,44 @@ def test_the_fp32_input_gradient_from_onednn_or_atens_matmul_is_g_times_w(monkey
         capability.reset()
 
 
+@pytest.mark.parametrize("choice", ["1", "0"])
+def test_the_fp32_weight_gradient_from_onednn_or_atens_matmul_is_g_transposed_times_x(monkeypatch, choice):
+    """`capability.ONEDNN_WEIGHT_GRAD`: gᵀ·x and the bias's gradient from oneDNN's backward-weights
+    primitive (the default on AMD with AVX-512) or ATen's matmul and sum (elsewhere): F.linear's
+    gradients to fp32 rounding, with the ReLU's fused bias gradient and without a ReLU."""
+    monkeypatch.setattr(capability, "ONEDNN_WEIGHT_GRAD", choice == "1")
+    capability.reset()
+    try:
+        cap = capability.probe()
+        if not cap.fused_linear["float32"]:
+            pytest.skip("no oneDNN fp32 linear on this CPU")
+        if choice == "1" and not capability._try_weight_grad():
+            pytest.skip("this torch's oneDNN has no backward-weights primitive")
+        assert cap.onednn_weight_grad == (choice == "1")
+        assert cap.facts("fp32")["weight_grad_kernel"] == ("onednn" if choice == "1" else "aten_mm")
+        torch.manual_seed(6)
+        for relu in (True, False):
+            x = torch.randn(64, 20, 128, requires_grad=True)
+            w = torch.randn(512, 128, requires_grad=True)
+            b = torch.randn(512, requires_grad=True)
+            g = torch.randn(64, 20, 512)
+            linear(x, w, b, relu=relu).backward(g)
+            got = [t.grad.clone() for t in (x, w, b)]
+            for t in (x, w, b):
+                t.grad = None
+            y = F.linear(x, w, b)
+            (F.relu(y) if relu else y).backward(g)
+            want = [t.grad for t in (x, w, b)]
+            assert torch.allclose(got[0], want[0], rtol=1e-5, atol=1e-4)
+            assert torch.allclose(got[1], want[1], rtol=1e-5, atol=1e-3)
+            assert torch.allclose(got[2], want[2], rtol=1e-5, atol=1e-4)
+            if choice == "0":  # ATen's matmul, exactly
+                gy = ((y > 0) * g if relu else g).reshape(-1, 512)
+                assert torch.equal(got[1], gy.t() @ x.detach().reshape(-1, 128))
+    finally:
+        capability.reset()
+
+
 def _missing_bf16_linear() -> str:
     cap = capability.probe()
     return (f"this CPU ({cap.model}, {cap.isa}) has no oneDNN bf16 linear (on x86 it needs "

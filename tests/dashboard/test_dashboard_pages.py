@@ -213,12 +213,14 @@ def test_run_page_shows_the_runtime_facts_the_worker_reported():
     assert "CPU kernels on" in runtime and "linear plain" in runtime
     assert "AMD EPYC 7763 64-Core Processor, avx2, no native bf16" in runtime
     assert "input gradient" not in runtime  # a plain linear has no such fact
-    fake.runs[4]["worker"]["runtime"].update(linear_kernel="onednn_fused", input_grad_kernel="onednn")
+    fake.runs[4]["worker"]["runtime"].update(linear_kernel="onednn_fused", input_grad_kernel="onednn",
+                                             weight_grad_kernel="aten_mm")
     with _client(fake) as c:
         runtime = re.search(r'<div id="run-runtime">(.*?)</div>', c.get("/runs/4").text, re.S).group(1)
-    assert "linear oneDNN fused, its input gradient oneDNN" in runtime
+    assert "linear oneDNN fused, its input gradient oneDNN, its weight gradient ATen mm" in runtime
     fake.runs[4]["worker"]["runtime"].update(linear_kernel="fp32_compute")  # bf16 on an AVX2-only CPU
     fake.runs[4]["worker"]["runtime"].pop("input_grad_kernel")
+    fake.runs[4]["worker"]["runtime"].pop("weight_grad_kernel")
     with _client(fake) as c:
         runtime = re.search(r'<div id="run-runtime">(.*?)</div>', c.get("/runs/4").text, re.S).group(1)
     assert "linear bf16 on fp32 GEMMs" in runtime and "input gradient" not in runtime

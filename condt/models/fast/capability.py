@@ -35,11 +35,19 @@ transposed (`onednn_input_grad`, MLflow tag `runtime.input_grad_kernel`). On an 
 CPU (Zen 3) both libraries run AVX2 code and MKL's was the faster (the whole fp32 step 0.977x
 with oneDNN's), so it keeps ATen's matmul, as under ``ONEDNN_MAX_CPU_ISA=AVX2``.
 
+The weight gradient, gᵀ·x (and the bias's), is the backward's other GEMM. On the same AMD CPUs
+it comes from oneDNN's backward-weights primitive (`aten::mkldnn_linear_backward_weights`, which
+takes MKLDNN-layout tensors: g and x are converted in each call), where MKL's sgemm would again
+run AVX2 code (`onednn_weight_grad`, MLflow tag `runtime.weight_grad_kernel`; Zen 5: the whole
+fp32 DT step 1.04-1.08x in the median pair, benchmarks/input_grad_kernel.py). The probe runs the
+primitive once on a tiny tensor and keeps ATen's matmul where it fails or disagrees.
+
 Overrides, for tests and benchmarks that compare the paths (benchmarks/bf16_without_native.py,
 benchmarks/input_grad_kernel.py, `figures.py --bf16-linear / --input-grad`), not settings:
 `FAST_BF16_LINEAR = False` forces the plain bf16 path (PyTorch's own bf16 `F.linear`) on any CPU
 (True, the default, leaves it to the probe); `ONEDNN_INPUT_GRAD = True` / `False` takes g·W from
-oneDNN / from ATen's matmul on any CPU (None, the default: the probe's choice). They are read at
+oneDNN / from ATen's matmul on any CPU (None, the default: the probe's choice), and
+`ONEDNN_WEIGHT_GRAD` the same for gᵀ·x. They are read at
 the first probe; `reset()` forgets the cached probe (and the notice), so whatever changes one
 in-process calls it.
 """
@@ -59,6 +67,7 @@ from condt.settings import get_settings
 # the overrides (module docstring): read at the first probe, so `reset()` after a change
 FAST_BF16_LINEAR = True
 ONEDNN_INPUT_GRAD: bool | None = None
+ONEDNN_WEIGHT_GRAD: bool | None = None
 BF16_LINEAR_OFF = "the fused bf16 linear is switched off (capability.FAST_BF16_LINEAR)"
 
 # x86 ISA classes, narrowest first; `cpu_isa` is one of these, or "aarch64" / the machine name
@@ -91,6 +100,7 @@ class CpuCapability:
     # which generation of the model name: x86's "family 26 model 2" (an AMD EPYC says only
     # "AMD EPYC" in a virtual machine, Zen 3, 4 and 5 alike), Arm's implementer and part
     generation: str = ""
+    onednn_weight_grad: bool = False  # the fp32 linear's gᵀ·x from oneDNN's backward-weights (AMD)
 
     @property
     def isa_flags(self) -> list[str]:
@@ -109,7 +119,8 @@ class CpuCapability:
                 f"native bf16 {'yes' if self.bf16_native else 'no'}, AMX "
                 f"{'yes' if 'amx_bf16' in self.flags and self.isa == 'avx512_amx' else 'no'}; "
                 f"oneDNN linear: {linear or 'unavailable'}; fp32 input gradient "
-                f"{'oneDNN' if self.onednn_input_grad else 'ATen matmul'}")
+                f"{'oneDNN' if self.onednn_input_grad else 'ATen matmul'}, weight gradient "
+                f"{'oneDNN' if self.onednn_weight_grad else 'ATen matmul'}")
 
     def facts(self, precision: str, fast: bool = True) -> dict[str, object]:
         """`Trainer.runtime`'s CPU facts for a run in `precision` ("fp32" | "bf16"), with the
@@ -127,6 +138,7 @@ class CpuCapability:
             out["cpu_generation"] = self.generation
         if out["linear_kernel"] == "onednn_fused" and dtype == "float32":
             out["input_grad_kernel"] = "onednn" if self.onednn_input_grad else "aten_mm"
+            out["weight_grad_kernel"] = "onednn" if self.onednn_weight_grad else "aten_mm"
         if self.onednn_cap:
             out["onednn_max_cpu_isa"] = self.onednn_cap
         return out
@@ -211,6 +223,36 @@ def _try_linear(dtype: torch.dtype) -> str | None:
     return None
 
 
+def onednn_backward_weights(g: torch.Tensor, x: torch.Tensor, w: torch.Tensor,
+                            bias: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(gᵀ·x, and g's column sums where `bias`) for g (N, out), x (N, in), w (out, in), fp32,
+    from oneDNN's backward-weights primitive; it takes MKLDNN-layout tensors, so g and x are
+    converted here (a copy each: the module docstring says where this is still the faster). The
+    fused linear's backward calls it where `CpuCapability.onednn_weight_grad` is on."""
+    gw, gb = torch.ops.aten.mkldnn_linear_backward_weights(g.contiguous().to_mkldnn(),
+                                                            x.contiguous().to_mkldnn(),
+                                                            w.contiguous().to_mkldnn(), bias)
+    dense = lambda t: t.to_dense() if t.is_mkldnn else t  # noqa: E731
+    return dense(gw), dense(gb) if bias else None
+
+
+def _try_weight_grad() -> bool:
+    """Whether oneDNN's backward-weights primitive runs here and gives gᵀ·x and the bias's
+    gradient (`onednn_backward_weights` on a tiny tensor)."""
+    op = getattr(torch.ops.aten, "mkldnn_linear_backward_weights", None)
+    if op is None or not torch.backends.mkldnn.is_available():
+        return False
+    gen = torch.Generator().manual_seed(0)
+    g, x, w = (torch.randn(*shape, generator=gen) for shape in ((6, 4), (6, 8), (4, 8)))
+    with torch.autocast("cpu", enabled=False):  # the probe may first run inside a bf16 step
+        try:
+            gw, gb = onednn_backward_weights(g, x, w, bias=True)
+        except RuntimeError:
+            return False
+        return (torch.allclose(gw, g.t() @ x, atol=1e-4, rtol=1e-4) and gb is not None
+                and torch.allclose(gb, g.sum(0), atol=1e-4, rtol=1e-4))
+
+
 @functools.lru_cache(maxsize=1)
 def probe() -> CpuCapability:
     """This CPU's capability (runs once; `reset()` forgets it)."""
@@ -235,9 +277,11 @@ def probe() -> CpuCapability:
             why[name] = reason
     input_grad = fused["float32"] and (ONEDNN_INPUT_GRAD if ONEDNN_INPUT_GRAD is not None else
                                        onednn_input_grad_by_default(isa, model))
+    weight_grad = fused["float32"] and (ONEDNN_WEIGHT_GRAD if ONEDNN_WEIGHT_GRAD is not None else
+                                        onednn_input_grad_by_default(isa, model)) and _try_weight_grad()
     in_fp32 = not native and not fused["bfloat16"] and fused["float32"] and FAST_BF16_LINEAR
     return CpuCapability(model, machine, flags, isa, native, cap, fused, why, input_grad, in_fp32,
-                         _generation())
+                         _generation(), weight_grad)
 
 
 def onednn_input_grad_by_default(isa: str, model: str) -> bool:

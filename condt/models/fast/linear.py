@@ -7,9 +7,10 @@ oneDNN's linear applies bias and ReLU inside the GEMM's write-out. Measured here
 3840 x 128 -> 512: fp32 8.4 -> 3.7 ms, bf16 1.3 -> 0.5 ms for linear + ReLU.
 
 The backward is the usual one (ReLU's mask from the saved output), written with plain matmuls
-(on AMD CPUs with AVX-512 the fp32 input gradient g·W with oneDNN's linear: `capability`'s
-docstring); with the fused CPU kernels (`condt.models.fast.kernels`) ReLU's backward and the bias gradient
-are one pass.
+(on AMD CPUs with AVX-512 the fp32 input gradient g·W with oneDNN's linear, and the weight and
+bias gradients with oneDNN's backward-weights primitive: `capability`'s docstring); with the
+fused CPU kernels (`condt.models.fast.kernels`) ReLU's backward and the bias gradient are one
+pass.
 Under CPU autocast the input is cast to the autocast dtype first, as autocast's own linear does;
 parameters in another dtype than the input (fp32 under autocast or the bf16 stream) are cast
 inside the autograd function, and their gradients leave it in the parameters' dtype. Anywhere
@@ -54,6 +55,7 @@ class _FusedLinear(torch.autograd.Function):
         ctx.kernels = relu and b is not None and kernels.usable(x)
         ctx.has_bias = b is not None
         ctx.onednn_gx = x.dtype == torch.float32 and capability.probe().onednn_input_grad
+        ctx.onednn_gw = x.dtype == torch.float32 and capability.probe().onednn_weight_grad
         ctx.save_for_backward(x, w, y if relu else None)
         return y
 
@@ -71,9 +73,15 @@ class _FusedLinear(torch.autograd.Function):
             gx = _POINTWISE(g2, w.t().contiguous(), None, "none", [], "").view(x.shape)
         elif ctx.needs_input_grad[0]:
             gx = (g2 @ w).view(x.shape)
-        if ctx.needs_input_grad[1]:
+        want_gb = ctx.has_bias and gb is None and ctx.needs_input_grad[2]
+        if ctx.needs_input_grad[1] and ctx.onednn_gw:  # gᵀ·x (and the bias's) from oneDNN
+            gw, gb_onednn = capability.onednn_backward_weights(g2, x.reshape(-1, x.shape[-1]), w,
+                                                               bias=want_gb)
+            if want_gb:
+                gb, want_gb = gb_onednn, False
+        elif ctx.needs_input_grad[1]:
             gw = g2.t() @ x.reshape(-1, x.shape[-1])
-        if ctx.has_bias and gb is None and ctx.needs_input_grad[2]:
+        if want_gb:
             gb = g2.sum(0)
         gw = None if gw is None else gw.to(ctx.w_dtype)
         gb = None if gb is None else gb.to(ctx.b_dtype)
