@@ -179,6 +179,25 @@ def test_the_input_gradient_comes_from_onednn_by_default_only_on_amd_with_avx512
     assert not by_default("aarch64", "Neoverse-V1")
 
 
+def _linear_grads_match_f_linear(relu: bool):
+    """x, w, b (their .grad the fused linear's) and g: `linear`'s gradients against F.linear's (+ ReLU),
+    to fp32 rounding."""
+    x = torch.randn(64, 20, 128, requires_grad=True)
+    w = torch.randn(512, 128, requires_grad=True)
+    b = torch.randn(512, requires_grad=True)
+    g = torch.randn(64, 20, 512)
+    y = F.linear(x, w, b)
+    (F.relu(y) if relu else y).backward(g)
+    want = [t.grad.clone() for t in (x, w, b)]
+    for t in (x, w, b):
+        t.grad = None
+    linear(x, w, b, relu=relu).backward(g)
+    assert torch.allclose(x.grad, want[0], rtol=1e-5, atol=1e-4)
+    assert torch.allclose(w.grad, want[1], rtol=1e-5, atol=1e-3)
+    assert torch.allclose(b.grad, want[2], rtol=1e-5, atol=1e-4)
+    return x, w, b, g
+
+
 @pytest.mark.parametrize("choice", ["1", "0"])
 def test_the_fp32_input_gradient_from_onednn_or_atens_matmul_is_g_times_w(monkeypatch, choice):
     """`capability.ONEDNN_INPUT_GRAD`: g·W from oneDNN's linear (the default on AMD with AVX-512) or
@@ -193,22 +212,10 @@ def test_the_fp32_input_gradient_from_onednn_or_atens_matmul_is_g_times_w(monkey
         assert capability.probe().facts("fp32")["input_grad_kernel"] == (
             "onednn" if choice == "1" else "aten_mm")
         torch.manual_seed(5)
-        x = torch.randn(64, 20, 128, requires_grad=True)
-        w = torch.randn(512, 128, requires_grad=True)
-        b = torch.randn(512, requires_grad=True)
-        g = torch.randn(64, 20, 512)
-        linear(x, w, b, relu=True).backward(g)
-        got = [t.grad.clone() for t in (x, w, b)]
-        for t in (x, w, b):
-            t.grad = None
-        F.relu(F.linear(x, w, b)).backward(g)
-        want = [t.grad for t in (x, w, b)]
-        assert torch.allclose(got[0], want[0], rtol=1e-5, atol=1e-4)
-        assert torch.allclose(got[1], want[1], rtol=1e-5, atol=1e-3)
-        assert torch.allclose(got[2], want[2], rtol=1e-5, atol=1e-4)
+        x, w, b, g = _linear_grads_match_f_linear(relu=True)
         if choice == "0":  # ATen's matmul, exactly
             gx = (torch.relu(F.linear(x, w, b)) > 0) * g
-            assert torch.equal(got[0], (gx.reshape(-1, 512) @ w).view(x.shape))
+            assert torch.equal(x.grad, (gx.reshape(-1, 512) @ w).view(x.shape))
     finally:
         capability.reset()
 
@@ -230,23 +237,11 @@ def test_the_fp32_weight_gradient_from_onednn_or_atens_matmul_is_g_transposed_ti
         assert cap.facts("fp32")["weight_grad_kernel"] == ("onednn" if choice == "1" else "aten_mm")
         torch.manual_seed(6)
         for relu in (True, False):
-            x = torch.randn(64, 20, 128, requires_grad=True)
-            w = torch.randn(512, 128, requires_grad=True)
-            b = torch.randn(512, requires_grad=True)
-            g = torch.randn(64, 20, 512)
-            linear(x, w, b, relu=relu).backward(g)
-            got = [t.grad.clone() for t in (x, w, b)]
-            for t in (x, w, b):
-                t.grad = None
-            y = F.linear(x, w, b)
-            (F.relu(y) if relu else y).backward(g)
-            want = [t.grad for t in (x, w, b)]
-            assert torch.allclose(got[0], want[0], rtol=1e-5, atol=1e-4)
-            assert torch.allclose(got[1], want[1], rtol=1e-5, atol=1e-3)
-            assert torch.allclose(got[2], want[2], rtol=1e-5, atol=1e-4)
+            x, w, b, g = _linear_grads_match_f_linear(relu)
             if choice == "0":  # ATen's matmul, exactly
+                y = F.linear(x, w, b).detach()
                 gy = ((y > 0) * g if relu else g).reshape(-1, 512)
-                assert torch.equal(got[1], gy.t() @ x.detach().reshape(-1, 128))
+                assert torch.equal(w.grad, gy.t() @ x.detach().reshape(-1, 128))
     finally:
         capability.reset()
 
