@@ -318,6 +318,13 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> add_dropout_ln_backwa
 // along j), p = softmax(s) (max, exp, sum in order j = 0..L-1), y_i = sum_j p_j v_j as fused
 // multiply-adds in order j. Nothing a row computes depends on L' > L or on the other rows.
 
+// keys per score tile of `attn_rows`, and the padding of kT's rows: 32 in 512-bit registers
+#if defined(__AVX512F__)
+constexpr int64_t kKeyTile = 32;
+#else
+constexpr int64_t kKeyTile = 16;
+#endif
+
 #if defined(__AVX2__) && defined(__FMA__)
 // exp(x) for x <= 0 (softmax's shifted scores): x = n ln2 + r, |r| <= ln2 / 2, e^r by its degree-6
 // Taylor polynomial (Horner, fused multiply-adds; relative error under 2e-7), times 2^n built in
@@ -395,9 +402,6 @@ inline void tile4x32(const float* const a[4], const float* __restrict__ b, int64
   acc[0][0] = c00, acc[0][1] = c01, acc[1][0] = c10, acc[1][1] = c11;
   acc[2][0] = c20, acc[2][1] = c21, acc[3][0] = c30, acc[3][1] = c31;
 }
-constexpr int64_t kKeyTile = 32;  // keys per score tile (and the padding of kT's rows)
-#else
-constexpr int64_t kKeyTile = 16;
 #endif
 
 // dst[d * ldd + j] = src[j * lds + d] for j, d < 8: an 8 x 8 block transposed in registers
@@ -581,11 +585,7 @@ at::Tensor causal_attention(const at::Tensor& q, const at::Tensor& k, const at::
   const int64_t sq0 = q.stride(0), sq1 = q.stride(1), sk0 = k.stride(0), sk1 = k.stride(1);
   const int64_t sv0 = v.stride(0), sv1 = v.stride(1);
   const int64_t keys = offset + Tq;  // the last query sees keys 0..keys-1
-#if defined(__AVX2__) && defined(__FMA__)
   const int64_t ldk = (keys + kKeyTile - 1) / kKeyTile * kKeyTile;
-#else
-  const int64_t ldk = (keys + 15) / 16 * 16;
-#endif
   const float alpha = 1.0f / std::sqrt(static_cast<float>(D));
   at::parallel_for(0, N, 1, [&](int64_t n0, int64_t n1) {
     std::vector<float> kt(static_cast<size_t>(D * ldk), 0.0f), s(static_cast<size_t>(4 * ldk));

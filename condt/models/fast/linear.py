@@ -73,15 +73,14 @@ class _FusedLinear(torch.autograd.Function):
             gx = _POINTWISE(g2, w.t().contiguous(), None, "none", [], "").view(x.shape)
         elif ctx.needs_input_grad[0]:
             gx = (g2 @ w).view(x.shape)
-        want_gb = ctx.has_bias and gb is None and ctx.needs_input_grad[2]
+        x2 = x.reshape(-1, x.shape[-1])
+        need_gb = ctx.has_bias and gb is None and ctx.needs_input_grad[2]
         if ctx.needs_input_grad[1] and ctx.onednn_gw:  # gᵀ·x (and the bias's) from oneDNN
-            gw, gb_onednn = capability.onednn_backward_weights(g2, x.reshape(-1, x.shape[-1]), w,
-                                                               bias=want_gb)
-            if want_gb:
-                gb, want_gb = gb_onednn, False
+            gw, gb_onednn = capability.onednn_backward_weights(g2, x2, w, bias=need_gb)
+            gb = gb_onednn if need_gb else gb
         elif ctx.needs_input_grad[1]:
-            gw = g2.t() @ x.reshape(-1, x.shape[-1])
-        if want_gb:
+            gw = g2.t() @ x2
+        if gb is None and need_gb:
             gb = g2.sum(0)
         gw = None if gw is None else gw.to(ctx.w_dtype)
         gb = None if gb is None else gb.to(ctx.b_dtype)
