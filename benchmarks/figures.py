@@ -270,7 +270,12 @@ def _flops(fn: Callable[[], Any], ours: torch.nn.Module | None = None) -> float:
     return float(fc.get_total_flops())
 
 
-def bench_train_step(reps: int = 9, inner: int = 5) -> list[Figure]:
+def bench_train_step(reps: int = 9, inner: int = 5, profiled: int = 10) -> list[Figure]:
+    """The DT step in fp32 and bf16 against the pipeline peer, with its bound; the bf16 figure
+    also says where its step's time goes (`step_breakdown`, over `profiled` steps), as the
+    fp32 steps do in `bench_step_bounds`."""
+    import step_breakdown
+
     ds = bench_dataset()
     peer = ReferencePipeline(ds)
     fixed = peer.get_batch()
@@ -296,6 +301,10 @@ def bench_train_step(reps: int = 9, inner: int = 5) -> list[Figure]:
         t = statistics.median(res[key])
         peak = peak32 if key == "fp32" else peak16
         floor = flops / (peak * 1e9)  # every FLOP of the step at the matmul peak, nothing else
+        where = ""
+        if key == "bf16":  # fp32's breakdowns are the step-bounds figures'
+            parts = step_breakdown.breakdown(ours[key], steps=profiled, warmup=min(3, profiled))
+            where = ". " + step_breakdown.describe(parts, floor * 1e3)
         figs.append(_paired(label, "ms/step", res[key], res["peer"], target,
                             f"{flops / t / 1e9:.0f} GFLOP/s = {flops / t / 1e9 / peak:.0%} of the "
                             f"{peak:.0f} GFLOP/s {key} matmul peak ({flops / 1e9:.1f} GFLOP/step; the "
@@ -303,7 +312,7 @@ def bench_train_step(reps: int = 9, inner: int = 5) -> list[Figure]:
                             f"Bound: this step's FLOPs at that peak take {floor * 1e3:.1f} ms, so no step "
                             f"doing them reaches more than {p_full / floor:.2f}x this peer here"
                             + ("; bf16 counts: tests/condt/test_fast_paths.py checks its loss curve"
-                               if key == "bf16" else ""), scale=1e3))
+                               if key == "bf16" else "") + where, scale=1e3))
     figs.append(_paired("train step, DT, fp32 (model only, fixed batch)", "ms/step", res["model_fp32"],
                         res["peer_model"], 1.0, "no target: context for the pipeline rows", scale=1e3))
     return figs
@@ -316,11 +325,12 @@ PRESET_STEPS = (("dt", "paper", "main"), ("dt", "reference", "main"),
                 ("condt", "reference", "pretrain"), ("condt", "reference", "main"))
 
 
-def preset_trainer(variant: str, fidelity: str, phase: str, ds):
+def preset_trainer(variant: str, fidelity: str, phase: str, ds, precision: str = "fp32"):
     """A Trainer of `variant` under the `fidelity` preset (its own pre-training length, losses,
-    embeddings and cadence), fp32, at the first step of `phase` ("pretrain" or "main")."""
+    embeddings and cadence), in `precision`, at the first step of `phase` ("pretrain" or "main")."""
     cfg = RunConfig(variant=variant, dataset="hopper-medium", fidelity=fidelity).with_overrides(
-        {"eval.episodes": 0, "eval.export_embeddings": False, "train.log_every": 10_000})
+        {"eval.episodes": 0, "eval.export_embeddings": False, "train.log_every": 10_000,
+         "train.precision": precision})
     tr = make_trainer(cfg, ds)
     pre = tr.cfg.train.pretrain_steps
     if phase == "pretrain" and not pre:

@@ -6,7 +6,8 @@ tokens), then the whole fp32 DT step of `benchmarks/figures.py train-step` with
 The ratio is ATen's time over oneDNN's: above 1, oneDNN is the faster (the default on AMD CPUs
 with AVX-512). The weight gradient gᵀ·x is timed the same way, per shape, with the copies oneDNN's
 linear needs, and with oneDNN's backward-weights primitive (`weight_grads`); then the whole step
-with `capability.ONEDNN_WEIGHT_GRAD` off and on, the same way.
+with `capability.ONEDNN_WEIGHT_GRAD` off and on, the same way. Where the CPU has native bf16, the
+bf16 step's weight gradient too, against the other ways to compute it (`bf16_weight_grads`).
 
     .venv/bin/python benchmarks/input_grad_kernel.py [--pairs 21]
 """
@@ -66,6 +67,35 @@ def weight_grads() -> None:
         print(f"  g^T.x for {k}->{n}: {text}")
 
 
+def bf16_weight_grads() -> None:
+    """The bf16 step's weight gradient: ATen's bf16 `mm` gᵀ·x then the cast to the fp32
+    parameter's dtype (what the fused linear does), against xᵀ·g transposed afterwards,
+    `matmul` on a contiguous gᵀ, oneDNN's linear on transposed copies, and oneDNN's
+    backward-weights primitive on bf16 g and x with the fp32 weight (it returns fp32). Each
+    line also gives each candidate's largest error against the fp32 product of the same bf16
+    operands: the primitive's equals `mm`'s, so it too rounds the result to bf16."""
+    op = torch.ops.mkldnn._linear_pointwise
+    bw = torch.ops.aten.mkldnn_linear_backward_weights
+    for k, n in SHAPES:
+        g, x = torch.randn(ROWS, n).bfloat16(), torch.randn(ROWS, k).bfloat16()
+        w = torch.randn(n, k)
+        cands = {
+            "mm": lambda g=g, x=x: (g.t() @ x).float(),
+            "xT.g, transposed": lambda g=g, x=x: (x.t() @ g).t().contiguous().float(),
+            "matmul on gT": lambda g=g, x=x: torch.matmul(g.t().contiguous(), x).float(),
+            "oneDNN linear": lambda g=g, x=x: op(g.t().contiguous(), x.t().contiguous(), None, "none",
+                                                 [], "").float(),
+            "backward-weights": lambda g=g, x=x, w=w: bw(g.to_mkldnn(), x.to_mkldnn(), w, False)[0],
+        }
+        exact = g.float().t() @ x.float()
+        err = {key: (f() - exact).abs().max().item() for key, f in cands.items()}
+        res = interleaved(cands, 7, 10)
+        t = {key: statistics.median(v) * 1e3 for key, v in res.items()}
+        text = ", ".join(f"{key} {t[key]:.3f} ms ({t['mm'] / t[key]:.2f}x, error {err[key]:.3g})"
+                         for key in cands)
+        print(f"  bf16 g^T.x for {k}->{n}: {text}")
+
+
 def whole_step(pairs: int, override: str = "ONEDNN_INPUT_GRAD", what: str = "g.W") -> None:
     """The fp32 DT step with `capability.<override>` off and on in turn (blocks of 5 steps)."""
     tr = figures.make_trainer(figures.gym_config("dt"), figures.bench_dataset())
@@ -99,6 +129,8 @@ def main() -> int:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     products()
     weight_grads()
+    if capability.probe().fused_linear.get("bfloat16") and capability.probe().bf16_native:
+        bf16_weight_grads()
     whole_step(args.pairs)
     whole_step(args.pairs, "ONEDNN_WEIGHT_GRAD", "g^T.x")
     return 0

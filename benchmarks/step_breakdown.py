@@ -14,7 +14,7 @@
 The profiler's wall time is longer than an unprofiled step's: the shares are what to read.
 
     .venv/bin/python benchmarks/step_breakdown.py [--variant condt] [--fidelity paper|reference]
-        [--phase main|pretrain] [--steps 10]
+        [--phase main|pretrain] [--precision fp32|bf16] [--steps 10]
 """
 
 from __future__ import annotations
@@ -108,7 +108,8 @@ def breakdown(trainer, steps: int = 10, warmup: int = 3,
         category = _category(event)
         out[category] += event.self_cpu_time_total / 1e3  # us -> ms
         if category == "GEMMs":
-            inputs = (event.input_shapes, list(event.concrete_inputs or []))
+            inputs = (event.input_shapes, list(event.concrete_inputs or []),
+                      list(getattr(event, "input_dtypes", None) or []))
             call = calls.setdefault((event.name, repr(inputs)), [0, 0.0, inputs])
             call[0] += 1
             call[1] += event.self_cpu_time_total / 1e3
@@ -121,10 +122,25 @@ def breakdown(trainer, steps: int = 10, warmup: int = 3,
             "GEMMs alone": sum(alone.values()) / steps}
 
 
-def _alone_ms(name: str, shapes: list, concrete: list, reps: int = 5, inner: int = 5) -> float:
-    """One GEMM call of `name` on random contiguous inputs of `shapes` (and the scalars in
-    `concrete`), by itself: milliseconds per call, the median of `reps` blocks of `inner`."""
-    t = [torch.randn(s) if s else None for s in shapes]
+# the profiler's names of the dtypes a replayed GEMM may take (anything else: float32)
+_DTYPES = {"float": torch.float32, "c10::BFloat16": torch.bfloat16, "c10::Half": torch.float16,
+           "double": torch.float64}
+
+
+def replay_inputs(shapes: list, dtypes: list | None = None) -> list[torch.Tensor | None]:
+    """Random contiguous tensors of the profiler's `shapes` in its `dtypes` (None for a
+    non-tensor argument, float32 where the dtype is missing or not one of `_DTYPES`)."""
+    dtypes = list(dtypes or []) + [""] * (len(shapes) - len(dtypes or []))
+    return [torch.randn(s, dtype=_DTYPES.get(d, torch.float32)) if s else None
+            for s, d in zip(shapes, dtypes, strict=False)]
+
+
+def _alone_ms(name: str, shapes: list, concrete: list, dtypes: list | None = None, reps: int = 5,
+              inner: int = 5) -> float:
+    """One GEMM call of `name` on random contiguous inputs of `shapes` in the profiler's
+    `dtypes` (a bf16 step's products in bf16), and the scalars in `concrete`, by itself:
+    milliseconds per call, the median of `reps` blocks of `inner`."""
+    t = replay_inputs(shapes, dtypes)
     c = concrete + [None] * (len(shapes) - len(concrete))
     ops = {
         "aten::mm": lambda: torch.mm(t[0], t[1]),
@@ -164,10 +180,12 @@ def main(argv: list[str] | None = None) -> int:
                     choices=["dt", "dt_rot", "dt_prod", "condt_wo_prod", "condt"])
     ap.add_argument("--fidelity", default="paper", choices=["paper", "reference"])
     ap.add_argument("--phase", default="main", choices=["main", "pretrain"])
+    ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
     ap.add_argument("--steps", type=figures._positive, default=10)
     args = ap.parse_args(argv)
     print(cpu_header())
-    trainer = figures.preset_trainer(args.variant, args.fidelity, args.phase, figures.bench_dataset())
+    trainer = figures.preset_trainer(args.variant, args.fidelity, args.phase, figures.bench_dataset(),
+                                     precision=args.precision)
     calls: dict = {}
     parts = breakdown(trainer, args.steps, gemm_calls=calls)
     for k in (*CATEGORIES, "wall", "GEMMs alone"):

@@ -129,6 +129,26 @@ def test_the_step_breakdown_accounts_for_the_whole_profiled_step():
     assert "of the peak at these shapes" in step_breakdown.describe(parts, floor_ms=1.0)
 
 
+def test_the_breakdown_replays_each_gemm_in_the_dtype_it_ran_in():
+    """A bf16 step's products are timed alone in bf16 (in fp32 they would look several times
+    slower than they ran), and a missing or unknown dtype falls back to float32."""
+    import step_breakdown
+    import torch
+
+    x, w, none = step_breakdown.replay_inputs([[4, 3], [5, 3], []], ["c10::BFloat16", "float", ""])
+    assert x.dtype == torch.bfloat16 and x.shape == (4, 3) and w.dtype == torch.float32 and none is None
+    assert [t.dtype for t in step_breakdown.replay_inputs([[2], [2]], ["c10::Half"])] == [
+        torch.float16, torch.float32]
+    if not common.bf16_supported():
+        pytest.skip("no native bf16 here: the bf16 step is not profiled")
+    trainer = figures.preset_trainer("dt", "paper", "main", small_datasets.rollout_dataset(
+        episodes=8, max_steps=100), precision="bf16")
+    calls: dict = {}
+    parts = step_breakdown.breakdown(trainer, steps=1, warmup=1, gemm_calls=calls)
+    assert parts["GEMMs alone"] > 0
+    assert any("BFloat16" in key for _, key in calls)  # the calls' keys carry their dtypes
+
+
 def test_every_preset_and_phase_is_a_figure_against_its_own_bound(monkeypatch):
     monkeypatch.setattr(figures, "bench_dataset", lambda: small_datasets.rollout_dataset(
         episodes=8, max_steps=100))
