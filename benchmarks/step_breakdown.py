@@ -2,7 +2,10 @@
 `condt.train.Trainer`, each op's own time put in one of
 
 * **GEMMs**: ATen's `mm`/`addmm`/`bmm`/`baddbmm`, oneDNN's linear (`mkldnn::_linear_pointwise`)
-  and the fused causal-attention kernel (its work is two batched products and a softmax);
+  and backward-weights primitive (`aten::mkldnn_linear_backward_weights`: the fp32 weight
+  gradient where `capability.onednn_weight_grad` is on; the conversions of its operands,
+  `aten::to_mkldnn` / `to_dense`, are other ops) and the fused causal-attention kernel (its
+  work is two batched products and a softmax);
 * **fused kernels**: the project's other C++ kernels (`condt_cpu::*`: dropout, add+dropout+
   LayerNorm, ReLU-gradient+bias) and their backwards;
 * **other ops**: every other tensor op (LayerNorm, softmax, copies, concatenations, sums, ...);
@@ -32,7 +35,7 @@ from torch.autograd.profiler import record_function
 
 GEMMS = {"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::addbmm",
          "aten::_addmm_activation", "mkldnn::_linear_pointwise", "aten::mkldnn_linear",
-         "condt_cpu::causal_attention"}
+         "aten::mkldnn_linear_backward_weights", "condt_cpu::causal_attention"}
 SAMPLING, CLIP = "bench::sampling", "bench::clip_grad_norm"
 CATEGORIES = ("GEMMs", "fused kernels", "other ops", "optimizer", "sampling", "Python and autograd")
 
@@ -153,6 +156,9 @@ def _alone_ms(name: str, shapes: list, concrete: list, dtypes: list | None = Non
         "condt_cpu::causal_attention":
             lambda: torch.ops.condt_cpu.causal_attention(t[0], t[1], t[2], c[3] or 0),
     }
+    if name == "aten::mkldnn_linear_backward_weights":  # on operands converted beforehand
+        m = [x.to_mkldnn() for x in t[:3]]
+        ops[name] = lambda: torch.ops.aten.mkldnn_linear_backward_weights(*m, bool(c[3]))
     fn = ops.get(name)
     if fn is None:  # a GEMM op without a replay here: counted as it ran in the step
         return 0.0

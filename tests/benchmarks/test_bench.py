@@ -127,6 +127,11 @@ def test_the_step_breakdown_accounts_for_the_whole_profiled_step():
     assert parts["GEMMs alone"] > 0 and calls
     assert any(name == "mkldnn::_linear_pointwise" or name == "aten::mm" for name, _ in calls)
     assert "of the peak at these shapes" in step_breakdown.describe(parts, floor_ms=1.0)
+    from condt.models.fast import capability
+
+    if capability.probe().onednn_weight_grad:  # there the weight gradients are oneDNN's: GEMMs too
+        bw = [v for (name, _), v in calls.items() if name == "aten::mkldnn_linear_backward_weights"]
+        assert bw and all(alone > 0 for *_, alone in bw), calls.keys()
 
 
 def test_the_breakdown_replays_each_gemm_in_the_dtype_it_ran_in():

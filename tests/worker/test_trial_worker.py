@@ -136,6 +136,7 @@ def _runner_pids(ray, owner: str) -> dict[str, int]:
     return out
 
 
+@pytest.mark.slow(reason="starts trial actors on the tests' shared Ray: four trials in two runner processes")
 def test_a_runner_runs_the_next_trial_of_its_shape_in_its_warm_process_with_the_same_result(
         local_ray, stored_hopper, tmp_path):
     """Three trials one after another: DT, ConDT (another variant: pre-training, the contrastive
@@ -183,6 +184,7 @@ def test_a_runner_runs_the_next_trial_of_its_shape_in_its_warm_process_with_the_
     wait_for(lambda: not _runner_pids(ray, owner), 30, "the idle runner to stop")
 
 
+@pytest.mark.slow(reason="starts trial actors on the tests' shared Ray: two runners, one after the other")
 def test_an_idle_runner_gives_its_reservation_back_and_the_next_trial_gets_a_new_one(
         local_ray, stored_hopper, tmp_path):
     """A runner with nothing to run for `idle_s` ends itself (as Ray's kill does, so no driver
