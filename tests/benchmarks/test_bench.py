@@ -122,8 +122,12 @@ def test_the_step_breakdown_accounts_for_the_whole_profiled_step():
     parts = step_breakdown.breakdown(trainer, steps=2, warmup=1, gemm_calls=calls)
     total = sum(parts[k] for k in step_breakdown.CATEGORIES)
     assert abs(total - parts["wall"]) <= 1e-6 * parts["wall"] + 1e-9
-    for k in ("GEMMs", "fused kernels", "other ops", "optimizer", "sampling"):
+    from condt.models.fast import kernels
+
+    for k in ("GEMMs", "other ops", "optimizer", "sampling"):
         assert parts[k] > 0, (k, parts)
+    # our C++ kernels' time where they are built and on (CONDT_CPU_KERNELS=0: none at all)
+    assert (parts["fused kernels"] > 0) is kernels.available(), parts
     assert parts["GEMMs alone"] > 0 and calls
     assert any(name == "mkldnn::_linear_pointwise" or name == "aten::mm" for name, _ in calls)
     assert "of the peak at these shapes" in step_breakdown.describe(parts, floor_ms=1.0)
