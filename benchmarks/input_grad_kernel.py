@@ -19,7 +19,7 @@ import statistics
 
 import figures
 import torch
-from common import cpu_header, interleaved
+from common import bf16_supported, cpu_header, interleaved
 
 from condt.models.fast import capability
 
@@ -129,7 +129,7 @@ def main() -> int:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     products()
     weight_grads()
-    if capability.probe().fused_linear.get("bfloat16") and capability.probe().bf16_native:
+    if bf16_supported():
         bf16_weight_grads()
     whole_step(args.pairs)
     whole_step(args.pairs, "ONEDNN_WEIGHT_GRAD", "g^T.x")
