@@ -227,11 +227,12 @@ def onednn_backward_weights(g: torch.Tensor, x: torch.Tensor, w: torch.Tensor,
                             bias: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
     """(gᵀ·x, and g's column sums where `bias`) for g (N, out), x (N, in), w (out, in), fp32,
     from oneDNN's backward-weights primitive; it takes MKLDNN-layout tensors, so g and x are
-    converted here (a copy each: the module docstring says where this is still the faster). The
+    converted here (a copy each: the module docstring says where this is still the faster); `w`
+    gives only the result's shape and dtype, and goes in dense (the same bits as converted). The
     fused linear's backward calls it where `CpuCapability.onednn_weight_grad` is on."""
     gw, gb = torch.ops.aten.mkldnn_linear_backward_weights(g.contiguous().to_mkldnn(),
                                                             x.contiguous().to_mkldnn(),
-                                                            w.contiguous().to_mkldnn(), bias)
+                                                            w.contiguous(), bias)
     dense = lambda t: t.to_dense() if t.is_mkldnn else t  # noqa: E731
     return dense(gw), dense(gb) if bias else None
 
