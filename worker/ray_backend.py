@@ -391,14 +391,25 @@ class RayBackend:
         return ray.is_initialized()
 
     def describe(self) -> dict[str, Any]:
-        """For /api/health: where Ray is and what it has."""
+        """For /api/health: where Ray is and what it has; and for the estimate, the runners that
+        are up (`warm_runners`: how many of each shape, busy or free; a trial of that shape that
+        one of them takes skips the new process's start)."""
         import ray
 
         if not ray.is_initialized():
             return {"connected": False, "address": self.address or "embedded"}
         return {"connected": True, "address": self.address or "embedded",
                 "resources": {k: v for k, v in ray.cluster_resources().items() if "node:" not in k},
-                "available": {k: v for k, v in ray.available_resources().items() if "node:" not in k}}
+                "available": {k: v for k, v in ray.available_resources().items() if "node:" not in k},
+                "warm_runners": self.warm_runners()}
+
+    def warm_runners(self) -> list[dict[str, Any]]:
+        """How many placed runners of each shape are up: [{"shape": [cpus, gpus, memory], "count": n}]."""
+        counts: dict[Shape, int] = {}
+        for runner in list(self._runners.values()):
+            if runner.ready:
+                counts[runner.shape] = counts.get(runner.shape, 0) + 1
+        return [{"shape": list(shape), "count": n} for shape, n in sorted(counts.items(), key=str)]
 
     def cluster_resources(self) -> dict[str, float]:
         import ray

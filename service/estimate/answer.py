@@ -9,6 +9,7 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from condt.config import RunConfig
 from condt.throughput import machine_id
 from service.api.schemas.requests import SweepCreate
 from service.core.config import get_settings
@@ -16,9 +17,10 @@ from service.estimate.calibration import calibrate
 from service.estimate.datasets import Datasets
 from service.estimate.measuring import measurer
 from service.estimate.models import SweepEstimate
-from service.estimate.pricing import KindRates, kind_rates, makespan, price_run, slots
+from service.estimate.pricing import KindRates, kind_rates, makespan, price_run, slots, warm_starts
 from service.estimate.runs import resolve_runs
 from service.models import ACTIVE_STATUSES, Run
+from service.transitions import needs
 
 
 def _provisional_note(rates: KindRates) -> list[str]:
@@ -36,6 +38,26 @@ def _sharing_note(busy: bool, measuring: bool) -> list[str]:
     return []
 
 
+def _warm_note(warm: list[bool], n_slots: int) -> list[str]:
+    n = sum(warm[:n_slots])
+    if not n:
+        return []
+    return [f"{n} of the first {min(n_slots, len(warm))} runs are priced as starting in a runner "
+            "that is up now (an earlier sweep's): it exits after "
+            f"{get_settings().worker_idle_s:g} s with nothing to run, and a run submitted after "
+            "that starts a new one"]
+
+
+def _shape(config: RunConfig, payload: SweepCreate, cluster: dict[str, Any] | None) -> tuple:
+    """The reservation the scheduler will ask for the run, as the runners' shapes are published."""
+    settings = get_settings()
+    resources = payload.resources.model_dump(exclude_none=True) if payload.resources else None
+    ask = needs(config, settings.cpus_per_run, resources,
+                cluster_gpus=((cluster or {}).get("resources") or {}).get("GPU", 0.0),
+                gpus_per_run=settings.gpus_per_run)
+    return (int(ask.num_cpus), float(ask.num_gpus), None if ask.memory is None else int(ask.memory))
+
+
 def estimate_sweep(session: Session, payload: SweepCreate,
                    cluster: dict[str, Any] | None = None, *, measure: bool = True) -> SweepEstimate:
     """Runs, steps, evaluation episodes and the estimated wall time of `payload` on this cluster
@@ -51,10 +73,12 @@ def estimate_sweep(session: Session, payload: SweepCreate,
     rates = kind_rates(plan, measurements, measure)
     n_slots, slot_problems = slots(cluster, plan.threads(cpus_per_run))
     calibration, calibration_problems = calibrate(session, cpus_per_run, measurements.book, datasets)
-    # each slot's first run starts a runner process; the later ones find it warm (the runs of a
-    # sweep share one shape, `worker.ray_backend`)
-    priced = [price_run(run, r, calibration.factor, run.kind.key in rates.provisional,
-                        warm=i >= n_slots)
+    # each slot's first run starts a runner process unless a runner of its shape is up already
+    # (an earlier sweep's, until it has idled for CONDT_WORKER_IDLE_S); the later ones find their
+    # slot's warm (the runs of a sweep share one shape, `worker.ray_backend`)
+    warm = warm_starts([_shape(run.config, payload, cluster) for run in plan.runs],
+                       (cluster or {}).get("warm_runners"), n_slots)
+    priced = [price_run(run, r, calibration.factor, run.kind.key in rates.provisional, warm=warm[i])
               for i, run in enumerate(plan.runs) if (r := rates.rates[run.kind.key]) is not None]
     durations = [seconds for seconds, _ in priced]
     busy = measurements.busy()
@@ -77,4 +101,5 @@ def estimate_sweep(session: Session, payload: SweepCreate,
         calibration=calibration, queued_ahead=int(ahead or 0), machine=machine_id(),
         per_run=[row for _, row in priced],
         problems=[*plan.problems, *rates.problems, *slot_problems, *_provisional_note(rates),
-                  *calibration_problems, *_sharing_note(busy, rates.measuring)])
+                  *calibration_problems, *_warm_note(warm, n_slots),
+                  *_sharing_note(busy, rates.measuring)])

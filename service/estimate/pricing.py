@@ -23,10 +23,12 @@ from service.estimate.runs import Kind, Plan, PricedRun
 # trial): the process and its imports, and the MLflow run: 10-14 s per run here (a run's wall
 # time less its trainer's time and load, on the demo's runs; docs/reproduction.md)
 ACTOR_START_S = 12.0
-# the same in a runner that has run a trial of its shape before (the later trials of a sweep):
-# the MLflow run, the model and the dataset mapped from the cache (docs/performance.md, a
-# trial's start)
-WARM_START_S = 3.0
+# a trial's whole start in a runner that has run a trial of its shape before (the later trials
+# of a sweep, or any trial that finds a runner of an earlier sweep up): the MLflow run, the
+# model and the sampler, the dataset already in the runner's memory, so no load is added. The
+# records give 0.84 s (idle, the 1M-transition hopper-medium) to 2.66 s (beside another sweep's
+# trials) for the later runs of a 10-run sweep (docs/performance.md, a trial's start)
+WARM_START_S = 1.5
 
 
 @dataclass(frozen=True)
@@ -91,12 +93,34 @@ def kind_rates(plan: Plan, measurer: Measurer, measure: bool = True) -> KindRate
 def predicted(config: RunConfig, rates: Rates, facts: DatasetFacts,
               warm: bool = False) -> dict[str, float]:
     """A run's predicted seconds by phase and in all ("total"), its trial's start included: in a
-    new runner process, or with `warm` in one that has run a trial before."""
+    new runner process (the process, then the dataset's load and the trainer's build as
+    measured), or with `warm` in one that has run a trial before (`WARM_START_S` in all)."""
     parts = predict(config, rates, facts.num_transitions, facts.mean_episode_length)
-    start = WARM_START_S if warm else ACTOR_START_S
-    parts["start"] += start
-    parts["total"] += start
+    start = WARM_START_S if warm else parts["start"] + ACTOR_START_S
+    parts["total"] += start - parts["start"]
+    parts["start"] = start
     return parts
+
+
+def warm_starts(shapes: list[tuple], warm_runners: list[dict[str, Any]] | None, n_slots: int) -> list[bool]:
+    """Which runs (their reservations' `shapes`, in submission order) start in a runner that is
+    up already: each of the first `n_slots` takes one of its shape while any is left
+    (`warm_runners`, as the scheduler publishes them: [{"shape", "count"}]), else starts a new
+    one; every later run finds its slot's runner warm (the runs of a sweep share a shape)."""
+    left: dict[tuple, int] = {}
+    for entry in warm_runners or []:
+        shape = tuple(entry.get("shape") or ())
+        left[shape] = left.get(shape, 0) + int(entry.get("count") or 0)
+    warm = []
+    for i, shape in enumerate(shapes):
+        if i >= n_slots:
+            warm.append(True)
+        elif left.get(shape, 0) > 0:
+            left[shape] -= 1
+            warm.append(True)
+        else:
+            warm.append(False)
+    return warm
 
 
 def price_run(run: PricedRun, rates: Rates, factor: float = 1.0, provisional: bool = False,

@@ -198,14 +198,37 @@ def test_finished_runs_calibrate_the_price_by_their_wall_time_over_its_predictio
     assert len(book.calibration_ratios()) == 4  # kept in the rate book
     assert before.per_run[0].parts.start >= ACTOR_START_S  # a new runner's process
     assert before.slots < len(before.per_run)  # then the later runs find a warm one
-    cold, warm = before.per_run[0].parts.start, before.per_run[before.slots].parts.start
-    assert cold - warm == pytest.approx(ACTOR_START_S - WARM_START_S, abs=0.01)
+    assert before.per_run[before.slots].parts.start == pytest.approx(WARM_START_S)  # no load again
     from service.estimate import calibration
 
     with pytest.MonkeyPatch.context() as mp, db.session() as s:  # only the recent runs are kept
         mp.setattr(calibration, "CALIBRATION_RUNS", 2)
         assert estimate_sweep(s, payload, measure=False).calibration.runs == 2
     assert len(book.calibration_ratios()) == 2
+
+
+def test_a_run_that_finds_a_runner_of_its_shape_up_is_priced_with_a_warm_start(priced):
+    """The scheduler publishes the runners that are up by shape (`RayBackend.warm_runners`): a
+    slot's first run that will take one is priced with the warm start, not a new process's, and
+    the estimate says why; a runner of another shape changes nothing."""
+    from service.estimate import ACTOR_START_S, WARM_START_S, estimate_sweep
+
+    db, payload, planned, book = priced
+    for p in planned[::2]:
+        _stored_kind(book, p.kind, pretrain_step_s=0.01)
+    cluster = {"resources": {"CPU": 2.0}}
+    one_up = {**cluster, "warm_runners": [{"shape": [1, 0.0, None], "count": 1}]}
+    other = {**cluster, "warm_runners": [{"shape": [2, 0.0, None], "count": 3}]}
+    with db.session() as s:
+        cold, warm, unlike = (estimate_sweep(s, payload, c, measure=False) for c in (cluster, one_up, other))
+    assert cold.slots == warm.slots == 2
+    starts = [r.parts.start for r in warm.per_run]
+    assert starts[0] == pytest.approx(WARM_START_S) and starts[1] >= ACTOR_START_S  # one runner up
+    assert starts[2:] == pytest.approx([r.parts.start for r in cold.per_run[2:]])
+    assert warm.wall_seconds < cold.wall_seconds
+    assert any("1 of the first 2 runs are priced as starting in a runner that is up" in p
+               for p in warm.problems)
+    assert unlike.per_run == cold.per_run and unlike.problems == cold.problems
 
 
 def _finish_as_priced(session, payload, est: SweepEstimate, times: float) -> None:

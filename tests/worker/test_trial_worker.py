@@ -98,6 +98,8 @@ def test_a_ray_actor_runs_the_trial_pinned_to_its_cpus_and_can_be_found_by_name(
     handle = backend.submit(name, _spec(tmp_path, name, overrides=LONG, num_cpus=1), num_cpus=1)
     state = wait_for(lambda: (s := backend.poll(handle)) and s.step >= 20 and s, 90, "20 steps")
     assert state.torch_threads == 1 and state.phase == "running" and handle.node
+    # what the estimate reads: one runner of the trial's shape is up
+    assert backend.describe()["warm_runners"] == [{"shape": [1, 0.0, None], "count": 1}]
     # from the process Ray started for it to its training loop (it was submitted without a time)
     assert 0 < state.metrics[names.TIME_START] < 90 and names.TIME_QUEUED not in state.metrics
     # the trial yields the CPU to the controller: the thread that trains (the one that has used
@@ -178,6 +180,7 @@ def test_a_runner_runs_the_next_trial_of_its_shape_in_its_warm_process_with_the_
     state = wait_for(lambda: (s := backend.poll(wide)) is not None and s.done and s, 120, "the wide trial")
     assert state.phase == "succeeded" and state.pid != first.pid and state.torch_threads == 2
     assert state.process_trial == 1
+    assert backend.warm_runners() == [{"shape": [2, 0.0, None], "count": 1}]  # the one-CPU one went
     backend.kill(wide)
     assert list(_runner_pids(ray, owner).values()) == [state.pid]
     backend.shutdown()  # a clean stop: the idle runner goes now, not after its idle time
