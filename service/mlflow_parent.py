@@ -6,7 +6,8 @@ before it submits any run:
 
 * a sweep with work to do and no parent gets one: tags ``condt.role=sweep``,
   ``condt.sweep_key`` (``<controller instance>/<sweep id>``: sweep ids restart in every service
-  database, the MLflow store may be shared), its name; params: the grid and the config overrides;
+  database, the MLflow store may be shared), its name; then, on the next tick (after its runs
+  are submitted, so that they do not wait for it), params: the grid and the config overrides;
   artifacts ``sweep/payload.json`` (the sweep as a ``POST /api/sweeps`` body) and
   ``sweep/estimate.json`` (the dry run's estimate, from the rates measured so far: none is
   started for it, a measurement would compete with the sweep's own trials);
@@ -61,7 +62,7 @@ class SweepParents:
         self.parents: dict[int, str] = {}  # sweep id -> its parent run id
         self.open: set[int] = set()  # parents still RUNNING
         self.done: set[int] = set()  # ended, or never to have a parent
-        self._pending_artifacts: set[int] = set()  # made by an earlier life, artifacts unwritten
+        self._pending_artifacts: set[int] = set()  # params and artifacts not written yet
         self._client = None
         self._loaded = False
         self._retry_at = 0.0
@@ -160,7 +161,9 @@ class SweepParents:
         self.parents[sweep.id] = run_id
         self.open.add(sweep.id)
         log.info("sweep %s: MLflow parent run %s", sweep.id, run_id)
-        self._write_start(session, sweep, run_id, cluster)
+        # its params and artifacts on the next tick, after the sweep's runs are submitted: the
+        # estimate and the uploads take seconds (2 s here) that its first trials need not wait for
+        self._pending_artifacts.add(sweep.id)
 
     def _write_start(self, session, sweep: Sweep, run_id: str, cluster: dict[str, Any] | None) -> None:
         from mlflow.entities import Param

@@ -51,11 +51,44 @@ def mlflow_problem(exc: Exception) -> str:
             f"retrying every {RETRY_EVERY_S:.0f} s")
 
 
+class _Either:
+    """Set when either of two events is (what `retry` reads of its `stop`)."""
+
+    def __init__(self, a: threading.Event, b: threading.Event) -> None:
+        self.a, self.b = a, b
+
+    def is_set(self) -> bool:
+        return self.a.is_set() or self.b.is_set()
+
+    def wait(self, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while not self.is_set() and (left := deadline - time.monotonic()) > 0:
+            self.a.wait(min(left, 0.1))
+        return self.is_set()
+
+
 def connect(backend: RayBackend, report: Callable[[str], None], stop: threading.Event) -> bool:
-    """Connect to Ray, then open the MLflow store, each retried until it answers; False if
-    `stop` is set first. Raises `EmbeddedRayFailed` when the embedded Ray cannot start at all."""
-    return (retry(backend.connect, ray_problem(backend.address), report, stop, fatal=(EmbeddedRayFailed,))
-            and retry(ensure_store, mlflow_problem, report, stop))
+    """Connect to Ray and open the MLflow store side by side (the store's opening, MLflow's
+    import and its schema check, takes 2-3 s that Ray's start would otherwise be followed by),
+    each retried until it answers; False if `stop` is set first. Raises `EmbeddedRayFailed` when
+    the embedded Ray cannot start at all (the store's opening is stopped then)."""
+    given_up = threading.Event()
+    opened: list[bool] = []
+    store = threading.Thread(target=lambda: opened.append(
+        retry(ensure_store, mlflow_problem, report, _Either(stop, given_up))),
+        name="condt-mlflow-store", daemon=True)
+    store.start()
+    try:
+        ray_ok = retry(backend.connect, ray_problem(backend.address), report, stop,
+                       fatal=(EmbeddedRayFailed,))
+    except BaseException:
+        given_up.set()  # no report of the store's after the scheduler's failure
+        store.join(10)
+        raise
+    if not ray_ok:
+        given_up.set()
+    store.join()
+    return ray_ok and bool(opened) and opened[0]
 
 
 def slow_connect_problem(address: str | None, since: float | None) -> str | None:

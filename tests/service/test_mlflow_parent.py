@@ -62,6 +62,10 @@ def test_a_sweep_has_one_parent_through_a_restart_ended_with_its_results_and_sta
     parent_id = parent.info.run_id
     assert parent.info.status == "RUNNING" and parent.data.tags["condt.role"] == "sweep"
     assert parent.data.tags["mlflow.runName"] == f"sweep {sweep_id}: parent test"
+    # the params and artifacts come on the next tick, after the tick's submissions
+    assert not parent.data.params and "condt.sweep_artifacts" not in parent.data.tags
+    parents.tick()
+    parent = mlflow_client().get_run(parent_id)
     assert json.loads(parent.data.params["variants"]) == ["dt", "condt"]
     assert parent.data.params["config.train.steps"] == str(TINY["train"]["steps"])
     with db.session() as s:

@@ -4,8 +4,10 @@ store), without a cluster."""
 from __future__ import annotations
 
 import threading
+import time
 
 import pytest
+from service_testing import wait_for
 
 from service.scheduler import connection
 from worker.ray_backend import EmbeddedRayFailed, EmbeddedRayTimeout
@@ -41,7 +43,7 @@ def test_retry_stops_when_asked_and_raises_what_retrying_cannot_fix():
                          every_s=0.01, fatal=(EmbeddedRayFailed,))
 
 
-def test_connect_retries_ray_then_the_mlflow_store_and_says_what_it_waits_for(monkeypatch):
+def test_connect_retries_ray_and_the_mlflow_store_and_says_what_it_waits_for(monkeypatch):
     class Backend:
         address = "10.255.255.1:6379"
         connect = Flaky(1, EmbeddedRayTimeout("the embedded Ray did not start in 60 s"))
@@ -52,11 +54,53 @@ def test_connect_retries_ray_then_the_mlflow_store_and_says_what_it_waits_for(mo
     reported: list[str] = []
     assert connection.connect(Backend(), reported.append, threading.Event())
     assert Backend.connect.calls == 2 and store.calls == 2
-    ray, mlflow = reported
+    assert len(reported) == 2  # one each, in whichever order the two attempts failed
+    ray = next(r for r in reported if "did not start" in r)
+    mlflow = next(r for r in reported if r is not ray)
     assert "did not start in 60 s; trying again every 0 s" in ray
     assert mlflow.startswith("cannot open the MLflow store") and "OSError: disk full" in mlflow
     assert connection.ray_problem("10.0.0.1:6379")(ConnectionError("refused")).startswith(
         "cannot reach the Ray cluster at 10.0.0.1:6379 (ConnectionError: refused)")
+
+
+def test_the_mlflow_store_opens_while_ray_starts_and_stops_trying_when_ray_cannot(monkeypatch):
+    """The store's opening (seconds: MLflow's import and schema check) runs beside Ray's start,
+    not after it; where the embedded Ray cannot start at all, the store's retries end with it
+    and report nothing after the failure."""
+    opened_during: list[bool] = []
+    store_opened = threading.Event()
+
+    def ensure_store():
+        store_opened.set()
+
+    class Backend:
+        address = None
+
+        @staticmethod
+        def connect():
+            opened_during.append(store_opened.wait(5))  # the store opens meanwhile
+
+    monkeypatch.setattr(connection, "ensure_store", ensure_store)
+    assert connection.connect(Backend(), print, threading.Event()) and opened_during == [True]
+
+    failing_store = Flaky(10**6, OSError("disk full"))
+    monkeypatch.setattr(connection, "ensure_store", failing_store)
+    monkeypatch.setattr(connection, "RETRY_EVERY_S", 0.01)
+
+    class NoRay:
+        address = None
+
+        @staticmethod
+        def connect():
+            wait_for(lambda: failing_store.calls >= 2, 5, "the store to be tried meanwhile", interval=0.01)
+            raise EmbeddedRayFailed("RAY_TMPDIR is not writable")
+
+    reported: list[str] = []
+    with pytest.raises(EmbeddedRayFailed):
+        connection.connect(NoRay(), reported.append, threading.Event())
+    calls, count = failing_store.calls, len(reported)
+    time.sleep(0.2)
+    assert failing_store.calls == calls and len(reported) == count  # it stopped with Ray's failure
 
 
 def test_the_search_driver_stops_a_configuration_that_trails_at_a_rung_without_ray(tmp_path, stored_hopper):
