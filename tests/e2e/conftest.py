@@ -72,13 +72,16 @@ def live_service(tmp_path_factory):
             if proc.poll() is not None:
                 raise RuntimeError(f"condt serve exited ({proc.returncode}):\n"
                                    f"{(home / 'serve.log').read_text()[-3000:]}")
-            try:
-                if httpx.get(f"{base}/api/health", timeout=2).status_code == 200:
+            try:  # its scheduler running, the embedded Ray up: the scheduler runs at nice 19, so
+                # a Ray start that the first tests' browser and rate measurement share the cores
+                # with took 30 s and more, and the first sweep waited for it
+                health = httpx.get(f"{base}/api/health", timeout=2)
+                if health.status_code == 200 and health.json()["scheduler"]["state"] == "running":
                     break
-            except httpx.HTTPError:
+            except (httpx.HTTPError, ValueError, KeyError):
                 pass
             if time.monotonic() > deadline:
-                raise RuntimeError("condt serve did not answer in 90 s:\n"
+                raise RuntimeError("condt serve's scheduler was not running in 90 s:\n"
                                    f"{(home / 'serve.log').read_text()[-3000:]}")
             time.sleep(0.3)
         yield base

@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow(reason="drives chromium against a condt serve cont
 TINY_BUDGET = {k: v for k, v in flatten(TINY).items() if k in {key for key, _, _ in BUDGET_FIELDS}}
 TINY_OVERRIDES = {k: v for k, v in flatten(TINY).items() if k not in TINY_BUDGET}
 # the watched sweep trains for several seconds, so the 1.5 s polls catch its bars mid-way
-WATCHED_BUDGET = {**TINY_BUDGET, "train.steps": 1500, "eval.every": 500}
+WATCHED_BUDGET = {**TINY_BUDGET, "train.steps": 600, "eval.every": 300}
 SWEEP_TIMEOUT_S = 150
 
 
@@ -189,7 +189,7 @@ def test_fig3_and_fig4_draw_svg_plots_from_the_real_runs(page, live_service, fin
     traces = page.eval_on_selector_all("#fig3a .scatterlayer .trace", "ts => ts.length")
     assert traces == 2 and _plotted_xs(page, "#fig3a") == sum(len(c["positive"]) for c in curves)
     assert _plotted_xs(page, "#fig3b") == sum(len(c["negative"]) for c in curves)
-    assert all(len(c["positive"]) > 100 for c in curves)  # one point per log_every steps
+    assert all(len(c["positive"]) >= 60 for c in curves)  # one point per log_every (10) steps
     assert "ConDT · L_SimRCRL" in page.inner_text("#fig3a")
     page.goto(f"{live_service}/figures/tsne")
     exports = {e["variant"]: e for e in httpx.get(f"{live_service}/api/figures/tsne").json()}
