@@ -156,8 +156,8 @@ def _alone_ms(name: str, shapes: list, concrete: list, dtypes: list | None = Non
         "condt_cpu::causal_attention":
             lambda: torch.ops.condt_cpu.causal_attention(t[0], t[1], t[2], c[3] or 0),
     }
-    if name == "aten::mkldnn_linear_backward_weights":  # on operands converted beforehand
-        m = [x.to_mkldnn() for x in t[:3]]
+    if name == "aten::mkldnn_linear_backward_weights":  # g and x converted beforehand, w dense
+        m = [t[0].to_mkldnn(), t[1].to_mkldnn(), t[2]]  # as `capability.onednn_backward_weights`
         ops[name] = lambda: torch.ops.aten.mkldnn_linear_backward_weights(*m, bool(c[3]))
     fn = ops.get(name)
     if fn is None:  # a GEMM op without a replay here: counted as it ran in the step

@@ -21,6 +21,7 @@ from service.estimate.pricing import KindRates, kind_rates, makespan, price_run,
 from service.estimate.runs import resolve_runs
 from service.models import ACTIVE_STATUSES, Run
 from service.transitions import needs
+from worker.ray_backend import Shape, shape_of
 
 
 def _provisional_note(rates: KindRates) -> list[str]:
@@ -48,14 +49,14 @@ def _warm_note(warm: list[bool], n_slots: int) -> list[str]:
             "that starts a new one"]
 
 
-def _shape(config: RunConfig, payload: SweepCreate, cluster: dict[str, Any] | None) -> tuple:
-    """The reservation the scheduler will ask for the run, as the runners' shapes are published."""
+def _shapes(configs: list[RunConfig], payload: SweepCreate, cluster: dict[str, Any] | None) -> list[Shape]:
+    """The runners' shapes (`worker.ray_backend.shape_of`) of the reservations the scheduler will
+    ask for the runs (`transitions.needs`, with the sweep's resources on this cluster)."""
     settings = get_settings()
     resources = payload.resources.model_dump(exclude_none=True) if payload.resources else None
-    ask = needs(config, settings.cpus_per_run, resources,
-                cluster_gpus=((cluster or {}).get("resources") or {}).get("GPU", 0.0),
-                gpus_per_run=settings.gpus_per_run)
-    return (int(ask.num_cpus), float(ask.num_gpus), None if ask.memory is None else int(ask.memory))
+    gpus = ((cluster or {}).get("resources") or {}).get("GPU", 0.0)
+    return [shape_of(*needs(cfg, settings.cpus_per_run, resources, cluster_gpus=gpus,
+                            gpus_per_run=settings.gpus_per_run)) for cfg in configs]
 
 
 def estimate_sweep(session: Session, payload: SweepCreate,
@@ -76,7 +77,7 @@ def estimate_sweep(session: Session, payload: SweepCreate,
     # each slot's first run starts a runner process unless a runner of its shape is up already
     # (an earlier sweep's, until it has idled for CONDT_WORKER_IDLE_S); the later ones find their
     # slot's warm (the runs of a sweep share one shape, `worker.ray_backend`)
-    warm = warm_starts([_shape(run.config, payload, cluster) for run in plan.runs],
+    warm = warm_starts(_shapes([run.config for run in plan.runs], payload, cluster),
                        (cluster or {}).get("warm_runners"), n_slots)
     priced = [price_run(run, r, calibration.factor, run.kind.key in rates.provisional, warm=warm[i])
               for i, run in enumerate(plan.runs) if (r := rates.rates[run.kind.key]) is not None]

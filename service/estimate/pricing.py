@@ -18,6 +18,7 @@ from service.estimate.measuring import Measurer
 from service.estimate.models import RunEstimate, RunParts
 from service.estimate.rates import from_entry
 from service.estimate.runs import Kind, Plan, PricedRun
+from worker.ray_backend import Shape, shape_of
 
 # a trial's own start on top of the measured load, in a new runner process (each slot's first
 # trial): the process and its imports, and the MLflow run: 10-14 s per run here (a run's wall
@@ -102,15 +103,12 @@ def predicted(config: RunConfig, rates: Rates, facts: DatasetFacts,
     return parts
 
 
-def warm_starts(shapes: list[tuple], warm_runners: list[dict[str, Any]] | None, n_slots: int) -> list[bool]:
+def warm_starts(shapes: list[Shape], warm_runners: list[dict[str, Any]] | None, n_slots: int) -> list[bool]:
     """Which runs (their reservations' `shapes`, in submission order) start in a runner that is
     up already: each of the first `n_slots` takes one of its shape while any is left
-    (`warm_runners`, as the scheduler publishes them: [{"shape", "count"}]), else starts a new
-    one; every later run finds its slot's runner warm (the runs of a sweep share a shape)."""
-    left: dict[tuple, int] = {}
-    for entry in warm_runners or []:
-        shape = tuple(entry.get("shape") or ())
-        left[shape] = left.get(shape, 0) + int(entry.get("count") or 0)
+    (`warm_runners`, as the scheduler publishes them: `RayBackend.warm_runners`), else starts a
+    new one; every later run finds its slot's runner warm (the runs of a sweep share a shape)."""
+    left = {shape_of(*entry["shape"]): int(entry["count"]) for entry in warm_runners or []}
     warm = []
     for i, shape in enumerate(shapes):
         if i >= n_slots:
